@@ -1,0 +1,1 @@
+"""Pure, deterministic control: robot model, CasADi kinematics, IK, walking. No I/O."""

@@ -1,0 +1,1 @@
+"""Robust prioritized inverse kinematics (paper §II.B, DESIGN §6)."""

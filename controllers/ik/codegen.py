@@ -1,0 +1,216 @@
+"""Generate the IK's CasADi functions to C, compile them once, cache them, call them fast.
+
+A compiled function is called through ctypes with *preallocated* numpy buffers: the
+caller writes the inputs in place, calls, and reads the outputs in place (about 1-3 us
+a call here; going through ``casadi.external`` and converting CasADi matrices costs
+~20-80 us — DESIGN §6). The shared library is cached on disk under a hash of the
+generated code (so of the model, the tasks and the CasADi version), the extra C sources
+and the compiler flags, so it is built once per machine.
+
+Without a working C compiler (``$CC``, else ``cc``/``gcc`` on PATH) the same interface
+falls back to CasADi's own evaluator, with a ``CompilerFallbackWarning``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+log = logging.getLogger("minihumanoid.ik")
+CFLAGS = ("-O3", "-fPIC", "-shared", "-std=c99")
+_LOADED: dict[Path, ctypes.CDLL] = {}
+
+
+class CompilerFallbackWarning(UserWarning):
+    """No C compiler: the IK runs on CasADi's evaluator, several times slower."""
+
+
+def cache_dir() -> Path:
+    """Where compiled functions live: $MINIHUMANOID_CACHE_DIR, else ~/.cache/minihumanoid."""
+    env = os.environ.get("MINIHUMANOID_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "minihumanoid"
+
+
+def find_compiler() -> str | None:
+    """The C compiler to use, or None. ``$CC`` wins when set (even if it does not exist)."""
+    cc = os.environ.get("CC")
+    if cc:
+        return shutil.which(cc)
+    return shutil.which("cc") or shutil.which("gcc")
+
+
+class FunctionBuffers:
+    """Preallocated dense input/output buffers of a CasADi function, and the call."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.function = fn
+        self.inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.outputs = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for i in range(fn.n_in()):
+            if not fn.sparsity_in(i).is_dense():
+                raise ValueError(f"{fn.name()}: input {fn.name_in(i)} must be dense")
+        for i in range(fn.n_out()):
+            if not fn.sparsity_out(i).is_dense():
+                raise ValueError(f"{fn.name()}: output {fn.name_out(i)} must be dense")
+
+    def bind_input(self, index: int, array: np.ndarray) -> None:
+        """Read input ``index`` from ``array`` (shared with another function) from now on."""
+        if array.dtype != np.float64 or not array.flags.c_contiguous or array.size != self.inputs[index].size:
+            raise ValueError(f"{self.function.name()}: input {index} needs a contiguous float64 buffer")
+        self.inputs[index] = array
+        self._rebind()
+
+    def _rebind(self) -> None:
+        pass
+
+    def __call__(self) -> None:
+        raise NotImplementedError
+
+    @property
+    def compiled(self) -> bool:
+        return False
+
+
+class CompiledFunction(FunctionBuffers):
+    """A generated C function called through ctypes on the buffers."""
+
+    def __init__(self, fn: ca.Function, lib: ctypes.CDLL) -> None:
+        super().__init__(fn)
+        name = fn.name()
+        work = getattr(lib, f"{name}_work")
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        work.restype = ctypes.c_int
+        if work(*(ctypes.byref(s) for s in sizes)) != 0:
+            raise RuntimeError(f"{name}_work failed")
+        n_arg, n_res, n_iw, n_w = (s.value for s in sizes)
+        self._iw = (ctypes.c_longlong * max(n_iw, 1))()
+        self._w_buffer = np.zeros(max(n_w, 1))
+        self._arg = (ctypes.c_void_p * max(n_arg, 1))()
+        self._res = (ctypes.c_void_p * max(n_res, 1))()
+        self._rebind()
+        for i, r in enumerate(self.outputs):
+            self._res[i] = r.ctypes.data
+        fun = getattr(lib, name)
+        fun.restype = ctypes.c_int
+        fun.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+        self._fun = fun
+        self._args = (
+            ctypes.addressof(self._arg),
+            ctypes.addressof(self._res),
+            ctypes.addressof(self._iw),
+            self._w_buffer.ctypes.data,
+            0,
+        )
+
+    def _rebind(self) -> None:
+        for i, a in enumerate(self.inputs):
+            self._arg[i] = a.ctypes.data
+
+    def __call__(self) -> None:
+        self._fun(*self._args)
+
+    @property
+    def compiled(self) -> bool:
+        return True
+
+
+class EvaluatedFunction(FunctionBuffers):
+    """The same buffers evaluated by CasADi's virtual machine (no compiler needed)."""
+
+    def __call__(self) -> None:
+        fn = self.function
+        args = [a.reshape(fn.size_in(i), order="F") for i, a in enumerate(self.inputs)]
+        for out, res in zip(self.outputs, fn.call(args), strict=True):
+            out[:] = res.nonzeros()
+
+
+def _generate(functions: list[ca.Function]) -> str:
+    gen = ca.CodeGenerator("mh_ik.c", {"with_header": False})
+    for fn in functions:
+        gen.add(fn)
+    return gen.dump()
+
+
+def _library_path(code: str, compiler: str, extra_sources: list[Path]) -> Path:
+    """Cache key: the generated code itself (so model, tasks and CasADi version), the
+    extra sources, the compiler and its flags."""
+    digest = hashlib.sha256()
+    for part in (code, compiler, *CFLAGS, *(src.read_text() for src in extra_sources)):
+        digest.update(part.encode())
+        digest.update(b"\0")
+    return cache_dir() / f"ik_{digest.hexdigest()[:24]}.so"
+
+
+def _compile(code: str, target: Path, compiler: str, extra_sources: list[Path]) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
+        source = Path(tmp) / "mh_ik.c"
+        source.write_text(code)
+        partial = Path(tmp) / target.name
+        started = time.monotonic()
+        log.info("compiling the IK functions to C (once; cached at %s)...", target)
+        proc = subprocess.run(
+            [compiler, *CFLAGS, "-o", str(partial), str(source), *(str(s) for s in extra_sources), "-lm"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if proc.returncode != 0:
+            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-2000:]}")
+        os.replace(partial, target)  # atomic: a concurrent loader sees all or nothing
+        log.info("compiled in %.1f s", time.monotonic() - started)
+
+
+FunctionFactory = Callable[[], FunctionBuffers]
+
+
+def load_library(functions: list[ca.Function], extra_sources: list[Path] = ()) -> ctypes.CDLL | None:
+    """The compiled (cached) library of ``functions`` plus ``extra_sources``, or None —
+    with a ``CompilerFallbackWarning`` — when there is no working C compiler."""
+    compiler = find_compiler()
+    extra_sources = list(extra_sources)
+    if compiler is None:
+        reason = f"no C compiler found (CC={os.environ.get('CC', '')!r}; cc and gcc not on PATH)"
+    else:
+        code = _generate(functions)
+        target = _library_path(code, compiler, extra_sources)
+        try:
+            if not target.exists():
+                _compile(code, target, compiler, extra_sources)
+            lib = _LOADED.get(target)
+            if lib is None:
+                lib = _LOADED[target] = ctypes.CDLL(str(target))
+            for fn in functions:
+                CompiledFunction(fn, lib)  # fail here, not in the loop, if a symbol is missing
+            return lib
+        except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
+            reason = f"compiling the IK functions failed: {exc}"
+    warnings.warn(
+        f"{reason}; falling back to CasADi's evaluator (slower: expect ~10x the solve time)",
+        CompilerFallbackWarning,
+        stacklevel=3,
+    )
+    return None
+
+
+def function_factories(functions: list[ca.Function], lib: ctypes.CDLL | None) -> list[FunctionFactory]:
+    """One factory per function: each call makes a callable with its own buffers."""
+    if lib is None:
+        return [functools.partial(EvaluatedFunction, fn) for fn in functions]
+    return [functools.partial(CompiledFunction, fn, lib) for fn in functions]

@@ -1,0 +1,328 @@
+"""Robust prioritized IK solver (paper §II.B; Sugihara 2011 and 2014; DESIGN §6).
+
+``IkSolver`` is the constant part (problem, options, compiled functions); ``IkData`` the
+per-run workspace (configuration, targets, weights, multipliers, active bounds, buffers),
+as Pinocchio separates Model and Data. One ``solve`` runs damped Gauss-Newton steps of
+the augmented Lagrangian (see ``problem``), each a box-constrained QP (joint limits and
+the optional per-tick step bound), until the tasks are met, the step vanishes or the
+iteration budget is spent. It never raises on numerical trouble: it returns a status
+and leaves a finite configuration within the joint limits.
+
+Status:
+
+* ``converged`` — every residual row below ``task_tolerance`` (level 0 below
+  ``feasibility_tolerance``);
+* ``limited`` — level 0 met, a lower level could not be (e.g. a COM target beyond reach);
+* ``infeasible`` — level 0 could not be met (e.g. soles further apart than the legs reach).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from minihumanoid.controllers.ik import boxqp
+from minihumanoid.controllers.ik.codegen import function_factories, load_library
+from minihumanoid.controllers.ik.problem import SETTINGS, IkProblem
+from minihumanoid.controllers.ik.tasks import (
+    ComTask,
+    FrameOrientationTask,
+    FramePoseTask,
+    FramePositionTask,
+    PostureTask,
+)
+
+
+class IkStatus(StrEnum):
+    CONVERGED = "converged"
+    LIMITED = "limited"
+    INFEASIBLE = "infeasible"
+
+
+@dataclass(frozen=True)
+class IkOptions:
+    """Solver settings (constant over a run)."""
+
+    max_iterations: int = 10  # steps per solve (per tick in the loop)
+    step_tolerance: float = 1e-6  # |dv| (rad, m) below which the step has vanished
+    feasibility_tolerance: float = 5e-7  # level-0 residual (max abs, m or rad) that counts as met
+    task_tolerance: float = 5e-7  # lower-level residual (max abs, m or rad) that counts as met
+    damping_bias: float = 1e-5  # w_bar of the LM damping (E + w_bar) I
+    multiplier_max: float = 1e3  # bound on each level-0 multiplier
+    step_bound_dt_s: float | None = None  # per-solve step bound |dq| <= v_max dt (None: off)
+    # In a loop: once level 0 is met, a step shorter than this is applied as the last one
+    # of the solve, and the lower levels finish converging over the next ticks (warm
+    # start). None: iterate until the step vanishes (single solves).
+    carry_over_step: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ValueError("max_iterations must be >= 1")
+        for name in ("step_tolerance", "feasibility_tolerance", "task_tolerance", "damping_bias"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0")
+        for name in ("step_bound_dt_s", "carry_over_step"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"{name} must be > 0 or None")
+
+
+@dataclass(slots=True)
+class IkResult:
+    """Outcome of one solve; the configuration itself stays in ``IkData.q``."""
+
+    status: IkStatus
+    iterations: int
+    solve_us: float
+    level0_error: float  # max |e| over level-0 rows at the returned q
+    lower_error: float  # max |e| over lower-level rows at the returned q
+
+
+class IkData:
+    """Per-run workspace: configuration (warm start), targets, weights, multipliers."""
+
+    def __init__(self, solver: IkSolver) -> None:
+        problem = solver.problem
+        robot = problem.robot
+        self.problem = problem
+        self._step, self._errors, self._advance = (make() for make in solver.factories)
+        step, errors, advance = self._step, self._errors, self._advance
+        n0, nv = problem.n_level0_rows, robot.nv
+        # The kernels share buffers, so nothing is copied between them.
+        self.q = step.inputs[0]
+        self.targets = step.inputs[1]
+        self.weights = step.inputs[2]
+        self.lam = step.inputs[3]
+        self.settings = step.inputs[4]
+        self.hessian = step.outputs[0].reshape(nv, nv)  # symmetric: memory order is moot
+        self.gradient = step.outputs[1]
+        self.residual = step.outputs[2]
+        self.stats = step.outputs[4]  # [E, max |e0|, max |e_lower|]
+        errors.bind_input(0, self.q)
+        errors.bind_input(1, self.targets)
+        self.error_stats = errors.outputs[1]  # [0, max |e0|, max |e_lower|]
+        self.residual_at_q = self.residual  # whichever residual buffer describes q now
+        inf = np.full(6, np.inf)  # the base is unbounded
+        self.step_lo = np.concatenate([-inf, np.zeros(robot.n_joints)])
+        self.step_hi = np.concatenate([inf, np.zeros(robot.n_joints)])
+        self.qp = boxqp.BoxQp(self.hessian, self.gradient, self.step_lo, self.step_hi, solver.lib)
+        self.dv = self.qp.x  # the QP's solution is the step advance() applies
+        for index, buffer in enumerate(
+            (
+                self.q,
+                self.dv,
+                None,
+                None,
+                self.residual[:n0],
+                step.outputs[3],
+                self.weights[:n0],
+                self.lam,
+                self.settings,
+            )
+        ):
+            if buffer is not None:
+                advance.bind_input(index, buffer)
+        # the solver's own joint bounds (within the robot's limits; see set_joint_bounds)
+        self.q_lower_rad = advance.inputs[2]
+        self.q_upper_rad = advance.inputs[3]
+        self.q_lower_rad[:] = robot.q_lower_rad
+        self.q_upper_rad[:] = robot.q_upper_rad
+        self.q_next, self.lam_next = advance.outputs
+        self.joint_lo = robot.q_lower_rad.copy()  # this solve's bounds (limits and step bound)
+        self.joint_hi = robot.q_upper_rad.copy()
+        self.step_bound = robot.velocity_limit_rad_s * (solver.options.step_bound_dt_s or 0.0)
+        self.weights[:] = problem.default_weights
+        self.settings[SETTINGS.index("damping_bias")] = solver.options.damping_bias
+        self.settings[SETTINGS.index("multiplier_max")] = solver.options.multiplier_max
+        self.set_configuration(robot.neutral_q())
+        self.last_status = IkStatus.CONVERGED
+
+    # -- the compiled kernels, on the buffers above -----------------------------------
+    def step(self) -> None:
+        """Residuals, H, g and multipliers at q (``ik_step``)."""
+        self._step()
+        self.residual_at_q = self.residual
+
+    def evaluate_errors(self) -> None:
+        """Residuals at q only (``ik_errors``)."""
+        self._errors()
+        self.residual_at_q = self._errors.outputs[0]
+
+    def advance(self) -> None:
+        """Apply the step dv to q and to the multipliers (``ik_advance``)."""
+        self._advance()
+        np.copyto(self.q, self.q_next)
+        np.copyto(self.lam, self.lam_next)
+
+    # -- configuration and targets -------------------------------------------------
+    def set_configuration(self, q: np.ndarray) -> None:
+        """Warm start from ``q`` (nq); joints are clamped into their limits."""
+        q = np.asarray(q, dtype=float)
+        robot = self.problem.robot
+        if q.shape != (robot.nq,):
+            raise ValueError(f"configuration must have {robot.nq} entries, got shape {q.shape}")
+        if not np.isfinite(q).all():
+            raise ValueError("configuration contains NaN or inf")
+        self.q[:] = q
+        self.q[3:7] /= np.linalg.norm(q[3:7])
+        np.clip(self.q[7:], self.q_lower_rad, self.q_upper_rad, out=self.q[7:])
+        self.evaluate_errors()
+
+    def set_joint_bounds(self, lower_rad: np.ndarray, upper_rad: np.ndarray) -> None:
+        """Bounds the solver keeps the joints in; they must lie within the robot's limits."""
+        robot = self.problem.robot
+        lower_rad, upper_rad = np.asarray(lower_rad, dtype=float), np.asarray(upper_rad, dtype=float)
+        if lower_rad.shape != (robot.n_joints,) or upper_rad.shape != (robot.n_joints,):
+            raise ValueError(f"joint bounds need {robot.n_joints} entries each")
+        bad = (lower_rad < robot.q_lower_rad) | (upper_rad > robot.q_upper_rad) | (lower_rad > upper_rad)
+        if bad.any():
+            names = [robot.joint_names[i] for i in np.flatnonzero(bad)]
+            raise ValueError(f"joint bounds outside the robot's limits (or empty) for {', '.join(names)}")
+        self.q_lower_rad[:] = lower_rad
+        self.q_upper_rad[:] = upper_rad
+        self.joint_lo[:] = lower_rad
+        self.joint_hi[:] = upper_rad
+        np.clip(self.q[7:], lower_rad, upper_rad, out=self.q[7:])
+        self.evaluate_errors()
+
+    def reset_multipliers(self) -> None:
+        self.lam[:] = 0.0
+        self.qp.reset()
+
+    def _write(self, task_name: str, kinds: tuple[type, ...], value: np.ndarray, offset: int = 0) -> None:
+        slot = self.problem.slot(task_name)
+        if not isinstance(slot.task, kinds):
+            raise TypeError(f"task {task_name!r} is a {type(slot.task).__name__}; this target does not apply")
+        value = np.asarray(value, dtype=float).ravel(order="F")
+        if not np.isfinite(value).all():
+            raise ValueError(f"target of IK task {task_name!r} contains NaN or inf: {value.tolist()}")
+        start = slot.targets.start + offset
+        if start + value.size > slot.targets.stop:
+            raise ValueError(f"target of IK task {task_name!r} has too many numbers ({value.size})")
+        self.targets[start : start + value.size] = value
+
+    def set_position(self, task_name: str, position_m: np.ndarray) -> None:
+        """Target position [x, y, z] of a frame position/pose task or the COM task."""
+        position_m = np.asarray(position_m, dtype=float)
+        if position_m.shape != (3,):
+            raise ValueError(f"target position of {task_name!r} must have 3 numbers, got {position_m.shape}")
+        self._write(task_name, (FramePositionTask, FramePoseTask, ComTask), position_m)
+
+    def set_rotation(self, task_name: str, rotation: np.ndarray) -> None:
+        """Target 3x3 rotation of a frame orientation/pose task."""
+        rotation = np.asarray(rotation, dtype=float)
+        if rotation.shape != (3, 3):
+            raise ValueError(f"target rotation of {task_name!r} must be 3x3, got {rotation.shape}")
+        if np.isfinite(rotation).all() and (
+            np.abs(rotation.T @ rotation - np.eye(3)).max() > 1e-6 or np.linalg.det(rotation) < 0
+        ):
+            raise ValueError(f"target rotation of IK task {task_name!r} is not a rotation matrix")
+        slot = self.problem.slot(task_name)
+        offset = 3 if isinstance(slot.task, FramePoseTask) else 0
+        self._write(task_name, (FrameOrientationTask, FramePoseTask), rotation, offset)
+
+    def set_pose(self, task_name: str, position_m: np.ndarray, rotation: np.ndarray) -> None:
+        """Target of a frame pose task."""
+        self.set_position(task_name, position_m)
+        self.set_rotation(task_name, rotation)
+
+    def set_posture(self, task_name: str, angles_rad: np.ndarray) -> None:
+        """Target joint angles of a posture task, in the task's joint order."""
+        slot = self.problem.slot(task_name)
+        angles_rad = np.asarray(angles_rad, dtype=float)
+        if angles_rad.shape != (slot.task.target_size,):
+            raise ValueError(f"posture target of {task_name!r} needs {slot.task.target_size} angles")
+        self._write(task_name, (PostureTask,), angles_rad)
+
+    def set_weight(self, task_name: str, weight: float | np.ndarray) -> None:
+        """Change a task's weight for the following solves: one number, or one per
+        residual row (e.g. per COM axis). Level scaling applies as for the default."""
+        slot = self.problem.slot(task_name)
+        weight = np.broadcast_to(np.asarray(weight, dtype=float), (slot.task.dim,))
+        if not (np.isfinite(weight).all() and (weight > 0.0).all()):
+            raise ValueError(f"weight of IK task {task_name!r} must be finite and > 0, got {weight.tolist()}")
+        self.weights[slot.rows] = self.problem.default_weights[slot.rows] * (weight / slot.task.weight)
+
+    # -- reporting ------------------------------------------------------------------
+    def task_errors(self) -> dict[str, float]:
+        """Residual norm of every task at the current configuration (targets of the last solve)."""
+        e = self.residual_at_q
+        return {slot.task.name: float(np.linalg.norm(e[slot.rows])) for slot in self.problem.slots}
+
+
+class IkSolver:
+    """Constant part of the IK: the problem, options and compiled functions."""
+
+    def __init__(self, problem: IkProblem, options: IkOptions | None = None) -> None:
+        self.problem = problem
+        self.options = options or IkOptions()
+        functions = [problem.step, problem.errors, problem.advance]
+        self.lib = load_library(functions, [boxqp.c_source()])
+        self.factories = function_factories(functions, self.lib)
+
+    @property
+    def compiled(self) -> bool:
+        """True when the generated C code runs; False on CasADi's evaluator (fallback)."""
+        return self.lib is not None
+
+    def create_data(self) -> IkData:
+        return IkData(self)
+
+    def solve(self, data: IkData) -> IkResult:
+        """Solve from ``data.q`` for ``data.targets``; ``data.q`` holds the result."""
+        started = time.perf_counter_ns()
+        opts = self.options
+        joints = data.q[7:]
+        if opts.step_bound_dt_s is not None:  # |q_end - q_start| <= v_max dt over the solve
+            np.subtract(joints, data.step_bound, out=data.joint_lo)
+            np.maximum(data.joint_lo, data.q_lower_rad, out=data.joint_lo)
+            np.add(joints, data.step_bound, out=data.joint_hi)
+            np.minimum(data.joint_hi, data.q_upper_rad, out=data.joint_hi)
+        if data.last_status is IkStatus.INFEASIBLE and np.abs(data.lam).max() >= opts.multiplier_max:
+            data.reset_multipliers()  # wound up against an infeasible level 0: start afresh
+        lo, hi = data.step_lo[6:], data.step_hi[6:]
+        step_tol2 = opts.step_tolerance * opts.step_tolerance
+        carry2 = -1.0 if opts.carry_over_step is None else opts.carry_over_step * opts.carry_over_step
+        feas_tol, task_tol = opts.feasibility_tolerance, opts.task_tolerance
+        iterations = 0
+        trouble = False
+        stats = data.stats  # [E, max |e0|, max |e_lower|] at q, from the last evaluation
+        for _ in range(opts.max_iterations):
+            data.step()
+            if stats[1] < feas_tol and stats[2] < task_tol:
+                break  # everything met at q
+            np.subtract(data.joint_lo, joints, out=lo)
+            np.subtract(data.joint_hi, joints, out=hi)
+            passes = data.qp.solve()
+            step2 = float(data.dv @ data.dv)
+            if passes == boxqp.NUMERICAL_TROUBLE or not math.isfinite(step2):
+                trouble = True
+                break
+            if step2 < step_tol2:
+                break  # the step has vanished: q is the best this problem allows
+            data.advance()
+            iterations += 1
+            if step2 < carry2 and stats[1] < feas_tol:
+                data.evaluate_errors()  # level 0 held and the step was short: done this tick
+                stats = data.error_stats
+                break
+        else:
+            data.evaluate_errors()  # the last step moved q: measure the errors there
+            stats = data.error_stats
+        level0, lower = float(stats[1]), float(stats[2])
+        if trouble or not (math.isfinite(level0) and math.isfinite(lower)):
+            data.reset_multipliers()
+            status = IkStatus.INFEASIBLE
+        elif level0 > feas_tol:
+            status = IkStatus.INFEASIBLE
+        elif lower > task_tol:
+            status = IkStatus.LIMITED
+        else:
+            status = IkStatus.CONVERGED
+        data.last_status = status
+        solve_us = (time.perf_counter_ns() - started) * 1e-3
+        return IkResult(status, iterations, solve_us, level0, lower)

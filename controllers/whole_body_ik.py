@@ -1,0 +1,174 @@
+"""The humanoid's IK as the walking controller uses it (paper §II.B, DESIGN §2, §6).
+
+Priorities: level 0 — both sole poses, the torso upright (yaw free to follow the walk)
+and the arms held at their posture (so the arms never lift the COM); level 1 — the COM.
+Legs and base then have exactly as many unknowns as the level-0 and COM rows (18), so
+at the knee limit the COM is what gives way, never the feet.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from minihumanoid.controllers.ik.problem import build_ik_problem
+from minihumanoid.controllers.ik.solver import IkData, IkOptions, IkResult, IkSolver
+from minihumanoid.controllers.ik.tasks import ComTask, FrameOrientationTask, FramePoseTask, PostureTask, Task
+from minihumanoid.controllers.robot_model import ARM_JOINTS, TORSO_FRAME, RobotModel
+
+LEFT_SOLE, RIGHT_SOLE, TORSO, ARMS, COM = "left_sole", "right_sole", "torso", "arms", "com"
+# The straight knee is a stationary point of the COM height (d height / d knee = 0 at 0):
+# a gradient method that lands exactly on knee = 0 can never bend the knee again when the
+# COM target drops. The IK keeps the knees this far above their limit of 0 (it costs
+# ~1e-6 m of COM height).
+KNEE_SINGULARITY_MARGIN_RAD = 0.01
+
+
+def arm_joint_names() -> tuple[str, ...]:
+    return tuple(f"{side}_{joint}" for side in ("left", "right") for joint in ARM_JOINTS)
+
+
+def loop_ik_options(dt_s: float) -> IkOptions:
+    """IK options for a control loop of period ``dt_s``: each solve moves every joint at
+    most ``v_max dt`` (its velocity limit over one period), and once the soles are held a
+    short last step ends the solve (the COM finishes converging over the next ticks)."""
+    return IkOptions(max_iterations=10, step_bound_dt_s=dt_s, carry_over_step=1e-4)
+
+
+def whole_body_tasks(robot: RobotModel) -> list[Task]:
+    """The task list of the walking IK."""
+    del robot  # the frames are the robot's standard ones (checked when it loads)
+    return [
+        FramePoseTask(LEFT_SOLE, level=0, frame="left_sole"),
+        FramePoseTask(RIGHT_SOLE, level=0, frame="right_sole"),
+        FrameOrientationTask(TORSO, level=0, frame=TORSO_FRAME),
+        PostureTask(ARMS, level=0, joints=arm_joint_names()),
+        ComTask(COM, level=1),
+    ]
+
+
+def yaw_rotation(yaw_rad: float) -> np.ndarray:
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class StanceTargets:
+    """Sole positions of a stance: soles flat on z = 0 at y = +-width/2 around the origin."""
+
+    left_m: np.ndarray
+    right_m: np.ndarray
+
+    @staticmethod
+    def standing(width_m: float) -> StanceTargets:
+        if not (np.isfinite(width_m) and width_m > 0.0):
+            raise ValueError(f"stance width must be finite and > 0, got {width_m}")
+        return StanceTargets(np.array([0.0, width_m / 2, 0.0]), np.array([0.0, -width_m / 2, 0.0]))
+
+
+class WholeBodyIk:
+    """The walking IK: one solver (constant) and its workspace (per run)."""
+
+    def __init__(self, robot: RobotModel, options: IkOptions | None = None) -> None:
+        self.robot = robot
+        self.solver = IkSolver(build_ik_problem(robot, whole_body_tasks(robot)), options)
+        self.data: IkData = self.solver.create_data()
+        lower = robot.q_lower_rad.copy()
+        for side in ("left", "right"):
+            knee = robot.joint_index(f"{side}_knee")
+            lower[knee] = max(lower[knee], robot.q_lower_rad[knee] + KNEE_SINGULARITY_MARGIN_RAD)
+        self.data.set_joint_bounds(lower, robot.q_upper_rad)
+        self.data.set_posture(ARMS, np.zeros(len(arm_joint_names())))
+        self.set_torso_yaw(0.0)
+        self.stand(StanceTargets.standing(robot.nominal_stance_width_m))
+
+    def stand(self, stance: StanceTargets, com_m: np.ndarray | None = None) -> None:
+        """Soles flat at ``stance``, torso upright; COM target default: above the stance centre."""
+        self.set_soles(stance.left_m, 0.0, stance.right_m, 0.0)
+        if com_m is None:
+            com_m = np.array([0.0, 0.0, 0.26]) + 0.5 * (stance.left_m + stance.right_m)
+        self.set_com(com_m)
+
+    def set_soles(
+        self, left_m: np.ndarray, left_yaw_rad: float, right_m: np.ndarray, right_yaw_rad: float
+    ) -> None:
+        """Sole targets: positions of the sole centres and their yaw (soles flat)."""
+        self.data.set_pose(LEFT_SOLE, left_m, yaw_rotation(left_yaw_rad))
+        self.data.set_pose(RIGHT_SOLE, right_m, yaw_rotation(right_yaw_rad))
+
+    def set_sole_pose(self, task_name: str, position_m: np.ndarray, rotation: np.ndarray) -> None:
+        self.data.set_pose(task_name, position_m, rotation)
+
+    def set_torso_yaw(self, yaw_rad: float) -> None:
+        self.data.set_rotation(TORSO, yaw_rotation(yaw_rad))
+
+    def set_com(self, com_m: np.ndarray) -> None:
+        self.data.set_position(COM, com_m)
+
+    def solve(self) -> IkResult:
+        return self.solver.solve(self.data)
+
+    @property
+    def q(self) -> np.ndarray:
+        """The current solution (a live view: copy it to keep it)."""
+        return self.data.q
+
+
+def solve_to_rest(ik: WholeBodyIk, max_solves: int = 200) -> IkResult:
+    """Repeat solves until the configuration stops moving (for off-line queries)."""
+    result = ik.solve()
+    for _ in range(max_solves):
+        if result.iterations == 0:
+            break
+        result = ik.solve()
+    return result
+
+
+NOMINAL_COM_HEIGHT_M = 0.26  # the paper's walking height d_z
+
+
+def _bent_knee_seed(robot: RobotModel) -> np.ndarray:
+    """A crouched configuration to start from: away from the straight-knee singularity."""
+    q = robot.neutral_q()
+    for side in ("left", "right"):
+        q[7 + robot.joint_index(f"{side}_knee")] = 0.8
+        q[7 + robot.joint_index(f"{side}_hip_pitch")] = -0.4
+        q[7 + robot.joint_index(f"{side}_ankle_pitch")] = -0.4
+    q[2] -= 2 * 0.115 * (1 - np.cos(0.4))  # thigh and shank tilted by 0.4 rad
+    return q
+
+
+def nominal_stance_q(ik: WholeBodyIk, stance_width_m: float | None = None) -> np.ndarray:
+    """The nominal stance: soles flat at y = +-width/2, torso upright, arms down, COM
+    ``NOMINAL_COM_HEIGHT_M`` above the stance centre. Leaves ``ik`` at that stance."""
+    robot = ik.robot
+    width = robot.nominal_stance_width_m if stance_width_m is None else stance_width_m
+    ik.data.set_configuration(_bent_knee_seed(robot))
+    ik.data.reset_multipliers()
+    ik.stand(StanceTargets.standing(width), np.array([0.0, 0.0, NOMINAL_COM_HEIGHT_M]))
+    solve_to_rest(ik)
+    return ik.q.copy()
+
+
+def com_height_range_m(robot: RobotModel, stance_width_m: float | None = None) -> tuple[float, float]:
+    """Lowest and highest COM height reachable with both soles flat at the stance and the
+    torso upright, the COM above the stance centre (straight knees give the highest)."""
+    ik = WholeBodyIk(robot, IkOptions(max_iterations=50))
+    ik.data.set_weight(COM, [1e3, 1e3, 1.0])  # hold x, y over the stance centre; z gives way
+    heights = []
+    for z_m in (0.05, 0.60):
+        stance_q = nominal_stance_q(ik, stance_width_m)
+        ik.data.set_configuration(stance_q)
+        ik.set_com(np.array([0.0, 0.0, z_m]))
+        solve_to_rest(ik)
+        heights.append(com_position_m(robot, ik.q)[2])
+    return heights[0], heights[1]
+
+
+def com_position_m(robot: RobotModel, q: np.ndarray) -> np.ndarray:
+    """COM of configuration q (Pinocchio; for reporting, not for the loop)."""
+    import pinocchio as pin
+
+    model = robot.pin_model
+    return np.array(pin.centerOfMass(model, model.createData(), q))

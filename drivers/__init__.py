@@ -1,0 +1,1 @@
+"""CAN buses, servo and IMU codecs (python-can). Knows nothing about controllers."""

@@ -1,0 +1,1 @@
+"""The runtime: CLI, fixed-rate loop, telemetry and recording."""

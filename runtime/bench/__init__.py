@@ -1,0 +1,1 @@
+"""Benchmarks that compare minihumanoid with the libraries users run today."""

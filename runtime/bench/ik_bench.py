@@ -1,0 +1,214 @@
+"""``minihumanoid bench ik``: our IK against the Python IK libraries people use today.
+
+All libraries run in one process on our URDF, on the same cases (``ik_cases``), from
+the same nominal stance: ``--ticks`` warm-started ticks of 1 ms, each one solve plus the
+integration of the configuration, the way those libraries run in a control loop (ours
+with ``loop_ik_options``). Only
+``tick()`` is timed; errors are measured afterwards with Pinocchio on each library's
+configuration, the same way for all. The garbage collector is off while timing, for all.
+
+Figures per library and case: per-tick median and p99 time; ticks to converge (the first
+tick from which the COM error stays within 0.1 mm of its final value and both soles
+within 0.1 mm of their targets; null if never); the worst sole position error after tick
+10; the final COM error; the number of ticks with a sole error above 1 um; and the ratio
+of each library's median time to ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import sys
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
+from minihumanoid.controllers.whole_body_ik import (
+    LEFT_SOLE,
+    RIGHT_SOLE,
+    WholeBodyIk,
+    arm_joint_names,
+    com_height_range_m,
+    loop_ik_options,
+    nominal_stance_q,
+)
+from minihumanoid.runtime.bench.ik_cases import IkCase, ik_cases
+from minihumanoid.runtime.cli import positive_int
+
+OURS = "minihumanoid"
+TICK_S = 0.001
+CONVERGED_M = 1e-4
+SOLE_EXACT_M = 1e-6
+
+
+class MinihumanoidAdapter:
+    """Our IK behind the benchmark's adapter interface (see ``competitors``)."""
+
+    name = OURS
+
+    def __init__(self, robot: RobotModel, dt_s: float = TICK_S) -> None:
+        self.robot = robot
+        self.ik = WholeBodyIk(robot, loop_ik_options(dt_s))
+
+    def reset(self, q0: np.ndarray) -> None:
+        self.ik.data.set_configuration(q0)
+        self.ik.data.reset_multipliers()
+
+    def set_targets(self, left_sole, right_sole, com, torso_rotation, arm_posture) -> None:  # noqa: ANN001
+        self.ik.set_sole_pose(LEFT_SOLE, *left_sole)
+        self.ik.set_sole_pose(RIGHT_SOLE, *right_sole)
+        self.ik.set_com(com)
+        self.ik.data.set_rotation("torso", torso_rotation)
+        self.ik.data.set_posture("arms", np.array([arm_posture[j] for j in arm_joint_names()]))
+
+    def tick(self, dt: float) -> None:
+        self.ik.solve()
+
+    def configuration(self) -> np.ndarray:
+        return self.ik.q.copy()
+
+
+def _adapters(robot: RobotModel) -> tuple[list, dict[str, str]]:
+    adapters: list = [MinihumanoidAdapter(robot)]
+    try:
+        from minihumanoid.runtime.bench.competitors import available_adapters
+    except ImportError as exc:  # the bench extra is not installed
+        return adapters, {"competitors": f"not importable: {exc}"}
+    theirs, skipped = available_adapters(robot)
+    return adapters + list(theirs), dict(skipped)
+
+
+def run_case(adapter, robot: RobotModel, case: IkCase, q0: np.ndarray, ticks: int) -> dict:  # noqa: ANN001
+    """Run one case on one library; returns its figures."""
+    model = robot.pin_model
+    data = model.createData()
+    left_id, right_id = robot.frame_ids["left_sole"], robot.frame_ids["right_sole"]
+    eye = np.eye(3)
+    arms = {name: 0.0 for name in arm_joint_names()}
+    adapter.reset(q0)
+    times_ns = np.empty(ticks)
+    sole_error = np.empty(ticks)
+    com_error = np.empty(ticks)
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for k in range(ticks):
+            targets = case.targets(k * TICK_S)
+            adapter.set_targets(
+                (targets.left_sole_m, eye), (targets.right_sole_m, eye), targets.com_m, eye, arms
+            )
+            started = time.perf_counter_ns()
+            adapter.tick(TICK_S)
+            times_ns[k] = time.perf_counter_ns() - started
+            q = adapter.configuration()
+            pin.framesForwardKinematics(model, data, q)
+            sole_error[k] = max(
+                np.linalg.norm(data.oMf[left_id].translation - targets.left_sole_m),
+                np.linalg.norm(data.oMf[right_id].translation - targets.right_sole_m),
+            )
+            com_error[k] = np.linalg.norm(pin.centerOfMass(model, data, q, False) - targets.com_m)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    settled = (np.abs(com_error - com_error[-1]) < CONVERGED_M) & (sole_error < CONVERGED_M)
+    unsettled = np.flatnonzero(~settled)
+    if unsettled.size == 0:
+        ticks_to_converge: int | None = 0
+    elif unsettled[-1] == ticks - 1:
+        ticks_to_converge = None
+    else:
+        ticks_to_converge = int(unsettled[-1] + 1)
+    times_us = times_ns * 1e-3
+    return {
+        "median_us": float(np.median(times_us)),
+        "p99_us": float(np.percentile(times_us, 99)),
+        "ticks_to_converge": ticks_to_converge,
+        "worst_sole_error_m": float(sole_error[10:].max()) if ticks > 10 else float(sole_error.max()),
+        "final_com_error_m": float(com_error[-1]),
+        "ticks_sole_error_over_1um": int((sole_error > SOLE_EXACT_M).sum()),
+    }
+
+
+def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False) -> dict:
+    """Every case on every available library, ``repeat`` times; for each library and case
+    the run with the lowest median is kept (shared machines are noisy: the fastest run is
+    the least disturbed one, for every library alike). Returns what ``--json`` prints."""
+    robot = default_robot_model()
+    low_m, high_m = com_height_range_m(robot)
+    adapters, skipped = _adapters(robot)
+    q0 = nominal_stance_q(WholeBodyIk(robot))
+    cases = ik_cases(robot, high_m, low_m)
+    results: dict[str, dict[str, dict]] = {}
+    for case in cases:
+        results[case.name] = {}
+        for adapter in adapters:
+            if progress:
+                sys.stderr.write(f"\r  {case.name:<12} {adapter.name:<13}")
+                sys.stderr.flush()
+            runs = [run_case(adapter, robot, case, q0, ticks) for _ in range(repeat)]
+            results[case.name][adapter.name] = min(runs, key=lambda r: r["median_us"])
+        ours = results[case.name][OURS]["median_us"]
+        for figures in results[case.name].values():
+            figures["time_ratio_to_ours"] = figures["median_us"] / ours
+    if progress:
+        sys.stderr.write("\r" + " " * 40 + "\r")
+    return {
+        "ticks": ticks,
+        "repeat": repeat,
+        "tick_s": TICK_S,
+        "cases": results,
+        "case_descriptions": {c.name: c.description for c in cases},
+        "com_height_range_m": [low_m, high_m],
+        "skipped": skipped,
+        "versions": _versions([a.name for a in adapters]),
+    }
+
+
+def _versions(names: list[str]) -> dict[str, str]:
+    from importlib import metadata
+
+    packages = {"pink": "pin-pink", "placo": "placo", "mink": "mink"}
+    out = {"pin": metadata.version("pin"), "casadi": metadata.version("casadi")}
+    for name in names:
+        if name in packages:
+            out[packages[name]] = metadata.version(packages[name])
+    return out
+
+
+def format_table(report: dict) -> str:
+    lines = [
+        f"IK benchmark: {report['ticks']} ticks of {report['tick_s'] * 1e3:.0f} ms per case, one process, "
+        f"best of {report['repeat']} runs",
+        f"{'case':<12} {'library':<13} {'median us':>10} {'p99 us':>9} {'ticks to conv':>14} "
+        f"{'worst sole m':>13} {'final COM m':>12} {'sole>1um':>9} {'time x ours':>12}",
+    ]
+    for case, libraries in report["cases"].items():
+        for name, f in libraries.items():
+            conv = "never" if f["ticks_to_converge"] is None else str(f["ticks_to_converge"])
+            lines.append(
+                f"{case:<12} {name:<13} {f['median_us']:>10.1f} {f['p99_us']:>9.1f} {conv:>14} "
+                f"{f['worst_sole_error_m']:>13.2e} {f['final_com_error_m']:>12.2e} "
+                f"{f['ticks_sole_error_over_1um']:>9d} {f['time_ratio_to_ours']:>12.2f}"
+            )
+    for name, reason in report["skipped"].items():
+        lines.append(f"skipped {name}: {reason}")
+    return "\n".join(lines)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ik", help="our IK against pink, placo and mink on the same cases")
+    p.add_argument("--ticks", type=positive_int, default=2000, help="ticks per case (default 2000)")
+    p.add_argument(
+        "--repeat", type=positive_int, default=3, help="runs per case; the fastest is kept (default 3)"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    report = run_benchmark(args.ticks, args.repeat, progress=sys.stderr.isatty())
+    print(json.dumps(report, indent=2) if args.json else format_table(report))
+    return 0

@@ -1,0 +1,94 @@
+"""The ``minihumanoid`` command line.
+
+Every subcommand lives in its own module and registers itself through ``add_parser``.
+Bad arguments exit with code 2 and one line on stderr (argparse's multi-line usage dump
+is replaced by ``minihumanoid <cmd>: error: <what is wrong>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+from collections.abc import Sequence
+
+from minihumanoid import __version__
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """ArgumentParser whose errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float (NaN and inf are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite float > 0."""
+    value = finite_float(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from minihumanoid.runtime import cmd_ik, cmd_model
+    from minihumanoid.runtime.bench import ik_bench
+
+    parser = OneLineErrorParser(
+        prog="minihumanoid",
+        description="Hardware-interface runtime for the 58 cm minihumanoid.",
+    )
+    parser.add_argument("--version", action="version", version=f"minihumanoid {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
+    sub.required = True
+    cmd_model.add_parser(sub)
+    cmd_ik.add_parser(sub)
+    bench = sub.add_parser("bench", help="benchmarks against the libraries used today")
+    bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", parser_class=OneLineErrorParser)
+    bench_sub.required = True
+    ik_bench.add_parser(bench_sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args.handler(args) or 0)
+    except BrokenPipeError:  # e.g. piped into head
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Simulation: the kinematic simulation (paper IV.A) and, later, PyBullet whole-body dynamics."""

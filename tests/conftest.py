@@ -1,0 +1,38 @@
+"""Shared fixtures: the packaged robot and warm IK instances (built once per session)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
+from minihumanoid.controllers.whole_body_ik import (
+    WholeBodyIk,
+    com_height_range_m,
+    loop_ik_options,
+    nominal_stance_q,
+)
+
+
+@pytest.fixture(scope="session")
+def robot() -> RobotModel:
+    return default_robot_model()
+
+
+@pytest.fixture(scope="session")
+def com_range(robot: RobotModel) -> tuple[float, float]:
+    """(lowest, highest) reachable COM height at the nominal stance."""
+    return com_height_range_m(robot)
+
+
+@pytest.fixture(scope="session")
+def nominal_q(robot: RobotModel) -> np.ndarray:
+    return nominal_stance_q(WholeBodyIk(robot))
+
+
+@pytest.fixture
+def loop_ik(robot: RobotModel, nominal_q: np.ndarray) -> WholeBodyIk:
+    """The IK as a 1 kHz loop runs it (step bound from the velocity limits, carry-over)."""
+    ik = WholeBodyIk(robot, loop_ik_options(0.001))
+    ik.data.set_configuration(nominal_q)
+    return ik

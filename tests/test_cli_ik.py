@@ -1,0 +1,89 @@
+"""``minihumanoid ik`` and ``minihumanoid bench ik`` as a user runs them."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.whole_body_ik import com_position_m
+from tests.helpers import run_cli
+
+
+def test_ik_json_feasible_target(robot: RobotModel) -> None:
+    proc = run_cli("ik", "--com", "0.01", "-0.005", "0.25", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert set(out) >= {"q", "base", "com", "errors", "iterations", "solve_us", "status"}
+    assert out["status"] == "converged"
+    assert set(out["q"]) == set(robot.joint_names)
+    assert set(out["base"]) == {"pos", "quat_xyzw"}
+    assert max(out["errors"].values()) < 1e-6
+    # the printed configuration really puts the COM there
+    q = np.concatenate(
+        [out["base"]["pos"], out["base"]["quat_xyzw"], [out["q"][n] for n in robot.joint_names]]
+    )
+    np.testing.assert_allclose(com_position_m(robot, q), [0.01, -0.005, 0.25], atol=1e-6)
+    np.testing.assert_allclose(out["com"], [0.01, -0.005, 0.25], atol=1e-6)
+
+
+def test_ik_above_the_limit_is_limited_with_the_soles_exact() -> None:
+    proc = run_cli("ik", "--com", "0", "0", "0.30", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["status"] == "limited"
+    assert out["errors"]["left_sole"] < 1e-6 and out["errors"]["right_sole"] < 1e-6
+    assert 0.0 <= out["q"]["left_knee"] <= 0.02
+    assert out["errors"]["com"] > 0.005
+
+
+def test_ik_stance_width_moves_the_soles(robot: RobotModel) -> None:
+    proc = run_cli("ik", "--com", "0", "0", "0.25", "--stance-width", "0.12", "--json")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["status"] == "converged"
+    assert out["q"]["left_hip_roll"] > 0.05  # legs spread
+
+
+def test_ik_human_readable_output() -> None:
+    proc = run_cli("ik", "--com", "0", "0", "0.26")
+    assert proc.returncode == 0, proc.stderr
+    for word in ("status", "COM", "base", "task errors", "left_knee", "iterations"):
+        assert word in proc.stdout
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["ik", "--com", "0", "nan", "0.25"], "must be finite"),
+        (["ik", "--com", "0", "0", "inf"], "must be finite"),
+        (["ik", "--com", "0", "0"], "expected 3 arguments"),
+        (["ik"], "--com"),
+        (["ik", "--com", "0", "0", "0.25", "--stance-width", "-1"], "must be > 0"),
+        (["ik", "--com", "a", "0", "0.25"], "not a number"),
+    ],
+)
+def test_ik_bad_arguments_exit_2_with_one_line(args: list[str], message: str) -> None:
+    proc = run_cli(*args)
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], proc.stderr
+
+
+def test_bench_ik_json_has_every_case_and_library() -> None:
+    proc = run_cli("bench", "ik", "--ticks", "60", "--repeat", "1", "--json", timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert set(report["cases"]) == {"feasible", "above_limit", "below_limit", "sway"}
+    for case, libraries in report["cases"].items():
+        assert {"minihumanoid", "pink"} <= set(libraries), (case, report["skipped"])
+        for name, figures in libraries.items():
+            for key in ("median_us", "p99_us", "worst_sole_error_m", "final_com_error_m"):
+                assert np.isfinite(figures[key]) and figures[key] >= 0.0, (case, name, key)
+            assert "ticks_to_converge" in figures
+    # our feet hold at the limit, which is the point of the exercise
+    assert report["cases"]["above_limit"]["minihumanoid"]["ticks_sole_error_over_1um"] == 0
+    assert report["cases"]["above_limit"]["minihumanoid"]["worst_sole_error_m"] < 1e-6

@@ -1,0 +1,181 @@
+"""The robust prioritized IK: assertions on real solver output (issue 2, item 6)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from minihumanoid.controllers.ik.solver import IkOptions, IkStatus
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.whole_body_ik import (
+    COM,
+    LEFT_SOLE,
+    RIGHT_SOLE,
+    StanceTargets,
+    WholeBodyIk,
+    com_position_m,
+)
+from minihumanoid.runtime.bench.ik_cases import sway_targets
+
+
+def _sole_errors(robot: RobotModel, q: np.ndarray, targets: dict[str, np.ndarray]) -> tuple[float, float]:
+    """Worst sole position error (m) and orientation error (rad, angle) of q; soles flat."""
+    model = robot.pin_model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    position, angle = 0.0, 0.0
+    for name, target in targets.items():
+        placement = data.oMf[model.getFrameId(name)]
+        position = max(position, float(np.linalg.norm(placement.translation - target)))
+        angle = max(angle, float(np.linalg.norm(pin.log3(placement.rotation))))
+    return position, angle
+
+
+def _within_limits(robot: RobotModel, q: np.ndarray) -> bool:
+    return bool(np.all(q[7:] >= robot.q_lower_rad) and np.all(q[7:] <= robot.q_upper_rad))
+
+
+def _knees(robot: RobotModel, q: np.ndarray) -> np.ndarray:
+    return np.array([q[7 + robot.joint_index(f"{s}_knee")] for s in ("left", "right")])
+
+
+def test_feasible_targets_converge_within_5_iterations(robot: RobotModel, nominal_q: np.ndarray) -> None:
+    ik = WholeBodyIk(robot, IkOptions(max_iterations=50))
+    for dx, dy, dz in itertools.product((-0.01, 0.0, 0.01), repeat=3):
+        ik.data.set_configuration(nominal_q)
+        ik.data.reset_multipliers()
+        target = np.array([dx, dy, 0.26 + dz])
+        ik.set_com(target)
+        result = ik.solve()
+        errors = ik.data.task_errors()
+        assert result.status is IkStatus.CONVERGED, (target, result)
+        assert result.iterations <= 5, (target, result)
+        assert max(errors.values()) < 1e-6, (target, errors)
+        # the errors the solver reports are the real ones
+        assert np.linalg.norm(com_position_m(robot, ik.q) - target) < 1e-6
+
+
+def test_warm_start_at_a_solution_takes_no_step(robot: RobotModel, nominal_q: np.ndarray) -> None:
+    ik = WholeBodyIk(robot)
+    ik.data.set_configuration(nominal_q)
+    ik.set_com(np.array([0.0, 0.0, 0.26]))
+    result = ik.solve()
+    assert result.status is IkStatus.CONVERGED and result.iterations == 0
+
+
+def test_com_above_the_straight_knee_limit(
+    robot: RobotModel, loop_ik: WholeBodyIk, com_range: tuple[float, float]
+) -> None:
+    """COM 0.30: feet exact at every tick, knees stretched, no chatter (2000 ticks)."""
+    soles = {"left_sole": loop_ik.data.targets[0:3].copy(), "right_sole": loop_ik.data.targets[12:15].copy()}
+    loop_ik.set_com(np.array([0.0, 0.0, 0.30]))
+    previous = loop_ik.q.copy()
+    moves = []
+    for _ in range(2000):
+        result = loop_ik.solve()
+        q = loop_ik.q
+        assert np.isfinite(q).all() and _within_limits(robot, q)
+        position, angle = _sole_errors(robot, q, soles)
+        assert position < 1e-6 and angle < 1e-5, (position, angle)
+        assert result.status is not IkStatus.INFEASIBLE
+        moves.append(float(np.abs(q - previous).max()))
+        previous = q.copy()
+    assert result.status is IkStatus.LIMITED  # the COM cannot be met: a lower level gives way
+    knees = _knees(robot, loop_ik.q)
+    assert np.all((knees >= 0.0) & (knees <= 0.02)), knees
+    height = com_position_m(robot, loop_ik.q)[2]
+    assert abs(height - com_range[1]) < 0.002, (height, com_range)
+    settle = next(i for i in range(len(moves)) if max(moves[i:]) < 1e-6)
+    assert settle < 1000, f"still moving after tick {settle}"
+
+
+def test_com_below_the_lower_limit(
+    robot: RobotModel, loop_ik: WholeBodyIk, com_range: tuple[float, float]
+) -> None:
+    soles = {"left_sole": loop_ik.data.targets[0:3].copy(), "right_sole": loop_ik.data.targets[12:15].copy()}
+    loop_ik.set_com(np.array([0.0, 0.0, 0.18]))
+    for _ in range(1000):
+        result = loop_ik.solve()
+        position, angle = _sole_errors(robot, loop_ik.q, soles)
+        assert position < 1e-6 and angle < 1e-5
+        assert _within_limits(robot, loop_ik.q)
+    assert result.status is IkStatus.LIMITED
+    height = com_position_m(robot, loop_ik.q)[2]
+    assert abs(height - com_range[0]) < 0.002, (height, com_range)
+
+
+def test_unreachable_soles_are_infeasible_not_an_exception(robot: RobotModel, loop_ik: WholeBodyIk) -> None:
+    loop_ik.stand(StanceTargets.standing(0.6))
+    statuses = set()
+    for _ in range(300):
+        result = loop_ik.solve()
+        statuses.add(result.status)
+        assert np.isfinite(loop_ik.q).all() and _within_limits(robot, loop_ik.q)
+    assert statuses == {IkStatus.INFEASIBLE}
+    assert math.isfinite(result.level0_error) and result.level0_error > 0.1
+    # and it recovers when the soles come back within reach
+    loop_ik.stand(StanceTargets.standing(robot.nominal_stance_width_m))
+    for _ in range(2000):
+        result = loop_ik.solve()
+    assert result.status is IkStatus.CONVERGED
+
+
+def test_walking_like_sequence_tracks_soles_and_com(robot: RobotModel, loop_ik: WholeBodyIk) -> None:
+    """10 s: the COM sways +-3 cm at 1 Hz while the left sole lifts 2 cm and comes back."""
+    worst_sole, worst_com, lifted = 0.0, 0.0, 0.0
+    for tick in range(10_000):
+        targets = sway_targets(robot, tick * 0.001)
+        loop_ik.set_sole_pose(LEFT_SOLE, targets.left_sole_m, np.eye(3))
+        loop_ik.set_sole_pose(RIGHT_SOLE, targets.right_sole_m, np.eye(3))
+        loop_ik.set_com(targets.com_m)
+        loop_ik.solve()
+        errors = loop_ik.data.task_errors()
+        worst_sole = max(worst_sole, errors[LEFT_SOLE], errors[RIGHT_SOLE])
+        worst_com = max(worst_com, errors[COM])
+        lifted = max(lifted, targets.left_sole_m[2])
+    assert lifted == pytest.approx(0.02, abs=1e-4)
+    assert worst_sole < 1e-5 and worst_com < 1e-5, (worst_sole, worst_com)
+    # the reported errors are real: check the last tick with Pinocchio
+    position, _ = _sole_errors(
+        robot, loop_ik.q, {"left_sole": targets.left_sole_m, "right_sole": targets.right_sole_m}
+    )
+    assert position < 1e-5
+    assert np.linalg.norm(com_position_m(robot, loop_ik.q) - targets.com_m) < 1e-5
+
+
+def test_step_bound_limits_every_joint_per_solve(robot: RobotModel, loop_ik: WholeBodyIk) -> None:
+    loop_ik.set_com(np.array([0.0, 0.0, 0.22]))
+    bound = robot.velocity_limit_rad_s * 0.001
+    for _ in range(50):
+        before = loop_ik.q[7:].copy()
+        loop_ik.solve()
+        assert np.all(np.abs(loop_ik.q[7:] - before) <= bound + 1e-12)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_targets_are_refused_before_solving(loop_ik: WholeBodyIk, bad: float) -> None:
+    targets_before = loop_ik.data.targets.copy()
+    q_before = loop_ik.q.copy()
+    with pytest.raises(ValueError, match="'com'.*NaN or inf"):
+        loop_ik.set_com(np.array([0.0, bad, 0.26]))
+    with pytest.raises(ValueError, match="'left_sole'.*NaN or inf"):
+        loop_ik.set_sole_pose(LEFT_SOLE, np.array([bad, 0.04, 0.0]), np.eye(3))
+    with pytest.raises(ValueError, match="'torso'"):
+        loop_ik.data.set_rotation("torso", np.full((3, 3), bad))
+    np.testing.assert_array_equal(loop_ik.data.targets, targets_before)
+    np.testing.assert_array_equal(loop_ik.q, q_before)
+
+
+def test_bad_targets_name_what_is_wrong(loop_ik: WholeBodyIk) -> None:
+    with pytest.raises(ValueError, match="not a rotation"):
+        loop_ik.data.set_rotation("torso", np.diag([1.0, 1.0, 2.0]))
+    with pytest.raises(ValueError, match="3 numbers"):
+        loop_ik.set_com(np.zeros(2))
+    with pytest.raises(KeyError, match="unknown IK task 'foot'"):
+        loop_ik.data.set_position("foot", np.zeros(3))
+    with pytest.raises(TypeError, match="COM|ComTask"):
+        loop_ik.data.set_rotation(COM, np.eye(3))

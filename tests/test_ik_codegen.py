@@ -1,0 +1,148 @@
+"""Generated C: compiled once and cached; the no-compiler fallback; the box-QP kernels."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from minihumanoid.controllers.ik import boxqp, codegen
+from minihumanoid.controllers.ik.problem import build_ik_problem
+from minihumanoid.controllers.ik.solver import IkSolver
+from minihumanoid.controllers.ik.tasks import ComTask, FrameOrientationTask, FramePoseTask
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.whole_body_ik import WholeBodyIk
+
+
+def _small_problem(robot: RobotModel, com_level: int = 1, torso: bool = False):
+    tasks = [FramePoseTask("left_sole", 0, frame="left_sole"), ComTask("com", com_level)]
+    if torso:
+        tasks.append(FrameOrientationTask("torso", 0, frame="torso"))
+    return build_ik_problem(robot, tasks)
+
+
+def test_compiled_once_then_loaded_from_the_cache(
+    robot: RobotModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setenv("MINIHUMANOID_CACHE_DIR", str(tmp_path))
+    caplog.set_level("INFO", logger="minihumanoid.ik")
+    first = IkSolver(_small_problem(robot))
+    assert first.compiled
+    libraries = list(tmp_path.glob("ik_*.so"))
+    assert len(libraries) == 1
+    assert "compiling the IK functions" in caplog.text
+    stamp = libraries[0].stat().st_mtime_ns
+    caplog.clear()
+    second = IkSolver(_small_problem(robot))
+    assert second.compiled and "compiling" not in caplog.text
+    assert libraries[0].stat().st_mtime_ns == stamp
+    # weights and levels are inputs: the same code, the same library
+    IkSolver(_small_problem(robot, com_level=2))
+    assert len(list(tmp_path.glob("ik_*.so"))) == 1
+    # a different task structure is a different library (the key is the generated code)
+    IkSolver(_small_problem(robot, torso=True))
+    assert len(list(tmp_path.glob("ik_*.so"))) == 2
+    assert not list(tmp_path.glob(".build-*"))  # no temporary build left behind
+
+
+def test_without_a_compiler_it_falls_back_with_a_warning(
+    robot: RobotModel, nominal_q: np.ndarray, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    compiled = WholeBodyIk(robot)
+    monkeypatch.setenv("MINIHUMANOID_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    with pytest.warns(codegen.CompilerFallbackWarning, match="no C compiler"):
+        fallback = WholeBodyIk(robot)
+    assert not fallback.solver.compiled and compiled.solver.compiled
+    assert not list(tmp_path.glob("ik_*.so"))
+    target = np.array([0.01, -0.005, 0.25])
+    for ik in (compiled, fallback):
+        ik.data.set_configuration(nominal_q)
+        ik.set_com(target)
+    results = [ik.solve() for ik in (compiled, fallback)]
+    assert results[0].status == results[1].status == "converged"
+    assert results[0].iterations == results[1].iterations
+    np.testing.assert_allclose(compiled.q, fallback.q, atol=1e-9)
+
+
+def test_a_failing_compiler_also_falls_back(
+    robot: RobotModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fake = tmp_path / "broken-cc"
+    fake.write_text("#!/bin/sh\necho 'broken on purpose' >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("MINIHUMANOID_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", str(fake))
+    with pytest.warns(codegen.CompilerFallbackWarning, match="broken on purpose"):
+        solver = IkSolver(_small_problem(robot))
+    assert not solver.compiled
+
+
+def _random_qp(rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
+    a = rng.normal(size=(n + 3, n))
+    h = a.T @ a + 1e-3 * np.eye(n)
+    g = rng.normal(size=n) * 3
+    lo = -rng.uniform(0.0, 1.0, n)
+    hi = rng.uniform(0.0, 1.0, n)
+    lo[:2], hi[:2] = -np.inf, np.inf  # some free variables, like the floating base
+    return h, g, lo, hi
+
+
+def _kkt_violation(h, g, lo, hi, x) -> float:  # noqa: ANN001
+    gradient = h @ x + g
+    at_lo, at_hi = np.isclose(x, lo), np.isclose(x, hi)
+    free = ~(at_lo | at_hi)
+    return max(
+        float(np.abs(gradient[free]).max(initial=0.0)),
+        float((-gradient[at_lo]).max(initial=0.0)),  # at the lower bound the gradient pushes down
+        float(gradient[at_hi].max(initial=0.0)),
+        float((lo - x).max()),
+        float((x - hi).max()),
+    )
+
+
+def test_box_qp_c_kernel_and_numpy_twin_agree_and_solve_the_kkt(robot: RobotModel) -> None:
+    lib = IkSolver(_small_problem(robot)).lib
+    assert lib is not None
+    rng = np.random.default_rng(3)
+    for trial in range(300):
+        h, g, lo, hi = _random_qp(rng, 12)
+        compiled = boxqp.BoxQp(h.copy(), g.copy(), lo.copy(), hi.copy(), lib)
+        twin = boxqp.BoxQp(h.copy(), g.copy(), lo.copy(), hi.copy(), None)
+        assert compiled.solve() > 0 and twin.solve() > 0
+        np.testing.assert_allclose(compiled.x, twin.x, atol=1e-9, err_msg=f"trial {trial}")
+        np.testing.assert_array_equal(compiled.active, twin.active)
+        assert _kkt_violation(h, g, lo, hi, compiled.x) < 1e-8
+
+
+def test_box_qp_warm_start_and_indefinite_input(robot: RobotModel) -> None:
+    lib = IkSolver(_small_problem(robot)).lib
+    rng = np.random.default_rng(5)
+    h, g, lo, hi = _random_qp(rng, 10)
+    qp = boxqp.BoxQp(h, g, lo, hi, lib)
+    cold = qp.solve()
+    warm = qp.solve()  # same problem, active set kept
+    assert warm == 1 <= cold
+    # a numerically indefinite H still gives a finite step inside the box
+    h[:] = -np.eye(10)
+    for kernel in (lib, None):
+        bad = boxqp.BoxQp(h, g, lo, hi, kernel)
+        bad.solve()
+        assert np.isfinite(bad.x).all() and np.all(bad.x >= lo) and np.all(bad.x <= hi)
+
+
+def test_solver_never_returns_nan_from_numerical_trouble(robot: RobotModel, nominal_q: np.ndarray) -> None:
+    ik = WholeBodyIk(robot)
+    ik.data.set_configuration(nominal_q)
+    ik.set_com(np.array([0.01, 0.0, 0.25]))
+    ik.data.weights[-3:] = np.nan  # poison the weights of the COM rows: H and g become NaN
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        result = ik.solve()
+    assert result.status == "infeasible"
+    np.testing.assert_array_equal(ik.q, nominal_q)  # nothing applied
+    # healthy weights again: the same workspace solves normally
+    ik.data.set_weight("com", 1.0)
+    assert ik.solve().status == "converged"

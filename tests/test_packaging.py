@@ -1,0 +1,71 @@
+"""``pip install .`` ships a working package: the URDF, the C kernel, the console script."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    wheel = next(tmp_path.glob("minihumanoid-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for needed in (
+        "minihumanoid/__init__.py",
+        "minihumanoid/controllers/description/minihumanoid.urdf",
+        "minihumanoid/controllers/ik/boxqp.c",
+        "minihumanoid/runtime/cli.py",
+        "minihumanoid/drivers/__init__.py",
+        "minihumanoid/sim/__init__.py",
+    ):
+        assert needed in names, needed
+    assert not any(n.startswith(("minihumanoid/tests", "tests/", "minihumanoid/tools")) for n in names)
+    entry_points = next(n for n in names if n.endswith("entry_points.txt"))
+    assert (
+        "minihumanoid = minihumanoid.runtime.cli:main" in zipfile.ZipFile(wheel).read(entry_points).decode()
+    )
+
+    # installed (without dependencies: they are this environment's) it runs from its own files
+    target = tmp_path / "site"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        check=True,
+        timeout=300,
+    )
+    probe = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import minihumanoid.controllers.robot_model as m; print(m.default_urdf_path())",
+        ],
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
+        cwd=tmp_path,
+        timeout=120,
+        check=False,
+    )
+    assert probe.returncode == 0, probe.stderr
+    assert Path(probe.stdout.strip()).is_relative_to(target)
