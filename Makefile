@@ -1,5 +1,5 @@
 # minihumanoid — the two commands a new user needs:
-#   make demo   set up .venv, show the robot model and solve the IK at the knee limit
+#   make demo   set up .venv, walk the paper's fig6 in the kinematic simulation, record and plot it
 #   make test   set up .venv and run the whole test suite (what CI runs)
 PYTHON ?= python3
 VENV ?= .venv
@@ -26,8 +26,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff format --check .
 
 demo: $(STAMP)
-	$(VENV)/bin/minihumanoid model
-	$(VENV)/bin/minihumanoid ik --com 0 0 0.30
+	$(VENV)/bin/minihumanoid demo --out out/demo
 
 bench: $(STAMP)
 	$(VENV)/bin/minihumanoid bench ik

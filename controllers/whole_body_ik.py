@@ -74,9 +74,9 @@ class WholeBodyIk:
         self.robot = robot
         self.solver = IkSolver(build_ik_problem(robot, whole_body_tasks(robot)), options)
         self.data: IkData = self.solver.create_data()
+        self._knee_indices = tuple(robot.joint_index(f"{side}_knee") for side in ("left", "right"))
         lower = robot.q_lower_rad.copy()
-        for side in ("left", "right"):
-            knee = robot.joint_index(f"{side}_knee")
+        for knee in self._knee_indices:
             lower[knee] = max(lower[knee], robot.q_lower_rad[knee] + KNEE_SINGULARITY_MARGIN_RAD)
         self.data.set_joint_bounds(lower, robot.q_upper_rad)
         self.data.set_posture(ARMS, np.zeros(len(arm_joint_names())))
@@ -105,6 +105,12 @@ class WholeBodyIk:
 
     def set_com(self, com_m: np.ndarray) -> None:
         self.data.set_position(COM, com_m)
+
+    def set_knee_minimums(self, left_rad: float, right_rad: float) -> None:
+        """Raise the knees' lower bounds above the singularity margin (e.g. a swing leg)."""
+        for index, minimum in zip(self._knee_indices, (left_rad, right_rad), strict=True):
+            lower = max(minimum, self.robot.q_lower_rad[index] + KNEE_SINGULARITY_MARGIN_RAD)
+            self.data.set_joint_bound(index, lower, self.robot.q_upper_rad[index])
 
     def solve(self) -> IkResult:
         return self.solver.solve(self.data)

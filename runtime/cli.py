@@ -55,7 +55,7 @@ def positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from minihumanoid.runtime import cmd_ik, cmd_model
+    from minihumanoid.runtime import cmd_demo, cmd_ik, cmd_model, cmd_plot, cmd_sim
     from minihumanoid.runtime.bench import ik_bench
 
     parser = OneLineErrorParser(
@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
     sub.required = True
+    cmd_demo.add_parser(sub)
+    cmd_sim.add_parser(sub)
+    cmd_plot.add_parser(sub)
     cmd_model.add_parser(sub)
     cmd_ik.add_parser(sub)
     bench = sub.add_parser("bench", help="benchmarks against the libraries used today")

@@ -36,3 +36,26 @@ def loop_ik(robot: RobotModel, nominal_q: np.ndarray) -> WholeBodyIk:
     ik = WholeBodyIk(robot, loop_ik_options(0.001))
     ik.data.set_configuration(nominal_q)
     return ik
+
+
+@pytest.fixture(scope="session")
+def run_recorded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    """Run a scenario once per session (memoised) and return its Recording and summary."""
+    from minihumanoid.runtime.lockstep import run_scenario
+    from minihumanoid.runtime.telemetry.recording import read_recording
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    cache: dict = {}
+    folder = tmp_path_factory.mktemp("runs")
+
+    def run(name: str, **overrides: object):  # noqa: ANN202
+        key = (name, tuple(sorted(overrides.items())))
+        if key not in cache:
+            scenario = BUILTIN[name].with_overrides(**overrides)
+            label = "-".join([name, *(f"{k}{v}" for k, v in sorted(overrides.items()))])
+            path = folder / f"{label}.mcap"
+            summary = run_scenario(scenario, path)
+            cache[key] = (read_recording(path), summary, path)
+        return cache[key]
+
+    return run

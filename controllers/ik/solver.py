@@ -127,14 +127,16 @@ class IkData:
             if buffer is not None:
                 advance.bind_input(index, buffer)
         # the solver's own joint bounds (within the robot's limits; see set_joint_bounds)
-        self.q_lower_rad = advance.inputs[2]
-        self.q_upper_rad = advance.inputs[3]
-        self.q_lower_rad[:] = robot.q_lower_rad
-        self.q_upper_rad[:] = robot.q_upper_rad
+        self.q_lower_rad = robot.q_lower_rad.copy()
+        self.q_upper_rad = robot.q_upper_rad.copy()
         self.q_next, self.lam_next = advance.outputs
-        self.joint_lo = robot.q_lower_rad.copy()  # this solve's bounds (limits and step bound)
-        self.joint_hi = robot.q_upper_rad.copy()
+        # this solve's box on the joints (bounds and step bound); advance() clamps into it
+        self.joint_lo = advance.inputs[2]
+        self.joint_hi = advance.inputs[3]
+        self.joint_lo[:] = robot.q_lower_rad
+        self.joint_hi[:] = robot.q_upper_rad
         self.step_bound = robot.velocity_limit_rad_s * (solver.options.step_bound_dt_s or 0.0)
+        self._step_bound_off = solver.options.step_bound_dt_s is None
         self.weights[:] = problem.default_weights
         self.settings[SETTINGS.index("damping_bias")] = solver.options.damping_bias
         self.settings[SETTINGS.index("multiplier_max")] = solver.options.multiplier_max
@@ -171,6 +173,19 @@ class IkData:
         self.q[3:7] /= np.linalg.norm(q[3:7])
         np.clip(self.q[7:], self.q_lower_rad, self.q_upper_rad, out=self.q[7:])
         self.evaluate_errors()
+
+    def set_joint_bound(self, joint_index: int, lower_rad: float, upper_rad: float) -> None:
+        """Change one joint's bounds between solves (the loop's fast path; within limits).
+
+        A joint outside its new bounds moves into them at the step bound's speed."""
+        robot = self.problem.robot
+        lower = max(lower_rad, robot.q_lower_rad[joint_index])
+        upper = min(upper_rad, robot.q_upper_rad[joint_index])
+        self.q_lower_rad[joint_index] = min(lower, upper)
+        self.q_upper_rad[joint_index] = upper
+        if self._step_bound_off:
+            self.joint_lo[joint_index] = self.q_lower_rad[joint_index]
+            self.joint_hi[joint_index] = upper
 
     def set_joint_bounds(self, lower_rad: np.ndarray, upper_rad: np.ndarray) -> None:
         """Bounds the solver keeps the joints in; they must lie within the robot's limits."""
@@ -278,10 +293,14 @@ class IkSolver:
         opts = self.options
         joints = data.q[7:]
         if opts.step_bound_dt_s is not None:  # |q_end - q_start| <= v_max dt over the solve
-            np.subtract(joints, data.step_bound, out=data.joint_lo)
-            np.maximum(data.joint_lo, data.q_lower_rad, out=data.joint_lo)
-            np.add(joints, data.step_bound, out=data.joint_hi)
-            np.minimum(data.joint_hi, data.q_upper_rad, out=data.joint_hi)
+            lo_abs, hi_abs, bound = data.joint_lo, data.joint_hi, data.step_bound
+            np.subtract(joints, bound, out=lo_abs)
+            np.maximum(lo_abs, data.q_lower_rad, out=lo_abs)
+            np.add(joints, bound, out=hi_abs)
+            np.minimum(hi_abs, data.q_upper_rad, out=hi_abs)
+            # a bound moved past the joint (raised knee minimum): go there at full speed
+            np.minimum(lo_abs, joints + bound, out=lo_abs)
+            np.maximum(hi_abs, joints - bound, out=hi_abs)
         if data.last_status is IkStatus.INFEASIBLE and np.abs(data.lam).max() >= opts.multiplier_max:
             data.reset_multipliers()  # wound up against an infeasible level 0: start afresh
         lo, hi = data.step_lo[6:], data.step_hi[6:]

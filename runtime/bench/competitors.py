@@ -146,7 +146,28 @@ def _check_q(robot: RobotModel, q: np.ndarray) -> np.ndarray:
     return q
 
 
-class PinkAdapter:
+class _TargetsAdapter:
+    """What the three adapters share: targets kept in ``_Targets``, pushed by ``_apply``."""
+
+    _targets: _Targets
+
+    def set_targets(
+        self,
+        left_sole: Pose,
+        right_sole: Pose,
+        com: np.ndarray,
+        torso_rotation: np.ndarray,
+        arm_posture: Mapping[str, float],
+    ) -> None:
+        """New targets (world frame); arm joints not in ``arm_posture`` keep theirs."""
+        self._targets.update(left_sole, right_sole, com, torso_rotation, arm_posture)
+        self._apply(self._targets)
+
+    def _apply(self, targets: _Targets) -> None:
+        raise NotImplementedError
+
+
+class PinkAdapter(_TargetsAdapter):
     """pink (``pin-pink``): Pinocchio-based differential IK, one QP per tick.
 
     Tasks: the soles are ``FrameTask``s passed as ``constraints=`` to ``pink.solve_ik`` (pink
@@ -207,18 +228,6 @@ class PinkAdapter:
         self._targets = _Targets(self._robot, q0)
         self._apply(self._targets)
 
-    def set_targets(
-        self,
-        left_sole: Pose,
-        right_sole: Pose,
-        com: np.ndarray,
-        torso_rotation: np.ndarray,
-        arm_posture: Mapping[str, float],
-    ) -> None:
-        """New targets (world frame); arm joints not in ``arm_posture`` keep theirs."""
-        self._targets.update(left_sole, right_sole, com, torso_rotation, arm_posture)
-        self._apply(self._targets)
-
     def _apply(self, targets: _Targets) -> None:
         self._left.set_target(pin.SE3(targets.left_sole[1], targets.left_sole[0]))
         self._right.set_target(pin.SE3(targets.right_sole[1], targets.right_sole[0]))
@@ -247,7 +256,7 @@ class PinkAdapter:
         return np.array(self._configuration.q, dtype=float)
 
 
-class PlacoAdapter:
+class PlacoAdapter(_TargetsAdapter):
     """placo: C++ whole-body IK (``KinematicsSolver``), one QP per tick.
 
     Tasks: the soles are frame tasks configured ``"hard"`` (equality constraints, which
@@ -314,18 +323,6 @@ class PlacoAdapter:
         self._targets = _Targets(self._robot, q0)
         self._apply(self._targets)
 
-    def set_targets(
-        self,
-        left_sole: Pose,
-        right_sole: Pose,
-        com: np.ndarray,
-        torso_rotation: np.ndarray,
-        arm_posture: Mapping[str, float],
-    ) -> None:
-        """New targets (world frame); arm joints not in ``arm_posture`` keep theirs."""
-        self._targets.update(left_sole, right_sole, com, torso_rotation, arm_posture)
-        self._apply(self._targets)
-
     def _apply(self, targets: _Targets) -> None:
         self._left.T_world_frame = _homogeneous(targets.left_sole)
         self._right.T_world_frame = _homogeneous(targets.right_sole)
@@ -369,7 +366,7 @@ def mujoco_model_from_urdf(robot: RobotModel) -> Any:
     return spec.compile()
 
 
-class MinkAdapter:
+class MinkAdapter(_TargetsAdapter):
     """mink: MuJoCo-based differential IK, one QP per tick.
 
     The MuJoCo model is compiled from the same URDF (``mujoco_model_from_urdf``). Tasks: the
@@ -466,18 +463,6 @@ class MinkAdapter:
         q0 = _check_q(self._robot, q0)
         self._configuration.update(self.to_mujoco(q0))
         self._targets = _Targets(self._robot, q0)
-        self._apply(self._targets)
-
-    def set_targets(
-        self,
-        left_sole: Pose,
-        right_sole: Pose,
-        com: np.ndarray,
-        torso_rotation: np.ndarray,
-        arm_posture: Mapping[str, float],
-    ) -> None:
-        """New targets (world frame); arm joints not in ``arm_posture`` keep theirs."""
-        self._targets.update(left_sole, right_sole, com, torso_rotation, arm_posture)
         self._apply(self._targets)
 
     def _apply(self, targets: _Targets) -> None:

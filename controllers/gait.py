@@ -1,0 +1,376 @@
+"""Walking pattern generator (DESIGN §7): commands -> footsteps, reference ZMP, a
+dynamically consistent reference COM and swing-sole trajectories.
+
+Commands are ``vx``, ``vy`` (m/s, in the walking frame), ``yaw_rate`` (rad/s) and the COM
+height ``d_z``; ``mode`` is ``walk`` or ``stand``. Walking is a sequence of steps, each a
+single-support phase (one sole swings to its next footstep) and a double-support phase
+(the ZMP moves from the old support sole to the new one); it starts with a weight shift
+and ends with a closing step that puts the soles side by side again.
+
+Footsteps: a walking frame ``F`` advances by ``(vx T, yaw_rate T)`` per step (T = one
+step's duration, composed in F's own axes) and sideways by ``2 vy T`` on the steps of the
+leading sole; the swing sole of step k lands at ``F_k (+) (0, +-W/2)``. The ZMP reference
+is piecewise linear: constant at the support sole's centre in single support, linear
+between the soles in double support.
+
+The COM reference is the linear inverted pendulum's at height ``d_z`` (zeta = sqrt(g/d_z))
+through its divergent component of motion ``xi = x + dx / zeta`` (Englsberger et al.):
+``xi`` is found by backward recursion over the planned ZMP segments (a few steps ahead,
+ending at rest), and the COM follows ``dx = zeta (xi - x)``, so ``ddx = zeta^2 (x - p_Z)``
+holds exactly — the reference is dynamically consistent. Everything is advanced in whole
+control cycles (durations are integer cycle counts), so it is deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from minihumanoid.controllers.com_zmp import ComDesired, pendulum_zeta
+from minihumanoid.controllers.support import SUPPORT_DOUBLE, SUPPORT_LEFT, SUPPORT_RIGHT
+
+MODES = ("walk", "stand")
+STAND, SHIFT, SINGLE, DOUBLE, CLOSE = "stand", "shift", "single", "double", "close"
+
+
+@dataclass(frozen=True)
+class GaitCommand:
+    """What the walk should do now."""
+
+    vx_m_s: float = 0.0
+    vy_m_s: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    height_m: float = 0.26  # d_z
+    mode: str = "walk"
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be 'walk' or 'stand', got {self.mode!r}")
+        for name in ("vx_m_s", "vy_m_s", "yaw_rate_rad_s", "height_m"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"command {name} must be finite")
+        if not self.height_m > 0.0:
+            raise ValueError(f"command height must be > 0, got {self.height_m}")
+
+
+@dataclass(frozen=True)
+class GaitParams:
+    stance_width_m: float = 0.08
+    single_support_s: float = 0.40
+    double_support_s: float = 0.10
+    shift_s: float = 0.50  # first weight transfer onto the first support sole
+    close_s: float = 0.50  # last transfer back to the stance centre
+    swing_height_m: float = 0.025
+    # The straight knee is the leg's singularity: a sole cannot be lifted from it (d foot
+    # height / d knee = 0), so the IK would lean the stance leg instead. The leg about to
+    # swing is given a rising knee minimum during the transfer before lift-off, held over
+    # the swing and released during the transfer after landing.
+    swing_knee_min_rad: float = 0.3
+    preview_steps: int = 4  # steps planned ahead for the DCM (e^{-zeta 2 s} ~ 1e-5)
+    max_step_m: tuple[float, float] = (0.08, 0.06)  # |dx|, |dy| of the frame per step
+    max_step_yaw_rad: float = 0.3
+
+    @property
+    def step_s(self) -> float:
+        return self.single_support_s + self.double_support_s
+
+
+@dataclass(frozen=True)
+class Pose2:
+    """A planar pose on the ground: x, y (m) and yaw (rad)."""
+
+    x: float
+    y: float
+    yaw: float
+
+    def compose(self, dx: float, dy: float, dyaw: float = 0.0) -> Pose2:
+        """This pose moved by (dx, dy) in its own axes, then turned by dyaw."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return Pose2(self.x + c * dx - s * dy, self.y + s * dx + c * dy, self.yaw + dyaw)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.array([self.x, self.y])
+
+
+@dataclass(frozen=True)
+class GaitState:
+    """The generator's state between cycles (explicit, immutable)."""
+
+    phase: str
+    cycle_in_phase: int
+    cycles_in_phase: int
+    frame: Pose2  # walking frame of the latest planned footstep
+    left: Pose2  # sole poses (planted, or the swing's start)
+    right: Pose2
+    support: str  # support side in single support ('left'/'right'), else 'double'
+    swing_target: Pose2 | None
+    com_m: np.ndarray  # desired COM position
+    closing: bool  # the step in progress is the closing one
+
+
+@dataclass(frozen=True)
+class GaitReference:
+    """The generator's output for one cycle."""
+
+    left_sole_m: np.ndarray
+    left_yaw_rad: float
+    right_sole_m: np.ndarray
+    right_yaw_rad: float
+    support: str  # 'left' | 'right' | 'double'
+    desired: ComDesired
+    torso_yaw_rad: float
+    walking: bool
+    knee_min_rad: tuple[float, float]  # (left, right): the lowest knee angle asked of the IK
+
+
+def initial_state(params: GaitParams, height_m: float, center: Pose2 | None = None) -> GaitState:
+    """Standing at the stance centre, soles at +-W/2, COM above the centre."""
+    center = center or Pose2(0.0, 0.0, 0.0)
+    half = params.stance_width_m / 2
+    return GaitState(
+        phase=STAND,
+        cycle_in_phase=0,
+        cycles_in_phase=1,
+        frame=center,
+        left=center.compose(0.0, half),
+        right=center.compose(0.0, -half),
+        support=SUPPORT_DOUBLE,
+        swing_target=None,
+        com_m=np.array([center.x, center.y, height_m]),
+        closing=False,
+    )
+
+
+def _cycles(duration_s: float, dt_s: float) -> int:
+    return max(1, round(duration_s / dt_s))
+
+
+def _enter(state: GaitState, phase: str, duration_s: float, dt_s: float, **changes: object) -> GaitState:
+    """The state at the first cycle of ``phase`` (lasting ``duration_s``)."""
+    return replace(state, phase=phase, cycle_in_phase=0, cycles_in_phase=_cycles(duration_s, dt_s), **changes)
+
+
+def _walking(cmd: GaitCommand) -> bool:
+    return cmd.mode == "walk"
+
+
+def _first_support(cmd: GaitCommand) -> str:
+    """The sole that carries the first step: the one away from where the walk goes first."""
+    if cmd.vy_m_s < 0.0 or (cmd.vy_m_s == 0.0 and cmd.yaw_rate_rad_s < 0.0):
+        return SUPPORT_LEFT  # the right sole moves first
+    return SUPPORT_RIGHT
+
+
+def _other(side: str) -> str:
+    return SUPPORT_RIGHT if side == SUPPORT_LEFT else SUPPORT_LEFT
+
+
+def _advance_frame(frame: Pose2, cmd: GaitCommand, params: GaitParams, swing: str) -> Pose2:
+    """The walking frame after the step of ``swing``. Sideways, only the leading sole's
+    steps move the frame (by two steps' worth): the trailing sole then closes to the
+    nominal width, so the soles never come closer than W."""
+    t = params.step_s
+    max_x, max_y = params.max_step_m
+    dx = float(np.clip(cmd.vx_m_s * t, -max_x, max_x))
+    leading = SUPPORT_LEFT if cmd.vy_m_s > 0 else SUPPORT_RIGHT
+    dy = float(np.clip(2.0 * cmd.vy_m_s * t, -max_y, max_y)) if swing == leading else 0.0
+    dyaw = float(np.clip(cmd.yaw_rate_rad_s * t, -params.max_step_yaw_rad, params.max_step_yaw_rad))
+    # translate at the middle of the turn, so a turning walk stays on its arc
+    return frame.compose(0.0, 0.0, dyaw / 2).compose(dx, dy, dyaw / 2)
+
+
+def _footstep(frame: Pose2, side: str, params: GaitParams) -> Pose2:
+    half = params.stance_width_m / 2
+    return frame.compose(0.0, half if side == SUPPORT_LEFT else -half)
+
+
+def _sole(state: GaitState, side: str) -> Pose2:
+    return state.left if side == SUPPORT_LEFT else state.right
+
+
+def _centre(a: Pose2, b: Pose2) -> np.ndarray:
+    return 0.5 * (a.xy + b.xy)
+
+
+@dataclass(frozen=True)
+class _Segment:
+    duration_s: float
+    start: np.ndarray
+    end: np.ndarray
+
+
+def _plan_step(
+    frame: Pose2, swing: str, closing: bool, cmd: GaitCommand, params: GaitParams
+) -> tuple[Pose2, Pose2, bool] | None:
+    """What follows a weight transfer: the next step as (frame, swing target, closing), or
+    None when the step that just landed closed the walk. Shared by the state machine and
+    the ZMP planner, so the plan is what will happen."""
+    if closing:
+        return None
+    if _walking(cmd):
+        frame = _advance_frame(frame, cmd, params, swing)
+        return frame, _footstep(frame, swing, params), False
+    return frame, _footstep(frame, swing, params), True  # closing step: soles side by side
+
+
+def _zmp_plan(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> tuple[np.ndarray, list]:
+    """The ZMP now and the piecewise-linear ZMP segments from now on."""
+    sole = {SUPPORT_LEFT: state.left, SUPPORT_RIGHT: state.right}
+    if state.phase == STAND:
+        return _centre(state.left, state.right), []
+    progress = state.cycle_in_phase / state.cycles_in_phase
+    remaining_s = (state.cycles_in_phase - state.cycle_in_phase) * dt_s
+    support = state.support
+    if state.phase == CLOSE:
+        start, end = sole[support].xy, _centre(state.left, state.right)
+        now = start + (end - start) * progress
+        return now, [_Segment(remaining_s, now, end)]
+    if state.phase == SINGLE:
+        here = sole[support].xy
+        segments = [_Segment(remaining_s, here, here)]
+        pending = state.swing_target  # lands when this phase ends
+    else:  # SHIFT or DOUBLE: the load moves onto sole[support]
+        start = _centre(state.left, state.right) if state.phase == SHIFT else sole[_other(support)].xy
+        end = sole[support].xy
+        now = start + (end - start) * progress
+        segments = [_Segment(remaining_s, now, end)]
+        pending = None
+    frame, closing = state.frame, state.closing
+    for _ in range(params.preview_steps):
+        if pending is None:  # a transfer has just ended
+            step = _plan_step(frame, _other(support), closing, cmd, params)
+            if step is None:
+                segments.append(
+                    _Segment(
+                        params.close_s, sole[support].xy, _centre(sole[SUPPORT_LEFT], sole[SUPPORT_RIGHT])
+                    )
+                )
+                break
+            frame, pending, closing = step
+            segments.append(_Segment(params.single_support_s, sole[support].xy, sole[support].xy))
+        swing = _other(support)  # lands on `pending` and takes the load
+        segments.append(_Segment(params.double_support_s, sole[support].xy, pending.xy))
+        sole[swing], support, pending = pending, swing, None
+    return segments[0].start, segments
+
+
+def _dcm_now(segments: list, zeta: float) -> np.ndarray:
+    """Backward recursion of xi over the ZMP segments, ending at rest on the last ZMP."""
+    xi = segments[-1].end
+    for seg in reversed(segments):
+        slope = (seg.end - seg.start) / seg.duration_s if seg.duration_s > 0 else np.zeros(2)
+        xi = seg.start + slope / zeta + math.exp(-zeta * seg.duration_s) * (xi - seg.end - slope / zeta)
+    return xi
+
+
+def _swing_pose(start: Pose2, target: Pose2, tau: float, params: GaitParams) -> tuple[np.ndarray, float]:
+    """Swing-sole position and yaw at phase ``tau`` in [0, 1] (zero velocity at both ends)."""
+    s = tau * tau * tau * (10 - 15 * tau + 6 * tau * tau)  # quintic smoothstep
+    xy = start.xy + (target.xy - start.xy) * s
+    z = params.swing_height_m * 0.5 * (1 - math.cos(2 * math.pi * tau))
+    return np.array([xy[0], xy[1], z]), start.yaw + (target.yaw - start.yaw) * s
+
+
+def _knee_minimums(state: GaitState, params: GaitParams) -> tuple[float, float]:
+    """(left, right) knee minimum of this cycle (see ``GaitParams.swing_knee_min_rad``)."""
+    bent = params.swing_knee_min_rad
+    progress = state.cycle_in_phase / state.cycles_in_phase
+    minimum = {SUPPORT_LEFT: 0.0, SUPPORT_RIGHT: 0.0}
+    support = state.support
+    if state.phase == SHIFT:
+        minimum[_other(support)] = bent * progress  # the first swing leg bends
+    elif state.phase == SINGLE:
+        minimum[_other(support)] = bent
+    elif state.phase == DOUBLE:
+        minimum[support] = bent * (1.0 - progress)  # the leg that landed may straighten
+        if not state.closing:
+            minimum[_other(support)] = bent * progress  # the trailing leg prepares its swing
+    return minimum[SUPPORT_LEFT], minimum[SUPPORT_RIGHT]
+
+
+def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitReference:
+    """The references of this cycle for ``state`` (before it advances)."""
+    zeta = pendulum_zeta(cmd.height_m)
+    zmp, segments = _zmp_plan(state, cmd, params, dt_s)
+    xi = _dcm_now(segments, zeta) if segments else zmp
+    com_xy = state.com_m[:2]
+    velocity_xy = zeta * (xi - com_xy)
+    left = np.array([state.left.x, state.left.y, 0.0])
+    right = np.array([state.right.x, state.right.y, 0.0])
+    left_yaw, right_yaw = state.left.yaw, state.right.yaw
+    support = SUPPORT_DOUBLE
+    if state.phase == SINGLE and state.swing_target is not None:
+        support = state.support
+        tau = state.cycle_in_phase / state.cycles_in_phase
+        swing_start = _sole(state, _other(support))
+        position, yaw = _swing_pose(swing_start, state.swing_target, tau, params)
+        if support == SUPPORT_LEFT:
+            right, right_yaw = position, yaw
+        else:
+            left, left_yaw = position, yaw
+    desired = ComDesired(
+        position_m=np.array([com_xy[0], com_xy[1], cmd.height_m]),
+        velocity_m_s=np.array([velocity_xy[0], velocity_xy[1], 0.0]),
+        zmp_m=np.asarray(zmp, dtype=float),
+        zeta_rad_s=zeta,
+    )
+    return GaitReference(
+        left_sole_m=left,
+        left_yaw_rad=left_yaw,
+        right_sole_m=right,
+        right_yaw_rad=right_yaw,
+        support=support,
+        desired=desired,
+        torso_yaw_rad=0.5 * (left_yaw + right_yaw),
+        walking=state.phase != STAND,
+        knee_min_rad=_knee_minimums(state, params),
+    )
+
+
+def gait_advance(
+    state: GaitState, reference: GaitReference, cmd: GaitCommand, params: GaitParams, dt_s: float
+) -> GaitState:
+    """The state one cycle later: the desired COM integrated, phases switched on time."""
+    zeta = reference.desired.zeta_rad_s
+    zmp = reference.desired.zmp_m
+    xi = reference.desired.position_m[:2] + reference.desired.velocity_m_s[:2] / zeta
+    # the pendulum over one cycle with the ZMP held: xi - p grows as e^{zeta t}, and
+    # x - p = (xi0 - p) sinh(zeta t) + (x0 - p) e^{-zeta t} (exact, not an Euler step)
+    com_xy = zmp + (xi - zmp) * math.sinh(zeta * dt_s) + (state.com_m[:2] - zmp) * math.exp(-zeta * dt_s)
+    state = replace(
+        state, com_m=np.array([com_xy[0], com_xy[1], cmd.height_m]), cycle_in_phase=state.cycle_in_phase + 1
+    )
+    if state.phase == STAND:
+        if _walking(cmd):
+            return _enter(state, SHIFT, params.shift_s, dt_s, support=_first_support(cmd))
+        return replace(state, cycle_in_phase=0)
+    if state.cycle_in_phase < state.cycles_in_phase:
+        return state
+    if state.phase in (SHIFT, DOUBLE):
+        return _start_step(state, cmd, params, dt_s)
+    if state.phase == SINGLE:  # the swing sole lands and carries the next step
+        landed = state.swing_target
+        assert landed is not None
+        swing = _other(state.support)
+        state = (
+            replace(state, left=landed, swing_target=None)
+            if swing == SUPPORT_LEFT
+            else replace(state, right=landed, swing_target=None)
+        )
+        return _enter(state, DOUBLE, params.double_support_s, dt_s, support=swing)
+    # CLOSE done: standing
+    return _enter(state, STAND, dt_s, dt_s, support=SUPPORT_DOUBLE, closing=False)
+
+
+def _start_step(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitState:
+    """After a weight transfer: swing the unloaded sole, or close the walk."""
+    step = _plan_step(state.frame, _other(state.support), state.closing, cmd, params)
+    if step is None:  # the closing step has landed: back to the centre, then stand
+        return _enter(state, CLOSE, params.close_s, dt_s)
+    frame, target, closing = step
+    return _enter(
+        state, SINGLE, params.single_support_s, dt_s, frame=frame, swing_target=target, closing=closing
+    )

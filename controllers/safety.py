@@ -1,0 +1,44 @@
+"""Safety filter between the IK and the servos (DESIGN §2): nothing non-finite, nothing
+outside the joint limits, nothing faster than the joint velocity limits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from minihumanoid.controllers.robot_model import RobotModel
+
+
+@dataclass(frozen=True)
+class SafetyResult:
+    q_cmd: np.ndarray  # joint targets to send (rad)
+    clamped: bool  # a limit or rate limit changed the reference
+    rejected: bool  # the reference was not finite: the previous command is held
+
+
+def safety_filter(
+    robot: RobotModel, q_ref_joints: np.ndarray, q_prev_cmd: np.ndarray, dt_s: float
+) -> SafetyResult:
+    """Joint targets from the IK's joints: limits, rate limits, NaN never passes."""
+    if not np.isfinite(q_ref_joints).all():
+        return SafetyResult(q_prev_cmd.copy(), clamped=False, rejected=True)
+    step = robot.velocity_limit_rad_s * dt_s
+    q_cmd = np.clip(q_ref_joints, q_prev_cmd - step, q_prev_cmd + step)
+    q_cmd = np.clip(q_cmd, robot.q_lower_rad, robot.q_upper_rad)
+    return SafetyResult(q_cmd, clamped=bool(np.any(q_cmd != q_ref_joints)), rejected=False)
+
+
+# The model may lead the robot by a few centimetres (VLF: ~2 mm per 6 mm of shortfall);
+# beyond this the model has run away from the robot and the walk is no longer controlled.
+MODEL_DIVERGENCE_LIMIT_M = 0.25
+
+
+def model_divergence(model_position_m: np.ndarray, actual_position_m: np.ndarray) -> str | None:
+    """A fault message when the COM-ZMP model has run away from the robot, else None."""
+    if not np.isfinite(model_position_m).all():
+        return "COM-ZMP model state is not finite"
+    gap = float(np.linalg.norm(model_position_m - actual_position_m))
+    if gap > MODEL_DIVERGENCE_LIMIT_M:
+        return f"COM-ZMP model diverged: |ref p_G - p_G| = {gap:.3f} m > {MODEL_DIVERGENCE_LIMIT_M} m"
+    return None

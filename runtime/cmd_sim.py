@@ -1,0 +1,74 @@
+"""``minihumanoid sim``: run a scenario in lockstep and record it to MCAP."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from minihumanoid.controllers.com_zmp import COUPLING_MODES
+from minihumanoid.runtime.cli import finite_float, positive_float
+from minihumanoid.runtime.lockstep import RunSummary, run_scenario, terminal_progress
+from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="run a scenario (built-in or TOML) and record it to MCAP")
+    p.add_argument("scenario", nargs="?", help="a built-in name (see --list) or a scenario .toml file")
+    p.add_argument("--list", action="store_true", help="list the built-in scenarios")
+    p.add_argument("--dynamics", choices=DYNAMICS, default=None, help="simulation (default: the scenario's)")
+    p.add_argument("--coupling", choices=COUPLING_MODES, default=None, help="model-robot coupling")
+    p.add_argument("--K", nargs=3, type=finite_float, metavar=("KX", "KY", "KZ"), help="VLF stiffness (s^-2)")
+    p.add_argument("--C", nargs=3, type=finite_float, metavar=("CX", "CY", "CZ"), help="VLF damping (s^-1)")
+    p.add_argument("--rate", type=positive_float, metavar="HZ", help="control rate (default: the scenario's)")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="simulated seconds")
+    p.add_argument("--robot", default="minihumanoid", help="robot name in the topic names")
+    p.add_argument("--out", metavar="RUN.mcap", help="recording to write")
+    p.set_defaults(handler=run)
+
+
+def print_list() -> None:
+    width = max(len(n) for n in BUILTIN)
+    for name, scenario in BUILTIN.items():
+        print(
+            f"{name:<{width}}  {scenario.duration_s:>5.1f} s  {scenario.coupling:<5}  {scenario.description}"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.list:
+        print_list()
+        return 0
+    prog = "minihumanoid sim"
+    if not args.scenario:
+        sys.stderr.write(f"{prog}: error: give a SCENARIO (or --list)\n")
+        return 2
+    if not args.out:
+        sys.stderr.write(f"{prog}: error: the argument --out RUN.mcap is required\n")
+        return 2
+    try:
+        scenario = resolve_scenario(args.scenario).with_overrides(
+            dynamics=args.dynamics,
+            coupling=args.coupling,
+            K=args.K,
+            C=args.C,
+            rate_hz=args.rate,
+            duration_s=args.duration,
+        )
+    except ScenarioError as exc:
+        sys.stderr.write(f"{prog}: error: {exc}\n")
+        return 2
+    summary = run_scenario(
+        scenario, args.out, robot_name=args.robot, progress=terminal_progress(scenario.name)
+    )
+    print_summary(summary)
+    return 0
+
+
+def print_summary(summary: RunSummary) -> None:
+    print(
+        f"{summary.scenario}: {summary.sim_s:.2f} s simulated in {summary.wall_s:.2f} s "
+        f"({summary.real_time_factor:.1f}x real time), {summary.cycles} cycles, {summary.messages} messages"
+    )
+    if summary.fault:
+        print(f"stopped early: {summary.fault}")
+    print(f"recording: {summary.out}")

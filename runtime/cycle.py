@@ -1,0 +1,195 @@
+"""One control cycle — the data path of DESIGN §2, in order, from one place::
+
+    robot read  -> estimate_state -> pattern generator -> COM-ZMP model (7)-(14)
+                -> prioritized IK -> safety filter -> robot write -> telemetry
+
+``Controller`` holds the constant parts (robot model, parameters, the IK solver) and the
+explicit per-run state (generator state, model state, last estimate, last command);
+``run_cycle`` is the only place the steps are called, each a plain function of explicit
+inputs. The same cycle runs in lockstep with a simulator and, later, in the daemon.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Protocol
+
+import numpy as np
+
+from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep, com_zmp_step
+from minihumanoid.controllers.estimator import Estimator, Measurement, StateEstimate
+from minihumanoid.controllers.gait import (
+    GaitCommand,
+    GaitParams,
+    GaitReference,
+    GaitState,
+    gait_advance,
+    gait_reference,
+    initial_state,
+)
+from minihumanoid.controllers.ik.solver import IkResult
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.safety import SafetyResult, model_divergence, safety_filter
+from minihumanoid.controllers.support import support_polygon
+from minihumanoid.controllers.whole_body_ik import (
+    COM,
+    LEFT_SOLE,
+    RIGHT_SOLE,
+    WholeBodyIk,
+    loop_ik_options,
+    yaw_rotation,
+)
+
+# the IK weighs the COM's height less than its horizontal position: at the kinematic
+# limit the height is what gives way, and the walk (the ZMP) keeps going
+COM_AXIS_WEIGHTS = (1.0, 1.0, 0.1)
+
+
+class RobotIO(Protocol):
+    """The robot as the cycle sees it (CAN on the robot, a simulator in lockstep)."""
+
+    def read(self) -> Measurement: ...
+
+    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None: ...
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = 250.0
+    coupling: str = "vlf"
+    vlf_stiffness: tuple[float, float, float] = (300.0, 300.0, 300.0)
+    vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)
+    pole_factors: tuple[float, float] = (1.5, 1.5)
+    vertical_bandwidth_rad_s: float = 10.0
+    gait: GaitParams = field(default_factory=GaitParams)
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    gait: GaitState
+    model: ComState  # ref p_G, ref dp_G
+    estimate: StateEstimate | None
+    q_cmd: np.ndarray  # last joint command sent
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """Everything one cycle knew: the source of its telemetry."""
+
+    cycle: int
+    t_s: float
+    command: GaitCommand
+    estimate: StateEstimate
+    gait: GaitReference
+    com: ComZmpStep
+    ik: IkResult
+    ik_errors: dict[str, float]
+    q_ref: np.ndarray  # IK output (nq)
+    safety: SafetyResult
+    fault: str | None  # a fault ends the walk: the runtime goes to its safe state
+    compute_us: float
+
+
+class Controller:
+    """Constant parts of the controller and its explicit state."""
+
+    def __init__(self, robot: RobotModel, config: ControllerConfig, q0: np.ndarray) -> None:
+        self.robot = robot
+        self.config = config
+        self.com_params = ComZmpParams(
+            mass_kg=robot.mass_kg,
+            pole_factors=config.pole_factors,
+            vertical_bandwidth_rad_s=config.vertical_bandwidth_rad_s,
+            vlf_stiffness=config.vlf_stiffness,
+            vlf_damping=config.vlf_damping,
+            coupling=config.coupling,
+        )
+        self.estimator = Estimator(robot)
+        self.ik = WholeBodyIk(robot, loop_ik_options(config.dt_s))
+        self.ik.data.set_weight(COM, COM_AXIS_WEIGHTS)
+        self.ik.data.set_configuration(q0)
+        first = self.estimator.estimate(
+            Measurement(q0, np.zeros(robot.n_joints), np.zeros(robot.n_joints)), None, 1.0
+        )
+        gait = replace(
+            initial_state(config.gait, float(first.com.position_m[2])), com_m=first.com.position_m.copy()
+        )
+        self.state = ControllerState(
+            gait=gait,
+            model=ComState(first.com.position_m.copy(), np.zeros(3)),
+            estimate=None,
+            q_cmd=np.array(q0[7:]),
+        )
+
+
+def estimate_state(ctrl: Controller, measurement: Measurement) -> StateEstimate:
+    return ctrl.estimator.estimate(measurement, ctrl.state.estimate, ctrl.config.dt_s)
+
+
+def plan_gait(ctrl: Controller, command: GaitCommand) -> GaitReference:
+    return gait_reference(ctrl.state.gait, command, ctrl.config.gait, ctrl.config.dt_s)
+
+
+def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReference) -> ComZmpStep:
+    polygon = support_polygon(
+        gait.support,
+        gait.left_sole_m[:2],
+        gait.left_yaw_rad,
+        gait.right_sole_m[:2],
+        gait.right_yaw_rad,
+        ctrl.robot.sole_size_m[:2],
+    )
+    return com_zmp_step(
+        ctrl.com_params, ctrl.state.model, estimate.com, gait.desired, polygon, ctrl.config.dt_s
+    )
+
+
+def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:
+    """Soles (level 0) where the generator wants them, the COM (level 1) at ref p_G."""
+    ik = ctrl.ik
+    ik.set_sole_pose(LEFT_SOLE, gait.left_sole_m, yaw_rotation(gait.left_yaw_rad))
+    ik.set_sole_pose(RIGHT_SOLE, gait.right_sole_m, yaw_rotation(gait.right_yaw_rad))
+    ik.set_torso_yaw(gait.torso_yaw_rad)
+    ik.set_knee_minimums(*gait.knee_min_rad)
+    ik.set_com(com_target_m)
+    result = ik.solve()
+    return result, ik.q.copy()
+
+
+def run_cycle(ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int) -> CycleRecord:
+    """One control period, DESIGN §2 in order; advances ``ctrl.state``."""
+    started = time.perf_counter_ns()
+    dt = ctrl.config.dt_s
+    measurement = io.read()  # CAN rx (servo replies, IMU)
+    estimate = estimate_state(ctrl, measurement)
+    gait = plan_gait(ctrl, command)
+    com = step_com_model(ctrl, estimate, gait)  # (7)-(9), (10)(11), (13)(14), integrate
+    ik_result, q_ref = solve_ik(ctrl, gait, com.state.position_m)
+    safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
+    fault = model_divergence(com.state.position_m, estimate.com.position_m)
+    io.write(safe.q_cmd, q_ref[:7])  # CAN tx (servo targets)
+    ctrl.state = ControllerState(
+        gait=gait_advance(ctrl.state.gait, gait, command, ctrl.config.gait, dt),
+        model=com.state,
+        estimate=estimate,
+        q_cmd=safe.q_cmd,
+    )
+    return CycleRecord(
+        cycle=cycle,
+        t_s=cycle * dt,
+        command=command,
+        estimate=estimate,
+        gait=gait,
+        com=com,
+        ik=ik_result,
+        ik_errors=ctrl.ik.data.task_errors(),
+        q_ref=q_ref,
+        safety=safe,
+        fault=fault,
+        compute_us=(time.perf_counter_ns() - started) * 1e-3,
+    )

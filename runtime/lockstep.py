@@ -1,0 +1,148 @@
+"""Lockstep runner: a scenario, the controller and a simulated robot in one process,
+stepped cycle by cycle (deterministic, faster than real time), recorded to MCAP."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from minihumanoid import __version__
+from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
+from minihumanoid.controllers.whole_body_ik import (
+    WholeBodyIk,
+    com_height_range_m,
+    nominal_stance_q,
+    solve_to_rest,
+)
+from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
+from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
+from minihumanoid.runtime.telemetry.types import Event
+from minihumanoid.sim.kinematic import KinematicRobot
+from minihumanoid.sim.scenarios import Scenario
+
+ProgressFn = Callable[[float, float, float], None]  # (t_sim, duration, wall seconds)
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    scenario: str
+    out: str
+    cycles: int
+    sim_s: float
+    wall_s: float
+    messages: int
+    fault: str | None = None  # why the run stopped early, if it did
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall-clock second."""
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def controller_config(scenario: Scenario) -> ControllerConfig:
+    return ControllerConfig(
+        rate_hz=scenario.rate_hz,
+        coupling=scenario.coupling,
+        vlf_stiffness=scenario.K,
+        vlf_damping=scenario.C,
+    )
+
+
+def _start_configuration(robot: RobotModel, scenario: Scenario) -> np.ndarray:
+    """Standing at the nominal stance with the COM at the first commanded height."""
+    ik = WholeBodyIk(robot)
+    nominal_stance_q(ik)
+    first = scenario.timeline[0]
+    ik.set_com(np.array([0.0, 0.0, first.d_z]))
+    solve_to_rest(ik)
+    return ik.q.copy()
+
+
+def run_scenario(
+    scenario: Scenario,
+    out: str | Path,
+    robot: RobotModel | None = None,
+    robot_name: str = "minihumanoid",
+    progress: ProgressFn | None = None,
+) -> RunSummary:
+    """Run ``scenario`` in the kinematic simulation and record it to ``out`` (MCAP)."""
+    robot = robot or default_robot_model()
+    config = controller_config(scenario)
+    dt = config.dt_s
+    q0 = _start_configuration(robot, scenario)
+    controller = Controller(robot, config, q0)
+    sim = KinematicRobot(robot, q0, dt)
+    cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
+    joint_names = list(robot.joint_names)
+    detector = EventDetector()
+    fault: str | None = None
+    low_m, high_m = com_height_range_m(robot)
+    started = time.monotonic()
+    with McapRecorder(out, robot_name) as recorder:
+        recorder.add_metadata(
+            "scenario",
+            {"name": scenario.name, "source": scenario.source, "json": json.dumps(scenario.to_dict())},
+        )
+        recorder.add_metadata(
+            "config",
+            {
+                "json": json.dumps(asdict(config)),
+                "robot": robot_name,
+                "dynamics": scenario.dynamics,
+                "version": __version__,
+                "com_height_range_m": json.dumps([low_m, high_m]),
+                "mass_kg": repr(robot.mass_kg),
+            },
+        )
+        recorder.add_attachment("minihumanoid.urdf", "application/xml", robot.urdf_text.encode())
+        recorder.write(
+            Event(
+                0.0, "info", "start", f"scenario {scenario.name} ({scenario.dynamics}, {scenario.coupling})"
+            ),
+            0,
+        )
+        for cycle in range(cycles):
+            t = cycle * dt
+            command = scenario.command_at(t).command()
+            record = run_cycle(controller, sim, command, cycle)
+            t_ns = int(round(t * 1e9))
+            for message in detector.events(record):
+                recorder.write(message, t_ns)
+            for message in cycle_messages(record, joint_names, scenario.coupling):
+                recorder.write(message, t_ns)
+            if record.fault is not None:  # the safe state of a simulation: stop here
+                recorder.write(Event(t, "error", "fault", f"{record.fault}; run stopped"), t_ns)
+                fault = record.fault
+                break
+            if progress is not None and (cycle % 50 == 0 or cycle == cycles - 1):
+                progress(t, scenario.duration_s, time.monotonic() - started)
+        done = cycle + 1
+        end_t = cycle * dt
+        recorder.write(Event(end_t, "info", "end", f"{done} cycles"), int(round(end_t * 1e9)))
+        messages = recorder.message_count
+    wall = time.monotonic() - started
+    return RunSummary(scenario.name, str(out), done, end_t, wall, messages, fault)
+
+
+def terminal_progress(name: str) -> ProgressFn | None:
+    """A one-line progress display on stderr when it is a terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(t_s: float, duration_s: float, wall_s: float) -> None:
+        fraction = min(t_s / duration_s, 1.0) if duration_s > 0 else 1.0
+        bar = "#" * int(30 * fraction)
+        speed = t_s / wall_s if wall_s > 0 else 0.0
+        sys.stderr.write(f"\r{name:<14} [{bar:<30}] {t_s:5.1f}/{duration_s:.1f} s  {speed:5.1f}x real time")
+        if fraction >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show

@@ -1,0 +1,110 @@
+"""Turn a cycle's record into its telemetry structs (one per topic), and detect events."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.runtime.cycle import CycleRecord
+from minihumanoid.runtime.telemetry.types import Com, Command, Event, Feet, Ik, Joints, Timing
+
+
+def _v(x: np.ndarray) -> list[float]:
+    return [float(v) for v in x]
+
+
+def _sole_ref(position: np.ndarray, yaw: float) -> list[float]:
+    return [float(position[0]), float(position[1]), float(position[2]), 0.0, 0.0, float(yaw)]
+
+
+def cycle_messages(record: CycleRecord, joint_names: list[str], coupling: str) -> list:
+    """The per-cycle telemetry of one record."""
+    t = record.t_s
+    est, com, gait, cmd = record.estimate, record.com, record.gait, record.command
+    return [
+        Com(
+            t=t,
+            desired=_v(gait.desired.position_m),
+            desired_vel=_v(gait.desired.velocity_m_s),
+            desired_zmp=_v(gait.desired.zmp_m),
+            ref=_v(com.state.position_m),
+            ref_vel=_v(com.state.velocity_m_s),
+            actual=_v(est.com.position_m),
+            actual_vel=_v(est.com.velocity_m_s),
+            zmp_cmd=_v(com.zmp_cmd_m),
+            zmp_ref=_v(com.zmp_ref_m),
+            fz_cmd=com.fz_cmd_n,
+            fz_ref=com.fz_ref_n,
+            vlf_force=_v(com.vlf_accel_m_s2),
+            coupling=coupling,
+        ),
+        Joints(
+            t=t,
+            name=joint_names,
+            q_ref=_v(record.q_ref[7:]),
+            q=_v(est.q[7:]),
+            dq=_v(est.dq_joints_rad_s),
+            tau=_v(est.tau_joints_nm),
+        ),
+        Feet(
+            t=t,
+            support=gait.support,
+            left_ref=_sole_ref(gait.left_sole_m, gait.left_yaw_rad),
+            left=_v(est.left_sole),
+            right_ref=_sole_ref(gait.right_sole_m, gait.right_yaw_rad),
+            right=_v(est.right_sole),
+        ),
+        Ik(
+            t=t,
+            status=str(record.ik.status),
+            iterations=record.ik.iterations,
+            solve_us=record.ik.solve_us,
+            errors=record.ik_errors,
+        ),
+        Timing(t=t, cycle=record.cycle, compute_us=record.compute_us),
+        Command(
+            t=t, vx=cmd.vx_m_s, vy=cmd.vy_m_s, yaw_rate=cmd.yaw_rate_rad_s, d_z=cmd.height_m, mode=cmd.mode
+        ),
+    ]
+
+
+@dataclass
+class EventDetector:
+    """Lifecycle events from consecutive records: command changes, IK status changes,
+    safety interventions."""
+
+    last_command: GaitCommand | None = None
+    last_ik_status: str | None = None
+
+    def events(self, record: CycleRecord) -> list[Event]:
+        t = record.t_s
+        out = []
+        cmd = record.command
+        if cmd != self.last_command:
+            out.append(
+                Event(
+                    t,
+                    "info",
+                    "command",
+                    f"{cmd.mode}: vx {cmd.vx_m_s:+.3f} m/s, vy {cmd.vy_m_s:+.3f} m/s, "
+                    f"yaw rate {cmd.yaw_rate_rad_s:+.3f} rad/s, d_z {cmd.height_m:.3f} m",
+                )
+            )
+            self.last_command = cmd
+        status = str(record.ik.status)
+        if status != self.last_ik_status:
+            level = "warning" if status == "infeasible" else "info"
+            detail = {
+                "converged": "every IK task met",
+                "limited": "the COM target is out of reach: the COM gives way, the soles hold",
+                "infeasible": "the soles cannot be held (level 0 not met)",
+            }[status]
+            out.append(Event(t, level, "ik_status", f"IK {status}: {detail}"))
+            self.last_ik_status = status
+        if record.safety.rejected:
+            out.append(
+                Event(t, "error", "safety", "non-finite joint reference rejected; holding the last command")
+            )
+        return out

@@ -1,0 +1,81 @@
+"""Write telemetry to MCAP (JSON messages, JSON Schema schemas), as Foxglove reads it.
+
+One channel per topic, ``/minihumanoid/<robot>/telemetry/<topic>``; message encoding
+``json``, schema encoding ``jsonschema``; log and publish time = controller time in ns.
+Metadata records (name -> string map) carry the scenario and the resolved configuration;
+attachments carry the URDF. zstd chunks of ``chunk_size`` bytes (default 128 KiB).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgspec
+from mcap.writer import CompressionType, Writer
+
+from minihumanoid import __version__
+from minihumanoid.runtime.telemetry.types import TOPICS, channel_topic, schema_of, topic_of_message
+
+DEFAULT_CHUNK_BYTES = 128 * 1024
+
+
+class McapRecorder:
+    """An open MCAP file receiving telemetry structs; use as a context manager."""
+
+    def __init__(self, path: str | Path, robot: str, chunk_size: int = DEFAULT_CHUNK_BYTES) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("wb")
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"minihumanoid/{__version__}")
+        self._encoder = msgspec.json.Encoder()
+        self._channels: dict[type, int] = {}
+        self._sequence: dict[int, int] = {}
+        for topic, struct in TOPICS.items():
+            schema_id = self._writer.register_schema(
+                name=f"minihumanoid.{struct.__name__}",
+                encoding="jsonschema",
+                data=json.dumps(schema_of(topic)).encode(),
+            )
+            channel = self._writer.register_channel(
+                topic=channel_topic(robot, topic), message_encoding="json", schema_id=schema_id
+            )
+            self._channels[struct] = channel
+            self._sequence[channel] = 0
+        self.message_count = 0
+
+    def write(self, message: msgspec.Struct, log_time_ns: int) -> None:
+        """Record one telemetry struct at controller time ``log_time_ns``."""
+        channel = self._channels.get(type(message))
+        if channel is None:
+            raise TypeError(f"not a telemetry struct: {topic_of_message(message)}")
+        self._sequence[channel] += 1
+        self._writer.add_message(
+            channel_id=channel,
+            log_time=log_time_ns,
+            data=self._encoder.encode(message),
+            publish_time=log_time_ns,
+            sequence=self._sequence[channel],
+        )
+        self.message_count += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        self._writer.add_attachment(
+            create_time=log_time_ns, log_time=log_time_ns, name=name, media_type=media_type, data=data
+        )
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        self._writer.finish()
+        self._file.close()
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,120 @@
+"""Telemetry topics: one msgspec Struct per topic is the single definition (DESIGN §11).
+
+Each struct gives the JSON encoding (msgspec: ~2.5 us for 100 floats) and its JSON Schema
+(``schema_of``). Topic names map to MCAP channels ``/minihumanoid/<robot>/telemetry/<name>``
+and, in the daemon, to Zenoh keys ``minihumanoid/<robot>/telemetry/<name>``. Vectors are
+lists of floats in SI units; poses are ``[x, y, z, roll, pitch, yaw]`` (m, rad); ``t`` is
+controller time in seconds. See docs/telemetry.md for every field.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+Vec = list[float]
+
+
+class Com(msgspec.Struct, frozen=True):
+    """COM-ZMP model, robot and pattern generator, once per cycle."""
+
+    t: float
+    desired: Vec  # d p_G, the pattern generator's desired COM (m)
+    desired_vel: Vec  # d dp_G (m/s)
+    desired_zmp: Vec  # [d_x, d_y]: the generator's reference ZMP (m)
+    ref: Vec  # ref p_G: the model's COM, the IK's COM target (m)
+    ref_vel: Vec  # ref dp_G (m/s)
+    actual: Vec  # p_G: the robot's COM, from the state estimate (m)
+    actual_vel: Vec  # dp_G (m/s)
+    zmp_cmd: Vec  # p~_Z of (7)(8), before the constraint (10) (m)
+    zmp_ref: Vec  # ref p_Z, after (10): inside the support region (m)
+    fz_cmd: float  # f~_z of (9) (N)
+    fz_ref: float  # ref f_z after (11) (N)
+    vlf_force: Vec  # u_t of (14), subtracted from the model acceleration (m/s^2)
+    coupling: str  # vlf | reset | none
+
+
+class Joints(msgspec.Struct, frozen=True):
+    """Joint references and states, lists in ``name`` order."""
+
+    t: float
+    name: list[str]
+    q_ref: Vec  # the IK's output (rad)
+    q: Vec  # measured (rad)
+    dq: Vec  # measured velocity (rad/s)
+    tau: Vec  # measured torque (Nm); zeros in the kinematic simulation
+
+
+class Feet(msgspec.Struct, frozen=True):
+    """Sole references (pattern generator) and actual poses (FK of the measured joints)."""
+
+    t: float
+    support: str  # left | right | double
+    left_ref: Vec
+    left: Vec
+    right_ref: Vec
+    right: Vec
+
+
+class Ik(msgspec.Struct, frozen=True):
+    t: float
+    status: str  # converged | limited | infeasible
+    iterations: int
+    solve_us: float  # wall-clock time of the solve
+    errors: dict[str, float]  # task name -> residual norm (m or rad)
+
+
+class Timing(msgspec.Struct, frozen=True):
+    t: float
+    cycle: int
+    compute_us: float  # wall-clock time of the cycle's computation
+    period_us: float | None = None  # daemon: measured period
+    lateness_us: float | None = None  # daemon: start of the cycle after its deadline
+
+
+class Command(msgspec.Struct, frozen=True):
+    t: float
+    vx: float  # m/s
+    vy: float  # m/s
+    yaw_rate: float  # rad/s
+    d_z: float  # commanded COM height (m)
+    mode: str  # walk | stand
+
+
+class Event(msgspec.Struct, frozen=True):
+    t: float
+    level: str  # info | warning | error
+    kind: str  # e.g. start, command, ik_status, end
+    message: str
+
+
+TOPICS: dict[str, type[msgspec.Struct]] = {
+    "com": Com,
+    "joints": Joints,
+    "feet": Feet,
+    "ik": Ik,
+    "timing": Timing,
+    "command": Command,
+    "events": Event,
+}
+
+
+def schema_of(topic: str) -> dict:
+    """JSON Schema of a topic's struct (inlined, as Foxglove expects)."""
+    schema = msgspec.json.schema(TOPICS[topic])
+    definitions = schema.pop("$defs", {})
+    if "$ref" in schema:
+        name = schema.pop("$ref").rsplit("/", 1)[-1]
+        schema = {**definitions[name], **schema}
+    return schema
+
+
+def channel_topic(robot: str, topic: str) -> str:
+    """MCAP channel topic of a telemetry topic."""
+    return f"/minihumanoid/{robot}/telemetry/{topic}"
+
+
+def topic_of_message(message: msgspec.Struct) -> str:
+    for name, struct in TOPICS.items():
+        if type(message) is struct:
+            return name
+    raise TypeError(f"{type(message).__name__} is not a telemetry struct")

@@ -1,0 +1,144 @@
+"""The COM-ZMP model, feedback, constraints and VLF (paper eqs. 1-14)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from minihumanoid.controllers.com_zmp import (
+    GRAVITY_M_S2,
+    ComDesired,
+    ComState,
+    ComZmpParams,
+    com_zmp_step,
+    constrain,
+    horizontal_gains,
+    model_acceleration,
+    pendulum_zeta,
+)
+from minihumanoid.controllers.support import (
+    contains,
+    convex_hull,
+    nearest_point,
+    sole_corners,
+    support_polygon,
+)
+
+MASS = 3.94
+DT = 0.001
+BIG_SUPPORT = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+
+
+def _desired(z: float = 0.26, x: float = 0.0) -> ComDesired:
+    return ComDesired(np.array([x, 0.0, z]), np.zeros(3), np.array([x, 0.0]), pendulum_zeta(z))
+
+
+def test_pole_placement_gives_the_designed_closed_loop() -> None:
+    """Robot = model (perfect tracking): the x error decays with poles -q1 zeta, -q2 zeta."""
+    q1, q2 = 1.0, 2.0
+    params = ComZmpParams(mass_kg=MASS, pole_factors=(q1, q2), coupling="none")
+    k, c = horizontal_gains(params, pendulum_zeta(0.26))
+    assert 1 + k < 0 and c < 0  # the stability condition of the paper's sign convention
+    zeta = pendulum_zeta(0.26)
+    state = ComState(np.array([0.01, 0.0, 0.26]), np.zeros(3))
+    for _ in range(round(0.5 / DT)):
+        state = com_zmp_step(params, state, state, _desired(), BIG_SUPPORT, DT).state
+    # e(t) for e(0) = 0.01, de(0) = 0: a combination of exp(-q1 zeta t) and exp(-q2 zeta t)
+    a, b = q1 * zeta, q2 * zeta
+    t = 0.5
+    expected = 0.01 * (b * math.exp(-a * t) - a * math.exp(-b * t)) / (b - a)
+    assert state.position_m[0] == pytest.approx(expected, rel=0.02)
+
+
+def test_the_wrong_sign_diverges() -> None:
+    """With 1 + k > 0 (gains of the 'intuitive' sign) the same loop runs away."""
+    params = ComZmpParams(mass_kg=MASS, pole_factors=(1.5, 1.5), coupling="none")
+    state = ComState(np.array([0.001, 0.0, 0.26]), np.zeros(3))
+    desired = _desired()
+    for _ in range(round(1.0 / DT)):
+        zmp = desired.zmp_m + 1.0 * (desired.position_m[:2] - state.position_m[:2])  # k = +1
+        accel = model_acceleration(params, state, zmp, MASS * GRAVITY_M_S2)
+        velocity = state.velocity_m_s + accel * DT
+        state = ComState(state.position_m + velocity * DT, velocity)
+    assert abs(state.position_m[0]) > 0.05
+
+
+@pytest.mark.parametrize("coupling", ["vlf", "none", "reset"])
+def test_a_robot_stuck_below_the_target_height(coupling: str) -> None:
+    """The kinematic limit as a saturation: the robot's COM stops at 0.294 m, 6 mm short."""
+    params = ComZmpParams(mass_kg=MASS, coupling=coupling)
+    stuck = ComState(np.array([0.0, 0.0, 0.294]), np.zeros(3))
+    model = stuck
+    for _ in range(round(3.0 / DT)):
+        model = com_zmp_step(params, model, stuck, _desired(0.30), BIG_SUPPORT, DT).state
+    gap = model.position_m[2] - stuck.position_m[2]
+    if coupling == "vlf":  # u_t balances the feedback: (k_z/m) 6 mm = K gap -> 2 mm
+        assert gap == pytest.approx(100.0 * 0.006 / 300.0, rel=0.02)
+    elif coupling == "none":  # winds up: f~_z stays above mg, the model accelerates away
+        assert gap > 1.0
+    else:  # re-initialised from the robot every cycle: one step's worth at most
+        assert abs(gap) < 1e-3
+
+
+def test_constraints_10_and_11() -> None:
+    polygon = sole_corners(np.array([0.0, 0.04]), 0.0, (0.10, 0.06))
+    zmp, fz = constrain(np.array([0.2, 0.04]), -3.0, polygon)
+    np.testing.assert_allclose(zmp, [0.05, 0.04])
+    assert fz == 0.0
+    zmp, fz = constrain(np.array([0.01, 0.05]), 30.0, polygon)
+    np.testing.assert_allclose(zmp, [0.01, 0.05])
+    assert fz == 30.0
+
+
+def test_model_acceleration_is_eqs_1_to_4() -> None:
+    params = ComZmpParams(mass_kg=2.0)
+    state = ComState(np.array([0.02, -0.01, 0.25]), np.zeros(3))
+    accel = model_acceleration(params, state, np.array([0.0, 0.0]), 25.0)
+    zeta2 = 25.0 / (2.0 * 0.25)
+    np.testing.assert_allclose(accel, [zeta2 * 0.02, zeta2 * -0.01, 25.0 / 2.0 - GRAVITY_M_S2])
+
+
+def test_vlf_force_is_subtracted_and_reported() -> None:
+    params = ComZmpParams(mass_kg=MASS, vlf_stiffness=(10, 20, 30), vlf_damping=(1, 2, 3))
+    model = ComState(np.array([0.01, 0.02, 0.27]), np.array([0.1, 0.0, 0.0]))
+    actual = ComState(np.array([0.0, 0.0, 0.26]), np.zeros(3))
+    step = com_zmp_step(params, model, actual, _desired(), BIG_SUPPORT, DT)
+    np.testing.assert_allclose(step.vlf_accel_m_s2, [10 * 0.01 + 0.1, 20 * 0.02, 30 * 0.01])
+    free = model_acceleration(params, model, step.zmp_ref_m, step.fz_ref_n)
+    np.testing.assert_allclose(step.acceleration_m_s2, free - step.vlf_accel_m_s2)
+
+
+def test_nearest_point_is_the_closest_point_of_the_region() -> None:
+    rng = np.random.default_rng(1)
+    left = sole_corners(np.array([0.03, 0.04]), 0.2, (0.10, 0.06))
+    right = sole_corners(np.array([-0.02, -0.05]), -0.1, (0.10, 0.06))
+    hull = convex_hull(np.vstack([left, right]))
+    assert len(hull) >= 4 and np.all([contains(hull, p) for p in np.vstack([left, right])])
+    boundary = np.vstack(
+        [
+            a + (b - a) * s
+            for a, b in zip(hull, np.roll(hull, -1, 0), strict=True)
+            for s in np.linspace(0, 1, 400)
+        ]
+    )
+    for _ in range(200):
+        p = rng.uniform(-0.2, 0.2, 2)
+        q = nearest_point(hull, p)
+        assert contains(hull, q, 1e-9)
+        if contains(hull, p):
+            np.testing.assert_array_equal(q, p)
+        else:
+            brute = np.linalg.norm(boundary - p, axis=1).min()
+            assert np.linalg.norm(q - p) <= brute + 1e-6
+
+
+def test_support_polygon_per_phase() -> None:
+    left, right = np.array([0.0, 0.04]), np.array([0.05, -0.04])
+    single = support_polygon("left", left, 0.0, right, 0.0, (0.1, 0.06))
+    assert contains(single, left) and not contains(single, right)
+    double = support_polygon("double", left, 0.0, right, 0.0, (0.1, 0.06))
+    assert contains(double, left) and contains(double, right) and contains(double, (left + right) / 2)
+    with pytest.raises(ValueError, match="support"):
+        support_polygon("both", left, 0.0, right, 0.0, (0.1, 0.06))

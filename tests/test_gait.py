@@ -1,0 +1,98 @@
+"""The walking pattern generator: footsteps, ZMP, a dynamically consistent COM, swing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from minihumanoid.controllers.gait import GaitCommand, GaitParams, gait_advance, gait_reference, initial_state
+
+DT = 0.004
+PARAMS = GaitParams()
+
+
+def _run(commands, seconds: float):  # noqa: ANN001, ANN202
+    state = initial_state(PARAMS, 0.26)
+    refs, states = [], []
+    for k in range(round(seconds / DT)):
+        cmd = commands(k * DT)
+        ref = gait_reference(state, cmd, PARAMS, DT)
+        refs.append(ref)
+        states.append(state)
+        state = gait_advance(state, ref, cmd, PARAMS, DT)
+    return refs, states, state
+
+
+def test_forward_walk_footsteps_speed_and_swing() -> None:
+    refs, states, _ = _run(lambda t: GaitCommand(vx_m_s=0.1), 6.0)
+    com = np.array([r.desired.position_m for r in refs])
+    t = np.arange(len(refs)) * DT
+    steady = (t > 2.0) & (t < 5.0)
+    speed = (com[steady][-1, 0] - com[steady][0, 0]) / (t[steady][-1] - t[steady][0])
+    assert speed == pytest.approx(0.1, rel=0.03)
+    landed = sorted({round(s.left.x, 6) for s in states} | {round(s.right.x, 6) for s in states})
+    steps = np.diff(landed)
+    np.testing.assert_allclose(steps[steps > 1e-9], 0.05, atol=1e-9)  # vx T per step, alternating soles
+    lift = np.array([max(r.left_sole_m[2], r.right_sole_m[2]) for r in refs])
+    assert lift.max() == pytest.approx(PARAMS.swing_height_m, rel=1e-3)
+    for r in refs:  # one sole on the ground at any time, both in double support
+        assert min(r.left_sole_m[2], r.right_sole_m[2]) == 0.0
+        if r.support == "double":
+            assert r.left_sole_m[2] == r.right_sole_m[2] == 0.0
+
+
+def test_reference_com_is_dynamically_consistent() -> None:
+    """d ddx = zeta^2 (d x - d_x): the generator's COM obeys the pendulum with its own ZMP."""
+    refs, _, _ = _run(lambda t: GaitCommand(vx_m_s=0.1, vy_m_s=0.02), 5.0)
+    x = np.array([r.desired.position_m[:2] for r in refs])
+    v = np.array([r.desired.velocity_m_s[:2] for r in refs])
+    zmp = np.array([r.desired.zmp_m for r in refs])
+    zeta = refs[0].desired.zeta_rad_s
+    accel = np.diff(v, axis=0) / DT
+    predicted = zeta * zeta * (x[:-1] - zmp[:-1])
+    assert np.abs(accel - predicted)[50:].max() < 0.05 * np.abs(predicted).max()
+    # and its velocity is the derivative of its position (after the first weight shift starts)
+    np.testing.assert_allclose((np.diff(x, axis=0) / DT)[50:], (0.5 * (v[1:] + v[:-1]))[50:], atol=2e-3)
+
+
+def test_stopping_closes_the_stance_over_the_centre() -> None:
+    refs, _, final = _run(lambda t: GaitCommand(vx_m_s=0.1) if t < 2.0 else GaitCommand(mode="stand"), 5.0)
+    assert final.phase == "stand"
+    assert final.left.x == pytest.approx(final.right.x) and final.left.y - final.right.y == pytest.approx(
+        0.08
+    )
+    np.testing.assert_allclose(final.com_m[:2], [final.left.x, 0.0], atol=1e-3)
+    assert not refs[-1].walking
+
+
+def test_turning_and_sideward() -> None:
+    _, _, turned = _run(lambda t: GaitCommand(yaw_rate_rad_s=0.2), 5.25)
+    assert turned.left.yaw == pytest.approx(turned.right.yaw, abs=0.11)  # at most one step apart
+    assert 0.5 * (turned.left.yaw + turned.right.yaw) == pytest.approx(0.2 * 4.75, abs=0.12)
+    refs, _, _ = _run(lambda t: GaitCommand(vy_m_s=0.05), 5.0)
+    for r in refs:  # the soles never cross or touch
+        assert r.left_sole_m[1] - r.right_sole_m[1] > 0.06 - 1e-9
+
+
+def test_swing_knee_minimum_schedule() -> None:
+    refs, states, _ = _run(lambda t: GaitCommand(vx_m_s=0.1), 3.0)
+    for ref, state in zip(refs, states, strict=True):
+        left, right = ref.knee_min_rad
+        if state.phase == "single":
+            swing = left if state.support == "right" else right
+            stance = right if state.support == "right" else left
+            assert swing == PARAMS.swing_knee_min_rad and stance == 0.0
+        assert 0.0 <= left <= PARAMS.swing_knee_min_rad and 0.0 <= right <= PARAMS.swing_knee_min_rad
+    minima = np.array([r.knee_min_rad for r in refs])
+    assert (
+        np.abs(np.diff(minima, axis=0)).max()
+        <= PARAMS.swing_knee_min_rad * DT / PARAMS.double_support_s + 1e-9
+    )
+
+
+@pytest.mark.parametrize("bad", [{"mode": "run"}, {"height_m": -0.1}, {"vx_m_s": math.nan}])
+def test_bad_commands_are_refused(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        GaitCommand(**bad)

@@ -1,0 +1,118 @@
+"""The recording: MCAP structure, an independent reader (Foxglove's @mcap/core), determinism."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import msgspec
+import pytest
+
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.runtime.telemetry.types import TOPICS, schema_of
+
+ROOT = Path(__file__).resolve().parents[1]
+NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8")
+
+
+def test_channels_schemas_times_metadata_and_urdf(run_recorded, robot: RobotModel) -> None:
+    rec, summary, _ = run_recorded("fig6")
+    assert set(rec.channels) == set(TOPICS)
+    for topic, channel in rec.channels.items():
+        assert channel == f"/minihumanoid/minihumanoid/telemetry/{topic}"
+    # log time = controller time in ns, for every message
+    for topic in ("com", "joints", "feet", "ik", "timing", "command"):
+        times = [round(m.t * 1e9) for m in rec.messages[topic]]
+        assert rec.log_times_ns[topic] == times, topic
+    assert len(rec.messages["com"]) == summary.cycles
+    scenario = rec.scenario()
+    assert scenario["name"] == "fig6" and scenario["K"] == [300.0, 300.0, 300.0]
+    assert rec.config()["coupling"] == "vlf"
+    assert rec.attachments["minihumanoid.urdf"].decode() == robot.urdf_text
+    kinds = [e.kind for e in rec.messages["events"]]
+    assert kinds[0] == "start" and kinds[-1] == "end" and kinds.count("command") == 4
+
+
+def test_every_topic_has_a_json_schema_that_matches_its_struct() -> None:
+    for topic, struct in TOPICS.items():
+        schema = schema_of(topic)
+        assert schema["type"] == "object" and "$ref" not in json.dumps(schema)
+        fields = set(struct.__struct_fields__)
+        assert set(schema["properties"]) == fields, topic
+        assert set(schema["required"]) <= fields
+
+
+def _node_modules(tmp_root: Path) -> Path:
+    """@mcap/core, fzstd and ajv from the npm registry (cached between runs)."""
+    cache = Path.home() / ".cache" / "minihumanoid" / "npm-mcap-check"
+    if not (cache / "node_modules" / "@mcap" / "core").is_dir():
+        cache.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.run(
+            ["npm", "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(cache), *NPM_PACKAGES],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=False,
+        )
+        if proc.returncode != 0:
+            pytest.skip(f"npm could not install {', '.join(NPM_PACKAGES)}: {proc.stderr.strip()[-300:]}")
+    return cache / "node_modules"
+
+
+def test_foxglove_indexed_reader_opens_the_recording(run_recorded, tmp_path: Path) -> None:
+    if shutil.which("node") is None or shutil.which("npm") is None:
+        pytest.skip("node and npm are needed for the independent MCAP reader (@mcap/core)")
+    rec, _, path = run_recorded("fig6")
+    modules = _node_modules(tmp_path)
+    proc = subprocess.run(
+        ["node", str(ROOT / "tests" / "js" / "mcap_check.cjs"), str(path), str(modules)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    total = sum(len(v) for v in rec.messages.values())
+    assert report["messages"] == total and report["statisticsMessageCount"] == str(total)
+    assert report["compression"] == ["zstd"] and report["chunks"] > 1
+    assert report["firstError"] is None
+    for topic, channel in rec.channels.items():
+        entry = report["channels"][channel]
+        assert entry["messageEncoding"] == "json" and entry["schemaEncoding"] == "jsonschema"
+        assert entry["count"] == len(rec.messages[topic]) and entry["invalid"] == 0
+    assert set(report["metadata"]) == {"scenario", "config"}
+    assert report["attachments"][0]["name"] == "minihumanoid.urdf"
+
+
+# wall-clock fields: the only telemetry that may differ between two runs
+_WALL_CLOCK = {"ik": ("solve_us",), "timing": ("compute_us",)}
+
+
+def _values(rec, topic: str) -> list[bytes]:  # noqa: ANN001
+    skip = _WALL_CLOCK.get(topic)
+    if not skip:
+        return rec.raw[topic]
+    encoder = msgspec.json.Encoder()
+    out = []
+    for message in rec.messages[topic]:
+        data = msgspec.structs.asdict(message)
+        for name in skip:
+            data.pop(name)
+        out.append(encoder.encode(data))
+    return out
+
+
+def test_the_same_scenario_twice_gives_identical_telemetry(run_recorded, tmp_path: Path) -> None:
+    from minihumanoid.runtime.lockstep import run_scenario
+    from minihumanoid.runtime.telemetry.recording import read_recording
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    first, _, _ = run_recorded("fig6")
+    second_path = tmp_path / "again.mcap"
+    run_scenario(BUILTIN["fig6"], second_path)
+    second = read_recording(second_path)
+    for topic in TOPICS:
+        assert _values(first, topic) == _values(second, topic), topic
