@@ -110,15 +110,15 @@ class BoxQp:
         self.active = np.full(n, FREE, dtype=np.int8)
         self.compiled = lib is not None
         if lib is not None:
-            self._work = np.zeros(n * n + 2 * n)
-            self._iwork = np.zeros(n, dtype=np.intc)
+            self.work = np.zeros(n * n + 2 * n)
+            self.iwork = np.zeros(n, dtype=np.intc)
             fun = lib.mh_box_qp
             fun.restype = ctypes.c_int
             fun.argtypes = [ctypes.c_int] + [ctypes.c_void_p] * 8 + [ctypes.c_int]
             self._fun = fun
             self._args = (
                 n,
-                *(a.ctypes.data for a in (h, g, lo, hi, self.active, self.x, self._work, self._iwork)),
+                *(a.ctypes.data for a in (h, g, lo, hi, self.active, self.x, self.work, self.iwork)),
                 MAX_PASSES,
             )
 

@@ -122,6 +122,11 @@ class CompiledFunction(FunctionBuffers):
         for i, a in enumerate(self.inputs):
             self._arg[i] = a.ctypes.data
 
+    def call_block(self) -> tuple[int, int, int, int, int]:
+        """(function, arg, res, iw, w) addresses, for C code that calls this kernel itself."""
+        fn = ctypes.cast(self._fun, ctypes.c_void_p).value
+        return (fn, *self._args[:4])
+
     def __call__(self) -> None:
         self._fun(*self._args)
 

@@ -18,10 +18,13 @@ Status:
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 from dataclasses import dataclass
 from enum import StrEnum
+from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -35,6 +38,38 @@ from minihumanoid.controllers.ik.tasks import (
     FramePositionTask,
     PostureTask,
 )
+
+
+def c_source() -> Path:
+    """The compiled twin of ``IkSolver._solve_python``, built into the IK's library."""
+    return Path(str(resources.files("minihumanoid.controllers.ik") / "solve.c"))
+
+
+class _Call(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in ("fn", "arg", "res", "iw", "w")]
+
+
+class _CSolver(ctypes.Structure):
+    """Mirror of ``mh_ik_solver`` in solve.c (same field order and types)."""
+
+    _fields_ = (
+        [(name, _Call) for name in ("step", "errors", "advance")]
+        + [
+            (name, ctypes.c_int)
+            for name in (
+                "nq", "nv", "n_joints", "n_level0", "max_iterations", "max_passes", "use_step_bound", "pad",
+            )
+        ]
+        + [(name, ctypes.c_double) for name in ("step_tol2", "feas_tol", "task_tol", "carry2")]
+        + [
+            (name, ctypes.c_void_p)
+            for name in (
+                "q", "q_next", "lam", "lam_next", "hessian", "gradient", "step_lo", "step_hi", "dv",
+                "stats", "error_stats", "joint_lo", "joint_hi", "q_lower", "q_upper", "step_bound",
+                "active", "qp_work", "qp_iwork",
+            )
+        ]
+    )  # fmt: skip
 
 
 class IkStatus(StrEnum):
@@ -142,6 +177,43 @@ class IkData:
         self.settings[SETTINGS.index("multiplier_max")] = solver.options.multiplier_max
         self.set_configuration(robot.neutral_q())
         self.last_status = IkStatus.CONVERGED
+        self.use_compiled_loop = solver.lib is not None  # False: the Python twin (tests)
+        self._c_solve = self._c_solver = None
+        if solver.lib is not None:
+            self._c_solver, self._c_solve = self._compiled_loop(solver)
+        self._c_out = (ctypes.c_int * 3)()
+
+    def _compiled_loop(self, solver: IkSolver) -> tuple[_CSolver, object]:
+        opts, problem = solver.options, solver.problem
+        c = _CSolver()
+        for name, kernel in (("step", self._step), ("errors", self._errors), ("advance", self._advance)):
+            setattr(c, name, _Call(*kernel.call_block()))
+        c.nq, c.nv, c.n_joints = problem.robot.nq, problem.robot.nv, problem.robot.n_joints
+        c.n_level0, c.max_iterations, c.max_passes = (
+            problem.n_level0_rows,
+            opts.max_iterations,
+            boxqp.MAX_PASSES,
+        )
+        c.use_step_bound = int(opts.step_bound_dt_s is not None)
+        c.step_tol2 = opts.step_tolerance**2
+        c.feas_tol, c.task_tol = opts.feasibility_tolerance, opts.task_tolerance
+        c.carry2 = -1.0 if opts.carry_over_step is None else opts.carry_over_step**2
+        buffers = {
+            "q": self.q, "q_next": self.q_next, "lam": self.lam, "lam_next": self.lam_next,
+            "hessian": self.hessian, "gradient": self.gradient, "step_lo": self.step_lo,
+            "step_hi": self.step_hi, "dv": self.dv, "stats": self.stats, "error_stats": self.error_stats,
+            "joint_lo": self.joint_lo, "joint_hi": self.joint_hi, "q_lower": self.q_lower_rad,
+            "q_upper": self.q_upper_rad, "step_bound": self.step_bound, "active": self.qp.active,
+            "qp_work": self.qp.work, "qp_iwork": self.qp.iwork,
+        }  # fmt: skip
+        for name, array in buffers.items():
+            if not array.flags.c_contiguous:
+                raise ValueError(f"IK buffer {name} must be contiguous")
+            setattr(c, name, array.ctypes.data)
+        fun = solver.lib.mh_ik_solve
+        fun.restype = ctypes.c_int
+        fun.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+        return c, fun
 
     # -- the compiled kernels, on the buffers above -----------------------------------
     def step(self) -> None:
@@ -276,7 +348,7 @@ class IkSolver:
         self.problem = problem
         self.options = options or IkOptions()
         functions = [problem.step, problem.errors, problem.advance]
-        self.lib = load_library(functions, [boxqp.c_source()])
+        self.lib = load_library(functions, [boxqp.c_source(), c_source()])
         self.factories = function_factories(functions, self.lib)
 
     @property
@@ -291,6 +363,35 @@ class IkSolver:
         """Solve from ``data.q`` for ``data.targets``; ``data.q`` holds the result."""
         started = time.perf_counter_ns()
         opts = self.options
+        if data.last_status is IkStatus.INFEASIBLE and np.abs(data.lam).max() >= opts.multiplier_max:
+            data.reset_multipliers()  # wound up against an infeasible level 0: start afresh
+        if data.use_compiled_loop:
+            out = data._c_out
+            data._c_solve(ctypes.addressof(data._c_solver), ctypes.addressof(out))
+            iterations, trouble = out[0], bool(out[1])
+            if out[2]:
+                data.residual_at_q, stats = data._errors.outputs[0], data.error_stats
+            else:
+                data.residual_at_q, stats = data.residual, data.stats
+        else:
+            iterations, trouble, stats = self._solve_python(data)
+        level0, lower = float(stats[1]), float(stats[2])
+        if trouble or not (math.isfinite(level0) and math.isfinite(lower)):
+            data.reset_multipliers()
+            status = IkStatus.INFEASIBLE
+        elif level0 > opts.feasibility_tolerance:
+            status = IkStatus.INFEASIBLE
+        elif lower > opts.task_tolerance:
+            status = IkStatus.LIMITED
+        else:
+            status = IkStatus.CONVERGED
+        data.last_status = status
+        solve_us = (time.perf_counter_ns() - started) * 1e-3
+        return IkResult(status, iterations, solve_us, level0, lower)
+
+    def _solve_python(self, data: IkData) -> tuple[int, bool, np.ndarray]:
+        """The iterations in Python (no compiler, or to check solve.c, its twin)."""
+        opts = self.options
         joints = data.q[7:]
         if opts.step_bound_dt_s is not None:  # |q_end - q_start| <= v_max dt over the solve
             lo_abs, hi_abs, bound = data.joint_lo, data.joint_hi, data.step_bound
@@ -301,14 +402,11 @@ class IkSolver:
             # a bound moved past the joint (raised knee minimum): go there at full speed
             np.minimum(lo_abs, joints + bound, out=lo_abs)
             np.maximum(hi_abs, joints - bound, out=hi_abs)
-        if data.last_status is IkStatus.INFEASIBLE and np.abs(data.lam).max() >= opts.multiplier_max:
-            data.reset_multipliers()  # wound up against an infeasible level 0: start afresh
         lo, hi = data.step_lo[6:], data.step_hi[6:]
         step_tol2 = opts.step_tolerance * opts.step_tolerance
         carry2 = -1.0 if opts.carry_over_step is None else opts.carry_over_step * opts.carry_over_step
         feas_tol, task_tol = opts.feasibility_tolerance, opts.task_tolerance
         iterations = 0
-        trouble = False
         stats = data.stats  # [E, max |e0|, max |e_lower|] at q, from the last evaluation
         for _ in range(opts.max_iterations):
             data.step()
@@ -319,29 +417,15 @@ class IkSolver:
             passes = data.qp.solve()
             step2 = float(data.dv @ data.dv)
             if passes == boxqp.NUMERICAL_TROUBLE or not math.isfinite(step2):
-                trouble = True
-                break
+                return iterations, True, stats
             if step2 < step_tol2:
                 break  # the step has vanished: q is the best this problem allows
             data.advance()
             iterations += 1
             if step2 < carry2 and stats[1] < feas_tol:
                 data.evaluate_errors()  # level 0 held and the step was short: done this tick
-                stats = data.error_stats
-                break
+                return iterations, False, data.error_stats
         else:
             data.evaluate_errors()  # the last step moved q: measure the errors there
             stats = data.error_stats
-        level0, lower = float(stats[1]), float(stats[2])
-        if trouble or not (math.isfinite(level0) and math.isfinite(lower)):
-            data.reset_multipliers()
-            status = IkStatus.INFEASIBLE
-        elif level0 > feas_tol:
-            status = IkStatus.INFEASIBLE
-        elif lower > task_tol:
-            status = IkStatus.LIMITED
-        else:
-            status = IkStatus.CONVERGED
-        data.last_status = status
-        solve_us = (time.perf_counter_ns() - started) * 1e-3
-        return IkResult(status, iterations, solve_us, level0, lower)
+        return iterations, False, stats

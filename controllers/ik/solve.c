@@ -1,0 +1,84 @@
+/* One IK solve: the compiled twin of IkSolver._solve_python (solver.py) — the same
+ * iterations, tests and stopping rules, in one call instead of ~15 Python/numpy calls
+ * per iteration. It drives the CasADi-generated kernels ik_step, ik_errors and ik_advance
+ * (same library) and the box QP (boxqp.c) on buffers owned by the Python IkData; the
+ * tests check that both twins give the same configurations and iteration counts.
+ */
+#include <math.h>
+
+typedef long long mh_int;
+typedef int (*mh_kernel)(const double **arg, double **res, mh_int *iw, double *w, int mem);
+
+int mh_box_qp(int n, const double *h, const double *g, const double *lo, const double *hi,
+              signed char *active, double *x, double *work, int *iwork, int max_passes);
+
+typedef struct {
+    void *fn;       /* mh_kernel */
+    void *arg;      /* const double ** */
+    void *res;      /* double ** */
+    void *iw;       /* mh_int * */
+    void *w;        /* double * */
+} mh_call;
+
+/* Field order and types mirror the ctypes Structure in solver.py. */
+typedef struct {
+    mh_call step, errors, advance;
+    int nq, nv, n_joints, n_level0, max_iterations, max_passes, use_step_bound, pad;
+    double step_tol2, feas_tol, task_tol, carry2;
+    double *q, *q_next, *lam, *lam_next, *hessian, *gradient, *step_lo, *step_hi, *dv;
+    double *stats, *error_stats, *joint_lo, *joint_hi, *q_lower, *q_upper, *step_bound;
+    signed char *active;
+    double *qp_work;
+    int *qp_iwork;
+} mh_ik_solver;
+
+static void mh_run(const mh_call *c) {
+    ((mh_kernel)c->fn)((const double **)c->arg, (double **)c->res, (mh_int *)c->iw, (double *)c->w, 0);
+}
+
+/* out[0] iterations (steps applied), out[1] numerical trouble, out[2] 1 if the final
+ * residual is ik_errors' (the last step moved q), 0 if it is ik_step's. */
+int mh_ik_solve(mh_ik_solver *s, int *out) {
+    const double *joints = s->q + 7;
+    if (s->use_step_bound) { /* |q_end - q_start| <= v_max dt over the solve */
+        for (int j = 0; j < s->n_joints; ++j) {
+            double lo = fmax(joints[j] - s->step_bound[j], s->q_lower[j]);
+            double hi = fmin(joints[j] + s->step_bound[j], s->q_upper[j]);
+            s->joint_lo[j] = fmin(lo, joints[j] + s->step_bound[j]); /* a bound moved past the */
+            s->joint_hi[j] = fmax(hi, joints[j] - s->step_bound[j]); /* joint: at full speed */
+        }
+    }
+    int iterations = 0, trouble = 0, from_errors = 0, finished = 0;
+    for (int it = 0; it < s->max_iterations; ++it) {
+        mh_run(&s->step);
+        if (s->stats[1] < s->feas_tol && s->stats[2] < s->task_tol) { finished = 1; break; }
+        for (int j = 0; j < s->n_joints; ++j) {
+            s->step_lo[6 + j] = s->joint_lo[j] - joints[j];
+            s->step_hi[6 + j] = s->joint_hi[j] - joints[j];
+        }
+        int passes = mh_box_qp(s->nv, s->hessian, s->gradient, s->step_lo, s->step_hi, s->active, s->dv,
+                               s->qp_work, s->qp_iwork, s->max_passes);
+        double step2 = 0.0;
+        for (int i = 0; i < s->nv; ++i) step2 += s->dv[i] * s->dv[i];
+        if (passes == -2 || !isfinite(step2)) { trouble = 1; finished = 1; break; }
+        if (step2 < s->step_tol2) { finished = 1; break; }
+        mh_run(&s->advance);
+        for (int i = 0; i < s->nq; ++i) s->q[i] = s->q_next[i];
+        for (int i = 0; i < s->n_level0; ++i) s->lam[i] = s->lam_next[i];
+        ++iterations;
+        if (step2 < s->carry2 && s->stats[1] < s->feas_tol) {
+            mh_run(&s->errors);
+            from_errors = 1;
+            finished = 1;
+            break;
+        }
+    }
+    if (!finished) { /* the budget ran out after a step: measure the errors there */
+        mh_run(&s->errors);
+        from_errors = 1;
+    }
+    out[0] = iterations;
+    out[1] = trouble;
+    out[2] = from_errors;
+    return 0;
+}
