@@ -168,16 +168,20 @@ def _other(side: str) -> str:
     return SUPPORT_RIGHT if side == SUPPORT_LEFT else SUPPORT_LEFT
 
 
+def _clamp(value: float, limit: float) -> float:
+    return min(max(value, -limit), limit)
+
+
 def _advance_frame(frame: Pose2, cmd: GaitCommand, params: GaitParams, swing: str) -> Pose2:
     """The walking frame after the step of ``swing``. Sideways, only the leading sole's
     steps move the frame (by two steps' worth): the trailing sole then closes to the
     nominal width, so the soles never come closer than W."""
     t = params.step_s
     max_x, max_y = params.max_step_m
-    dx = float(np.clip(cmd.vx_m_s * t, -max_x, max_x))
+    dx = _clamp(cmd.vx_m_s * t, max_x)
     leading = SUPPORT_LEFT if cmd.vy_m_s > 0 else SUPPORT_RIGHT
-    dy = float(np.clip(2.0 * cmd.vy_m_s * t, -max_y, max_y)) if swing == leading else 0.0
-    dyaw = float(np.clip(cmd.yaw_rate_rad_s * t, -params.max_step_yaw_rad, params.max_step_yaw_rad))
+    dy = _clamp(2.0 * cmd.vy_m_s * t, max_y) if swing == leading else 0.0
+    dyaw = _clamp(cmd.yaw_rate_rad_s * t, params.max_step_yaw_rad)
     # translate at the middle of the turn, so a turning walk stays on its arc
     return frame.compose(0.0, 0.0, dyaw / 2).compose(dx, dy, dyaw / 2)
 

@@ -48,11 +48,6 @@ def whole_body_tasks(robot: RobotModel) -> list[Task]:
     ]
 
 
-def yaw_rotation(yaw_rad: float) -> np.ndarray:
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 @dataclass(frozen=True)
 class StanceTargets:
     """Sole positions of a stance: soles flat on z = 0 at y = +-width/2 around the origin."""
@@ -94,14 +89,15 @@ class WholeBodyIk:
         self, left_m: np.ndarray, left_yaw_rad: float, right_m: np.ndarray, right_yaw_rad: float
     ) -> None:
         """Sole targets: positions of the sole centres and their yaw (soles flat)."""
-        self.data.set_pose(LEFT_SOLE, left_m, yaw_rotation(left_yaw_rad))
-        self.data.set_pose(RIGHT_SOLE, right_m, yaw_rotation(right_yaw_rad))
+        for task, position, yaw in ((LEFT_SOLE, left_m, left_yaw_rad), (RIGHT_SOLE, right_m, right_yaw_rad)):
+            self.data.set_position(task, position)
+            self.data.set_yaw(task, yaw)
 
     def set_sole_pose(self, task_name: str, position_m: np.ndarray, rotation: np.ndarray) -> None:
         self.data.set_pose(task_name, position_m, rotation)
 
     def set_torso_yaw(self, yaw_rad: float) -> None:
-        self.data.set_rotation(TORSO, yaw_rotation(yaw_rad))
+        self.data.set_yaw(TORSO, yaw_rad)
 
     def set_com(self, com_m: np.ndarray) -> None:
         self.data.set_position(COM, com_m)

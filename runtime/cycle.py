@@ -32,14 +32,7 @@ from minihumanoid.controllers.ik.solver import IkResult
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import SafetyResult, model_divergence, safety_filter
 from minihumanoid.controllers.support import support_polygon
-from minihumanoid.controllers.whole_body_ik import (
-    COM,
-    LEFT_SOLE,
-    RIGHT_SOLE,
-    WholeBodyIk,
-    loop_ik_options,
-    yaw_rotation,
-)
+from minihumanoid.controllers.whole_body_ik import COM, WholeBodyIk, loop_ik_options
 
 # the IK weighs the COM's height less than its horizontal position: at the kinematic
 # limit the height is what gives way, and the walk (the ZMP) keeps going
@@ -152,8 +145,7 @@ def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReferenc
 def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:
     """Soles (level 0) where the generator wants them, the COM (level 1) at ref p_G."""
     ik = ctrl.ik
-    ik.set_sole_pose(LEFT_SOLE, gait.left_sole_m, yaw_rotation(gait.left_yaw_rad))
-    ik.set_sole_pose(RIGHT_SOLE, gait.right_sole_m, yaw_rotation(gait.right_yaw_rad))
+    ik.set_soles(gait.left_sole_m, gait.left_yaw_rad, gait.right_sole_m, gait.right_yaw_rad)
     ik.set_torso_yaw(gait.torso_yaw_rad)
     ik.set_knee_minimums(*gait.knee_min_rad)
     ik.set_com(com_target_m)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -11,6 +12,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
+    # build from a copy: setuptools writes build/ and *.egg-info next to the sources
+    source = tmp_path / "src"
+    shutil.copytree(
+        ROOT, source, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "out")
+    )
     proc = subprocess.run(
         [
             sys.executable,
@@ -22,7 +28,7 @@ def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
             "-q",
             "-w",
             str(tmp_path),
-            str(ROOT),
+            str(source),
         ],
         capture_output=True,
         text=True,

@@ -312,6 +312,18 @@ class IkData:
         offset = 3 if isinstance(slot.task, FramePoseTask) else 0
         self._write(task_name, (FrameOrientationTask, FramePoseTask), rotation, offset)
 
+    def set_yaw(self, task_name: str, yaw_rad: float) -> None:
+        """Target orientation of a frame orientation/pose task: level, turned by ``yaw_rad``
+        (the loop's fast path: a rotation built here needs no orthonormality check)."""
+        if not math.isfinite(yaw_rad):
+            raise ValueError(f"target yaw of IK task {task_name!r} is not finite: {yaw_rad}")
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        slot = self.problem.slot(task_name)
+        if not isinstance(slot.task, FrameOrientationTask | FramePoseTask):
+            raise TypeError(f"task {task_name!r} is a {type(slot.task).__name__}; this target does not apply")
+        start = slot.targets.start + (3 if isinstance(slot.task, FramePoseTask) else 0)
+        self.targets[start : start + 9] = (c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)  # column-major
+
     def set_pose(self, task_name: str, position_m: np.ndarray, rotation: np.ndarray) -> None:
         """Target of a frame pose task."""
         self.set_position(task_name, position_m)
