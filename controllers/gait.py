@@ -65,9 +65,11 @@ class GaitParams:
     swing_height_m: float = 0.025
     # The straight knee is the leg's singularity: a sole cannot be lifted from it (d foot
     # height / d knee = 0), so the IK would lean the stance leg instead. The leg about to
-    # swing is given a rising knee minimum during the transfer before lift-off, held over
-    # the swing and released during the transfer after landing.
-    swing_knee_min_rad: float = 0.3
+    # swing is asked (softly: a weighted IK task, below the soles) to bend its knee towards
+    # ``swing_knee_bend_rad``: the request fades in over the transfer before lift-off and
+    # fades out over the last ``swing_release`` of the swing, so the leg can stretch to land.
+    swing_knee_bend_rad: float = 0.6
+    swing_release: float = 0.4
     preview_steps: int = 4  # steps planned ahead for the DCM (e^{-zeta 2 s} ~ 1e-5)
     max_step_m: tuple[float, float] = (0.08, 0.06)  # |dx|, |dy| of the frame per step
     max_step_yaw_rad: float = 0.3
@@ -123,7 +125,7 @@ class GaitReference:
     desired: ComDesired
     torso_yaw_rad: float
     walking: bool
-    knee_min_rad: tuple[float, float]  # (left, right): the lowest knee angle asked of the IK
+    knee_bend: tuple[float, float]  # (left, right) in [0, 1]: how strongly a bent knee is asked
 
 
 def initial_state(params: GaitParams, height_m: float, center: Pose2 | None = None) -> GaitState:
@@ -278,21 +280,25 @@ def _swing_pose(start: Pose2, target: Pose2, tau: float, params: GaitParams) -> 
     return np.array([xy[0], xy[1], z]), start.yaw + (target.yaw - start.yaw) * s
 
 
-def _knee_minimums(state: GaitState, params: GaitParams) -> tuple[float, float]:
-    """(left, right) knee minimum of this cycle (see ``GaitParams.swing_knee_min_rad``)."""
-    bent = params.swing_knee_min_rad
+def _smoothstep(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _knee_bends(state: GaitState, params: GaitParams) -> tuple[float, float]:
+    """(left, right) knee-bend request of this cycle, each in [0, 1], continuous in time
+    (see ``GaitParams.swing_knee_bend_rad``)."""
     progress = state.cycle_in_phase / state.cycles_in_phase
-    minimum = {SUPPORT_LEFT: 0.0, SUPPORT_RIGHT: 0.0}
-    support = state.support
-    if state.phase == SHIFT:
-        minimum[_other(support)] = bent * progress  # the first swing leg bends
-    elif state.phase == SINGLE:
-        minimum[_other(support)] = bent
-    elif state.phase == DOUBLE:
-        minimum[support] = bent * (1.0 - progress)  # the leg that landed may straighten
-        if not state.closing:
-            minimum[_other(support)] = bent * progress  # the trailing leg prepares its swing
-    return minimum[SUPPORT_LEFT], minimum[SUPPORT_RIGHT]
+    bend = {SUPPORT_LEFT: 0.0, SUPPORT_RIGHT: 0.0}
+    swing = _other(state.support) if state.support != SUPPORT_DOUBLE else None
+    if state.phase == SHIFT and swing is not None:
+        bend[swing] = _smoothstep(progress)  # the first swing leg gets ready
+    elif state.phase == SINGLE and swing is not None:
+        release_start = 1.0 - params.swing_release
+        bend[swing] = 1.0 - _smoothstep((progress - release_start) / params.swing_release)
+    elif state.phase == DOUBLE and swing is not None and not state.closing:
+        bend[swing] = _smoothstep(progress)  # the trailing leg gets ready for its swing
+    return bend[SUPPORT_LEFT], bend[SUPPORT_RIGHT]
 
 
 def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitReference:
@@ -330,7 +336,7 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
         desired=desired,
         torso_yaw_rad=0.5 * (left_yaw + right_yaw),
         walking=state.phase != STAND,
-        knee_min_rad=_knee_minimums(state, params),
+        knee_bend=_knee_bends(state, params),
     )
 
 

@@ -29,11 +29,29 @@ def arm_joint_names() -> tuple[str, ...]:
     return tuple(f"{side}_{joint}" for side in ("left", "right") for joint in ARM_JOINTS)
 
 
-def loop_ik_options(dt_s: float) -> IkOptions:
+def loop_ik_options(dt_s: float, acceleration_limit_rad_s2: float | None = None) -> IkOptions:
     """IK options for a control loop of period ``dt_s``: each solve moves every joint at
-    most ``v_max dt`` (its velocity limit over one period), and once the soles are held a
-    short last step ends the solve (the COM finishes converging over the next ticks)."""
-    return IkOptions(max_iterations=10, step_bound_dt_s=dt_s, carry_over_step=1e-4)
+    most ``v_max dt`` (its velocity limit over one period) — optionally also within an
+    acceleration limit, braking before bounds — and once the soles are held a short last
+    step ends the solve (the COM finishes converging over the next ticks)."""
+    return IkOptions(
+        max_iterations=10,
+        step_bound_dt_s=dt_s,
+        carry_over_step=1e-4,
+        acceleration_limit_rad_s2=acceleration_limit_rad_s2,
+    )
+
+
+KNEES = "knees"
+KNEE_BEND_WEIGHT = 0.05  # of a fully requested knee bend, beside the COM's (1, 1, 0.1)
+_OFF = 1e-9  # weight of a knee-bend request that is off (weights must stay > 0)
+
+
+def walking_tasks(robot: RobotModel) -> list[Task]:
+    """The walking IK: the whole-body tasks plus a knee-bend request for the swing leg
+    (level 1, weighted by the pattern generator; see ``GaitParams.swing_knee_bend_rad``)."""
+    knees = tuple(f"{side}_knee" for side in ("left", "right"))
+    return [*whole_body_tasks(robot), PostureTask(KNEES, level=1, weight=1.0, joints=knees, side="below")]
 
 
 def whole_body_tasks(robot: RobotModel) -> list[Task]:
@@ -65,13 +83,13 @@ class StanceTargets:
 class WholeBodyIk:
     """The walking IK: one solver (constant) and its workspace (per run)."""
 
-    def __init__(self, robot: RobotModel, options: IkOptions | None = None) -> None:
+    def __init__(self, robot: RobotModel, options: IkOptions | None = None, walking: bool = False) -> None:
         self.robot = robot
-        self.solver = IkSolver(build_ik_problem(robot, whole_body_tasks(robot)), options)
+        tasks = walking_tasks(robot) if walking else whole_body_tasks(robot)
+        self.solver = IkSolver(build_ik_problem(robot, tasks), options)
         self.data: IkData = self.solver.create_data()
-        self._knee_indices = tuple(robot.joint_index(f"{side}_knee") for side in ("left", "right"))
         lower = robot.q_lower_rad.copy()
-        for knee in self._knee_indices:
+        for knee in (robot.joint_index(f"{side}_knee") for side in ("left", "right")):
             lower[knee] = max(lower[knee], robot.q_lower_rad[knee] + KNEE_SINGULARITY_MARGIN_RAD)
         self.data.set_joint_bounds(lower, robot.q_upper_rad)
         self.data.set_posture(ARMS, np.zeros(len(arm_joint_names())))
@@ -102,11 +120,11 @@ class WholeBodyIk:
     def set_com(self, com_m: np.ndarray) -> None:
         self.data.set_position(COM, com_m)
 
-    def set_knee_minimums(self, left_rad: float, right_rad: float) -> None:
-        """Raise the knees' lower bounds above the singularity margin (e.g. a swing leg)."""
-        for index, minimum in zip(self._knee_indices, (left_rad, right_rad), strict=True):
-            lower = max(minimum, self.robot.q_lower_rad[index] + KNEE_SINGULARITY_MARGIN_RAD)
-            self.data.set_joint_bound(index, lower, self.robot.q_upper_rad[index])
+    def set_knee_bends(self, left: float, right: float, bend_rad: float) -> None:
+        """Ask (softly) for knees bent at least to ``bend_rad``, each with strength in [0, 1]
+        (walking IK only)."""
+        self.data.set_posture(KNEES, np.array([bend_rad, bend_rad]))
+        self.data.set_weight(KNEES, [max(KNEE_BEND_WEIGHT * left, _OFF), max(KNEE_BEND_WEIGHT * right, _OFF)])
 
     def solve(self) -> IkResult:
         return self.solver.solve(self.data)

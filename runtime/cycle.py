@@ -55,6 +55,8 @@ class ControllerConfig:
     vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)
     pole_factors: tuple[float, float] = (1.5, 1.5)
     vertical_bandwidth_rad_s: float = 10.0
+    # what the IK may ask of a joint: servos accelerate no faster (DESIGN §8, servo model)
+    joint_acceleration_limit_rad_s2: float | None = 200.0
     gait: GaitParams = field(default_factory=GaitParams)
 
     @property
@@ -103,7 +105,8 @@ class Controller:
             coupling=config.coupling,
         )
         self.estimator = Estimator(robot)
-        self.ik = WholeBodyIk(robot, loop_ik_options(config.dt_s))
+        ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
+        self.ik = WholeBodyIk(robot, ik_options, walking=True)
         self.ik.data.set_weight(COM, COM_AXIS_WEIGHTS)
         self.ik.data.set_configuration(q0)
         first = self.estimator.estimate(
@@ -147,7 +150,7 @@ def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) ->
     ik = ctrl.ik
     ik.set_soles(gait.left_sole_m, gait.left_yaw_rad, gait.right_sole_m, gait.right_yaw_rad)
     ik.set_torso_yaw(gait.torso_yaw_rad)
-    ik.set_knee_minimums(*gait.knee_min_rad)
+    ik.set_knee_bends(*gait.knee_bend, ctrl.config.gait.swing_knee_bend_rad)
     ik.set_com(com_target_m)
     result = ik.solve()
     return result, ik.q.copy()

@@ -76,20 +76,23 @@ def test_turning_and_sideward() -> None:
         assert r.left_sole_m[1] - r.right_sole_m[1] > 0.06 - 1e-9
 
 
-def test_swing_knee_minimum_schedule() -> None:
+def test_swing_knee_bend_request_schedule() -> None:
+    """The swing leg is asked to bend before lift-off, during the swing, and let go to land."""
     refs, states, _ = _run(lambda t: GaitCommand(vx_m_s=0.1), 3.0)
+    release_from = 1.0 - PARAMS.swing_release
     for ref, state in zip(refs, states, strict=True):
-        left, right = ref.knee_min_rad
+        left, right = ref.knee_bend
+        assert 0.0 <= left <= 1.0 and 0.0 <= right <= 1.0
         if state.phase == "single":
-            swing = left if state.support == "right" else right
-            stance = right if state.support == "right" else left
-            assert swing == PARAMS.swing_knee_min_rad and stance == 0.0
-        assert 0.0 <= left <= PARAMS.swing_knee_min_rad and 0.0 <= right <= PARAMS.swing_knee_min_rad
-    minima = np.array([r.knee_min_rad for r in refs])
-    assert (
-        np.abs(np.diff(minima, axis=0)).max()
-        <= PARAMS.swing_knee_min_rad * DT / PARAMS.double_support_s + 1e-9
-    )
+            swing, stance = (left, right) if state.support == "right" else (right, left)
+            progress = state.cycle_in_phase / state.cycles_in_phase
+            assert stance == 0.0
+            assert swing == 1.0 if progress <= release_from else swing < 1.0
+    bends = np.array([r.knee_bend for r in refs])
+    ends = [i for i, st in enumerate(states[:-1]) if st.phase == "single" and states[i + 1].phase == "double"]
+    assert ends and all(bends[i].max() < 0.01 for i in ends)  # let go by touchdown
+    # continuous: no request appears or vanishes from one cycle to the next
+    assert np.abs(np.diff(bends, axis=0)).max() <= 1.5 * DT / PARAMS.double_support_s + 1e-9
 
 
 @pytest.mark.parametrize("bad", [{"mode": "run"}, {"height_m": -0.1}, {"vx_m_s": math.nan}])

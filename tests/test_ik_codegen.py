@@ -151,32 +151,34 @@ def test_solver_never_returns_nan_from_numerical_trouble(robot: RobotModel, nomi
 def test_compiled_loop_and_python_twin_agree_tick_by_tick(robot: RobotModel, nominal_q: np.ndarray) -> None:
     """solve.c and IkSolver._solve_python: same iterations, statuses and configurations on a
     loop that exercises every exit (met, vanished step, carry-over, budget, step bound,
-    raised knee minimum, COM above reach)."""
+    acceleration limit and its second pass, a bound raised past the joint, COM above reach)."""
     from minihumanoid.controllers.whole_body_ik import loop_ik_options
     from minihumanoid.runtime.bench.ik_cases import sway_targets
 
-    twins = [WholeBodyIk(robot, loop_ik_options(0.004)) for _ in range(2)]
+    twins = [WholeBodyIk(robot, loop_ik_options(0.004, acceleration_limit_rad_s2=200.0)) for _ in range(2)]
     twins[1].data.use_compiled_loop = False
     assert twins[0].data.use_compiled_loop
     for ik in twins:
         ik.data.set_configuration(nominal_q)
     exits = set()
+    knee = robot.joint_index("left_knee")
     for tick in range(1500):
         t = tick * 0.004
         targets = sway_targets(robot, t)
         com = targets.com_m + (np.array([0.0, 0.0, 0.05]) if 2.0 < t < 4.0 else 0.0)  # above reach
-        knee = 0.4 if 1.0 < t < 1.5 else 0.0  # a raised knee minimum, as before a swing
+        knee_min = 0.4 if 1.0 < t < 1.5 else 0.01  # a bound raised past the joint
+        left = targets.left_sole_m + (np.array([0.0, 0.0, 0.004]) if tick % 300 == 299 else 0.0)  # a kick
         results = []
         for ik in twins:
-            ik.set_sole_pose("left_sole", targets.left_sole_m, np.eye(3))
+            ik.set_sole_pose("left_sole", left, np.eye(3))
             ik.set_sole_pose("right_sole", targets.right_sole_m, np.eye(3))
             ik.set_com(com)
-            ik.set_knee_minimums(knee, 0.0)
+            ik.data.set_joint_bound(knee, knee_min, robot.q_upper_rad[knee])
             results.append(ik.solve())
         assert results[0].status == results[1].status, tick
         assert results[0].iterations == results[1].iterations, tick
         np.testing.assert_allclose(twins[0].q, twins[1].q, atol=1e-9, err_msg=f"tick {tick}")
         assert twins[0].data.task_errors() == pytest.approx(twins[1].data.task_errors(), abs=1e-9)
         exits.add((str(results[0].status), results[0].iterations))
-    assert {s for s, _ in exits} == {"converged", "limited"}
+    assert {s for s, _ in exits} >= {"converged", "limited"}
     assert max(i for _, i in exits) >= 3 and min(i for _, i in exits) == 0

@@ -24,34 +24,49 @@ typedef struct {
 typedef struct {
     mh_call step, errors, advance;
     int nq, nv, n_joints, n_level0, max_iterations, max_passes, use_step_bound, pad;
-    double step_tol2, feas_tol, task_tol, carry2;
+    double step_tol2, feas_tol, task_tol, carry2, accel_dt2;
     double *q, *q_next, *lam, *lam_next, *hessian, *gradient, *step_lo, *step_hi, *dv;
     double *stats, *error_stats, *joint_lo, *joint_hi, *q_lower, *q_upper, *step_bound;
     signed char *active;
     double *qp_work;
     int *qp_iwork;
+    double *q_start, *last_motion;
 } mh_ik_solver;
 
 static void mh_run(const mh_call *c) {
     ((mh_kernel)c->fn)((const double **)c->arg, (double **)c->res, (mh_int *)c->iw, (double *)c->w, 0);
 }
 
-/* out[0] iterations (steps applied), out[1] numerical trouble, out[2] 1 if the final
- * residual is ik_errors' (the last step moved q), 0 if it is ik_step's. */
-int mh_ik_solve(mh_ik_solver *s, int *out) {
-    const double *joints = s->q + 7;
-    if (s->use_step_bound) { /* |q_end - q_start| <= v_max dt over the solve */
-        for (int j = 0; j < s->n_joints; ++j) {
-            double lo = fmax(joints[j] - s->step_bound[j], s->q_lower[j]);
-            double hi = fmin(joints[j] + s->step_bound[j], s->q_upper[j]);
-            s->joint_lo[j] = fmin(lo, joints[j] + s->step_bound[j]); /* a bound moved past the */
-            s->joint_hi[j] = fmax(hi, joints[j] - s->step_bound[j]); /* joint: at full speed */
+/* The per-solve box on the joints: limits, the step bound and, with the acceleration
+ * limit, braking before bounds and |step - last step| <= a dt^2 (bounds win). */
+static void mh_joint_box(mh_ik_solver *s, int with_accel) {
+    const double *joints = s->q_start;
+    for (int j = 0; j < s->n_joints; ++j) {
+        double q = joints[j], v = s->step_bound[j];
+        double lo = fmax(q - v, s->q_lower[j]);
+        double hi = fmin(q + v, s->q_upper[j]);
+        if (with_accel) {
+            /* brake before a bound: a step towards it at most sqrt(2 a d) dt */
+            lo = fmax(lo, q - sqrt(2.0 * s->accel_dt2 * fmax(q - s->q_lower[j], 0.0)));
+            hi = fmin(hi, q + sqrt(2.0 * s->accel_dt2 * fmax(s->q_upper[j] - q, 0.0)));
+            double alo = fmax(lo, q + s->last_motion[j] - s->accel_dt2);
+            double ahi = fmin(hi, q + s->last_motion[j] + s->accel_dt2);
+            if (alo <= ahi) { lo = alo; hi = ahi; }
         }
+        s->joint_lo[j] = fmin(lo, q + v); /* a bound moved past the */
+        s->joint_hi[j] = fmax(hi, q - v); /* joint: at full speed */
     }
-    int iterations = 0, trouble = 0, from_errors = 0, finished = 0;
-    for (int it = 0; it < s->max_iterations; ++it) {
+}
+
+/* Up to `budget` damped Gauss-Newton steps; returns 1 when it stopped (met, vanished,
+ * carried over or trouble), 0 when the budget ran out. */
+static int mh_iterate(mh_ik_solver *s, int budget, int *iterations, int *trouble, int *from_errors) {
+    const double *joints = s->q + 7;
+    *from_errors = 0;
+    for (int it = 0; it < budget; ++it) {
         mh_run(&s->step);
-        if (s->stats[1] < s->feas_tol && s->stats[2] < s->task_tol) { finished = 1; break; }
+        *from_errors = 0;
+        if (s->stats[1] < s->feas_tol && s->stats[2] < s->task_tol) return 1;
         for (int j = 0; j < s->n_joints; ++j) {
             s->step_lo[6 + j] = s->joint_lo[j] - joints[j];
             s->step_hi[6 + j] = s->joint_hi[j] - joints[j];
@@ -60,23 +75,38 @@ int mh_ik_solve(mh_ik_solver *s, int *out) {
                                s->qp_work, s->qp_iwork, s->max_passes);
         double step2 = 0.0;
         for (int i = 0; i < s->nv; ++i) step2 += s->dv[i] * s->dv[i];
-        if (passes == -2 || !isfinite(step2)) { trouble = 1; finished = 1; break; }
-        if (step2 < s->step_tol2) { finished = 1; break; }
+        if (passes == -2 || !isfinite(step2)) { *trouble = 1; return 1; }
+        if (step2 < s->step_tol2) return 1;
         mh_run(&s->advance);
         for (int i = 0; i < s->nq; ++i) s->q[i] = s->q_next[i];
         for (int i = 0; i < s->n_level0; ++i) s->lam[i] = s->lam_next[i];
-        ++iterations;
+        ++*iterations;
         if (step2 < s->carry2 && s->stats[1] < s->feas_tol) {
             mh_run(&s->errors);
-            from_errors = 1;
-            finished = 1;
-            break;
+            *from_errors = 1;
+            return 1;
         }
     }
-    if (!finished) { /* the budget ran out after a step: measure the errors there */
-        mh_run(&s->errors);
-        from_errors = 1;
+    mh_run(&s->errors); /* the budget ran out after a step: measure the errors there */
+    *from_errors = 1;
+    return 0;
+}
+
+/* out[0] iterations (steps applied), out[1] numerical trouble, out[2] 1 if the final
+ * residual is ik_errors' (the last step moved q), 0 if it is ik_step's. */
+int mh_ik_solve(mh_ik_solver *s, int *out) {
+    for (int j = 0; j < s->n_joints; ++j) s->q_start[j] = s->q[7 + j];
+    int with_accel = s->use_step_bound && s->accel_dt2 > 0.0;
+    if (s->use_step_bound) mh_joint_box(s, with_accel);
+    int iterations = 0, trouble = 0, from_errors = 0;
+    mh_iterate(s, s->max_iterations, &iterations, &trouble, &from_errors);
+    const double *final = from_errors ? s->error_stats : s->stats;
+    if (with_accel && !trouble && !(final[1] < s->feas_tol)) {
+        /* the acceleration limit gives way to the soles: again, within the step bound */
+        mh_joint_box(s, 0);
+        mh_iterate(s, s->max_iterations, &iterations, &trouble, &from_errors);
     }
+    for (int j = 0; j < s->n_joints; ++j) s->last_motion[j] = s->q[7 + j] - s->q_start[j];
     out[0] = iterations;
     out[1] = trouble;
     out[2] = from_errors;

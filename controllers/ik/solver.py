@@ -60,13 +60,13 @@ class _CSolver(ctypes.Structure):
                 "nq", "nv", "n_joints", "n_level0", "max_iterations", "max_passes", "use_step_bound", "pad",
             )
         ]
-        + [(name, ctypes.c_double) for name in ("step_tol2", "feas_tol", "task_tol", "carry2")]
+        + [(name, ctypes.c_double) for name in ("step_tol2", "feas_tol", "task_tol", "carry2", "accel_dt2")]
         + [
             (name, ctypes.c_void_p)
             for name in (
                 "q", "q_next", "lam", "lam_next", "hessian", "gradient", "step_lo", "step_hi", "dv",
                 "stats", "error_stats", "joint_lo", "joint_hi", "q_lower", "q_upper", "step_bound",
-                "active", "qp_work", "qp_iwork",
+                "active", "qp_work", "qp_iwork", "q_start", "last_motion",
             )
         ]
     )  # fmt: skip
@@ -93,6 +93,10 @@ class IkOptions:
     # of the solve, and the lower levels finish converging over the next ticks (warm
     # start). None: iterate until the step vanishes (single solves).
     carry_over_step: float | None = None
+    # With the step bound: |dq_k - dq_{k-1}| <= a dt^2 per solve, and braking before each
+    # bound (a step towards it at most sqrt(2 a d) dt), so joints never stop dead or
+    # reverse at full speed. None: off. The bounds win where both cannot hold.
+    acceleration_limit_rad_s2: float | None = None
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
@@ -100,10 +104,19 @@ class IkOptions:
         for name in ("step_tolerance", "feasibility_tolerance", "task_tolerance", "damping_bias"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0")
-        for name in ("step_bound_dt_s", "carry_over_step"):
+        for name in ("step_bound_dt_s", "carry_over_step", "acceleration_limit_rad_s2"):
             value = getattr(self, name)
             if value is not None and not value > 0.0:
                 raise ValueError(f"{name} must be > 0 or None")
+        if self.acceleration_limit_rad_s2 is not None and self.step_bound_dt_s is None:
+            raise ValueError("acceleration_limit_rad_s2 needs step_bound_dt_s (the period it applies over)")
+
+    @property
+    def acceleration_step_rad(self) -> float:
+        """a dt^2: the most a joint's per-solve step may change from one solve to the next."""
+        if self.acceleration_limit_rad_s2 is None or self.step_bound_dt_s is None:
+            return 0.0
+        return self.acceleration_limit_rad_s2 * self.step_bound_dt_s**2
 
 
 @dataclass(slots=True)
@@ -171,6 +184,8 @@ class IkData:
         self.joint_lo[:] = robot.q_lower_rad
         self.joint_hi[:] = robot.q_upper_rad
         self.step_bound = robot.velocity_limit_rad_s * (solver.options.step_bound_dt_s or 0.0)
+        self.q_start = np.zeros(robot.n_joints)  # joints when the solve started
+        self.last_motion = np.zeros(robot.n_joints)  # joint motion of the previous solve
         self._step_bound_off = solver.options.step_bound_dt_s is None
         self.weights[:] = problem.default_weights
         self.settings[SETTINGS.index("damping_bias")] = solver.options.damping_bias
@@ -198,13 +213,15 @@ class IkData:
         c.step_tol2 = opts.step_tolerance**2
         c.feas_tol, c.task_tol = opts.feasibility_tolerance, opts.task_tolerance
         c.carry2 = -1.0 if opts.carry_over_step is None else opts.carry_over_step**2
+        c.accel_dt2 = opts.acceleration_step_rad
         buffers = {
             "q": self.q, "q_next": self.q_next, "lam": self.lam, "lam_next": self.lam_next,
             "hessian": self.hessian, "gradient": self.gradient, "step_lo": self.step_lo,
             "step_hi": self.step_hi, "dv": self.dv, "stats": self.stats, "error_stats": self.error_stats,
             "joint_lo": self.joint_lo, "joint_hi": self.joint_hi, "q_lower": self.q_lower_rad,
             "q_upper": self.q_upper_rad, "step_bound": self.step_bound, "active": self.qp.active,
-            "qp_work": self.qp.work, "qp_iwork": self.qp.iwork,
+            "qp_work": self.qp.work, "qp_iwork": self.qp.iwork, "q_start": self.q_start,
+            "last_motion": self.last_motion,
         }  # fmt: skip
         for name, array in buffers.items():
             if not array.flags.c_contiguous:
@@ -244,6 +261,7 @@ class IkData:
         self.q[:] = q
         self.q[3:7] /= np.linalg.norm(q[3:7])
         np.clip(self.q[7:], self.q_lower_rad, self.q_upper_rad, out=self.q[7:])
+        self.last_motion[:] = 0.0  # a new start: at rest
         self.evaluate_errors()
 
     def set_joint_bound(self, joint_index: int, lower_rad: float, upper_rad: float) -> None:
@@ -402,26 +420,54 @@ class IkSolver:
         return IkResult(status, iterations, solve_us, level0, lower)
 
     def _solve_python(self, data: IkData) -> tuple[int, bool, np.ndarray]:
-        """The iterations in Python (no compiler, or to check solve.c, its twin)."""
+        """The solve in Python (no compiler, or to check solve.c, its twin)."""
+        opts = self.options
+        np.copyto(data.q_start, data.q[7:])
+        with_accel = opts.acceleration_step_rad > 0.0
+        if opts.step_bound_dt_s is not None:
+            self._joint_box(data, with_accel)
+        iterations, trouble, stats = self._iterate_python(data, opts.max_iterations)
+        if with_accel and not trouble and not stats[1] < opts.feasibility_tolerance:
+            # the acceleration limit gives way to the soles: again, within the step bound
+            self._joint_box(data, False)
+            more, trouble, stats = self._iterate_python(data, opts.max_iterations)
+            iterations += more
+        np.subtract(data.q[7:], data.q_start, out=data.last_motion)
+        return iterations, trouble, stats
+
+    def _joint_box(self, data: IkData, with_accel: bool) -> None:
+        """The per-solve box: limits, the step bound |q_end - q_start| <= v_max dt and, with
+        the acceleration limit, braking before bounds and |step - last step| <= a dt^2."""
+        joints, bound = data.q_start, data.step_bound
+        lower, upper = data.q_lower_rad, data.q_upper_rad
+        lo = np.maximum(joints - bound, lower)
+        hi = np.minimum(joints + bound, upper)
+        if with_accel:
+            accel = self.options.acceleration_step_rad
+            # brake before a bound: a step towards it at most sqrt(2 a d) dt
+            lo = np.maximum(lo, joints - np.sqrt(2.0 * accel * np.maximum(joints - lower, 0.0)))
+            hi = np.minimum(hi, joints + np.sqrt(2.0 * accel * np.maximum(upper - joints, 0.0)))
+            alo = np.maximum(lo, joints + data.last_motion - accel)
+            ahi = np.minimum(hi, joints + data.last_motion + accel)
+            room = alo <= ahi  # where both cannot hold, the bounds win
+            lo, hi = np.where(room, alo, lo), np.where(room, ahi, hi)
+        # a bound moved past the joint: go there at full speed
+        np.minimum(lo, joints + bound, out=data.joint_lo)
+        np.maximum(hi, joints - bound, out=data.joint_hi)
+
+    def _iterate_python(self, data: IkData, budget: int) -> tuple[int, bool, np.ndarray]:
+        """Up to ``budget`` damped Gauss-Newton steps within the joint box."""
         opts = self.options
         joints = data.q[7:]
-        if opts.step_bound_dt_s is not None:  # |q_end - q_start| <= v_max dt over the solve
-            lo_abs, hi_abs, bound = data.joint_lo, data.joint_hi, data.step_bound
-            np.subtract(joints, bound, out=lo_abs)
-            np.maximum(lo_abs, data.q_lower_rad, out=lo_abs)
-            np.add(joints, bound, out=hi_abs)
-            np.minimum(hi_abs, data.q_upper_rad, out=hi_abs)
-            # a bound moved past the joint (raised knee minimum): go there at full speed
-            np.minimum(lo_abs, joints + bound, out=lo_abs)
-            np.maximum(hi_abs, joints - bound, out=hi_abs)
         lo, hi = data.step_lo[6:], data.step_hi[6:]
         step_tol2 = opts.step_tolerance * opts.step_tolerance
         carry2 = -1.0 if opts.carry_over_step is None else opts.carry_over_step * opts.carry_over_step
         feas_tol, task_tol = opts.feasibility_tolerance, opts.task_tolerance
         iterations = 0
         stats = data.stats  # [E, max |e0|, max |e_lower|] at q, from the last evaluation
-        for _ in range(opts.max_iterations):
+        for _ in range(budget):
             data.step()
+            stats = data.stats
             if stats[1] < feas_tol and stats[2] < task_tol:
                 break  # everything met at q
             np.subtract(data.joint_lo, joints, out=lo)

@@ -11,7 +11,8 @@ Residuals (zero when the task is met):
   rotation axis times ``sin(angle)``; smooth everywhere and equal to the angle for small
   errors (it also vanishes at exactly 180 degrees, which feet and torso never reach);
 * COM: ``p_G - p_G_target`` (m);
-* posture: ``q_j - q_j_target`` (rad) for the listed joints.
+* posture: ``q_j - q_j_target`` (rad) for the listed joints (or only its negative or
+  positive part: a one-sided posture).
 """
 
 from __future__ import annotations
@@ -113,11 +114,27 @@ class ComTask(Task):
         return sk.com() - target
 
 
+POSTURE_SIDES = ("both", "below", "above")
+
+
 @dataclass(frozen=True)
 class PostureTask(Task):
-    """Joint angles of ``joints`` (all actuated joints when empty); target: their angles."""
+    """Joint angles of ``joints`` (all actuated joints when empty); target: their angles.
+
+    ``side``: ``both`` asks for the angles; ``below`` only penalises angles below the
+    target (residual ``min(q - target, 0)``: "at least this much"), ``above`` only angles
+    above it. A one-sided posture is a soft joint bound: it gives way to higher levels.
+    """
 
     joints: tuple[str, ...] = ()
+    side: str = "both"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.side not in POSTURE_SIDES:
+            raise ValueError(
+                f"task {self.name!r}: side must be one of {', '.join(POSTURE_SIDES)}, got {self.side!r}"
+            )
 
     @property
     def dim(self) -> int:  # type: ignore[override]
@@ -130,7 +147,12 @@ class PostureTask(Task):
     def residual(self, sk: SymbolicKinematics, target: ca.SX) -> ca.SX:
         index = [7 + sk.robot.joint_index(j) for j in self.joints]
         joint_rows = [sk.q[i] + sk.dv[i - 1] for i in index]
-        return ca.vertcat(*joint_rows) - target
+        error = ca.vertcat(*joint_rows) - target
+        if self.side == "below":
+            return ca.fmin(error, 0.0)
+        if self.side == "above":
+            return ca.fmax(error, 0.0)
+        return error
 
 
 def row_weights(task: Task) -> list[float]:
