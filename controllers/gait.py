@@ -13,11 +13,14 @@ leading sole; the swing sole of step k lands at ``F_k (+) (0, +-W/2)``. The ZMP 
 is piecewise linear: constant at the support sole's centre in single support, linear
 between the soles in double support.
 
-The COM reference is the linear inverted pendulum's at height ``d_z`` (zeta = sqrt(g/d_z))
-through its divergent component of motion ``xi = x + dx / zeta`` (Englsberger et al.):
-``xi`` is found by backward recursion over the planned ZMP segments (a few steps ahead,
-ending at rest), and the COM follows ``dx = zeta (xi - x)``, so ``ddx = zeta^2 (x - p_Z)``
-holds exactly — the reference is dynamically consistent. Everything is advanced in whole
+The COM reference is the linear inverted pendulum's at height ``d_z`` (clamped to the
+reachable range; zeta = sqrt(g/d_z)) through its divergent component of motion
+``xi = x + dx / zeta`` (Englsberger et al.): the plan's ``xi`` is found by backward
+recursion over the planned ZMP segments (a few steps ahead, ending at rest); the
+generator's own ``xi`` tracks it through the reference ZMP and the COM follows
+``dx = zeta (xi - x)``, both integrated exactly over each cycle with the ZMP held, so
+``ddx = zeta^2 (x - p_Z)`` holds at every cycle, plan changes included — the reference
+is dynamically consistent. Everything is advanced in whole
 control cycles (durations are integer cycle counts), so it is deterministic.
 """
 
@@ -71,6 +74,12 @@ class GaitParams:
     swing_knee_bend_rad: float = 0.6
     swing_release: float = 0.4
     preview_steps: int = 4  # steps planned ahead for the DCM (e^{-zeta 2 s} ~ 1e-5)
+    # the generator's own DCM follows the plan's with rate dcm_gain * zeta (a plan change —
+    # walk start, new command — moves the ZMP, never the COM's velocity)
+    dcm_gain: float = 3.0
+    # the pendulum is planned at d_z clamped into this range (the robot's reachable COM
+    # heights): a height beyond reach would plan a pendulum the robot cannot be
+    planning_height_m: tuple[float, float] = (0.0, math.inf)
     max_step_m: tuple[float, float] = (0.08, 0.06)  # |dx|, |dy| of the frame per step
     max_step_yaw_rad: float = 0.3
 
@@ -110,6 +119,7 @@ class GaitState:
     support: str  # support side in single support ('left'/'right'), else 'double'
     swing_target: Pose2 | None
     com_m: np.ndarray  # desired COM position
+    xi_m: np.ndarray  # the generator's DCM xi = x + dx / zeta (x, y)
     closing: bool  # the step in progress is the closing one
 
 
@@ -142,6 +152,7 @@ def initial_state(params: GaitParams, height_m: float, center: Pose2 | None = No
         support=SUPPORT_DOUBLE,
         swing_target=None,
         com_m=np.array([center.x, center.y, height_m]),
+        xi_m=np.array([center.x, center.y]),
         closing=False,
     )
 
@@ -303,9 +314,14 @@ def _knee_bends(state: GaitState, params: GaitParams) -> tuple[float, float]:
 
 def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitReference:
     """The references of this cycle for ``state`` (before it advances)."""
-    zeta = pendulum_zeta(cmd.height_m)
-    zmp, segments = _zmp_plan(state, cmd, params, dt_s)
-    xi = _dcm_now(segments, zeta) if segments else zmp
+    low, high = params.planning_height_m
+    zeta = pendulum_zeta(min(max(cmd.height_m, low), high))
+    zmp_plan, segments = _zmp_plan(state, cmd, params, dt_s)
+    xi_plan = _dcm_now(segments, zeta) if segments else zmp_plan
+    # DCM tracking: with p = p_plan + (1 + k / zeta)(xi - xi_plan), the error xi - xi_plan
+    # decays as e^{-k t} while xi and the COM stay continuous
+    xi = state.xi_m
+    zmp = zmp_plan + (1.0 + params.dcm_gain) * (xi - xi_plan)
     com_xy = state.com_m[:2]
     velocity_xy = zeta * (xi - com_xy)
     left = np.array([state.left.x, state.left.y, 0.0])
@@ -346,12 +362,15 @@ def gait_advance(
     """The state one cycle later: the desired COM integrated, phases switched on time."""
     zeta = reference.desired.zeta_rad_s
     zmp = reference.desired.zmp_m
-    xi = reference.desired.position_m[:2] + reference.desired.velocity_m_s[:2] / zeta
+    xi = state.xi_m
     # the pendulum over one cycle with the ZMP held: xi - p grows as e^{zeta t}, and
     # x - p = (xi0 - p) sinh(zeta t) + (x0 - p) e^{-zeta t} (exact, not an Euler step)
     com_xy = zmp + (xi - zmp) * math.sinh(zeta * dt_s) + (state.com_m[:2] - zmp) * math.exp(-zeta * dt_s)
     state = replace(
-        state, com_m=np.array([com_xy[0], com_xy[1], cmd.height_m]), cycle_in_phase=state.cycle_in_phase + 1
+        state,
+        com_m=np.array([com_xy[0], com_xy[1], cmd.height_m]),
+        xi_m=zmp + (xi - zmp) * math.exp(zeta * dt_s),
+        cycle_in_phase=state.cycle_in_phase + 1,
     )
     if state.phase == STAND:
         if _walking(cmd):

@@ -112,8 +112,9 @@ class Controller:
         first = self.estimator.estimate(
             Measurement(q0, np.zeros(robot.n_joints), np.zeros(robot.n_joints)), None, 1.0
         )
+        at_rest = first.com.position_m
         gait = replace(
-            initial_state(config.gait, float(first.com.position_m[2])), com_m=first.com.position_m.copy()
+            initial_state(config.gait, float(at_rest[2])), com_m=at_rest.copy(), xi_m=at_rest[:2].copy()
         )
         self.state = ControllerState(
             gait=gait,

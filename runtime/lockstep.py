@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from minihumanoid import __version__
+from minihumanoid.controllers.gait import GaitParams
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import (
     WholeBodyIk,
@@ -46,12 +47,15 @@ class RunSummary:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def controller_config(scenario: Scenario) -> ControllerConfig:
+def controller_config(scenario: Scenario, com_height_range_m: tuple[float, float]) -> ControllerConfig:
+    """The controller for a scenario; the gait plans its pendulum within the robot's
+    reachable COM heights."""
     return ControllerConfig(
         rate_hz=scenario.rate_hz,
         coupling=scenario.coupling,
         vlf_stiffness=scenario.K,
         vlf_damping=scenario.C,
+        gait=GaitParams(planning_height_m=com_height_range_m),
     )
 
 
@@ -74,7 +78,8 @@ def run_scenario(
 ) -> RunSummary:
     """Run ``scenario`` in the kinematic simulation and record it to ``out`` (MCAP)."""
     robot = robot or default_robot_model()
-    config = controller_config(scenario)
+    low_m, high_m = com_height_range_m(robot)
+    config = controller_config(scenario, (low_m, high_m))
     dt = config.dt_s
     q0 = _start_configuration(robot, scenario)
     controller = Controller(robot, config, q0)
@@ -83,7 +88,6 @@ def run_scenario(
     joint_names = list(robot.joint_names)
     detector = EventDetector()
     fault: str | None = None
-    low_m, high_m = com_height_range_m(robot)
     started = time.monotonic()
     with McapRecorder(out, robot_name) as recorder:
         recorder.add_metadata(

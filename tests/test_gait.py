@@ -44,17 +44,23 @@ def test_forward_walk_footsteps_speed_and_swing() -> None:
 
 
 def test_reference_com_is_dynamically_consistent() -> None:
-    """d ddx = zeta^2 (d x - d_x): the generator's COM obeys the pendulum with its own ZMP."""
-    refs, _, _ = _run(lambda t: GaitCommand(vx_m_s=0.1, vy_m_s=0.02), 5.0)
+    """d ddx = zeta^2 (d x - d_x) at every cycle — walk start and command changes included —
+    and the desired velocity never jumps (a re-plan moves the ZMP, not the COM)."""
+
+    def commands(t: float) -> GaitCommand:
+        return GaitCommand(vx_m_s=0.1 if t < 3.0 else -0.05, vy_m_s=0.0 if t < 2.0 else 0.03)
+
+    refs, _, _ = _run(commands, 5.0)
     x = np.array([r.desired.position_m[:2] for r in refs])
     v = np.array([r.desired.velocity_m_s[:2] for r in refs])
     zmp = np.array([r.desired.zmp_m for r in refs])
     zeta = refs[0].desired.zeta_rad_s
     accel = np.diff(v, axis=0) / DT
     predicted = zeta * zeta * (x[:-1] - zmp[:-1])
-    assert np.abs(accel - predicted)[50:].max() < 0.05 * np.abs(predicted).max()
-    # and its velocity is the derivative of its position (after the first weight shift starts)
-    np.testing.assert_allclose((np.diff(x, axis=0) / DT)[50:], (0.5 * (v[1:] + v[:-1]))[50:], atol=2e-3)
+    assert np.abs(accel - predicted).max() < 0.05 * np.abs(predicted).max()
+    assert np.abs(accel).max() < 2.5  # m/s^2: no velocity step anywhere
+    # and the velocity is the derivative of the position
+    np.testing.assert_allclose(np.diff(x, axis=0) / DT, 0.5 * (v[1:] + v[:-1]), atol=2e-3)
 
 
 def test_stopping_closes_the_stance_over_the_centre() -> None:

@@ -75,6 +75,23 @@ def test_fig6_zmp_always_inside_the_support_region(run_recorded, robot: RobotMod
         assert inside, (i, support, zmp[i])
 
 
+def _applied_sole_error(rec) -> float:  # noqa: ANN001
+    """Worst distance between the generator's sole targets of a cycle and the soles of the
+    joints the robot then had (FK of the measurement one cycle later)."""
+    worst = 0.0
+    for side in ("left", "right"):
+        ref, actual = rec.column("feet", f"{side}_ref"), rec.column("feet", side)
+        worst = max(worst, float(np.abs(actual[1:, :3] - ref[:-1, :3]).max()))
+        worst = max(worst, float(np.abs(actual[1:, 3:] - ref[:-1, 3:]).max()))
+    return worst
+
+
+def _joint_accelerations(rec) -> np.ndarray:  # noqa: ANN001
+    """Per cycle, the largest joint acceleration (rad/s^2) of the measured joints."""
+    t, q = rec.column("joints", "t"), rec.column("joints", "q")
+    return np.abs(np.diff(q, 2, axis=0)).max(axis=1) / (t[1] - t[0]) ** 2
+
+
 def test_fig6_has_no_nan_and_holds_the_soles(run_recorded) -> None:
     rec, _, _ = run_recorded("fig6")
     for topic, struct_fields in (
@@ -101,6 +118,20 @@ def test_fig6_has_no_nan_and_holds_the_soles(run_recorded) -> None:
     assert "infeasible" not in statuses and "limited" in statuses
     worst = max(max(m.errors["left_sole"], m.errors["right_sole"]) for m in rec.messages["ik"])
     assert worst < 1e-6  # the soles are level 0: held at every cycle, limits or not
+    assert _applied_sole_error(rec) < 1e-5  # and the robot's soles really are there
+
+
+@pytest.mark.parametrize("name", ["fig6", "fig7-backward", "fig7-sideward", "fig7-turning"])
+def test_joints_stay_within_the_acceleration_limit(run_recorded, name: str) -> None:
+    """The IK asks no more of a joint than the servos can do (200 rad/s^2), except on the
+    rare cycles where holding the soles needs more (the limit gives way to level 0)."""
+    from minihumanoid.runtime.cycle import ControllerConfig
+
+    rec, _, _ = run_recorded(name)
+    limit = ControllerConfig().joint_acceleration_limit_rad_s2
+    accelerations = _joint_accelerations(rec)
+    assert np.percentile(accelerations, 95) <= 1.001 * limit, np.percentile(accelerations, 95)
+    assert np.median(accelerations) < 0.5 * limit
 
 
 @pytest.mark.parametrize(
@@ -112,6 +143,8 @@ def test_fig7_walks_are_stable_in_the_commanded_direction(
 ) -> None:
     rec, summary, _ = run_recorded(name)
     assert summary.fault is None
+    assert "infeasible" not in rec.strings("ik", "status")  # the soles held at every cycle
+    assert _applied_sole_error(rec) < 1e-5
     actual, ref = rec.column("com", "actual"), rec.column("com", "ref")
     assert np.linalg.norm(ref - actual, axis=1).max() < 0.03
     if axis == "yaw":
@@ -141,7 +174,13 @@ def test_coupling_reset_runs(run_recorded) -> None:
     rec, summary, _ = run_recorded("fig6", coupling="reset")
     assert summary.fault is None and summary.sim_s >= 10.0
     assert set(rec.strings("com", "coupling")) == {"reset"}
-    vlf = rec.column("com", "vlf_force")
-    assert np.all(vlf == 0.0)  # no virtual force: the integrator restarts from the robot
-    actual = rec.column("com", "actual")
+    assert np.all(rec.column("com", "vlf_force") == 0.0)  # no virtual force in this mode
+    # the integrator restarts from the robot every cycle: the model is one Euler step from
+    # the robot's measured COM, ref = p + (dp + ddp dt) dt
+    t = rec.column("com", "t")
+    dt = t[1] - t[0]
+    actual, actual_vel = rec.column("com", "actual"), rec.column("com", "actual_vel")
+    ref, ref_vel = rec.column("com", "ref"), rec.column("com", "ref_vel")
+    np.testing.assert_allclose(ref, actual + ref_vel * dt, atol=1e-12)
+    assert np.abs(ref_vel - actual_vel).max() < 1.0  # one cycle of acceleration at most
     assert actual[-1, 0] - actual[0, 0] > 0.5
