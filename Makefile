@@ -6,6 +6,11 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
+# the independent MCAP check of the test suite uses Foxglove's reader from the npm registry
+NPM_PACKAGES := @mcap/core@2 fzstd@0 ajv@8
+NPM_STAMP := $(VENV)/.npm-installed
+export MINIHUMANOID_CACHE_DIR ?= $(CURDIR)/$(VENV)/cache
+
 .PHONY: test demo lint bench clean
 
 $(PY):
@@ -16,7 +21,11 @@ $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test,bench]'
 	touch $@
 
-test: $(STAMP)
+$(NPM_STAMP): | $(PY)
+	@if command -v npm >/dev/null 2>&1 && npm install --silent --no-audit --no-fund --prefix $(VENV)/npm $(NPM_PACKAGES); \
+	then touch $@; else echo "npm unavailable or failed: the independent MCAP reader test will be skipped"; fi
+
+test: $(STAMP) $(NPM_STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest

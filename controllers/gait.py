@@ -116,7 +116,8 @@ class GaitState:
     frame: Pose2  # walking frame of the latest planned footstep
     left: Pose2  # sole poses (planted, or the swing's start)
     right: Pose2
-    support: str  # support side in single support ('left'/'right'), else 'double'
+    support: str  # single support: the stance side; shift/double: the side the load moves
+    # to; close: the side it leaves; stand: 'double'
     swing_target: Pose2 | None
     com_m: np.ndarray  # desired COM position
     xi_m: np.ndarray  # the generator's DCM xi = x + dx / zeta (x, y)
@@ -220,7 +221,12 @@ class _Segment:
 
 
 def _plan_step(
-    frame: Pose2, swing: str, closing: bool, cmd: GaitCommand, params: GaitParams
+    frame: Pose2,
+    swing: str,
+    closing: bool,
+    cmd: GaitCommand,
+    params: GaitParams,
+    swing_from: Pose2 | None = None,
 ) -> tuple[Pose2, Pose2, bool] | None:
     """What follows a weight transfer: the next step as (frame, swing target, closing), or
     None when the step that just landed closed the walk. Shared by the state machine and
@@ -230,7 +236,10 @@ def _plan_step(
     if _walking(cmd):
         frame = _advance_frame(frame, cmd, params, swing)
         return frame, _footstep(frame, swing, params), False
-    return frame, _footstep(frame, swing, params), True  # closing step: soles side by side
+    target = _footstep(frame, swing, params)
+    if swing_from is not None and math.dist((target.x, target.y), (swing_from.x, swing_from.y)) < 1e-9:
+        return None  # already side by side (e.g. stopped during the first weight shift)
+    return frame, target, True  # closing step: soles side by side
 
 
 def _zmp_plan(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> tuple[np.ndarray, list]:
@@ -258,7 +267,7 @@ def _zmp_plan(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: floa
     frame, closing = state.frame, state.closing
     for _ in range(params.preview_steps):
         if pending is None:  # a transfer has just ended
-            step = _plan_step(frame, _other(support), closing, cmd, params)
+            step = _plan_step(frame, _other(support), closing, cmd, params, sole[_other(support)])
             if step is None:
                 segments.append(
                     _Segment(
@@ -396,7 +405,8 @@ def gait_advance(
 
 def _start_step(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitState:
     """After a weight transfer: swing the unloaded sole, or close the walk."""
-    step = _plan_step(state.frame, _other(state.support), state.closing, cmd, params)
+    swing = _other(state.support)
+    step = _plan_step(state.frame, swing, state.closing, cmd, params, _sole(state, swing))
     if step is None:  # the closing step has landed: back to the centre, then stand
         return _enter(state, CLOSE, params.close_s, dt_s)
     frame, target, closing = step

@@ -55,8 +55,7 @@ def positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from minihumanoid.runtime import cmd_demo, cmd_ik, cmd_model, cmd_plot, cmd_sim
-    from minihumanoid.runtime.bench import ik_bench
+    from minihumanoid.runtime import cmd_bench, cmd_demo, cmd_ik, cmd_model, cmd_plot, cmd_sim
 
     parser = OneLineErrorParser(
         prog="minihumanoid",
@@ -71,10 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_plot.add_parser(sub)
     cmd_model.add_parser(sub)
     cmd_ik.add_parser(sub)
-    bench = sub.add_parser("bench", help="benchmarks against the libraries used today")
-    bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", parser_class=OneLineErrorParser)
-    bench_sub.required = True
-    ik_bench.add_parser(bench_sub)
+    cmd_bench.add_parser(sub)
     return parser
 
 

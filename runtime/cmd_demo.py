@@ -6,11 +6,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from minihumanoid.runtime.cmd_sim import print_summary
-from minihumanoid.runtime.lockstep import run_scenario, terminal_progress
-from minihumanoid.runtime.plots import write_figures
-from minihumanoid.sim.scenarios import BUILTIN
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run fig6 in the kinematic simulation, write the MCAP and the figures")
@@ -19,6 +14,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from minihumanoid.runtime.cmd_sim import print_summary
+    from minihumanoid.runtime.lockstep import run_scenario, terminal_progress
+    from minihumanoid.runtime.plots import write_figures
+    from minihumanoid.sim.scenarios import BUILTIN
+
     out = Path(args.out)
     scenario = BUILTIN["fig6"]
     recording = out / "fig6.mcap"

@@ -10,11 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
-from minihumanoid.controllers.ik.solver import IkOptions
-from minihumanoid.controllers.robot_model import default_robot_model
-from minihumanoid.controllers.whole_body_ik import WholeBodyIk, com_position_m, nominal_stance_q
 from minihumanoid.runtime.cli import finite_float, positive_float
 
 SINGLE_SOLVE_ITERATIONS = 100
@@ -41,8 +36,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
-def solve_stance(com_target_m: np.ndarray, stance_width_m: float | None = None) -> dict:
-    """Solve the standing stance for a COM target; returns the CLI's JSON object."""
+def solve_stance(com_target_m, stance_width_m: float | None = None) -> dict:  # noqa: ANN001
+    """Solve the standing stance for a COM target (x, y, z); returns the CLI's JSON object."""
+    import numpy as np
+
+    from minihumanoid.controllers.ik.solver import IkOptions
+    from minihumanoid.controllers.robot_model import default_robot_model
+    from minihumanoid.controllers.whole_body_ik import WholeBodyIk, com_position_m, nominal_stance_q
+
     robot = default_robot_model()
     ik = WholeBodyIk(robot, IkOptions(max_iterations=SINGLE_SOLVE_ITERATIONS))
     nominal_stance_q(ik, stance_width_m)
@@ -63,6 +64,8 @@ def solve_stance(com_target_m: np.ndarray, stance_width_m: float | None = None) 
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     out = solve_stance(np.array(args.com), args.stance_width)
     if args.json:
         print(json.dumps(out))

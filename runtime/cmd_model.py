@@ -5,9 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-from minihumanoid.controllers.robot_model import default_robot_model, standing_height_m
-from minihumanoid.controllers.whole_body_ik import com_height_range_m, com_position_m
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("model", help="summary of the robot model (mass, DOF, limits, COM range)")
@@ -18,6 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def model_summary() -> dict:
     """Everything ``minihumanoid model`` reports, as plain data."""
+    from minihumanoid.controllers.robot_model import default_robot_model, standing_height_m
+    from minihumanoid.controllers.whole_body_ik import com_height_range_m, com_position_m
+
     robot = default_robot_model()
     low_m, high_m = com_height_range_m(robot)
     return {
@@ -45,7 +45,9 @@ def model_summary() -> dict:
 
 def run(args: argparse.Namespace) -> int:
     if args.urdf:
-        print(default_robot_model().urdf_path)
+        from minihumanoid.controllers.robot_model import default_urdf_path
+
+        print(default_urdf_path())
         return 0
     summary = model_summary()
     if args.json:

@@ -6,8 +6,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from minihumanoid.runtime.plots import write_figures
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plot", help="draw the paper's Fig. 6-style figures from a recording")
@@ -17,14 +15,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    path = Path(args.recording)
+    import struct
+
+    from mcap.exceptions import McapError
+
+    from minihumanoid.runtime.plots import write_figures  # matplotlib: only when plotting
+
+    prog = "minihumanoid plot"
+    path, out = Path(args.recording), Path(args.out)
     if not path.is_file():
-        sys.stderr.write(f"minihumanoid plot: error: no such recording: {path}\n")
+        sys.stderr.write(f"{prog}: error: no such recording: {path}\n")
+        return 2
+    if out.exists() and not out.is_dir():
+        sys.stderr.write(f"{prog}: error: --out {out}: exists and is not a directory\n")
         return 2
     try:
-        written = write_figures(path, args.out)
+        written = write_figures(path, out)
+    except (McapError, struct.error, EOFError) as exc:
+        sys.stderr.write(f"{prog}: error: {path}: not a readable MCAP recording ({type(exc).__name__})\n")
+        return 2
     except (ValueError, KeyError) as exc:
-        sys.stderr.write(f"minihumanoid plot: error: {path}: {exc}\n")
+        sys.stderr.write(f"{prog}: error: {path}: {exc}\n")
+        return 2
+    except OSError as exc:
+        sys.stderr.write(f"{prog}: error: {exc.filename or out}: {exc.strerror or exc}\n")
         return 2
     for figure in written:
         print(figure)

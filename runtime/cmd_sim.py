@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from minihumanoid.controllers.com_zmp import COUPLING_MODES
 from minihumanoid.runtime.cli import finite_float, positive_float
-from minihumanoid.runtime.lockstep import RunSummary, run_scenario, terminal_progress
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
+
+EXIT_FAULT = 3  # the run stopped early on a fault (e.g. coupling none at the limit)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -57,14 +59,39 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
+    problem = writable_output(Path(args.out))
+    if problem:
+        sys.stderr.write(f"{prog}: error: --out {args.out}: {problem}\n")
+        return 2
+    from minihumanoid.runtime.lockstep import run_scenario, terminal_progress  # heavy: after the checks
+
     summary = run_scenario(
         scenario, args.out, robot_name=args.robot, progress=terminal_progress(scenario.name)
     )
     print_summary(summary)
-    return 0
+    return EXIT_FAULT if summary.fault else 0
 
 
-def print_summary(summary: RunSummary) -> None:
+def writable_output(path: Path) -> str | None:
+    """Why ``path`` cannot be written as a recording, or None. Checked by creating it (and
+    its folders) before anything runs, so a bad path costs nothing."""
+    if path.is_dir():
+        return "is a directory"
+    existing = path.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a directory"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("ab"):
+            pass
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
+def print_summary(summary) -> None:  # noqa: ANN001 (a lockstep.RunSummary)
     print(
         f"{summary.scenario}: {summary.sim_s:.2f} s simulated in {summary.wall_s:.2f} s "
         f"({summary.real_time_factor:.1f}x real time), {summary.cycles} cycles, {summary.messages} messages"

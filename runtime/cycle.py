@@ -165,9 +165,13 @@ def run_cycle(ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int) -
     estimate = estimate_state(ctrl, measurement)
     gait = plan_gait(ctrl, command)
     com = step_com_model(ctrl, estimate, gait)  # (7)-(9), (10)(11), (13)(14), integrate
-    ik_result, q_ref = solve_ik(ctrl, gait, com.state.position_m)
-    safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
     fault = model_divergence(com.state.position_m, estimate.com.position_m)
+    # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
+    com_target = com.state.position_m if fault is None else estimate.com.position_m
+    ik_result, q_ref = solve_ik(ctrl, gait, com_target)
+    safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
+    if fault is not None:  # nothing new is sent on a fault: the last command holds
+        safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
     io.write(safe.q_cmd, q_ref[:7])  # CAN tx (servo targets)
     ctrl.state = ControllerState(
         gait=gait_advance(ctrl.state.gait, gait, command, ctrl.config.gait, dt),

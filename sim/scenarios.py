@@ -20,6 +20,9 @@ the next (step changes, as in the paper's d_z schedule). A TOML scenario::
     t = 3.0
     d_z = 0.30                # fields not given carry over from the previous point
 
+``mode`` (``walk`` or ``stand``) defaults, at the first point, to ``walk`` when a velocity
+is given and ``stand`` otherwise; like the other fields it then carries over.
+
 Every field is validated; an error names the field (``timeline[1].d_z: ...``).
 """
 
@@ -96,7 +99,7 @@ class Scenario:
             if key in changes:
                 changes[key] = tuple(float(x) for x in changes[key])  # type: ignore[union-attr]
         scenario = replace(self, **changes)
-        _validate_settings(scenario.to_dict(), "")
+        _validate_settings(scenario.to_dict())
         return scenario
 
 
@@ -161,37 +164,53 @@ def _number(
     if not math.isfinite(x):
         raise ScenarioError(f"{where}: must be finite, got {value!r}")
     if (low is not None and x < low) or (high is not None and x > high):
-        raise ScenarioError(f"{where}: must be within [{low}, {high}] {unit}, got {value!r}".rstrip())
+        span = f"[{low}, {high}]" + (f" {unit}" if unit else "")
+        raise ScenarioError(f"{where}: must be within {span}, got {value!r}")
     return x
 
 
-def _validate_settings(data: dict, prefix: str) -> None:
-    where = f"{prefix}" if prefix else ""
-    _number(f"{where}duration_s", data["duration_s"], 0.01, 3600.0, "s")
-    _number(f"{where}rate_hz", data["rate_hz"], 10.0, 2000.0, "Hz")
+# The model's spring-damper (13)(14) is integrated by semi-implicit Euler, stable for
+# K dt^2 + 2 C dt < 4; this keeps a factor 2 of margin.
+VLF_STABILITY_MARGIN = 2.0
+
+
+def _validate_settings(data: dict) -> None:
+    _number("duration_s", data["duration_s"], 0.01, 3600.0, "s")
+    rate = _number("rate_hz", data["rate_hz"], 10.0, 2000.0, "Hz")
     if data["dynamics"] not in DYNAMICS:
-        raise ScenarioError(
-            f"{where}dynamics: must be one of {', '.join(DYNAMICS)}, got {data['dynamics']!r}"
-        )
+        raise ScenarioError(f"dynamics: must be one of {', '.join(DYNAMICS)}, got {data['dynamics']!r}")
     if data["coupling"] not in COUPLING_MODES:
-        raise ScenarioError(
-            f"{where}coupling: must be one of {', '.join(COUPLING_MODES)}, got {data['coupling']!r}"
-        )
+        raise ScenarioError(f"coupling: must be one of {', '.join(COUPLING_MODES)}, got {data['coupling']!r}")
     for key in ("K", "C"):
         values = data[key]
         if not isinstance(values, list | tuple) or len(values) != 3:
-            raise ScenarioError(f"{where}{key}: must be 3 numbers (diagonal), got {values!r}")
+            raise ScenarioError(f"{key}: must be 3 numbers (diagonal), got {values!r}")
         for i, v in enumerate(values):
-            _number(f"{where}{key}[{i}]", v, 0.0, 1e5)
+            _number(f"{key}[{i}]", v, 0.0, 1e5)
+    dt = 1.0 / rate
+    for i, (k, c) in enumerate(zip(data["K"], data["C"], strict=True)):
+        index = float(k) * dt * dt + 2.0 * float(c) * dt
+        if index >= VLF_STABILITY_MARGIN:
+            raise ScenarioError(
+                f"C[{i}]: VLF gains K = {k:g}, C = {c:g} are unstable at rate_hz = {rate:g} "
+                f"(K dt^2 + 2 C dt = {index:.2f}, must stay below {VLF_STABILITY_MARGIN:g}); "
+                "lower them or raise rate_hz"
+            )
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a TOML scenario; ``ScenarioError`` names the offending field."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"{path}: is a directory, not a scenario file") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a text (UTF-8) file") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     unknown = set(raw) - _TOP_KEYS
@@ -227,8 +246,11 @@ def load_scenario(path: str | Path) -> Scenario:
                 if key in item
                 else getattr(previous, key)
             )
-        moving = any(values[k] != 0.0 for k in ("vx", "vy", "yaw_rate"))
-        mode = item.get("mode", "walk" if moving else "stand")
+        if i == 0:  # the first point's mode follows from its velocities; later ones carry over
+            default_mode = "walk" if any(values[k] != 0.0 for k in ("vx", "vy", "yaw_rate")) else "stand"
+        else:
+            default_mode = previous.mode
+        mode = item.get("mode", default_mode)
         if mode not in MODES:
             raise ScenarioError(f"{where}.mode: must be 'walk' or 'stand', got {mode!r}")
         previous = CommandPoint(t, mode=mode, **values)
@@ -241,7 +263,13 @@ def load_scenario(path: str | Path) -> Scenario:
         "K": raw.get("K", [300.0] * 3),
         "C": raw.get("C", [50.0] * 3),
     }
-    _validate_settings(settings, "")
+    _validate_settings(settings)
+    duration = float(settings["duration_s"])
+    for i, point in enumerate(points):
+        if point.t > duration:
+            raise ScenarioError(
+                f"timeline[{i}].t: {point.t} s is after the end of the scenario (duration_s = {duration})"
+            )
     for key in ("name", "description"):
         if key in raw and not isinstance(raw[key], str):
             raise ScenarioError(f"{key}: must be a string, got {raw[key]!r}")

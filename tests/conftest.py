@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
+
 import numpy as np
 import pytest
 
@@ -12,6 +15,12 @@ from minihumanoid.controllers.whole_body_ik import (
     loop_ik_options,
     nominal_stance_q,
 )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Compiled IK libraries go to a cache of the test session's own unless one is given
+    (``make test`` gives .venv/cache), never to the user's ~/.cache."""
+    os.environ.setdefault("MINIHUMANOID_CACHE_DIR", tempfile.mkdtemp(prefix="minihumanoid-cache-"))
 
 
 @pytest.fixture(scope="session")

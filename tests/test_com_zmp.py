@@ -17,6 +17,7 @@ from minihumanoid.controllers.com_zmp import (
     horizontal_gains,
     model_acceleration,
     pendulum_zeta,
+    zmp_feedback,
 )
 from minihumanoid.controllers.support import (
     contains,
@@ -52,17 +53,21 @@ def test_pole_placement_gives_the_designed_closed_loop() -> None:
     assert state.position_m[0] == pytest.approx(expected, rel=0.02)
 
 
-def test_the_wrong_sign_diverges() -> None:
-    """With 1 + k > 0 (gains of the 'intuitive' sign) the same loop runs away."""
-    params = ComZmpParams(mass_kg=MASS, pole_factors=(1.5, 1.5), coupling="none")
-    state = ComState(np.array([0.001, 0.0, 0.26]), np.zeros(3))
+def test_feedback_pushes_the_zmp_beyond_a_com_that_runs_ahead() -> None:
+    """The paper's convention: for ddx = zeta^2 (x - x_Z) to pull the COM back, a COM ahead
+    of its desired value (or faster) must move the ZMP further ahead than the COM."""
+    params = ComZmpParams(mass_kg=MASS)
     desired = _desired()
-    for _ in range(round(1.0 / DT)):
-        zmp = desired.zmp_m + 1.0 * (desired.position_m[:2] - state.position_m[:2])  # k = +1
-        accel = model_acceleration(params, state, zmp, MASS * GRAVITY_M_S2)
-        velocity = state.velocity_m_s + accel * DT
-        state = ComState(state.position_m + velocity * DT, velocity)
-    assert abs(state.position_m[0]) > 0.05
+    for offset, velocity in ((0.01, 0.0), (0.0, 0.05), (-0.01, 0.0), (0.0, -0.05)):
+        actual = ComState(np.array([offset, 0.0, 0.26]), np.array([velocity, 0.0, 0.0]))
+        zmp, _ = zmp_feedback(params, desired, actual)
+        ahead = zmp[0] - actual.position_m[0]
+        assert np.sign(ahead) == np.sign(offset + velocity) and abs(ahead) > 0.5 * abs(
+            offset + 0.1 * velocity
+        )
+        # so the pendulum accelerates the COM back towards the desired one
+        accel = model_acceleration(params, actual, zmp, MASS * GRAVITY_M_S2)
+        assert np.sign(accel[0]) == -np.sign(offset + velocity)
 
 
 @pytest.mark.parametrize("coupling", ["vlf", "none", "reset"])

@@ -101,6 +101,16 @@ def test_swing_knee_bend_request_schedule() -> None:
     assert np.abs(np.diff(bends, axis=0)).max() <= 1.5 * DT / PARAMS.double_support_s + 1e-9
 
 
+def test_stop_during_the_first_weight_shift_takes_no_step() -> None:
+    refs, states, final = _run(
+        lambda t: GaitCommand(vx_m_s=0.1) if t < 0.2 else GaitCommand(mode="stand"), 2.0
+    )
+    assert any(s.phase == "shift" for s in states) and final.phase == "stand"
+    assert all(s.phase != "single" for s in states)  # no step in place
+    assert max(max(r.left_sole_m[2], r.right_sole_m[2]) for r in refs) == 0.0  # no sole ever lifted
+    np.testing.assert_allclose(final.com_m[:2], [0.0, 0.0], atol=2e-3)  # back over the centre
+
+
 @pytest.mark.parametrize("bad", [{"mode": "run"}, {"height_m": -0.1}, {"vx_m_s": math.nan}])
 def test_bad_commands_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError):

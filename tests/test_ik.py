@@ -170,6 +170,17 @@ def test_non_finite_targets_are_refused_before_solving(loop_ik: WholeBodyIk, bad
     np.testing.assert_array_equal(loop_ik.q, q_before)
 
 
+def test_bad_configurations_are_refused(loop_ik: WholeBodyIk, nominal_q: np.ndarray) -> None:
+    zero = nominal_q.copy()
+    zero[3:7] = 0.0
+    with pytest.raises(ValueError, match="quaternion"):
+        loop_ik.data.set_configuration(zero)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        loop_ik.data.set_configuration(np.full_like(nominal_q, np.nan))
+    with pytest.raises(ValueError, match="entries"):
+        loop_ik.data.set_configuration(nominal_q[:-1])
+
+
 def test_bad_targets_name_what_is_wrong(loop_ik: WholeBodyIk) -> None:
     with pytest.raises(ValueError, match="not a rotation"):
         loop_ik.data.set_rotation("torso", np.diag([1.0, 1.0, 2.0]))

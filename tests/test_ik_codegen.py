@@ -80,6 +80,39 @@ def test_a_failing_compiler_also_falls_back(
     assert not solver.compiled
 
 
+def test_a_compiler_with_arguments_and_a_damaged_cache_entry(
+    robot: RobotModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("MINIHUMANOID_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "gcc -pipe")  # a wrapper or extra flags, as CC often is
+    assert IkSolver(_small_problem(robot)).compiled
+    (library,) = tmp_path.glob("ik_*.so")
+    damaged = tmp_path / "damaged"
+    damaged.write_bytes(b"not a shared library")  # e.g. a cache shared with another machine
+    os.replace(damaged, library)  # a new file: this process keeps its mapping of the old one
+    # a new process finds the damaged entry: it rebuilds it instead of falling back
+    probe = (
+        "import warnings;"
+        "from minihumanoid.controllers.robot_model import default_robot_model as d;"
+        "from minihumanoid.controllers.ik.problem import build_ik_problem as b;"
+        "from minihumanoid.controllers.ik.solver import IkSolver;"
+        "from minihumanoid.controllers.ik.codegen import CompilerFallbackWarning as W;"
+        "from minihumanoid.controllers.ik.tasks import ComTask, FramePoseTask;"
+        "warnings.simplefilter('error', W);"
+        "t = [FramePoseTask('left_sole', 0, frame='left_sole'), ComTask('com', 1)];"
+        "print(IkSolver(b(d(), t)).compiled)"
+    )
+    command = [sys.executable, "-c", probe]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "True" and "rebuilding" in proc.stderr
+    assert library.read_bytes()[:4] == b"\x7fELF"
+
+
 def _random_qp(rng: np.random.Generator, n: int) -> tuple[np.ndarray, ...]:
     a = rng.normal(size=(n + 3, n))
     h = a.T @ a + 1e-3 * np.eye(n)
@@ -125,12 +158,20 @@ def test_box_qp_warm_start_and_indefinite_input(robot: RobotModel) -> None:
     cold = qp.solve()
     warm = qp.solve()  # same problem, active set kept
     assert warm == 1 <= cold
-    # a numerically indefinite H still gives a finite step inside the box
-    h[:] = -np.eye(10)
+    # a hopeless (negative definite) H: the kernel says so and leaves a zero step
     for kernel in (lib, None):
-        bad = boxqp.BoxQp(h, g, lo, hi, kernel)
-        bad.solve()
-        assert np.isfinite(bad.x).all() and np.all(bad.x >= lo) and np.all(bad.x <= hi)
+        hopeless = boxqp.BoxQp(-np.eye(10), g.copy(), lo, hi, kernel)
+        assert hopeless.solve() == boxqp.NUMERICAL_TROUBLE
+        assert np.all(hopeless.x == 0.0)
+    # a barely indefinite H (round-off on a singular one): extra damping recovers a step
+    a = rng.normal(size=(9, 10))
+    singular = a.T @ a
+    singular[0, 0] -= 1e-13 * np.abs(singular).max()
+    for kernel in (lib, None):
+        qp = boxqp.BoxQp(singular.copy(), g.copy(), lo, hi, kernel)
+        assert qp.solve() > 0
+        assert np.isfinite(qp.x).all() and np.all(qp.x >= lo) and np.all(qp.x <= hi)
+        assert np.abs(qp.x).max() > 0.0
 
 
 def test_solver_never_returns_nan_from_numerical_trouble(robot: RobotModel, nominal_q: np.ndarray) -> None:

@@ -44,28 +44,23 @@ def test_every_topic_has_a_json_schema_that_matches_its_struct() -> None:
         assert set(schema["required"]) <= fields
 
 
-def _node_modules(tmp_root: Path) -> Path:
-    """@mcap/core, fzstd and ajv from the npm registry (cached between runs)."""
-    cache = Path.home() / ".cache" / "minihumanoid" / "npm-mcap-check"
-    if not (cache / "node_modules" / "@mcap" / "core").is_dir():
-        cache.mkdir(parents=True, exist_ok=True)
-        proc = subprocess.run(
-            ["npm", "install", "--silent", "--no-audit", "--no-fund", "--prefix", str(cache), *NPM_PACKAGES],
-            capture_output=True,
-            text=True,
-            timeout=600,
-            check=False,
+def _node_modules() -> Path | None:
+    """Where ``make test`` installed @mcap/core, fzstd and ajv (or $MINIHUMANOID_NODE_MODULES)."""
+    import os
+
+    folder = Path(os.environ.get("MINIHUMANOID_NODE_MODULES", ROOT / ".venv" / "npm" / "node_modules"))
+    return folder if (folder / "@mcap" / "core").is_dir() and (folder / "ajv").is_dir() else None
+
+
+def test_foxglove_indexed_reader_opens_the_recording(run_recorded) -> None:
+    if shutil.which("node") is None:
+        pytest.skip("node is needed for the independent MCAP reader (@mcap/core)")
+    modules = _node_modules()
+    if modules is None:
+        pytest.skip(
+            f"@mcap/core, fzstd and ajv are not installed (make test installs {' '.join(NPM_PACKAGES)})"
         )
-        if proc.returncode != 0:
-            pytest.skip(f"npm could not install {', '.join(NPM_PACKAGES)}: {proc.stderr.strip()[-300:]}")
-    return cache / "node_modules"
-
-
-def test_foxglove_indexed_reader_opens_the_recording(run_recorded, tmp_path: Path) -> None:
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        pytest.skip("node and npm are needed for the independent MCAP reader (@mcap/core)")
     rec, _, path = run_recorded("fig6")
-    modules = _node_modules(tmp_path)
     proc = subprocess.run(
         ["node", str(ROOT / "tests" / "js" / "mcap_check.cjs"), str(path), str(modules)],
         capture_output=True,
@@ -106,13 +101,14 @@ def _values(rec, topic: str) -> list[bytes]:  # noqa: ANN001
 
 
 def test_the_same_scenario_twice_gives_identical_telemetry(run_recorded, tmp_path: Path) -> None:
-    from minihumanoid.runtime.lockstep import run_scenario
+    """In this process and in another one (the CLI): byte for byte, wall-clock fields aside."""
     from minihumanoid.runtime.telemetry.recording import read_recording
-    from minihumanoid.sim.scenarios import BUILTIN
+    from tests.helpers import run_cli
 
     first, _, _ = run_recorded("fig6")
     second_path = tmp_path / "again.mcap"
-    run_scenario(BUILTIN["fig6"], second_path)
+    proc = run_cli("sim", "fig6", "--out", str(second_path))
+    assert proc.returncode == 0, proc.stderr
     second = read_recording(second_path)
     for topic in TOPICS:
         assert _values(first, topic) == _values(second, topic), topic

@@ -126,8 +126,72 @@ def test_scenario_docstring_example_loads(tmp_path: Path) -> None:
     from minihumanoid.sim import scenarios
 
     doc = scenarios.__doc__
-    example = textwrap.dedent(doc[doc.index('    name = "slow-walk"') : doc.index("Every field")])
+    example = textwrap.dedent(doc[doc.index('    name = "slow-walk"') : doc.index("``mode``")])
     path = tmp_path / "example.toml"
     path.write_text(example)
     scenario = load_scenario(path)
     assert scenario.name == "slow-walk" and scenario.command_at(3.5).d_z == 0.30
+
+
+def test_paths_and_files_that_cannot_work_exit_2_with_one_line(tmp_path: Path) -> None:
+    good = tmp_path / "good.toml"
+    good.write_text(GOOD)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00garbage")
+    not_mcap = tmp_path / "notes.mcap"
+    not_mcap.write_text("not an mcap file")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    cases = [
+        (["sim", "fig6", "--out", str(tmp_path)], "is a directory"),
+        (["sim", "fig6", "--out", str(a_file / "run.mcap")], "not a directory"),
+        (["sim", str(tmp_path), "--out", "x.mcap"], "is a directory"),
+        (["sim", str(binary), "--out", "x.mcap"], "not a text"),
+        (["sim", "fig6", "--C", "1000", "1000", "1000", "--out", "x.mcap"], "C[0]"),
+        (["sim", "fig6", "--rate", "10", "--out", "x.mcap"], "unstable at rate_hz = 10"),
+        (["plot", str(not_mcap), "--out", str(tmp_path / "figs")], "not a readable MCAP"),
+        (["plot", str(not_mcap), "--out", str(a_file)], "not a directory"),
+    ]
+    if Path("/proc").is_dir():
+        cases.append((["sim", "fig6", "--out", "/proc/minihumanoid.mcap"], "--out"))
+    for args, message in cases:
+        proc = run_cli(*args)
+        assert proc.returncode == 2, (args, proc.returncode, proc.stderr[-500:])
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], (args, proc.stderr)
+    assert {p.name for p in tmp_path.iterdir()} == {"good.toml", "binary.toml", "notes.mcap", "a_file"}
+
+
+def test_a_truncated_recording_is_refused(run_recorded, tmp_path: Path) -> None:
+    _, _, path = run_recorded("fig6")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:40_000])
+    proc = run_cli("plot", str(cut), "--out", str(tmp_path / "figs"))
+    assert proc.returncode == 2 and "not a readable MCAP" in proc.stderr, proc.stderr
+
+
+def test_a_run_stopped_by_a_fault_exits_3(tmp_path: Path) -> None:
+    out = tmp_path / "none.mcap"
+    proc = run_cli("sim", "nocouple", "--out", str(out))
+    assert proc.returncode == 3, proc.stderr
+    assert "stopped early" in proc.stdout and "diverged" in proc.stdout
+    assert out.is_file()  # the recording up to the fault is kept
+
+
+def test_timeline_fields_carry_over_including_mode(tmp_path: Path) -> None:
+    path = tmp_path / "modes.toml"
+    path.write_text(
+        "duration_s = 3.0\n"
+        "[[timeline]]\nt = 0.0\nvx = 0.05\n"
+        '[[timeline]]\nt = 1.0\nmode = "stand"\n'
+        "[[timeline]]\nt = 2.0\nd_z = 0.25\n"
+    )
+    scenario = load_scenario(path)
+    modes = [p.mode for p in scenario.timeline]
+    assert modes == ["walk", "stand", "stand"]  # the last point keeps 'stand'
+    assert [p.vx for p in scenario.timeline] == [0.05, 0.05, 0.05]
+    path.write_text("duration_s = 1.0\n[[timeline]]\nt = 0.0\n[[timeline]]\nt = 2.0\n")
+    with pytest.raises(ScenarioError, match=r"timeline\[1\]\.t: .*after the end"):
+        load_scenario(path)
+    path.write_text("duration_s = 1.0\n[[timeline]]\nt = 0.0\n")
+    assert load_scenario(path).timeline[0].mode == "stand"  # no velocity at the first point

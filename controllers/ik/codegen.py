@@ -18,6 +18,8 @@ import functools
 import hashlib
 import logging
 import os
+import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -47,12 +49,28 @@ def cache_dir() -> Path:
     return Path(base) / "minihumanoid"
 
 
-def find_compiler() -> str | None:
-    """The C compiler to use, or None. ``$CC`` wins when set (even if it does not exist)."""
+def find_compiler() -> list[str] | None:
+    """The C compiler command to use, or None. ``$CC`` wins when set (even if it does not
+    exist); it may carry arguments, e.g. ``ccache gcc``."""
     cc = os.environ.get("CC")
     if cc:
-        return shutil.which(cc)
-    return shutil.which("cc") or shutil.which("gcc")
+        words = shlex.split(cc)
+        found = shutil.which(words[0]) if words else None
+        return [found, *words[1:]] if found else None
+    found = shutil.which("cc") or shutil.which("gcc")
+    return [found] if found else None
+
+
+@functools.cache
+def _compiler_identity(compiler: tuple[str, ...]) -> str:
+    """What the cached library depends on besides the code: machine and compiler version."""
+    try:
+        version = subprocess.run([*compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        version = ""
+    return " ".join(
+        [platform.machine(), platform.system(), *compiler, version.splitlines()[0] if version else ""]
+    )
 
 
 class FunctionBuffers:
@@ -152,17 +170,18 @@ def _generate(functions: list[ca.Function]) -> str:
     return gen.dump()
 
 
-def _library_path(code: str, compiler: str, extra_sources: list[Path]) -> Path:
+def _library_path(code: str, compiler: list[str], extra_sources: list[Path]) -> Path:
     """Cache key: the generated code itself (so model, tasks and CasADi version), the
-    extra sources, the compiler and its flags."""
+    extra sources, the compiler (path, version, machine) and its flags."""
     digest = hashlib.sha256()
-    for part in (code, compiler, *CFLAGS, *(src.read_text() for src in extra_sources)):
+    identity = _compiler_identity(tuple(compiler))
+    for part in (code, identity, *CFLAGS, *(src.read_text() for src in extra_sources)):
         digest.update(part.encode())
         digest.update(b"\0")
     return cache_dir() / f"ik_{digest.hexdigest()[:24]}.so"
 
 
-def _compile(code: str, target: Path, compiler: str, extra_sources: list[Path]) -> None:
+def _compile(code: str, target: Path, compiler: list[str], extra_sources: list[Path]) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
         source = Path(tmp) / "mh_ik.c"
@@ -171,13 +190,13 @@ def _compile(code: str, target: Path, compiler: str, extra_sources: list[Path]) 
         started = time.monotonic()
         log.info("compiling the IK functions to C (once; cached at %s)...", target)
         proc = subprocess.run(
-            [compiler, *CFLAGS, "-o", str(partial), str(source), *(str(s) for s in extra_sources), "-lm"],
+            [*compiler, *CFLAGS, "-o", str(partial), str(source), *(str(s) for s in extra_sources), "-lm"],
             capture_output=True,
             text=True,
             check=False,
         )
         if proc.returncode != 0:
-            raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[-2000:]}")
+            raise RuntimeError(f"{' '.join(compiler)} failed: {proc.stderr.strip()[-2000:]}")
         os.replace(partial, target)  # atomic: a concurrent loader sees all or nothing
         log.info("compiled in %.1f s", time.monotonic() - started)
 
@@ -196,11 +215,17 @@ def load_library(functions: list[ca.Function], extra_sources: list[Path] = ()) -
         code = _generate(functions)
         target = _library_path(code, compiler, extra_sources)
         try:
-            if not target.exists():
-                _compile(code, target, compiler, extra_sources)
             lib = _LOADED.get(target)
             if lib is None:
-                lib = _LOADED[target] = ctypes.CDLL(str(target))
+                if not target.exists():
+                    _compile(code, target, compiler, extra_sources)
+                try:
+                    lib = ctypes.CDLL(str(target))
+                except OSError as exc:  # a damaged cache entry: build it again, once
+                    log.warning("cached IK library %s does not load (%s); rebuilding it", target, exc)
+                    _compile(code, target, compiler, extra_sources)
+                    lib = ctypes.CDLL(str(target))
+                _LOADED[target] = lib
             for fn in functions:
                 CompiledFunction(fn, lib)  # fail here, not in the loop, if a symbol is missing
             return lib

@@ -227,6 +227,7 @@ class IkData:
             if not array.flags.c_contiguous:
                 raise ValueError(f"IK buffer {name} must be contiguous")
             setattr(c, name, array.ctypes.data)
+        self._c_buffers = tuple(buffers.values())  # C holds their addresses: keep them alive
         fun = solver.lib.mh_ik_solve
         fun.restype = ctypes.c_int
         fun.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
@@ -258,8 +259,11 @@ class IkData:
             raise ValueError(f"configuration must have {robot.nq} entries, got shape {q.shape}")
         if not np.isfinite(q).all():
             raise ValueError("configuration contains NaN or inf")
+        norm = float(np.linalg.norm(q[3:7]))
+        if norm < 1e-9:
+            raise ValueError("configuration's base quaternion q[3:7] is zero")
         self.q[:] = q
-        self.q[3:7] /= np.linalg.norm(q[3:7])
+        self.q[3:7] /= norm
         np.clip(self.q[7:], self.q_lower_rad, self.q_upper_rad, out=self.q[7:])
         self.last_motion[:] = 0.0  # a new start: at rest
         self.evaluate_errors()

@@ -16,9 +16,7 @@ of each library's median time to ours.
 
 from __future__ import annotations
 
-import argparse
 import gc
-import json
 import sys
 import time
 
@@ -36,7 +34,6 @@ from minihumanoid.controllers.whole_body_ik import (
     nominal_stance_q,
 )
 from minihumanoid.runtime.bench.ik_cases import IkCase, ik_cases
-from minihumanoid.runtime.cli import positive_int
 
 OURS = "minihumanoid"
 TICK_S = 0.001
@@ -196,19 +193,3 @@ def format_table(report: dict) -> str:
     for name, reason in report["skipped"].items():
         lines.append(f"skipped {name}: {reason}")
     return "\n".join(lines)
-
-
-def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("ik", help="our IK against pink, placo and mink on the same cases")
-    p.add_argument("--ticks", type=positive_int, default=2000, help="ticks per case (default 2000)")
-    p.add_argument(
-        "--repeat", type=positive_int, default=3, help="runs per case; the fastest is kept (default 3)"
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(handler=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    report = run_benchmark(args.ticks, args.repeat, progress=sys.stderr.isatty())
-    print(json.dumps(report, indent=2) if args.json else format_table(report))
-    return 0

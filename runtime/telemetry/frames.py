@@ -77,6 +77,7 @@ class EventDetector:
 
     last_command: GaitCommand | None = None
     last_ik_status: str | None = None
+    clamping: bool = False
 
     def events(self, record: CycleRecord) -> list[Event]:
         t = record.t_s
@@ -107,4 +108,7 @@ class EventDetector:
             out.append(
                 Event(t, "error", "safety", "non-finite joint reference rejected; holding the last command")
             )
+        if record.safety.clamped and not self.clamping:  # once per episode, not every cycle
+            out.append(Event(t, "warning", "safety", "joint reference clamped to the joint or rate limits"))
+        self.clamping = record.safety.clamped
         return out

@@ -1,0 +1,95 @@
+"""Safety filter and faults: NaN never reaches a servo; a runaway model sends nothing new."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import minihumanoid.runtime.cycle as cycle
+from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.safety import MODEL_DIVERGENCE_LIMIT_M, model_divergence, safety_filter
+from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.telemetry.frames import EventDetector
+from minihumanoid.sim.kinematic import KinematicRobot
+
+
+def test_safety_filter_limits_rates_and_rejects_nan(robot: RobotModel, nominal_q: np.ndarray) -> None:
+    previous = nominal_q[7:].copy()
+    dt = 0.004
+    nan = previous.copy()
+    nan[3] = np.nan
+    rejected = safety_filter(robot, nan, previous, dt)
+    assert rejected.rejected and np.array_equal(rejected.q_cmd, previous)
+    jump = previous + 1.0  # far beyond v_max dt and, for some joints, beyond the limits
+    limited = safety_filter(robot, jump, previous, dt)
+    assert limited.clamped and not limited.rejected
+    assert np.all(np.abs(limited.q_cmd - previous) <= robot.velocity_limit_rad_s * dt + 1e-12)
+    assert np.all(limited.q_cmd >= robot.q_lower_rad) and np.all(limited.q_cmd <= robot.q_upper_rad)
+    fine = safety_filter(robot, previous + 1e-4, previous, dt)
+    assert not fine.clamped and np.allclose(fine.q_cmd, previous + 1e-4)
+
+
+def test_model_divergence_fault() -> None:
+    here = np.array([0.0, 0.0, 0.26])
+    assert model_divergence(here + 0.01, here) is None
+    assert "diverged" in model_divergence(here + [0.0, 0.0, MODEL_DIVERGENCE_LIMIT_M + 0.01], here)
+    assert "not finite" in model_divergence(np.array([np.nan, 0.0, 0.26]), here)
+
+
+class _RecordingRobot(KinematicRobot):
+    """The kinematic robot, remembering every joint command it was sent."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self.sent: list[np.ndarray] = []
+
+    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
+        self.sent.append(np.array(q_cmd_joints))
+        super().write(q_cmd_joints, base_q)
+
+
+def test_a_nan_reference_never_reaches_the_robot(
+    robot: RobotModel, nominal_q: np.ndarray, monkeypatch
+) -> None:  # noqa: ANN001
+    config = ControllerConfig()
+    ctrl = Controller(robot, config, nominal_q)
+    sim = _RecordingRobot(robot, nominal_q, config.dt_s)
+    detector = EventDetector()
+    command = GaitCommand(vx_m_s=0.1)
+    for k in range(20):
+        detector.events(run_cycle(ctrl, sim, command, k))
+    real_solve = cycle.solve_ik
+
+    def poisoned(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        result, q_ref = real_solve(*args, **kwargs)
+        q_ref = q_ref.copy()
+        q_ref[7 + robot.joint_index("left_knee")] = np.nan
+        return result, q_ref
+
+    monkeypatch.setattr(cycle, "solve_ik", poisoned)
+    before = sim.sent[-1].copy()
+    record = run_cycle(ctrl, sim, command, 20)
+    events = detector.events(record)
+    assert record.safety.rejected
+    assert np.isfinite(sim.sent[-1]).all() and np.array_equal(sim.sent[-1], before)  # held
+    assert any(e.kind == "safety" and e.level == "error" for e in events)
+
+
+def test_a_fault_sends_nothing_new(robot: RobotModel, nominal_q: np.ndarray) -> None:
+    config = ControllerConfig()
+    ctrl = Controller(robot, config, nominal_q)
+    sim = _RecordingRobot(robot, nominal_q, config.dt_s)
+    for k in range(10):
+        run_cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), k)
+    # the model runs away (as with coupling none at the limit): move it 0.5 m off
+    state = ctrl.state
+    ctrl.state = type(state)(
+        gait=state.gait,
+        model=type(state.model)(state.model.position_m + [0.0, 0.0, 0.5], state.model.velocity_m_s),
+        estimate=state.estimate,
+        q_cmd=state.q_cmd,
+    )
+    before = sim.sent[-1].copy()
+    record = run_cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), 10)
+    assert record.fault is not None and "diverged" in record.fault
+    assert np.array_equal(sim.sent[-1], before)  # the last command holds
