@@ -94,7 +94,8 @@ def writable_output(path: Path) -> str | None:
 def print_summary(summary) -> None:  # noqa: ANN001 (a lockstep.RunSummary)
     print(
         f"{summary.scenario}: {summary.sim_s:.2f} s simulated in {summary.wall_s:.2f} s "
-        f"({summary.real_time_factor:.1f}x real time), {summary.cycles} cycles, {summary.messages} messages"
+        f"({summary.real_time_factor:.1f}x real time; setup {summary.setup_s:.2f} s before), "
+        f"{summary.cycles} cycles, {summary.messages} messages"
     )
     if summary.fault:
         print(f"stopped early: {summary.fault}")

@@ -37,9 +37,10 @@ class RunSummary:
     out: str
     cycles: int
     sim_s: float
-    wall_s: float
+    wall_s: float  # the loop, recording included
     messages: int
     fault: str | None = None  # why the run stopped early, if it did
+    setup_s: float = 0.0  # model, IK (compiled or cached) and start stance, before the loop
 
     @property
     def real_time_factor(self) -> float:
@@ -77,6 +78,7 @@ def run_scenario(
     progress: ProgressFn | None = None,
 ) -> RunSummary:
     """Run ``scenario`` in the kinematic simulation and record it to ``out`` (MCAP)."""
+    setup_started = time.monotonic()
     robot = robot or default_robot_model()
     low_m, high_m = com_height_range_m(robot)
     config = controller_config(scenario, (low_m, high_m))
@@ -89,6 +91,7 @@ def run_scenario(
     detector = EventDetector()
     fault: str | None = None
     started = time.monotonic()
+    setup_s = started - setup_started
     with McapRecorder(out, robot_name) as recorder:
         recorder.add_metadata(
             "scenario",
@@ -132,7 +135,7 @@ def run_scenario(
         recorder.write(Event(end_t, "info", "end", f"{done} cycles"), int(round(end_t * 1e9)))
         messages = recorder.message_count
     wall = time.monotonic() - started
-    return RunSummary(scenario.name, str(out), done, end_t, wall, messages, fault)
+    return RunSummary(scenario.name, str(out), done, end_t, wall, messages, fault, setup_s)
 
 
 def terminal_progress(name: str) -> ProgressFn | None:
