@@ -74,8 +74,9 @@ class GaitParams:
     swing_knee_bend_rad: float = 0.6
     swing_release: float = 0.4
     preview_steps: int = 4  # steps planned ahead for the DCM (e^{-zeta 2 s} ~ 1e-5)
-    # the generator's own DCM follows the plan's with rate dcm_gain * zeta (a plan change —
-    # walk start, new command — moves the ZMP, never the COM's velocity)
+    # the generator's own DCM follows the plan's, its error shrinking as e^{-dcm_gain zeta t}
+    # (a plan change — walk start, new command, new height — moves the ZMP, never the COM's
+    # velocity)
     dcm_gain: float = 3.0
     # the pendulum is planned at d_z clamped into this range (the robot's reachable COM
     # heights): a height beyond reach would plan a pendulum the robot cannot be
@@ -121,6 +122,7 @@ class GaitState:
     swing_target: Pose2 | None
     com_m: np.ndarray  # desired COM position
     xi_m: np.ndarray  # the generator's DCM xi = x + dx / zeta (x, y)
+    zeta_rad_s: float  # the pendulum xi_m belongs to
     closing: bool  # the step in progress is the closing one
 
 
@@ -154,6 +156,7 @@ def initial_state(params: GaitParams, height_m: float, center: Pose2 | None = No
         swing_target=None,
         com_m=np.array([center.x, center.y, height_m]),
         xi_m=np.array([center.x, center.y]),
+        zeta_rad_s=pendulum_zeta(height_m),
         closing=False,
     )
 
@@ -327,11 +330,15 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
     zeta = pendulum_zeta(min(max(cmd.height_m, low), high))
     zmp_plan, segments = _zmp_plan(state, cmd, params, dt_s)
     xi_plan = _dcm_now(segments, zeta) if segments else zmp_plan
-    # DCM tracking: with p = p_plan + (1 + k / zeta)(xi - xi_plan), the error xi - xi_plan
-    # decays as e^{-k t} while xi and the COM stay continuous
-    xi = state.xi_m
-    zmp = zmp_plan + (1.0 + params.dcm_gain) * (xi - xi_plan)
     com_xy = state.com_m[:2]
+    xi = state.xi_m
+    if zeta != state.zeta_rad_s:  # a new height: same COM velocity, on the new pendulum
+        xi = com_xy + (state.zeta_rad_s / zeta) * (xi - com_xy)
+    # DCM tracking: with the ZMP held over a cycle, xi - p grows by E = e^{zeta dt}; this
+    # ZMP makes the error xi - xi_plan shrink by exactly e^{-k zeta dt} per cycle (the
+    # discrete form of p = p_plan + (1 + k)(xi - xi_plan), stable at any rate)
+    grow, shrink = math.exp(zeta * dt_s), math.exp(-params.dcm_gain * zeta * dt_s)
+    zmp = zmp_plan + (xi - xi_plan) * (grow - shrink) / (grow - 1.0)
     velocity_xy = zeta * (xi - com_xy)
     left = np.array([state.left.x, state.left.y, 0.0])
     right = np.array([state.right.x, state.right.y, 0.0])
@@ -371,7 +378,7 @@ def gait_advance(
     """The state one cycle later: the desired COM integrated, phases switched on time."""
     zeta = reference.desired.zeta_rad_s
     zmp = reference.desired.zmp_m
-    xi = state.xi_m
+    xi = reference.desired.position_m[:2] + reference.desired.velocity_m_s[:2] / zeta  # this cycle's
     # the pendulum over one cycle with the ZMP held: xi - p grows as e^{zeta t}, and
     # x - p = (xi0 - p) sinh(zeta t) + (x0 - p) e^{-zeta t} (exact, not an Euler step)
     com_xy = zmp + (xi - zmp) * math.sinh(zeta * dt_s) + (state.com_m[:2] - zmp) * math.exp(-zeta * dt_s)
@@ -379,6 +386,7 @@ def gait_advance(
         state,
         com_m=np.array([com_xy[0], com_xy[1], cmd.height_m]),
         xi_m=zmp + (xi - zmp) * math.exp(zeta * dt_s),
+        zeta_rad_s=zeta,
         cycle_in_phase=state.cycle_in_phase + 1,
     )
     if state.phase == STAND:

@@ -43,15 +43,17 @@ def loop_ik_options(dt_s: float, acceleration_limit_rad_s2: float | None = None)
 
 
 KNEES = "knees"
-KNEE_BEND_WEIGHT = 0.05  # of a fully requested knee bend, beside the COM's (1, 1, 0.1)
-_OFF = 1e-9  # weight of a knee-bend request that is off (weights must stay > 0)
+KNEE_BEND_WEIGHT = 0.05  # of the knee-bend request, beside the COM's (1, 1, 0.1)
 
 
 def walking_tasks(robot: RobotModel) -> list[Task]:
     """The walking IK: the whole-body tasks plus a knee-bend request for the swing leg
     (level 1, weighted by the pattern generator; see ``GaitParams.swing_knee_bend_rad``)."""
     knees = tuple(f"{side}_knee" for side in ("left", "right"))
-    return [*whole_body_tasks(robot), PostureTask(KNEES, level=1, weight=1.0, joints=knees, side="below")]
+    return [
+        *whole_body_tasks(robot),
+        PostureTask(KNEES, level=1, weight=KNEE_BEND_WEIGHT, joints=knees, side="below"),
+    ]
 
 
 def whole_body_tasks(robot: RobotModel) -> list[Task]:
@@ -121,10 +123,10 @@ class WholeBodyIk:
         self.data.set_position(COM, com_m)
 
     def set_knee_bends(self, left: float, right: float, bend_rad: float) -> None:
-        """Ask (softly) for knees bent at least to ``bend_rad``, each with strength in [0, 1]
-        (walking IK only)."""
-        self.data.set_posture(KNEES, np.array([bend_rad, bend_rad]))
-        self.data.set_weight(KNEES, [max(KNEE_BEND_WEIGHT * left, _OFF), max(KNEE_BEND_WEIGHT * right, _OFF)])
+        """Ask (softly) for knees bent at least to ``strength * bend_rad``, each strength in
+        [0, 1] (walking IK only). The request fades through its target, so a request that
+        is off asks nothing (a knee is never below 0) and leaves every status true."""
+        self.data.set_posture(KNEES, np.array([left * bend_rad, right * bend_rad]))
 
     def solve(self) -> IkResult:
         return self.solver.solve(self.data)

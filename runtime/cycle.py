@@ -95,7 +95,11 @@ class Controller:
 
     def __init__(self, robot: RobotModel, config: ControllerConfig, q0: np.ndarray) -> None:
         self.robot = robot
-        self.config = config
+        if config.gait.planning_height_m == GaitParams().planning_height_m:  # not given: the robot's
+            from minihumanoid.controllers.whole_body_ik import com_height_range_m
+
+            config = replace(config, gait=replace(config.gait, planning_height_m=com_height_range_m(robot)))
+        self.config = config  # resolved
         self.com_params = ComZmpParams(
             mass_kg=robot.mass_kg,
             pole_factors=config.pole_factors,

@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from minihumanoid import __version__
-from minihumanoid.controllers.gait import GaitParams
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import (
     WholeBodyIk,
@@ -48,15 +47,13 @@ class RunSummary:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-def controller_config(scenario: Scenario, com_height_range_m: tuple[float, float]) -> ControllerConfig:
-    """The controller for a scenario; the gait plans its pendulum within the robot's
-    reachable COM heights."""
+def controller_config(scenario: Scenario) -> ControllerConfig:
+    """The controller for a scenario."""
     return ControllerConfig(
         rate_hz=scenario.rate_hz,
         coupling=scenario.coupling,
         vlf_stiffness=scenario.K,
         vlf_damping=scenario.C,
-        gait=GaitParams(planning_height_m=com_height_range_m),
     )
 
 
@@ -81,10 +78,11 @@ def run_scenario(
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
     low_m, high_m = com_height_range_m(robot)
-    config = controller_config(scenario, (low_m, high_m))
+    config = controller_config(scenario)
     dt = config.dt_s
     q0 = _start_configuration(robot, scenario)
     controller = Controller(robot, config, q0)
+    config = controller.config  # resolved (the gait's planning heights from the robot)
     sim = KinematicRobot(robot, q0, dt)
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     joint_names = list(robot.joint_names)

@@ -20,8 +20,8 @@ the next (step changes, as in the paper's d_z schedule). A TOML scenario::
     t = 3.0
     d_z = 0.30                # fields not given carry over from the previous point
 
-``mode`` (``walk`` or ``stand``) defaults, at the first point, to ``walk`` when a velocity
-is given and ``stand`` otherwise; like the other fields it then carries over.
+``mode`` (``walk`` or ``stand``), when a point does not give it, is ``walk`` if the point
+sets a non-zero velocity and otherwise carries over (``stand`` at the first point).
 
 Every field is validated; an error names the field (``timeline[1].d_z: ...``).
 """
@@ -43,7 +43,7 @@ _LIMITS = {  # field: (low, high, unit)
     "vx": (-0.3, 0.3, "m/s"),
     "vy": (-0.2, 0.2, "m/s"),
     "yaw_rate": (-1.0, 1.0, "rad/s"),
-    "d_z": (0.05, 0.6, "m"),
+    "d_z": (0.15, 0.40, "m"),  # around the reachable 0.23-0.29 m: beyond reach, within reason
 }
 
 
@@ -169,14 +169,17 @@ def _number(
     return x
 
 
-# The model's spring-damper (13)(14) is integrated by semi-implicit Euler, stable for
-# K dt^2 + 2 C dt < 4; this keeps a factor 2 of margin.
+# The model's vertical loop — the feedback (9), k_z/m = w_z^2 and c_z/m = 2 w_z, plus the
+# VLF spring-damper (13)(14) — is integrated by semi-implicit Euler, stable for
+# K dt^2 + 2 C dt < 4 with K, C the loop's total stiffness and damping; this keeps a
+# factor 2 of margin.
 VLF_STABILITY_MARGIN = 2.0
+VERTICAL_BANDWIDTH_RAD_S = 10.0  # w_z, as ComZmpParams
 
 
 def _validate_settings(data: dict) -> None:
     _number("duration_s", data["duration_s"], 0.01, 3600.0, "s")
-    rate = _number("rate_hz", data["rate_hz"], 10.0, 2000.0, "Hz")
+    rate = _number("rate_hz", data["rate_hz"], 50.0, 2000.0, "Hz")
     if data["dynamics"] not in DYNAMICS:
         raise ScenarioError(f"dynamics: must be one of {', '.join(DYNAMICS)}, got {data['dynamics']!r}")
     if data["coupling"] not in COUPLING_MODES:
@@ -188,12 +191,15 @@ def _validate_settings(data: dict) -> None:
         for i, v in enumerate(values):
             _number(f"{key}[{i}]", v, 0.0, 1e5)
     dt = 1.0 / rate
+    w = VERTICAL_BANDWIDTH_RAD_S
     for i, (k, c) in enumerate(zip(data["K"], data["C"], strict=True)):
-        index = float(k) * dt * dt + 2.0 * float(c) * dt
+        stiffness, damping = float(k) + w * w, float(c) + 2.0 * w
+        index = stiffness * dt * dt + 2.0 * damping * dt
         if index >= VLF_STABILITY_MARGIN:
+            culprit = "K" if stiffness * dt * dt > 2.0 * damping * dt else "C"
             raise ScenarioError(
-                f"C[{i}]: VLF gains K = {k:g}, C = {c:g} are unstable at rate_hz = {rate:g} "
-                f"(K dt^2 + 2 C dt = {index:.2f}, must stay below {VLF_STABILITY_MARGIN:g}); "
+                f"{culprit}[{i}]: VLF gains K = {k:g}, C = {c:g} are unstable at rate_hz = {rate:g} "
+                f"(with the feedback, K dt^2 + 2 C dt = {index:.3f} must be below {VLF_STABILITY_MARGIN:g}); "
                 "lower them or raise rate_hz"
             )
 
@@ -246,10 +252,10 @@ def load_scenario(path: str | Path) -> Scenario:
                 if key in item
                 else getattr(previous, key)
             )
-        if i == 0:  # the first point's mode follows from its velocities; later ones carry over
-            default_mode = "walk" if any(values[k] != 0.0 for k in ("vx", "vy", "yaw_rate")) else "stand"
-        else:
-            default_mode = previous.mode
+        # mode, when not given: walk if this point (or, at t = 0, its defaults) asks for a
+        # velocity; otherwise carried over (the first point: stand)
+        asks_to_move = any(item.get(k, 0.0) != 0.0 for k in ("vx", "vy", "yaw_rate"))
+        default_mode = "walk" if asks_to_move else (previous.mode if i else "stand")
         mode = item.get("mode", default_mode)
         if mode not in MODES:
             raise ScenarioError(f"{where}.mode: must be 'walk' or 'stand', got {mode!r}")

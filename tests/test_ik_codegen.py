@@ -203,6 +203,7 @@ def test_compiled_loop_and_python_twin_agree_tick_by_tick(robot: RobotModel, nom
         ik.data.set_configuration(nominal_q)
     exits = set()
     knee = robot.joint_index("left_knee")
+    relaxed_ticks = 0
     for tick in range(1500):
         t = tick * 0.004
         targets = sway_targets(robot, t)
@@ -218,8 +219,11 @@ def test_compiled_loop_and_python_twin_agree_tick_by_tick(robot: RobotModel, nom
             results.append(ik.solve())
         assert results[0].status == results[1].status, tick
         assert results[0].iterations == results[1].iterations, tick
+        assert results[0].relaxed == results[1].relaxed, tick
+        relaxed_ticks += results[0].relaxed > 0
         np.testing.assert_allclose(twins[0].q, twins[1].q, atol=1e-9, err_msg=f"tick {tick}")
         assert twins[0].data.task_errors() == pytest.approx(twins[1].data.task_errors(), abs=1e-9)
         exits.add((str(results[0].status), results[0].iterations))
     assert {s for s, _ in exits} >= {"converged", "limited"}
     assert max(i for _, i in exits) >= 3 and min(i for _, i in exits) == 0
+    assert relaxed_ticks > 0  # the kicks made the acceleration limit give way, in both twins

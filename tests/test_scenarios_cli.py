@@ -73,6 +73,7 @@ def test_sim_toml_then_plot(tmp_path: Path) -> None:
         (("duration_s = 1.5", "duration_s = -1"), "duration_s"),
         (("d_z = 0.28", 'd_z = "high"'), "timeline[1].d_z"),
         (("d_z = 0.28", "d_z = 0.9"), "timeline[1].d_z"),
+        (("d_z = 0.28", "d_z = 0.05"), "timeline[1].d_z"),
         (("t = 1.0", "t = 0.0"), "timeline[1].t"),
         (('coupling = "vlf"', 'coupling = "spring"'), "coupling"),
         (("K = [300, 300, 300]", "K = [300, 300]"), "K"),
@@ -148,7 +149,8 @@ def test_paths_and_files_that_cannot_work_exit_2_with_one_line(tmp_path: Path) -
         (["sim", str(tmp_path), "--out", "x.mcap"], "is a directory"),
         (["sim", str(binary), "--out", "x.mcap"], "not a text"),
         (["sim", "fig6", "--C", "1000", "1000", "1000", "--out", "x.mcap"], "C[0]"),
-        (["sim", "fig6", "--rate", "10", "--out", "x.mcap"], "unstable at rate_hz = 10"),
+        (["sim", "fig6", "--rate", "10", "--out", "x.mcap"], "rate_hz: must be within [50.0, 2000.0] Hz"),
+        (["sim", "fig6", "--rate", "50", "--out", "x.mcap"], "unstable at rate_hz = 50"),
         (["plot", str(not_mcap), "--out", str(tmp_path / "figs")], "not a readable MCAP"),
         (["plot", str(not_mcap), "--out", str(a_file)], "not a directory"),
     ]
@@ -190,6 +192,8 @@ def test_timeline_fields_carry_over_including_mode(tmp_path: Path) -> None:
     modes = [p.mode for p in scenario.timeline]
     assert modes == ["walk", "stand", "stand"]  # the last point keeps 'stand'
     assert [p.vx for p in scenario.timeline] == [0.05, 0.05, 0.05]
+    path.write_text("duration_s = 3.0\n[[timeline]]\nt = 0.0\n[[timeline]]\nt = 1.0\nvx = 0.1\n")
+    assert [p.mode for p in load_scenario(path).timeline] == ["stand", "walk"]  # asked to move: walks
     path.write_text("duration_s = 1.0\n[[timeline]]\nt = 0.0\n[[timeline]]\nt = 2.0\n")
     with pytest.raises(ScenarioError, match=r"timeline\[1\]\.t: .*after the end"):
         load_scenario(path)

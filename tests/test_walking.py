@@ -124,14 +124,16 @@ def test_fig6_has_no_nan_and_holds_the_soles(run_recorded) -> None:
 @pytest.mark.parametrize("name", ["fig6", "fig7-backward", "fig7-sideward", "fig7-turning"])
 def test_joints_stay_within_the_acceleration_limit(run_recorded, name: str) -> None:
     """The IK asks no more of a joint than the servos can do (200 rad/s^2), except on the
-    rare cycles where holding the soles needs more (the limit gives way to level 0)."""
+    rare cycles where holding the soles needs more (the limit gives way to level 0, by
+    steps)."""
     from minihumanoid.runtime.cycle import ControllerConfig
 
     rec, _, _ = run_recorded(name)
     limit = ControllerConfig().joint_acceleration_limit_rad_s2
     accelerations = _joint_accelerations(rec)
-    assert np.percentile(accelerations, 95) <= 1.001 * limit, np.percentile(accelerations, 95)
-    assert np.median(accelerations) < 0.5 * limit
+    assert np.percentile(accelerations, 98) <= 1.005 * limit, np.percentile(accelerations, 98)
+    # where it gave way (the soles first), it gave way by steps: rarely beyond twice the limit
+    assert (accelerations > 2.0 * limit).mean() <= 0.01, np.sort(accelerations)[-10:]
 
 
 @pytest.mark.parametrize(

@@ -37,20 +37,26 @@ static void mh_run(const mh_call *c) {
     ((mh_kernel)c->fn)((const double **)c->arg, (double **)c->res, (mh_int *)c->iw, (double *)c->w, 0);
 }
 
-/* The per-solve box on the joints: limits, the step bound and, with the acceleration
- * limit, braking before bounds and |step - last step| <= a dt^2 (bounds win). */
-static void mh_joint_box(mh_ik_solver *s, int with_accel) {
+/* The largest step towards a bound at distance d that can still stop in time when the
+ * step may change by at most h = a dt^2 per solve: s + (s - h) + ... <= d. */
+static double mh_braking_step(double d, double h) {
+    return d > 0.0 ? h * (sqrt(0.25 + 2.0 * d / h) - 0.5) : 0.0;
+}
+
+/* The per-solve box on the joints: limits, the step bound and, with an acceleration
+ * step h = a dt^2 (0: none), braking before bounds and |step - last step| <= h
+ * (where both cannot hold, the bounds win). */
+static void mh_joint_box(mh_ik_solver *s, double h) {
     const double *joints = s->q_start;
     for (int j = 0; j < s->n_joints; ++j) {
         double q = joints[j], v = s->step_bound[j];
         double lo = fmax(q - v, s->q_lower[j]);
         double hi = fmin(q + v, s->q_upper[j]);
-        if (with_accel) {
-            /* brake before a bound: a step towards it at most sqrt(2 a d) dt */
-            lo = fmax(lo, q - sqrt(2.0 * s->accel_dt2 * fmax(q - s->q_lower[j], 0.0)));
-            hi = fmin(hi, q + sqrt(2.0 * s->accel_dt2 * fmax(s->q_upper[j] - q, 0.0)));
-            double alo = fmax(lo, q + s->last_motion[j] - s->accel_dt2);
-            double ahi = fmin(hi, q + s->last_motion[j] + s->accel_dt2);
+        if (h > 0.0) {
+            lo = fmax(lo, q - mh_braking_step(q - s->q_lower[j], h));
+            hi = fmin(hi, q + mh_braking_step(s->q_upper[j] - q, h));
+            double alo = fmax(lo, q + s->last_motion[j] - h);
+            double ahi = fmin(hi, q + s->last_motion[j] + h);
             if (alo <= ahi) { lo = alo; hi = ahi; }
         }
         s->joint_lo[j] = fmin(lo, q + v); /* a bound moved past the */
@@ -92,23 +98,29 @@ static int mh_iterate(mh_ik_solver *s, int budget, int *iterations, int *trouble
     return 0;
 }
 
+/* Acceleration limits tried in turn while the soles cannot be held within them: the
+ * limit gives way to level 0 gradually, and only last of all completely. */
+static const double mh_relax[] = {1.0, 2.0, 4.0, 8.0, 0.0};
+
 /* out[0] iterations (steps applied), out[1] numerical trouble, out[2] 1 if the final
- * residual is ik_errors' (the last step moved q), 0 if it is ik_step's. */
+ * residual is ik_errors' (the last step moved q), 0 if it is ik_step's, out[3] how many
+ * times the acceleration limit was relaxed. */
 int mh_ik_solve(mh_ik_solver *s, int *out) {
     for (int j = 0; j < s->n_joints; ++j) s->q_start[j] = s->q[7 + j];
     int with_accel = s->use_step_bound && s->accel_dt2 > 0.0;
-    if (s->use_step_bound) mh_joint_box(s, with_accel);
-    int iterations = 0, trouble = 0, from_errors = 0;
-    mh_iterate(s, s->max_iterations, &iterations, &trouble, &from_errors);
-    const double *final = from_errors ? s->error_stats : s->stats;
-    if (with_accel && !trouble && !(final[1] < s->feas_tol)) {
-        /* the acceleration limit gives way to the soles: again, within the step bound */
-        mh_joint_box(s, 0);
+    int iterations = 0, trouble = 0, from_errors = 0, relaxed = 0;
+    int passes = with_accel ? (int)(sizeof mh_relax / sizeof mh_relax[0]) : 1;
+    for (int pass = 0; pass < passes; ++pass) {
+        if (s->use_step_bound) mh_joint_box(s, with_accel ? mh_relax[pass] * s->accel_dt2 : 0.0);
         mh_iterate(s, s->max_iterations, &iterations, &trouble, &from_errors);
+        const double *final = from_errors ? s->error_stats : s->stats;
+        if (trouble || final[1] < s->feas_tol) break;
+        if (pass + 1 < passes) ++relaxed;
     }
     for (int j = 0; j < s->n_joints; ++j) s->last_motion[j] = s->q[7 + j] - s->q_start[j];
     out[0] = iterations;
     out[1] = trouble;
     out[2] = from_errors;
+    out[3] = relaxed;
     return 0;
 }

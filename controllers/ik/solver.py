@@ -45,6 +45,18 @@ def c_source() -> Path:
     return Path(str(resources.files("minihumanoid.controllers.ik") / "solve.c"))
 
 
+# Acceleration limits tried in turn while the soles cannot be held within them (0: none);
+# the same list as mh_relax in solve.c.
+ACCELERATION_RELAXATION = (1.0, 2.0, 4.0, 8.0, 0.0)
+
+
+def _braking_step(distance: np.ndarray, h: float) -> np.ndarray:
+    """The largest step towards a bound ``distance`` away that can still stop in time when
+    the step may change by at most h per solve: s + (s - h) + ... <= d."""
+    d = np.maximum(distance, 0.0)
+    return np.where(d > 0.0, h * (np.sqrt(0.25 + 2.0 * d / h) - 0.5), 0.0)
+
+
 class _Call(ctypes.Structure):
     _fields_ = [(name, ctypes.c_void_p) for name in ("fn", "arg", "res", "iw", "w")]
 
@@ -94,8 +106,9 @@ class IkOptions:
     # start). None: iterate until the step vanishes (single solves).
     carry_over_step: float | None = None
     # With the step bound: |dq_k - dq_{k-1}| <= a dt^2 per solve, and braking before each
-    # bound (a step towards it at most sqrt(2 a d) dt), so joints never stop dead or
-    # reverse at full speed. None: off. The bounds win where both cannot hold.
+    # bound, so joints never stop dead or reverse at full speed. None: off. The bounds win
+    # where both cannot hold; the soles too: the limit is relaxed (x2, x4, x8, then off)
+    # while level 0 cannot be met within it.
     acceleration_limit_rad_s2: float | None = None
 
     def __post_init__(self) -> None:
@@ -128,6 +141,7 @@ class IkResult:
     solve_us: float
     level0_error: float  # max |e| over level-0 rows at the returned q
     lower_error: float  # max |e| over lower-level rows at the returned q
+    relaxed: int = 0  # times the acceleration limit gave way to the soles in this solve
 
 
 class IkData:
@@ -196,7 +210,7 @@ class IkData:
         self._c_solve = self._c_solver = None
         if solver.lib is not None:
             self._c_solver, self._c_solve = self._compiled_loop(solver)
-        self._c_out = (ctypes.c_int * 3)()
+        self._c_out = (ctypes.c_int * 4)()
 
     def _compiled_loop(self, solver: IkSolver) -> tuple[_CSolver, object]:
         opts, problem = solver.options, solver.problem
@@ -402,13 +416,13 @@ class IkSolver:
         if data.use_compiled_loop:
             out = data._c_out
             data._c_solve(ctypes.addressof(data._c_solver), ctypes.addressof(out))
-            iterations, trouble = out[0], bool(out[1])
+            iterations, trouble, relaxed = out[0], bool(out[1]), out[3]
             if out[2]:
                 data.residual_at_q, stats = data._errors.outputs[0], data.error_stats
             else:
                 data.residual_at_q, stats = data.residual, data.stats
         else:
-            iterations, trouble, stats = self._solve_python(data)
+            iterations, trouble, stats, relaxed = self._solve_python(data)
         level0, lower = float(stats[1]), float(stats[2])
         if trouble or not (math.isfinite(level0) and math.isfinite(lower)):
             data.reset_multipliers()
@@ -421,38 +435,39 @@ class IkSolver:
             status = IkStatus.CONVERGED
         data.last_status = status
         solve_us = (time.perf_counter_ns() - started) * 1e-3
-        return IkResult(status, iterations, solve_us, level0, lower)
+        return IkResult(status, iterations, solve_us, level0, lower, relaxed)
 
-    def _solve_python(self, data: IkData) -> tuple[int, bool, np.ndarray]:
+    def _solve_python(self, data: IkData) -> tuple[int, bool, np.ndarray, int]:
         """The solve in Python (no compiler, or to check solve.c, its twin)."""
         opts = self.options
         np.copyto(data.q_start, data.q[7:])
-        with_accel = opts.acceleration_step_rad > 0.0
-        if opts.step_bound_dt_s is not None:
-            self._joint_box(data, with_accel)
-        iterations, trouble, stats = self._iterate_python(data, opts.max_iterations)
-        if with_accel and not trouble and not stats[1] < opts.feasibility_tolerance:
-            # the acceleration limit gives way to the soles: again, within the step bound
-            self._joint_box(data, False)
+        accel = opts.acceleration_step_rad
+        relaxations = ACCELERATION_RELAXATION if accel > 0.0 else (0.0,)
+        iterations, relaxed = 0, 0
+        for index, factor in enumerate(relaxations):
+            if opts.step_bound_dt_s is not None:
+                self._joint_box(data, factor * accel)
             more, trouble, stats = self._iterate_python(data, opts.max_iterations)
             iterations += more
+            if trouble or stats[1] < opts.feasibility_tolerance:
+                break
+            if index + 1 < len(relaxations):
+                relaxed += 1  # the soles cannot be held within it: the limit gives way, gradually
         np.subtract(data.q[7:], data.q_start, out=data.last_motion)
-        return iterations, trouble, stats
+        return iterations, trouble, stats, relaxed
 
-    def _joint_box(self, data: IkData, with_accel: bool) -> None:
+    def _joint_box(self, data: IkData, accel_step: float) -> None:
         """The per-solve box: limits, the step bound |q_end - q_start| <= v_max dt and, with
-        the acceleration limit, braking before bounds and |step - last step| <= a dt^2."""
+        an acceleration step h = a dt^2 > 0, braking before bounds and |step - last| <= h."""
         joints, bound = data.q_start, data.step_bound
         lower, upper = data.q_lower_rad, data.q_upper_rad
         lo = np.maximum(joints - bound, lower)
         hi = np.minimum(joints + bound, upper)
-        if with_accel:
-            accel = self.options.acceleration_step_rad
-            # brake before a bound: a step towards it at most sqrt(2 a d) dt
-            lo = np.maximum(lo, joints - np.sqrt(2.0 * accel * np.maximum(joints - lower, 0.0)))
-            hi = np.minimum(hi, joints + np.sqrt(2.0 * accel * np.maximum(upper - joints, 0.0)))
-            alo = np.maximum(lo, joints + data.last_motion - accel)
-            ahi = np.minimum(hi, joints + data.last_motion + accel)
+        if accel_step > 0.0:
+            lo = np.maximum(lo, joints - _braking_step(joints - lower, accel_step))
+            hi = np.minimum(hi, joints + _braking_step(upper - joints, accel_step))
+            alo = np.maximum(lo, joints + data.last_motion - accel_step)
+            ahi = np.minimum(hi, joints + data.last_motion + accel_step)
             room = alo <= ahi  # where both cannot hold, the bounds win
             lo, hi = np.where(room, alo, lo), np.where(room, ahi, hi)
         # a bound moved past the joint: go there at full speed
