@@ -10,8 +10,10 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from minihumanoid import __version__
 
@@ -41,6 +43,25 @@ def positive_float(text: str) -> float:
     if value <= 0.0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
     return value
+
+
+def bounded_float(limit: float) -> Callable[[str], float]:
+    """argparse type: a finite float within +-limit."""
+
+    def parse(text: str) -> float:
+        value = finite_float(text)
+        if abs(value) > limit:
+            raise argparse.ArgumentTypeError(f"must be within +-{limit:g}, got {text!r}")
+        return value
+
+    return parse
+
+
+def robot_name(text: str) -> str:
+    """argparse type: a name usable in topic names and Zenoh keys."""
+    if not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", text):
+        raise argparse.ArgumentTypeError(f"must be 1-64 letters, digits, '_' or '-', got {text!r}")
+    return text
 
 
 def positive_int(text: str) -> int:
@@ -74,6 +95,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(Exception):
+    """SIGTERM: unwind like Ctrl-C, so open recordings are finished and stay readable."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise Terminated
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script."""
     parser = build_parser()
@@ -83,10 +112,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.handler(args) or 0)
     except BrokenPipeError:  # e.g. piped into head
         return 0
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{parser.prog}: interrupted\n")
+        return 130
+    except Terminated:
+        sys.stderr.write(f"{parser.prog}: terminated\n")
+        return 143
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ plotted (what ``make demo`` runs)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -20,6 +21,9 @@ def run(args: argparse.Namespace) -> int:
     from minihumanoid.sim.scenarios import BUILTIN
 
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        sys.stderr.write(f"minihumanoid demo: error: --out {out}: exists and is not a directory\n")
+        return 2
     scenario = BUILTIN["fig6"]
     recording = out / "fig6.mcap"
     summary = run_scenario(scenario, recording, progress=terminal_progress(scenario.name))

@@ -10,9 +10,16 @@ from __future__ import annotations
 import argparse
 import json
 
-from minihumanoid.runtime.cli import finite_float, positive_float
+from minihumanoid.runtime.cli import bounded_float, positive_float
 
 SINGLE_SOLVE_ITERATIONS = 100
+
+
+def _stance_width(text: str) -> float:
+    value = positive_float(text)
+    if value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be at most 1 m, got {text!r}")
+    return value
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -20,14 +27,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--com",
         nargs=3,
-        type=finite_float,
+        type=bounded_float(10.0),
         required=True,
         metavar=("X", "Y", "Z"),
         help="COM target (m) in the stance frame",
     )
     p.add_argument(
         "--stance-width",
-        type=positive_float,
+        type=_stance_width,
         default=None,
         metavar="W",
         help="distance between the sole centres (m); default: the model's nominal stance",

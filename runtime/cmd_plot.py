@@ -17,9 +17,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import struct
 
+    import msgspec
     from mcap.exceptions import McapError
 
-    from minihumanoid.runtime.plots import write_figures  # matplotlib: only when plotting
+    from minihumanoid.runtime.plots import draw_figures  # matplotlib: only when plotting
+    from minihumanoid.runtime.telemetry.recording import read_recording
 
     prog = "minihumanoid plot"
     path, out = Path(args.recording), Path(args.out)
@@ -30,15 +32,17 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{prog}: error: --out {out}: exists and is not a directory\n")
         return 2
     try:
-        written = write_figures(path, out)
-    except (McapError, struct.error, EOFError) as exc:
+        recording = read_recording(path)
+    except (McapError, struct.error, EOFError, OSError, ValueError, KeyError, msgspec.DecodeError) as exc:
         sys.stderr.write(f"{prog}: error: {path}: not a readable MCAP recording ({type(exc).__name__})\n")
         return 2
-    except (ValueError, KeyError) as exc:
+    try:
+        written = draw_figures(recording, out)
+    except (ValueError, KeyError, IndexError) as exc:
         sys.stderr.write(f"{prog}: error: {path}: {exc}\n")
         return 2
     except OSError as exc:
-        sys.stderr.write(f"{prog}: error: {exc.filename or out}: {exc.strerror or exc}\n")
+        sys.stderr.write(f"{prog}: error: --out {out}: {exc.strerror or exc}\n")
         return 2
     for figure in written:
         print(figure)

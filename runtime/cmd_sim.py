@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from minihumanoid.controllers.com_zmp import COUPLING_MODES
-from minihumanoid.runtime.cli import finite_float, positive_float
+from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
 EXIT_FAULT = 3  # the run stopped early on a fault (e.g. coupling none at the limit)
@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--C", nargs=3, type=finite_float, metavar=("CX", "CY", "CZ"), help="VLF damping (s^-1)")
     p.add_argument("--rate", type=positive_float, metavar="HZ", help="control rate (default: the scenario's)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="simulated seconds")
-    p.add_argument("--robot", default="minihumanoid", help="robot name in the topic names")
+    p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name in the topic names")
     p.add_argument("--out", metavar="RUN.mcap", help="recording to write")
     p.set_defaults(handler=run)
 
@@ -59,15 +59,23 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
-    problem = writable_output(Path(args.out))
+    out = Path(args.out)
+    if scenario.source != "built-in" and out.resolve() == Path(scenario.source).resolve():
+        sys.stderr.write(f"{prog}: error: --out {args.out}: is the scenario file itself\n")
+        return 2
+    problem = writable_output(out)
     if problem:
         sys.stderr.write(f"{prog}: error: --out {args.out}: {problem}\n")
         return 2
     from minihumanoid.runtime.lockstep import run_scenario, terminal_progress  # heavy: after the checks
 
-    summary = run_scenario(
-        scenario, args.out, robot_name=args.robot, progress=terminal_progress(scenario.name)
-    )
+    try:
+        summary = run_scenario(
+            scenario, out, robot_name=args.robot, progress=terminal_progress(scenario.name)
+        )
+    except OSError as exc:  # e.g. the disk filled up while recording
+        sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")
+        return 2
     print_summary(summary)
     return EXIT_FAULT if summary.fault else 0
 

@@ -174,9 +174,11 @@ def run_cycle(ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int) -
     com_target = com.state.position_m if fault is None else estimate.com.position_m
     ik_result, q_ref = solve_ik(ctrl, gait, com_target)
     safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
+    base = q_ref[:7]
     if fault is not None:  # nothing new is sent on a fault: the last command holds
         safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
-    io.write(safe.q_cmd, q_ref[:7])  # CAN tx (servo targets)
+        base = measurement.q[:7]
+    io.write(safe.q_cmd, base)  # CAN tx (servo targets)
     ctrl.state = ControllerState(
         gait=gait_advance(ctrl.state.gait, gait, command, ctrl.config.gait, dt),
         model=com.state,

@@ -116,9 +116,13 @@ def _limits(rec: Recording) -> tuple[float, float] | None:
 
 def write_figures(recording_path: str | Path, out_dir: str | Path) -> list[Path]:
     """Write the PNGs for a recording into ``out_dir``; returns their paths."""
-    rec = read_recording(recording_path)
+    return draw_figures(read_recording(recording_path), out_dir)
+
+
+def draw_figures(rec: Recording, out_dir: str | Path) -> list[Path]:
+    """Write the PNGs for a recording that has been read; returns their paths."""
     if "com" not in rec.messages or "joints" not in rec.messages:
-        raise ValueError(f"{recording_path}: no com/joints telemetry to plot")
+        raise ValueError("no com/joints telemetry to plot")
     s = _series(rec)
     limits = _limits(rec)
     out = Path(out_dir)

@@ -18,9 +18,12 @@ from minihumanoid.controllers.whole_body_ik import (
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Compiled IK libraries go to a cache of the test session's own unless one is given
-    (``make test`` gives .venv/cache), never to the user's ~/.cache."""
-    os.environ.setdefault("MINIHUMANOID_CACHE_DIR", tempfile.mkdtemp(prefix="minihumanoid-cache-"))
+    """Compiled IK libraries go to a test cache unless one is given (``make test`` gives
+    .venv/cache), never to the user's ~/.cache; entries are keyed by their code, so the
+    cache is safe to share between runs."""
+    os.environ.setdefault(
+        "MINIHUMANOID_CACHE_DIR", os.path.join(tempfile.gettempdir(), "minihumanoid-test-cache")
+    )
 
 
 @pytest.fixture(scope="session")

@@ -199,3 +199,52 @@ def test_timeline_fields_carry_over_including_mode(tmp_path: Path) -> None:
         load_scenario(path)
     path.write_text("duration_s = 1.0\n[[timeline]]\nt = 0.0\n")
     assert load_scenario(path).timeline[0].mode == "stand"  # no velocity at the first point
+
+
+def test_more_arguments_that_cannot_work(tmp_path: Path) -> None:
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(GOOD)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    cases = [
+        (["sim", str(scenario), "--out", str(scenario)], "is the scenario file itself"),
+        (["sim", "fig6", "--robot", "a/b c", "--out", "x.mcap"], "--robot"),
+        (["sim", "fig6", "--robot", "", "--out", "x.mcap"], "--robot"),
+        (["demo", "--out", str(a_file)], "not a directory"),
+        (["ik", "--com", "1e300", "0", "0.25"], "must be within"),
+        (["ik", "--com", "0", "0", "0.25", "--stance-width", "1e308"], "at most 1 m"),
+    ]
+    if Path("/dev/full").exists():
+        cases.append((["sim", "fig6", "--duration", "1", "--out", "/dev/full"], "No space left"))
+    for args, message in cases:
+        proc = run_cli(*args)
+        assert proc.returncode == 2, (args, proc.returncode, proc.stderr[-400:])
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], (args, proc.stderr)
+    assert scenario.read_text() == GOOD  # never overwritten
+
+
+def test_sigterm_stops_a_run_and_leaves_a_readable_recording(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import time
+
+    from minihumanoid.runtime.telemetry.recording import read_recording
+    from tests.helpers import cli
+
+    out = tmp_path / "long.mcap"
+    proc = subprocess.Popen(
+        [*cli(), "sim", "fig6", "--duration", "600", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+        time.sleep(0.2)  # until the run is well under way
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 143, stderr
+    assert "terminated" in stderr and "Traceback" not in stderr
+    rec = read_recording(out)  # finished properly: summary and index written
+    assert len(rec.messages["com"]) > 100
