@@ -16,7 +16,6 @@ from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import (
     WholeBodyIk,
-    com_height_range_m,
     nominal_stance_q,
     solve_to_rest,
 )
@@ -77,7 +76,6 @@ def run_scenario(
     """Run ``scenario`` in the kinematic simulation and record it to ``out`` (MCAP)."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
-    low_m, high_m = com_height_range_m(robot)
     config = controller_config(scenario)
     dt = config.dt_s
     q0 = _start_configuration(robot, scenario)
@@ -102,7 +100,7 @@ def run_scenario(
                 "robot": robot_name,
                 "dynamics": scenario.dynamics,
                 "version": __version__,
-                "com_height_range_m": json.dumps([low_m, high_m]),
+                "com_height_range_m": json.dumps([float(h) for h in config.gait.planning_height_m]),
                 "mass_kg": repr(robot.mass_kg),
             },
         )

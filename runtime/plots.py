@@ -86,6 +86,20 @@ def _panel_knees(ax: plt.Axes, s: dict[str, np.ndarray]) -> None:
     ax.set_ylabel("knee angle (rad)")
 
 
+def _finish(
+    fig: plt.Figure, ax: plt.Axes, xlabel: str, ylabel: str | None, title: str, ncol: int = 1
+) -> plt.Figure:
+    """The finish every single-panel figure shares: labels, grid, legend, title, layout."""
+    ax.set_xlabel(xlabel)
+    if ylabel is not None:
+        ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=ncol)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
 def _mark_events(axes: list, rec: Recording) -> None:
     """Command changes as thin vertical lines; a fault (the run stopped) in red."""
     for event in rec.messages.get("events", []):
@@ -162,12 +176,7 @@ def draw_figures(rec: Recording, out_dir: str | Path) -> list[Path]:
         fig, ax = plt.subplots(figsize=(10, 3.6))
         draw(ax)
         _mark_events([ax], rec)
-        ax.set_xlabel("time (s)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, ncol=3)
-        ax.set_title(_title(rec), fontsize=9)
-        fig.tight_layout()
-        save(fig, name)
+        save(_finish(fig, ax, "time (s)", None, _title(rec), ncol=3), name)
 
     fig, ax = plt.subplots(figsize=(10, 3.8))
     for key in ("desired", "ref", "actual"):
@@ -175,13 +184,10 @@ def draw_figures(rec: Recording, out_dir: str | Path) -> list[Path]:
     if limits is not None:
         for value in limits:
             ax.axhline(value, color="k", linewidth=0.8, linestyle="-.", alpha=0.6)
-    ax.set_xlabel("forward position x (m)")
-    ax.set_ylabel("COM height z (m)")
-    ax.set_title("sagittal path — " + _title(rec), fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save(fig, "sagittal.png")
+    save(
+        _finish(fig, ax, "forward position x (m)", "COM height z (m)", "sagittal path — " + _title(rec)),
+        "sagittal.png",
+    )
 
     fig, ax = plt.subplots(figsize=(7, 7))
     for side in ("left", "right"):
@@ -190,11 +196,5 @@ def draw_figures(rec: Recording, out_dir: str | Path) -> list[Path]:
     for key in ("desired", "ref", "actual"):
         ax.plot(s[key][:, 0], s[key][:, 1], **STYLE[key])
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("ground path — " + _title(rec), fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save(fig, "xy_path.png")
+    save(_finish(fig, ax, "x (m)", "y (m)", "ground path — " + _title(rec)), "xy_path.png")
     return written

@@ -15,7 +15,7 @@ import msgspec
 from mcap.writer import CompressionType, Writer
 
 from minihumanoid import __version__
-from minihumanoid.runtime.telemetry.types import TOPICS, channel_topic, schema_of, topic_of_message
+from minihumanoid.runtime.telemetry.types import TOPICS, channel_topic, schema_of
 
 DEFAULT_CHUNK_BYTES = 128 * 1024
 
@@ -49,7 +49,7 @@ class McapRecorder:
         """Record one telemetry struct at controller time ``log_time_ns``."""
         channel = self._channels.get(type(message))
         if channel is None:
-            raise TypeError(f"not a telemetry struct: {topic_of_message(message)}")
+            raise TypeError(f"{type(message).__name__} is not a telemetry struct")
         self._sequence[channel] += 1
         self._writer.add_message(
             channel_id=channel,

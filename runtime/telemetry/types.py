@@ -111,10 +111,3 @@ def schema_of(topic: str) -> dict:
 def channel_topic(robot: str, topic: str) -> str:
     """MCAP channel topic of a telemetry topic."""
     return f"/minihumanoid/{robot}/telemetry/{topic}"
-
-
-def topic_of_message(message: msgspec.Struct) -> str:
-    for name, struct in TOPICS.items():
-        if type(message) is struct:
-            return name
-    raise TypeError(f"{type(message).__name__} is not a telemetry struct")
