@@ -76,7 +76,7 @@ def positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from minihumanoid.runtime import cmd_bench, cmd_demo, cmd_ik, cmd_model, cmd_plot, cmd_sim
+    from minihumanoid.runtime import cmd_bench, cmd_demo, cmd_ik, cmd_model, cmd_plot, cmd_report, cmd_sim
 
     parser = OneLineErrorParser(
         prog="minihumanoid",
@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_demo.add_parser(sub)
     cmd_sim.add_parser(sub)
     cmd_plot.add_parser(sub)
+    cmd_report.add_parser(sub)
     cmd_model.add_parser(sub)
     cmd_ik.add_parser(sub)
     cmd_bench.add_parser(sub)

@@ -14,27 +14,39 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def open_recording(prog: str, path: Path):  # noqa: ANN201 (a Recording, or None)
+    """Read a recording, or write one line on stderr and return None."""
     import struct
 
     import msgspec
     from mcap.exceptions import McapError
 
-    from minihumanoid.runtime.plots import draw_figures  # matplotlib: only when plotting
     from minihumanoid.runtime.telemetry.recording import read_recording
 
-    prog = "minihumanoid plot"
-    path, out = Path(args.recording), Path(args.out)
     if not path.is_file():
         sys.stderr.write(f"{prog}: error: no such recording: {path}\n")
-        return 2
-    if out.exists() and not out.is_dir():
-        sys.stderr.write(f"{prog}: error: --out {out}: exists and is not a directory\n")
-        return 2
+        return None
     try:
         recording = read_recording(path)
     except (McapError, struct.error, EOFError, OSError, ValueError, KeyError, msgspec.DecodeError) as exc:
         sys.stderr.write(f"{prog}: error: {path}: not a readable MCAP recording ({type(exc).__name__})\n")
+        return None
+    if "com" not in recording.messages or "joints" not in recording.messages:
+        sys.stderr.write(f"{prog}: error: {path}: no com/joints telemetry in it\n")
+        return None
+    return recording
+
+
+def run(args: argparse.Namespace) -> int:
+    from minihumanoid.runtime.plots import draw_figures  # matplotlib: only when plotting
+
+    prog = "minihumanoid plot"
+    path, out = Path(args.recording), Path(args.out)
+    if out.exists() and not out.is_dir():
+        sys.stderr.write(f"{prog}: error: --out {out}: exists and is not a directory\n")
+        return 2
+    recording = open_recording(prog, path)
+    if recording is None:
         return 2
     try:
         written = draw_figures(recording, out)

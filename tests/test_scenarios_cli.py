@@ -248,3 +248,25 @@ def test_sigterm_stops_a_run_and_leaves_a_readable_recording(tmp_path: Path) -> 
     assert "terminated" in stderr and "Traceback" not in stderr
     rec = read_recording(out)  # finished properly: summary and index written
     assert len(rec.messages["com"]) > 100
+
+
+def test_report_prints_the_figures_of_a_run(run_recorded, tmp_path: Path) -> None:
+    import json
+
+    rec, _, path = run_recorded("fig6")
+    proc = run_cli("report", str(path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert [p["d_z_m"] for p in report["phases"]] == [0.26, 0.30, 0.20, 0.26]
+    upper = report["phases"][1]
+    assert upper["knee_min_rad"] <= 0.02 and upper["com_z_actual_m"][1] > 0.29
+    assert report["ik_status_cycles"]["infeasible"] == 0
+    assert report["gap_max_m"] < 0.03 and report["displacement_m"][0] > 0.85
+    com = rec.column("com", "actual")
+    assert report["displacement_m"][0] == float(com[-1, 0] - com[0, 0])  # computed from the recording
+    text = run_cli("report", str(path))
+    assert text.returncode == 0 and "phase (s)" in text.stdout and "soles" in text.stdout
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("nope")
+    proc = run_cli("report", str(bad))
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
