@@ -128,3 +128,27 @@ def test_fault_specs_are_checked():
     ]:
         with pytest.raises(ValueError, match=message):
             parse_fault(bad)
+
+
+def test_fig8_walks_through_the_rise_to_the_height_limit(tmp_path):
+    """K = 300: the whole body walks forward and rises to the limit with stretched knees
+    (the first 4 s of fig8: the height step comes at 2 s)."""
+    from dataclasses import replace
+
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    summary = run_scenario(replace(BUILTIN["fig8"], duration_s=4.0), tmp_path / "fig8.mcap")
+    assert summary.fault is None
+    rec = read_recording(tmp_path / "fig8.mcap")
+    n = len(rec.column("com", "t"))  # the ground truth after the walk is the safe stop's
+    t, com = rec.column("sim", "t")[:n], rec.column("sim", "com")[:n]
+    quat = rec.column("sim", "base_quat_xyzw")[:n]
+    assert (1 - 2 * (quat[:, 0] ** 2 + quat[:, 1] ** 2) > np.cos(0.5)).all()
+    advance_m = com[-1, 0] - com[0, 0]
+    assert 0.2 < advance_m < 0.45, advance_m  # 0.1 m/s commanded for ~3.5 s of walking
+    risen = com[t > 3.0, 2]
+    # at the reach limit (~0.29 m, dipping as each swing knee bends), not the 0.30 m asked
+    assert risen.mean() > 0.285 and risen.min() > 0.265 and risen.max() < 0.295, risen
+    q, joint_t = rec.column("joints", "q"), rec.column("joints", "t")
+    knees = q[joint_t > 3.0][:, [3, 9]]
+    assert knees.min(axis=0).max() < 0.05  # each stance knee stretched at some point
