@@ -173,6 +173,16 @@ def nominal_stance_q(ik: WholeBodyIk, stance_width_m: float | None = None) -> np
     return ik.q.copy()
 
 
+def stance_configuration(robot: RobotModel, com_height_m: float) -> np.ndarray:
+    """Standing at the nominal stance with the COM ``com_height_m`` above its centre (the
+    start of a walk)."""
+    ik = WholeBodyIk(robot)
+    nominal_stance_q(ik)
+    ik.set_com(np.array([0.0, 0.0, com_height_m]))
+    solve_to_rest(ik)
+    return ik.q.copy()
+
+
 def com_height_range_m(robot: RobotModel, stance_width_m: float | None = None) -> tuple[float, float]:
     """Lowest and highest COM height reachable with both soles flat at the stance and the
     torso upright, the COM above the stance centre (straight knees give the highest)."""

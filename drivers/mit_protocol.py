@@ -383,7 +383,7 @@ def special_frame_name(data: bytes) -> str | None:
 
 def special_frame_mask(raw: np.ndarray) -> np.ndarray:
     """(n, 8) uint8 frames -> bool (n,): which rows are special frames."""
-    return np.isin(_words_from_frames(raw), _SPECIAL_WORDS)
+    return (_words_from_frames(raw)[:, None] == _SPECIAL_WORDS).any(axis=1)  # 4 words: no np.isin
 
 
 def _check_dlc(data: bytes, what: str) -> None:

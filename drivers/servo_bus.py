@@ -83,8 +83,9 @@ class ServoBus:
         self._index_of_master = {a.master_id: i for i, a in enumerate(self.actuators)}
         self._id_nibble = np.array([a.servo_id & 0x0F for a in self.actuators])
         self._command_ids = frozenset(a.servo_id for a in self.actuators)
-        self._known_states = np.array(sorted(STATE_NAMES))
-        self._error_states = np.array(sorted(ERROR_STATES))
+        # lookup tables over the 4-bit state code (np.isin costs ~50 us a call)
+        self._known_state = np.isin(np.arange(16), sorted(STATE_NAMES))
+        self._error_state = np.isin(np.arange(16), sorted(ERROR_STATES))
         lower = np.array([a.direction * a.lower_rad + a.offset_rad for a in self.actuators])
         upper = np.array([a.direction * a.upper_rad + a.offset_rad for a in self.actuators])
         self._p_low = np.minimum(lower, upper) - RANGE_MARGIN_RAD
@@ -117,6 +118,7 @@ class ServoBus:
         self.expect_enabled = False  # a disabled reply is then a fault
 
         self._awaiting = np.zeros(n, dtype=bool)
+        self._imu_since_collect = False
         self._raw = np.zeros((n, 8), dtype=np.uint8)
         self._malformed_this_cycle = 0
         self._flood_cycles = 0
@@ -165,7 +167,7 @@ class ServoBus:
             message = self._recv(0.0)
             if message is None:
                 return
-            self._classify(message, after_deadline=True)
+            self._imu_since_collect |= self._classify(message, after_deadline=True)
 
     # ---- receive --------------------------------------------------------------------
     def collect(self, deadline_s: float | None) -> None:
@@ -173,10 +175,12 @@ class ServoBus:
         (``None``: only what has already arrived), then account for the cycle."""
         self.fresh[:] = False
         self._malformed_this_cycle = 0
-        got_imu = False
+        got_imu = self._imu_since_collect  # a sample completed while draining before the send
+        self._imu_since_collect = False
         while True:
             timeout = 0.0 if deadline_s is None else max(deadline_s - time.monotonic(), 0.0)
-            waiting = self._awaiting.any() or (self._imu is not None and not got_imu)
+            # the IMU streams at its own phase: its latest sample is taken, never waited for
+            waiting = self._awaiting.any()
             if not waiting and deadline_s is not None:
                 timeout = 0.0  # all in: only drain what is already queued
             message = self._recv(timeout)
@@ -245,7 +249,7 @@ class ServoBus:
         # one check per reason over all servos; a reply failing one is not believed
         for reason, bad in (
             ("id_mismatch", nibble != self._id_nibble),
-            ("state", ~np.isin(state, self._known_states)),
+            ("state", ~self._known_state[state & 0xF]),
             ("range", (p < self._p_low) | (p > self._p_high)),
         ):
             for i in np.flatnonzero(self.fresh & bad):
@@ -268,7 +272,7 @@ class ServoBus:
         self.silent_cycles[~self.fresh] += 1
         policy = self.policy
         silent = self.silent_cycles >= policy.silent_fault_cycles
-        error = self.fresh & np.isin(self.state, self._error_states)
+        error = self.fresh & self._error_state[self.state & 0xF]
         disabled = self.fresh & (self.state == STATE_DISABLED) & self.expect_enabled
         for i in np.flatnonzero((silent | error | disabled) & ~self._faulted_servo):  # rare: a Python loop
             if silent[i]:

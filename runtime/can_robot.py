@@ -11,15 +11,25 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.drivers.actuators import ActuatorTable, load_actuator_table
 from minihumanoid.drivers.mit_protocol import DISABLE, ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver
 
 IDENTITY_XYZW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def robot_actuator_table(robot: RobotModel, path: str | Path | None = None) -> ActuatorTable:
+    """An actuator table (default: the packaged one) resolved against the robot's joints
+    and limits."""
+    return load_actuator_table(path).resolve(
+        robot.joint_names, robot.q_lower_rad, robot.q_upper_rad, robot.effort_limit_nm
+    )
 
 
 class CanRobot:

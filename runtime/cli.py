@@ -79,11 +79,15 @@ def build_parser() -> argparse.ArgumentParser:
     from minihumanoid.runtime import (
         cmd_bench,
         cmd_can,
+        cmd_cmd,
         cmd_demo,
+        cmd_hil,
         cmd_ik,
         cmd_model,
         cmd_plot,
+        cmd_record,
         cmd_report,
+        cmd_run,
         cmd_sim,
     )
 
@@ -104,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_ik.add_parser(sub)
     cmd_bench.add_parser(sub)
     cmd_can.add_parser(sub)
+    cmd_run.add_parser(sub)
+    cmd_hil.add_parser(sub)
+    cmd_record.add_parser(sub)
+    cmd_cmd.add_parser(sub)
     return parser
 
 

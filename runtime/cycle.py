@@ -171,14 +171,30 @@ def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) ->
     return result, ik.q.copy()
 
 
-def run_cycle(ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int) -> CycleRecord:
-    """One control period, DESIGN §2 in order; advances ``ctrl.state``."""
-    started = time.perf_counter_ns()
+PHASES = ("read", "estimate", "control", "ik", "write")  # run_cycle's steps, timed by ``marks``
+
+
+def run_cycle(
+    ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int, marks: np.ndarray | None = None
+) -> CycleRecord:
+    """One control period, DESIGN §2 in order; advances ``ctrl.state``. ``marks`` (int64,
+    len(PHASES) + 1), when given, receives ``perf_counter_ns`` at the start and after each
+    phase."""
+    clock = time.perf_counter_ns
+    started = clock()
+    if marks is not None:
+        marks[0] = started
     dt = ctrl.config.dt_s
     measurement = io.read()  # CAN rx (servo replies, IMU)
+    if marks is not None:
+        marks[1] = clock()
     estimate = estimate_state(ctrl, measurement)
+    if marks is not None:
+        marks[2] = clock()
     gait = plan_gait(ctrl, command)
     com = step_com_model(ctrl, estimate, gait)  # (7)-(9), (10)(11), (13)(14), integrate
+    if marks is not None:
+        marks[3] = clock()
     fault = model_divergence(com.state.position_m, estimate.com.position_m)
     # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
     com_target = com.state.position_m if fault is None else estimate.com.position_m
@@ -188,7 +204,11 @@ def run_cycle(ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int) -
     if fault is not None:  # nothing new is sent on a fault: the last command holds
         safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
         base = measurement.q[:7]
+    if marks is not None:
+        marks[4] = clock()
     io.write(safe.q_cmd, base)  # CAN tx (servo targets)
+    if marks is not None:
+        marks[5] = clock()
     ctrl.state = ControllerState(
         gait=gait_advance(ctrl.state.gait, gait, command, ctrl.config.gait, dt),
         model=com.state,

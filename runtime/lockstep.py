@@ -10,15 +10,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-
 from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
-from minihumanoid.controllers.whole_body_ik import (
-    WholeBodyIk,
-    nominal_stance_q,
-    solve_to_rest,
-)
+from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
@@ -61,16 +55,6 @@ def controller_config(scenario: Scenario) -> ControllerConfig:
     )
 
 
-def _start_configuration(robot: RobotModel, scenario: Scenario) -> np.ndarray:
-    """Standing at the nominal stance with the COM at the first commanded height."""
-    ik = WholeBodyIk(robot)
-    nominal_stance_q(ik)
-    first = scenario.timeline[0]
-    ik.set_com(np.array([0.0, 0.0, first.d_z]))
-    solve_to_rest(ik)
-    return ik.q.copy()
-
-
 def run_scenario(
     scenario: Scenario,
     out: str | Path,
@@ -86,7 +70,7 @@ def run_scenario(
     robot = robot or default_robot_model()
     config = controller_config(scenario)
     dt = config.dt_s
-    q0 = _start_configuration(robot, scenario)
+    q0 = stance_configuration(robot, scenario.timeline[0].d_z)
     controller = Controller(robot, config, q0)
     config = controller.config  # resolved (the gait's planning heights from the robot)
     plant = None

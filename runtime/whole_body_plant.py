@@ -17,11 +17,11 @@ import msgspec
 import numpy as np
 
 from minihumanoid.controllers.robot_model import RobotModel
-from minihumanoid.drivers.actuators import ActuatorTable, load_actuator_table
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
-from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos
-from minihumanoid.runtime.telemetry.types import CanBus, Sim
+from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
+from minihumanoid.runtime.telemetry.frames import can_bus_messages
+from minihumanoid.runtime.telemetry.types import Sim
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.whole_body import WholeBodySim, virtual_bus_settings
 
@@ -33,13 +33,6 @@ FALL_HEIGHT_M = 0.2  # pelvis height below which the robot has fallen
 class PlantOptions:
     ramp_s: float = 0.3  # gains ramp in (enable) and out (safe stop)
     settle_s: float = 0.3  # released from the gantry, standing, before the walk starts
-
-
-def robot_actuator_table(robot: RobotModel) -> ActuatorTable:
-    """The packaged actuator table, resolved against the robot's joints and limits."""
-    return load_actuator_table().resolve(
-        robot.joint_names, robot.q_lower_rad, robot.q_upper_rad, robot.effort_limit_nm
-    )
 
 
 def _tilt_rad(quat_xyzw: np.ndarray) -> float:
@@ -104,25 +97,7 @@ class WholeBodyPlant:
 
     def messages(self, t_s: float) -> list[msgspec.Struct]:
         """The ``can`` (per bus) and ``sim`` topics of this cycle."""
-        out: list[msgspec.Struct] = []
-        for bus in self.driver.buses:
-            c = bus.counters
-            out.append(
-                CanBus(
-                    t=t_s,
-                    bus=bus.name,
-                    sent=c.sent,
-                    received=c.received,
-                    missing=c.missing,
-                    late=c.late,
-                    duplicated=c.duplicated,
-                    malformed=c.malformed,
-                    adjusted=c.adjusted,
-                    tx_errors=c.tx_errors,
-                    load=self.loads[bus.name].load,
-                    faults=list(bus.faults),
-                )
-            )
+        out: list[msgspec.Struct] = list(can_bus_messages(self.driver.buses, self.loads, t_s))
         truth = self.sim.ground_truth()
         out.append(
             Sim(

@@ -20,7 +20,7 @@ from minihumanoid.drivers.mit_protocol import (
 )
 from minihumanoid.drivers.robot_driver import RobotDriver
 from minihumanoid.drivers.servo_bus import BusPolicy, ServoBus
-from minihumanoid.runtime.whole_body_plant import robot_actuator_table
+from minihumanoid.runtime.can_robot import robot_actuator_table
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import msgspec
 import pytest
 
 from minihumanoid.controllers.robot_model import RobotModel
-from minihumanoid.runtime.telemetry.types import TOPICS, WHOLE_BODY_TOPICS, schema_of
+from minihumanoid.runtime.telemetry.types import DAEMON_TOPICS, TOPICS, WHOLE_BODY_TOPICS, schema_of
 
 ROOT = Path(__file__).resolve().parents[1]
 NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8")
@@ -19,7 +19,7 @@ NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8")
 
 def test_channels_schemas_times_metadata_and_urdf(run_recorded, robot: RobotModel) -> None:
     rec, summary, _ = run_recorded("fig6")
-    assert set(rec.channels) == set(TOPICS) - set(WHOLE_BODY_TOPICS)  # a kinematic run
+    assert set(rec.channels) == set(TOPICS) - set(WHOLE_BODY_TOPICS) - set(DAEMON_TOPICS)  # a kinematic run
     for topic, channel in rec.channels.items():
         assert channel == f"/minihumanoid/minihumanoid/telemetry/{topic}"
     # log time = controller time in ns, for every message
@@ -110,5 +110,5 @@ def test_the_same_scenario_twice_gives_identical_telemetry(run_recorded, tmp_pat
     proc = run_cli("sim", "fig6", "--out", str(second_path))
     assert proc.returncode == 0, proc.stderr
     second = read_recording(second_path)
-    for topic in set(TOPICS) - set(WHOLE_BODY_TOPICS):
+    for topic in set(TOPICS) - set(WHOLE_BODY_TOPICS) - set(DAEMON_TOPICS):
         assert _values(first, topic) == _values(second, topic), topic

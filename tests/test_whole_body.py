@@ -8,10 +8,9 @@ import pytest
 
 from minihumanoid.drivers.mit_protocol import ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
-from minihumanoid.runtime.can_robot import CanRobot, enable_servos
+from minihumanoid.runtime.can_robot import CanRobot, enable_servos, robot_actuator_table
 from minihumanoid.runtime.lockstep import run_scenario
 from minihumanoid.runtime.telemetry.recording import read_recording
-from minihumanoid.runtime.whole_body_plant import robot_actuator_table
 from minihumanoid.sim.faults import InjectedFault, parse_fault
 from minihumanoid.sim.scenarios import load_scenario
 from minihumanoid.sim.servo_emulator import ServoEmulation

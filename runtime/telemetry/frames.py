@@ -8,7 +8,7 @@ import numpy as np
 
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.runtime.cycle import CycleRecord
-from minihumanoid.runtime.telemetry.types import Com, Command, Event, Feet, Ik, Joints, Timing
+from minihumanoid.runtime.telemetry.types import CanBus, Com, Command, Event, Feet, Ik, Joints, Timing
 
 
 def _v(x: np.ndarray) -> list[float]:
@@ -68,6 +68,30 @@ def cycle_messages(record: CycleRecord, joint_names: list[str], coupling: str) -
             t=t, vx=cmd.vx_m_s, vy=cmd.vy_m_s, yaw_rate=cmd.yaw_rate_rad_s, d_z=cmd.height_m, mode=cmd.mode
         ),
     ]
+
+
+def can_bus_messages(buses: list, loads: dict, t: float) -> list[CanBus]:
+    """The ``can`` topic: one message per bus (``ServoBus`` running totals and faults)."""
+    out = []
+    for bus in buses:
+        c = bus.counters
+        out.append(
+            CanBus(
+                t=t,
+                bus=bus.name,
+                sent=c.sent,
+                received=c.received,
+                missing=c.missing,
+                late=c.late,
+                duplicated=c.duplicated,
+                malformed=c.malformed,
+                adjusted=c.adjusted,
+                tx_errors=c.tx_errors,
+                load=loads[bus.name].load,
+                faults=list(bus.faults),
+            )
+        )
+    return out
 
 
 @dataclass

@@ -31,6 +31,7 @@ class McapRecorder:
         self._writer.start(profile="", library=f"minihumanoid/{__version__}")
         self._encoder = msgspec.json.Encoder()
         self._channels: dict[type, int] = {}
+        self._channel_of_topic: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         for topic, struct in TOPICS.items():
             schema_id = self._writer.register_schema(
@@ -42,6 +43,7 @@ class McapRecorder:
                 topic=channel_topic(robot, topic), message_encoding="json", schema_id=schema_id
             )
             self._channels[struct] = channel
+            self._channel_of_topic[topic] = channel
             self._sequence[channel] = 0
         self.message_count = 0
 
@@ -59,6 +61,24 @@ class McapRecorder:
             sequence=self._sequence[channel],
         )
         self.message_count += 1
+
+    def write_encoded(self, topic: str, data: bytes, log_time_ns: int, sequence: int) -> None:
+        """Record one message already encoded as JSON (the recorder process: as received)."""
+        channel = self._channel_of_topic.get(topic)
+        if channel is None:
+            raise KeyError(f"{topic!r} is not a telemetry topic")
+        self._writer.add_message(
+            channel_id=channel, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=sequence
+        )
+        self.message_count += 1
+
+    def flush(self) -> None:
+        """Write the open chunk and everything buffered to the file (a SIGKILL keeps it)."""
+        self._writer.flush()
+
+    @property
+    def bytes_written(self) -> int:
+        return self._file.tell()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})

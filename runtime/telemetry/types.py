@@ -69,6 +69,8 @@ class Timing(msgspec.Struct, frozen=True):
     compute_us: float  # wall-clock time of the cycle's computation
     period_us: float | None = None  # daemon: measured period
     lateness_us: float | None = None  # daemon: start of the cycle after its deadline
+    overruns: int | None = None  # daemon: cycles that ran past the next deadline, so far
+    phase_us: dict[str, float] | None = None  # daemon: read, estimate, control, ik, write, publish
 
 
 class Command(msgspec.Struct, frozen=True):
@@ -115,6 +117,16 @@ class Sim(msgspec.Struct, frozen=True):
     contact_points: list[int]  # (left, right) contact points (4: flat on the ground)
 
 
+class Publisher(msgspec.Struct, frozen=True):
+    """The daemon's telemetry hand-off, running totals (every drop is counted here)."""
+
+    t: float
+    offered: int  # messages the loop handed to the queue
+    published: int  # messages put on Zenoh
+    dropped: int  # messages dropped because the queue was full
+    queue_depth: int
+
+
 TOPICS: dict[str, type[msgspec.Struct]] = {
     "com": Com,
     "joints": Joints,
@@ -125,10 +137,12 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
     "events": Event,
     "can": CanBus,
     "sim": Sim,
+    "publisher": Publisher,
 }
 
 
 WHOLE_BODY_TOPICS = ("can", "sim")  # recorded only by whole-body (CAN) runs
+DAEMON_TOPICS = ("publisher",)  # published only by the daemon
 
 
 def schema_of(topic: str) -> dict:

@@ -1,0 +1,36 @@
+"""``minihumanoid hil --config FILE``: the PyBullet robot in real time on the configured CAN
+channels, as its own process."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+
+from minihumanoid.runtime.cli import positive_float
+from minihumanoid.runtime.cmd_run import load_or_exit
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("hil", help="hardware in the loop: the PyBullet robot on the configured CAN channels")
+    p.add_argument("--config", required=True, metavar="FILE", help="configuration TOML (the daemon's)")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S simulated seconds")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_or_exit(args.config, "minihumanoid hil")
+    from minihumanoid.runtime.hil import run_hil
+
+    stop = []
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda n, f: stop.append(n))
+    status = run_hil(config, args.duration, lambda: bool(stop))
+    released = (
+        "never released" if status.released_at_s is None else f"released at {status.released_at_s:.2f} s"
+    )
+    fell = "no fall" if status.fell_at_s is None else f"fell at {status.fell_at_s:.2f} s"
+    print(
+        f"hil: {status.sim_s:.1f} s simulated, {released}, {fell}; {status.late_steps} late steps, "
+        f"max lateness {status.max_lateness_us:.0f} us"
+    )
+    return 0

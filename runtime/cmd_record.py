@@ -1,0 +1,72 @@
+"""``minihumanoid record --out DIR``: the recorder process; ``--salvage FILE`` repairs an
+unfinished recording."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from minihumanoid.runtime.cli import positive_float, robot_name
+from minihumanoid.runtime.cmd_run import load_or_exit
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("record", help="record the robot's telemetry from Zenoh to MCAP (its own process)")
+    p.add_argument("--out", metavar="DIR", help="directory of the recordings")
+    p.add_argument(
+        "--config", metavar="FILE", help="the daemon's configuration (endpoints, robot name; stored)"
+    )
+    p.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint (default tcp/127.0.0.1:7447)"
+    )
+    p.add_argument("--robot", type=robot_name, help="robot name (default: the config's, else minihumanoid)")
+    p.add_argument(
+        "--split-size", type=positive_float, metavar="MB", help="start a new file after MB megabytes"
+    )
+    p.add_argument(
+        "--split-duration", type=positive_float, metavar="S", help="start a new file after S seconds"
+    )
+    p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
+    p.add_argument("--salvage", metavar="FILE", help="salvage one unfinished recording in place, then exit")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from minihumanoid.runtime.recorder import Recorder, RecorderOptions
+    from minihumanoid.runtime.telemetry.salvage import salvage
+
+    if args.salvage:
+        if not Path(args.salvage).is_file():
+            sys.stderr.write(f"minihumanoid record: error: --salvage {args.salvage}: no such file\n")
+            return 2
+        result = salvage(args.salvage)
+        print(f"{result.path}: {result.messages} messages salvaged ({result.stopped_at})")
+        return 0
+    if not args.out:
+        sys.stderr.write("minihumanoid record: error: --out DIR is required (or --salvage FILE)\n")
+        return 2
+    options = RecorderOptions(out_dir=Path(args.out))
+    if args.config:
+        config = load_or_exit(args.config, "minihumanoid record")
+        telemetry = config["telemetry"]
+        options.robot, options.key_prefix, options.config_text = (
+            config.robot_name,
+            telemetry["key_prefix"],
+            config.text,
+        )
+        options.connect = tuple(telemetry["listen"])  # where the daemon listens
+    if args.robot:
+        options.robot = args.robot
+    if args.connect:
+        options.connect = tuple(args.connect)
+    options.split_size_bytes = None if args.split_size is None else int(args.split_size * 1e6)
+    options.split_duration_s = args.split_duration
+    stop = []
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda n, f: stop.append(n))
+    files = Recorder(options).run(lambda: bool(stop), args.duration)
+    for path in files:
+        print(path)
+    return 0

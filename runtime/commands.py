@@ -1,0 +1,141 @@
+"""Commands to the daemon (DESIGN §10, §11): parsed, validated and rate-limited before
+they change anything.
+
+Keys under ``<prefix>/<robot>/cmd/``, payloads JSON objects:
+
+==========  ==========================================  ===================================
+key         payload                                     effect
+==========  ==========================================  ===================================
+velocity    ``{"vx": m/s, "vy": m/s, "yaw_rate": rad/s}``  walking velocity (omitted: 0)
+height      ``{"d_z": m}``                              commanded COM height
+mode        ``{"mode": "walk" | "stand" | "stop"}``     stop: stand, damp, disable, exit
+==========  ==========================================  ===================================
+
+A command is rejected — logged, published as an ``events`` message, nothing changed — when
+its key is unknown, its payload is not a JSON object of the expected fields, a value is not
+a finite number of the allowed range, a mode is unknown, or it comes faster than
+``max_rate_hz`` per key.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+from minihumanoid.controllers.gait import GaitCommand
+
+COMMAND_KEYS = ("velocity", "height", "mode")
+DAEMON_MODES = ("walk", "stand", "stop")
+_GAIT_FIELDS = {
+    "vx": "vx_m_s",
+    "vy": "vy_m_s",
+    "yaw_rate": "yaw_rate_rad_s",
+    "d_z": "height_m",
+    "mode": "mode",
+}
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    vx_max_m_s: float = 0.3
+    vy_max_m_s: float = 0.2
+    yaw_rate_max_rad_s: float = 1.0
+    d_z_range_m: tuple[float, float] = (0.15, 0.40)
+    max_rate_hz: float = 50.0
+
+    @classmethod
+    def from_config(cls, section: dict[str, Any]) -> CommandLimits:
+        return cls(
+            section["vx_max_m_s"],
+            section["vy_max_m_s"],
+            section["yaw_rate_max_rad_s"],
+            tuple(section["d_z_range_m"]),
+            section["max_rate_hz"],
+        )
+
+
+class CommandRejected(ValueError):
+    """Why a command changed nothing."""
+
+
+@dataclass(frozen=True)
+class CommandUpdate:
+    """A validated command: the fields it sets (the others keep their value)."""
+
+    key: str
+    values: dict[str, Any]
+
+    def apply(self, command: GaitCommand) -> GaitCommand:
+        """The gait command after this update (``stop`` is handled by the lifecycle)."""
+        values = {_GAIT_FIELDS[name]: value for name, value in self.values.items()}
+        if values.get("mode") == "stop":
+            values["mode"] = "stand"
+        return replace(command, **values)
+
+    @property
+    def stops(self) -> bool:
+        return self.values.get("mode") == "stop"
+
+
+def _number(payload: dict[str, Any], name: str, limit: tuple[float, float], unit: str) -> float:
+    value = payload[name]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise CommandRejected(f"{name}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise CommandRejected(f"{name}: must be finite, got {value!r}")
+    low, high = limit
+    if not low <= value <= high:
+        raise CommandRejected(f"{name}: {value:g} {unit} is outside [{low:g}, {high:g}]")
+    return float(value)
+
+
+def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpdate:
+    """Validate one command; raises CommandRejected with the reason."""
+    if key not in COMMAND_KEYS:
+        raise CommandRejected(f"unknown command {key!r} (commands: {', '.join(COMMAND_KEYS)})")
+    try:
+        data = json.loads(payload, parse_constant=lambda name: float(name))  # NaN reaches the check
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CommandRejected(f"{key}: payload is not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise CommandRejected(f"{key}: expected a JSON object, got {type(data).__name__}")
+    allowed = {"velocity": ("vx", "vy", "yaw_rate"), "height": ("d_z",), "mode": ("mode",)}[key]
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise CommandRejected(f"{key}: unknown field {unknown[0]!r} (fields: {', '.join(allowed)})")
+    if key == "velocity":
+        limit = {
+            "vx": (-limits.vx_max_m_s, limits.vx_max_m_s),
+            "vy": (-limits.vy_max_m_s, limits.vy_max_m_s),
+            "yaw_rate": (-limits.yaw_rate_max_rad_s, limits.yaw_rate_max_rad_s),
+        }
+        units = {"vx": "m/s", "vy": "m/s", "yaw_rate": "rad/s"}
+        values = {
+            name: _number(data, name, limit[name], units[name]) if name in data else 0.0 for name in allowed
+        }
+        return CommandUpdate(key, values)
+    if key not in data or not data:
+        raise CommandRejected(f"{key}: missing field {allowed[0]!r}")
+    if key == "height":
+        return CommandUpdate(key, {"d_z": _number(data, "d_z", limits.d_z_range_m, "m")})
+    mode = data["mode"]
+    if mode not in DAEMON_MODES:
+        raise CommandRejected(f"mode: {mode!r} is not one of {', '.join(DAEMON_MODES)}")
+    return CommandUpdate(key, {"mode": mode})
+
+
+class RateLimiter:
+    """At most ``max_rate_hz`` accepted commands per key (a minimum spacing)."""
+
+    def __init__(self, max_rate_hz: float) -> None:
+        self.min_spacing_s = 1.0 / max_rate_hz
+        self._last: dict[str, float] = {}
+
+    def allow(self, key: str, now_s: float) -> bool:
+        last = self._last.get(key)
+        if last is not None and now_s - last < self.min_spacing_s:
+            return False
+        self._last[key] = now_s
+        return True

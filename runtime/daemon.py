@@ -1,0 +1,400 @@
+"""The on-robot daemon (``minihumanoid run``): one process that owns the CAN buses and runs
+the control cycle at a fixed rate (DESIGN §10).
+
+Lifecycle, each transition published as an ``events`` message (kind ``lifecycle``)::
+
+    configure (buses open, every servo answers) -> enable (gains ramped in at the measured
+    pose) -> stand up (measured pose -> initial stance) -> walk <-> stand -> stop -> disable
+
+Any fault — a servo silent or in error, the IMU silent, a fall seen by the IMU, too many
+consecutive overruns, a non-finite target — ends the walk the same way a stop does, at
+once: gains ramped out to damping, then disable, the reason logged and published (exit
+code 1). SIGTERM and SIGINT stop gracefully (exit code 0). SIGKILL leaves the servos to
+their own watchdog.
+
+Per cycle the loop thread only computes, encodes and hands telemetry to a bounded queue;
+Zenoh I/O happens on the publisher thread. The garbage collector is off; a young-generation
+collection runs every ``loop.gc_every_cycles`` cycles, only when the cycle has the time.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import queue
+import signal
+import time
+from dataclasses import dataclass
+from types import FrameType
+
+import msgspec
+import numpy as np
+
+from minihumanoid import __version__
+from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
+from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.drivers.bus_load import bus_loads
+from minihumanoid.drivers.mit_protocol import DISABLE
+from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
+from minihumanoid.drivers.servo_bus import BusPolicy
+from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
+from minihumanoid.runtime.commands import CommandLimits, CommandRejected, RateLimiter, parse_command
+from minihumanoid.runtime.config import DaemonConfig
+from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
+from minihumanoid.runtime.realtime import apply_realtime
+from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
+from minihumanoid.runtime.telemetry.types import TOPICS, Event, Publisher, Timing
+from minihumanoid.runtime.zenoh_link import (
+    TelemetryPublisher,
+    command_key,
+    liveliness_key,
+    open_session,
+)
+
+log = logging.getLogger("minihumanoid.daemon")
+
+DAEMON_PHASES = (*PHASES, "publish")
+STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
+TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
+
+
+class DaemonFault(Exception):
+    """A fault: the walk ends in the safe state."""
+
+
+@dataclass
+class DaemonResult:
+    exit_code: int
+    reason: str
+    cycles: int
+    overruns: int
+    timing: dict[str, dict[str, float]]
+
+
+def tilt_rad(quat_xyzw: np.ndarray) -> float:
+    """Angle between the body's z axis and the vertical."""
+    x, y = float(quat_xyzw[0]), float(quat_xyzw[1])
+    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
+
+
+def controller_config_from(config: DaemonConfig) -> ControllerConfig:
+    c = config["controller"]
+    return ControllerConfig(
+        rate_hz=config.rate_hz,
+        coupling=c["coupling"],
+        vlf_stiffness=tuple(c["K"]),
+        vlf_damping=tuple(c["C"]),
+        pole_factors=tuple(c["pole_factors"]),
+        vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"],
+        com_velocity_cutoff_hz=c["com_velocity_cutoff_hz"],
+        joint_acceleration_limit_rad_s2=config["ik"]["joint_acceleration_limit_rad_s2"],
+    )
+
+
+class Daemon:
+    """One run of the daemon; ``run`` returns when the robot is disabled."""
+
+    def __init__(self, config: DaemonConfig, robot: RobotModel | None = None) -> None:
+        self.config = config
+        self.robot = robot or load_robot_model(config["robot"]["urdf"] or None)
+        self.table = robot_actuator_table(self.robot, config["robot"]["actuators"] or None)
+        self.dt_s = 1.0 / config.rate_hz
+        self.loads = bus_loads(self.table, config.rate_hz, config.buses)
+        self.limits = CommandLimits.from_config(config["commands"])
+        self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
+        self.stop_reason: str | None = None  # set by a signal or a stop command
+        self.enabled = False
+        self.cycle = 0
+        self.t0_ns = time.monotonic_ns()
+        self.command = GaitCommand(height_m=config["lifecycle"]["d_z_m"], mode="stand")
+        self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._encoder = msgspec.json.Encoder()
+        self.clock = LoopClock(config.rate_hz)
+        self.stats = TimingStats(DAEMON_PHASES, capacity=int(config.rate_hz * 600))
+        self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+        self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
+        self._buses: dict = {}
+        self.session = None
+        self.publisher: TelemetryPublisher | None = None
+        self._token = None
+        self._subscriber = None
+
+    # ---- plumbing -----------------------------------------------------------------------
+    def t_s(self) -> float:
+        return (time.monotonic_ns() - self.t0_ns) * 1e-9
+
+    def event(self, level: str, kind: str, message: str) -> None:
+        getattr(log, {"info": "info", "warning": "warning", "error": "error"}[level])("%s: %s", kind, message)
+        self.publish(Event(self.t_s(), level, kind, message))
+
+    def publish(self, message: msgspec.Struct) -> None:
+        if self.publisher is not None:
+            self.publisher.offer(TOPIC_OF[type(message)], self._encoder.encode(message), time.time_ns())
+
+    def _on_command(self, sample) -> None:  # Zenoh's thread: hand over, nothing else
+        key = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._inbox.put((key, sample.payload.to_bytes()))
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                key, payload = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.apply_command(key, payload)
+
+    def apply_command(self, key: str, payload: bytes) -> bool:
+        """Validate and apply one command; a rejected one is logged and published."""
+        try:
+            update = parse_command(key, payload, self.limits)
+            if not self.rate_limiter.allow(key, self.t_s()):
+                raise CommandRejected(f"{key}: faster than {self.limits.max_rate_hz:g} per second")
+        except CommandRejected as exc:
+            shown = payload[:80].decode("utf-8", "replace")
+            self.event("warning", "command_rejected", f"{exc} (payload {shown!r}); nothing changed")
+            return False
+        if update.stops:
+            self.stop_reason = self.stop_reason or "stop command"
+        self.command = update.apply(self.command)
+        return True
+
+    def request_stop(self, signum: int, frame: FrameType | None = None) -> None:
+        self.stop_reason = self.stop_reason or signal.Signals(signum).name
+
+    def _wait_period(self) -> None:
+        self.clock.wait()
+        self._drain_commands()
+
+    def _check_faults(self) -> None:
+        faults = self.driver.faults
+        if faults:
+            raise DaemonFault(faults[0])
+        imu = self.driver.imu
+        if imu is not None:
+            tilt = tilt_rad(imu.orientation_xyzw)
+            if tilt > self.config["safety"]["fall_tilt_rad"]:
+                raise DaemonFault(f"fall: the IMU tilts {tilt:.2f} rad")
+        limit = self.config["loop"]["overrun_fault_cycles"]
+        if self.clock.consecutive_overruns >= limit:
+            raise DaemonFault(f"{self.clock.consecutive_overruns} consecutive overruns (limit {limit})")
+
+    # ---- lifecycle ------------------------------------------------------------------------
+    def open(self) -> None:
+        """Zenoh (telemetry, commands, liveliness), real-time options, buses."""
+        config = self.config
+        telemetry = config["telemetry"]
+        prefix, name = telemetry["key_prefix"], config.robot_name
+        self.session = open_session(telemetry["listen"], telemetry["connect"])
+        self.publisher = TelemetryPublisher(self.session, prefix, name, list(TOPICS), telemetry["queue_size"])
+        self._token = self.session.liveliness().declare_token(liveliness_key(prefix, name))
+        if config["commands"]["source"] == "zenoh":
+            commands = command_key(prefix, name, "*")
+            self._subscriber = self.session.declare_subscriber(commands, self._on_command)
+        rt = config["realtime"]
+        status = apply_realtime(rt["sched_fifo"], rt["priority"], rt["lock_memory"], rt["cpu_affinity"])
+        for warning in status.warnings:
+            self.event("warning", "realtime", warning)
+        self.event("info", "lifecycle", f"minihumanoid {__version__} daemon up: {status.describe()}")
+        self._buses = {bus: open_bus(bus, config.buses[bus]) for bus in self.table.bus_names}
+        policy = BusPolicy(
+            silent_fault_cycles=config["safety"]["silent_fault_cycles"],
+            imu_silent_fault_cycles=config["safety"]["imu_silent_fault_cycles"],
+        )
+        self.driver = RobotDriver(self.table, self._buses, policy)
+        deadline_s = config["loop"]["reply_deadline_us"] * 1e-6
+        self.io = CanRobot(self.driver, self.robot, self.dt_s, reply_deadline_s=deadline_s)
+
+    def configure(self) -> None:
+        """Every servo answers (a DISABLE each period: safe whatever state they are in)."""
+        timeout_s = self.config["lifecycle"]["answer_timeout_s"]
+        probe = RobotDriver(self.table, self._buses)  # its silence counts are thrown away
+        started = time.monotonic()
+        self.clock.restart()
+        while not probe.all_replied():
+            if self.stop_reason:
+                raise DaemonFault(f"{self.stop_reason} while waiting for the servos")
+            if time.monotonic() - started > timeout_s:
+                silent = [
+                    f"{a.joint} (bus {a.bus}, id {a.servo_id})"
+                    for bus in probe.buses
+                    for a, ok in zip(bus.actuators, bus.ever_replied, strict=True)
+                    if not ok
+                ]
+                raise DaemonFault(f"configure: no answer within {timeout_s:g} s from {', '.join(silent)}")
+            probe.send_special(DISABLE)
+            self.clock.wait()
+            probe.collect(time.monotonic() + self.io.reply_deadline_s)
+        self.driver.send_special(DISABLE)  # the loop's driver starts from fresh replies
+        self.clock.wait()
+        self.io.read()
+        n = self.driver.n_joints
+        loads = ", ".join(f"{b} {load.load:.0%}" for b, load in self.loads.items())
+        self.event("info", "lifecycle", f"configured: {n} of {n} servos answer; bus load {loads}")
+
+    def enable(self) -> np.ndarray:
+        """ENABLE, gains ramped in at the measured pose; returns that pose."""
+        q_measured, _, _ = self.driver.joint_state()
+        ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
+        self.enabled = True
+        enable_servos(self.io, q_measured, ramp, self._wait_period)
+        self._check_faults()
+        self.event("info", "lifecycle", f"enabled: gains ramped in over {ramp} cycles")
+        return q_measured
+
+    def stand_up(self, q_from: np.ndarray, q_stance: np.ndarray) -> None:
+        """Interpolate from the measured pose to the initial stance (smoothstep)."""
+        cycles = max(1, int(round(self.config["lifecycle"]["stand_up_s"] / self.dt_s)))
+        for k in range(1, cycles + 1):
+            s = k / cycles
+            blend = s * s * (3.0 - 2.0 * s)
+            self.io.hold(q_from + (q_stance - q_from) * blend)
+            self._wait_period()
+            self.io.read()
+            self._check_faults()
+            if self.stop_reason:
+                return
+        self.event("info", "lifecycle", f"stood up: initial stance reached in {cycles * self.dt_s:.2f} s")
+
+    def operate(self, controller: Controller, scenario=None) -> None:
+        """Walk <-> stand at the fixed rate until a stop (signal, command, scenario end)."""
+        joint_names = list(self.robot.joint_names)
+        coupling = controller.config.coupling
+        detector = EventDetector()
+        gc_every = self.config["loop"]["gc_every_cycles"]
+        warn_interval_s = self.config["loop"]["warn_interval_s"]
+        last_warning_s, warned_overruns = -math.inf, 0
+        stop_at_s: float | None = None
+        last_start_ns: int | None = None
+        walk_t0 = self.t_s()
+        self.event("info", "lifecycle", f"operating: commands from {self.config['commands']['source']}")
+        phase = self._phase_ns
+        marks = self._marks
+        while True:
+            lateness_ns = self.clock.wait()
+            self._drain_commands()
+            t = self.t_s()
+            if scenario is not None:
+                walk_t = t - walk_t0
+                if walk_t > scenario.duration_s:
+                    self.stop_reason = self.stop_reason or "scenario finished"
+                else:
+                    point = scenario.command_at(walk_t)
+                    self.command = point.command()
+            if self.stop_reason and stop_at_s is None:
+                stop_at_s = t + STOP_SETTLE_S
+                if self.command.mode != "stand":
+                    self.command = GaitCommand(height_m=self.command.height_m, mode="stand")
+                self.event("info", "lifecycle", f"stopping ({self.stop_reason}): standing, then disable")
+            if stop_at_s is not None and t >= stop_at_s:
+                return
+            try:
+                record = run_cycle(controller, self.io, self.command, self.cycle, marks)
+            except ValueError as exc:  # a non-finite target: nothing was sent
+                raise DaemonFault(str(exc)) from None
+            publish_start = time.perf_counter_ns()
+            np.subtract(marks[1:], marks[:-1], out=phase[: len(PHASES)])
+            if record.fault is not None:
+                raise DaemonFault(record.fault)
+            self._check_faults()
+            for message in detector.events(record):
+                self.publish(message)
+            for message in cycle_messages(record, joint_names, coupling):
+                if type(message) is not Timing:
+                    self.publish(message)
+            for message in can_bus_messages(self.driver.buses, self.loads, t):
+                self.publish(message)
+            summary_phase = {name: float(phase[k]) * 1e-3 for k, name in enumerate(DAEMON_PHASES)}
+            self.publish(
+                Timing(
+                    t=t,
+                    cycle=self.cycle,
+                    compute_us=record.compute_us,
+                    period_us=None if last_start_ns is None else (int(marks[0]) - last_start_ns) * 1e-3,
+                    lateness_us=lateness_ns * 1e-3,
+                    overruns=self.clock.overruns,
+                    phase_us=summary_phase,
+                )
+            )
+            pub = self.publisher
+            if pub is not None:
+                c = pub.counters
+                self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth))
+            phase[-1] = time.perf_counter_ns() - publish_start
+            self.stats.add(int(marks[0]), lateness_ns, phase)
+            last_start_ns = int(marks[0])
+            self.cycle += 1
+            if self.clock.overruns > warned_overruns and t - last_warning_s >= warn_interval_s:
+                self.event(
+                    "warning",
+                    "overrun",
+                    f"{self.clock.overruns - warned_overruns} overrun(s) since the last warning "
+                    f"({self.clock.overruns} in {self.cycle} cycles); the last cycle took "
+                    f"{phase.sum() * 1e-3:.0f} us of {self.dt_s * 1e6:.0f}",
+                )
+                last_warning_s, warned_overruns = t, self.clock.overruns
+            if self.cycle % gc_every == 0 and self.clock.remaining_ns() > self.clock.period_ns // 2:
+                gc.collect(1)  # young generations only, in this cycle's slack
+
+    def safe_stop(self, reason: str) -> str:
+        """Gains ramped out to damping, then DISABLE; says how many servos confirm."""
+        ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
+        damp_and_disable(self.io, ramp, self.clock.wait)
+        self.enabled = False
+        confirmed = sum(int(np.count_nonzero(bus.fresh & (bus.state == 0))) for bus in self.driver.buses)
+        return (
+            f"{reason}: gains ramped out to damping over {ramp} cycles, servos disabled "
+            f"({confirmed} of {self.driver.n_joints} confirm disabled)"
+        )
+
+    def run(self, scenario=None) -> DaemonResult:
+        """The whole lifecycle; never leaves the servos enabled."""
+        reason, code = "stopped", 0
+        gc.collect()
+        gc.freeze()  # everything built so far is never scanned again
+        gc.disable()
+        try:
+            self.open()
+            d_z = self.config["lifecycle"]["d_z_m"]
+            q_stance = stance_configuration(self.robot, d_z)
+            self.configure()
+            if self.stop_reason:
+                raise DaemonFault(f"{self.stop_reason} before enable")
+            q_measured = self.enable()
+            self.stand_up(q_measured, q_stance[7:])
+            if not self.stop_reason:
+                controller = Controller(self.robot, controller_config_from(self.config), q_stance)
+                self.operate(controller, scenario)
+            reason = self.stop_reason or "stopped"
+        except DaemonFault as exc:
+            reason, code = f"fault: {exc}", 1
+            self.event("error", "fault", str(exc))
+        except Exception as exc:  # a bug must still end in the safe state
+            reason, code = f"fault: {type(exc).__name__}: {exc}", 1
+            log.exception("unexpected error")
+            self.event("error", "fault", reason)
+        finally:
+            if self.enabled:
+                self.event("info", "lifecycle", self.safe_stop(reason))
+            elif self._buses:
+                self.event("info", "lifecycle", f"{reason}: servos were not enabled")
+            gc.enable()
+            self.close()
+        return DaemonResult(code, reason, self.cycle, self.clock.overruns, self.stats.summary())
+
+    def close(self) -> None:
+        for bus in self._buses.values():
+            bus.shutdown()
+        self._buses = {}
+        if self.publisher is not None:
+            self.publisher.close()
+            self.publisher = None
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+        if self._token is not None:
+            self._token.undeclare()
+        if self.session is not None:
+            self.session.close()
+            self.session = None

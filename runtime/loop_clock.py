@@ -1,0 +1,112 @@
+"""The loop's clock and its timing statistics (DESIGN §10).
+
+``LoopClock`` waits for absolute deadlines ``start + k * period`` (``time.sleep`` is
+``clock_nanosleep`` on CLOCK_MONOTONIC); a cycle that ends past the next deadline is an
+overrun, and the deadlines it missed are skipped rather than run back to back.
+``TimingStats`` keeps the last N cycles in preallocated arrays (no per-cycle allocation):
+lateness (cycle start after its deadline), period (start to start), execution time of each
+phase, with percentiles on demand.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class LoopClock:
+    """Absolute deadlines at ``rate_hz``. ``catch_up``: run missed deadlines back to back
+    instead of skipping them (a simulation that must keep up with the wall clock)."""
+
+    def __init__(self, rate_hz: float, catch_up: bool = False) -> None:
+        self.catch_up = catch_up
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.deadline_ns = time.monotonic_ns()
+        self.overruns = 0
+        self.consecutive_overruns = 0
+        self.skipped = 0  # deadlines skipped after overruns
+
+    def restart(self) -> None:
+        """Deadlines from now on (after set-up work that was not part of the loop)."""
+        self.deadline_ns = time.monotonic_ns()
+        self.consecutive_overruns = 0
+
+    def wait(self) -> int:
+        """Sleep until the next deadline; returns the lateness of the wake-up in ns."""
+        self.deadline_ns += self.period_ns
+        now = time.monotonic_ns()
+        if now < self.deadline_ns:
+            time.sleep((self.deadline_ns - now) * 1e-9)
+            self.consecutive_overruns = 0
+        else:  # the last cycle ran past this deadline
+            self.overruns += 1
+            self.consecutive_overruns += 1
+            missed = (now - self.deadline_ns) // self.period_ns
+            if missed and not self.catch_up:  # never run missed cycles back to back
+                self.skipped += int(missed)
+                self.deadline_ns += int(missed) * self.period_ns
+        return time.monotonic_ns() - self.deadline_ns
+
+    def remaining_ns(self) -> int:
+        """Time left until the next deadline."""
+        return self.deadline_ns + self.period_ns - time.monotonic_ns()
+
+
+@dataclass(frozen=True)
+class Percentiles:
+    p50: float
+    p99: float
+    max: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"p50": self.p50, "p99": self.p99, "max": self.max}
+
+
+class TimingStats:
+    """Ring buffers of the last ``capacity`` cycles."""
+
+    def __init__(self, phases: Sequence[str], capacity: int) -> None:
+        self.phases = tuple(phases)
+        self.capacity = capacity
+        self.lateness_us = np.zeros(capacity)
+        self.period_us = np.zeros(capacity)
+        self.phase_us = np.zeros((capacity, len(self.phases)))
+        self.total_us = np.zeros(capacity)
+        self.count = 0
+        self._last_start_ns: int | None = None
+
+    def add(self, start_ns: int, lateness_ns: int, phase_ns: np.ndarray) -> None:
+        """One cycle: its start (monotonic ns), wake-up lateness and per-phase durations."""
+        i = self.count % self.capacity
+        self.lateness_us[i] = lateness_ns * 1e-3
+        self.period_us[i] = 0.0 if self._last_start_ns is None else (start_ns - self._last_start_ns) * 1e-3
+        self.phase_us[i] = phase_ns * 1e-3
+        self.total_us[i] = self.phase_us[i].sum()
+        self._last_start_ns = start_ns
+        self.count += 1
+
+    def _window(self, values: np.ndarray) -> np.ndarray:
+        return values[: min(self.count, self.capacity)]
+
+    @staticmethod
+    def _percentiles(values: np.ndarray) -> Percentiles:
+        if len(values) == 0:
+            return Percentiles(0.0, 0.0, 0.0)
+        p50, p99 = np.percentile(values, [50, 99])
+        return Percentiles(float(p50), float(p99), float(values.max()))
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Percentiles (µs) of lateness, period (after the first cycle), each phase, total."""
+        periods = self._window(self.period_us)
+        out = {
+            "lateness_us": self._percentiles(self._window(self.lateness_us)).as_dict(),
+            "period_us": self._percentiles(periods[periods > 0]).as_dict(),
+            "total_us": self._percentiles(self._window(self.total_us)).as_dict(),
+        }
+        window = self._window(self.phase_us)
+        for k, name in enumerate(self.phases):
+            out[f"{name}_us"] = self._percentiles(window[:, k]).as_dict()
+        return out

@@ -1,0 +1,70 @@
+"""Real-time options of the loop process: SCHED_FIFO, mlockall, CPU affinity (DESIGN §10).
+
+Each is applied when the configuration asks for it and the process is permitted; when it
+is not (no CAP_SYS_NICE, RLIMIT_MEMLOCK too small, a CPU that does not exist), the loop
+runs anyway and the caller gets a warning that says what was refused and how to allow it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@dataclass
+class RealtimeStatus:
+    """What was applied, and the warnings for what was not."""
+
+    sched_fifo: bool = False
+    memory_locked: bool = False
+    cpus: tuple[int, ...] = ()
+    warnings: list[str] = field(default_factory=list)
+
+    def describe(self) -> str:
+        parts = [
+            f"SCHED_FIFO {'on' if self.sched_fifo else 'off'}",
+            f"mlockall {'on' if self.memory_locked else 'off'}",
+            f"CPUs {','.join(map(str, self.cpus)) if self.cpus else 'any'}",
+        ]
+        return ", ".join(parts)
+
+
+def apply_realtime(
+    sched_fifo: bool, priority: int, lock_memory: bool, cpu_affinity: Sequence[int]
+) -> RealtimeStatus:
+    """Apply what is asked and permitted; never raises for a refusal."""
+    status = RealtimeStatus()
+    if cpu_affinity:
+        try:
+            os.sched_setaffinity(0, set(cpu_affinity))
+            status.cpus = tuple(sorted(os.sched_getaffinity(0)))
+        except OSError as exc:
+            status.warnings.append(
+                f"CPU affinity {list(cpu_affinity)} refused ({exc.strerror}); running on any CPU"
+            )
+    if lock_memory:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            status.memory_locked = True
+        else:
+            error = os.strerror(ctypes.get_errno())
+            status.warnings.append(
+                f"mlockall refused ({error}): pages may fault in the loop; raise RLIMIT_MEMLOCK "
+                "(LimitMEMLOCK=infinity in the systemd unit)"
+            )
+    if sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            status.sched_fifo = True
+        except (OSError, AttributeError) as exc:
+            reason = getattr(exc, "strerror", None) or str(exc)
+            status.warnings.append(
+                f"SCHED_FIFO priority {priority} refused ({reason}): the loop runs under the normal "
+                "scheduler; grant CAP_SYS_NICE or LimitRTPRIO (see minihumanoid.service)"
+            )
+    return status

@@ -1,0 +1,196 @@
+"""The recorder (``minihumanoid record``): its own process, subscribed to the robot's
+telemetry over Zenoh, writing MCAP (DESIGN §11).
+
+* zstd chunks of 128 KiB, and a flush every second: killed with SIGKILL, the file loses at
+  most the last second;
+* rotation by size (``--split-size MB``) and duration (``--split-duration S``);
+* metadata: the configuration file and versions; the URDF as an attachment;
+* unfinished files in the output directory are salvaged at start (``salvage.py``);
+* at close, a ``reconciliation`` metadata record: per topic the messages recorded and the
+  gaps in the publisher's sequence numbers (lost between publisher and recorder), and the
+  daemon's own counts (offered, published, dropped at its queue) from its last
+  ``publisher`` message.
+
+Zenoh's callback thread only queues samples; the writing happens on the recorder's main
+thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import msgspec
+
+from minihumanoid import __version__
+from minihumanoid.controllers.robot_model import default_urdf_path
+from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
+from minihumanoid.runtime.telemetry.salvage import is_finished, salvage
+from minihumanoid.runtime.telemetry.types import TOPICS
+from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
+
+log = logging.getLogger("minihumanoid.recorder")
+
+FLUSH_INTERVAL_S = 1.0
+
+
+@dataclass
+class TopicTally:
+    recorded: int = 0
+    gaps: int = 0  # sequence numbers never received
+    last_sequence: int = 0
+
+
+@dataclass
+class RecorderOptions:
+    out_dir: Path
+    robot: str = "minihumanoid"
+    key_prefix: str = "minihumanoid"
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    split_size_bytes: int | None = None
+    split_duration_s: float | None = None
+    config_text: str = ""
+    urdf_path: str = field(default_factory=lambda: str(default_urdf_path()))
+
+
+class Recorder:
+    """Subscribe, write, rotate, reconcile."""
+
+    def __init__(self, options: RecorderOptions) -> None:
+        self.options = options
+        self.inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
+        self.files: list[Path] = []
+        self._file: McapRecorder | None = None
+        self._opened_at = 0.0
+        self._tally: dict[str, TopicTally] = {}
+        self._last_publisher: dict | None = None
+        self._decoder = msgspec.json.Decoder()
+        self._prefix_len = len(telemetry_key(options.key_prefix, options.robot, ""))
+
+    # ---- files ------------------------------------------------------------------------
+    def salvage_unfinished(self) -> list[str]:
+        """Salvage every unfinished ``*.mcap`` of the output directory; their paths."""
+        done = []
+        for path in sorted(self.options.out_dir.glob("*.mcap")):
+            if not is_finished(path):
+                result = salvage(path)
+                log.warning(
+                    "salvaged unfinished %s: %d messages (%s)", path.name, result.messages, result.stopped_at
+                )
+                done.append(str(path))
+        return done
+
+    def _open(self) -> None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+        path = self.options.out_dir / f"{self.options.robot}-{stamp}-{len(self.files):03d}.mcap"
+        recorder = McapRecorder(path, self.options.robot)
+        recorder.add_metadata(
+            "config",
+            {"toml": self.options.config_text, "robot": self.options.robot, "version": __version__},
+        )
+        recorder.add_attachment(
+            "minihumanoid.urdf", "application/xml", Path(self.options.urdf_path).read_bytes()
+        )
+        recorder.flush()
+        self._file, self._opened_at = recorder, time.monotonic()
+        self._tally = {}
+        self.files.append(path)
+        log.info("recording to %s", path)
+
+    def _close(self) -> None:
+        if self._file is None:
+            return
+        self._file.add_metadata("reconciliation", self.reconciliation())
+        self._file.close()
+        self._file = None
+
+    def reconciliation(self) -> dict[str, str]:
+        """What this file holds against what was published and dropped."""
+        out = {
+            "recorded": str(sum(t.recorded for t in self._tally.values())),
+            "gaps": str(sum(t.gaps for t in self._tally.values())),
+            "topics": json.dumps(
+                {k: {"recorded": t.recorded, "gaps": t.gaps} for k, t in self._tally.items()}
+            ),
+        }
+        if self._last_publisher is not None:
+            for key in ("offered", "published", "dropped"):
+                out[f"daemon_{key}"] = str(self._last_publisher[key])
+        return out
+
+    def _due_rotation(self) -> bool:
+        o, f = self.options, self._file
+        if f is None:
+            return False
+        too_big = o.split_size_bytes is not None and f.bytes_written >= o.split_size_bytes
+        too_long = o.split_duration_s is not None and time.monotonic() - self._opened_at >= o.split_duration_s
+        return too_big or too_long
+
+    # ---- messages -----------------------------------------------------------------------
+    def on_sample(self, sample) -> None:  # Zenoh's thread: queue only
+        attachment = sample.attachment
+        self.inbox.put(
+            (
+                str(sample.key_expr),
+                sample.payload.to_bytes(),
+                None if attachment is None else attachment.to_bytes(),
+            )
+        )
+
+    def write(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        topic = key[self._prefix_len :]
+        if topic not in TOPICS or self._file is None:
+            return
+        if attachment is not None and len(attachment) == ATTACHMENT.size:
+            sequence, log_time_ns = ATTACHMENT.unpack(attachment)
+        else:
+            sequence, log_time_ns = 0, time.time_ns()
+        tally = self._tally.setdefault(topic, TopicTally())
+        if tally.last_sequence and sequence > tally.last_sequence + 1:
+            tally.gaps += sequence - tally.last_sequence - 1
+        tally.last_sequence = max(tally.last_sequence, sequence)
+        tally.recorded += 1
+        self._file.write_encoded(topic, payload, log_time_ns, sequence)
+        if topic == "publisher":
+            self._last_publisher = self._decoder.decode(payload)
+
+    def run(self, should_stop, duration_s: float | None = None) -> list[Path]:
+        """Record until ``should_stop()`` (or ``duration_s``); returns the files written."""
+        o = self.options
+        o.out_dir.mkdir(parents=True, exist_ok=True)
+        self.salvage_unfinished()
+        session = open_session((), o.connect)
+        subscriber = session.declare_subscriber(telemetry_key(o.key_prefix, o.robot, "**"), self.on_sample)
+        started = time.monotonic()
+        last_flush = started
+        try:
+            self._open()
+            while not should_stop() and (duration_s is None or time.monotonic() - started < duration_s):
+                try:
+                    item = self.inbox.get(timeout=0.05)
+                except queue.Empty:
+                    item = None
+                if item is not None:
+                    self.write(*item)
+                now = time.monotonic()
+                if now - last_flush >= FLUSH_INTERVAL_S:
+                    self._file.flush()
+                    last_flush = now
+                if self._due_rotation():
+                    self._close()
+                    self._open()
+        finally:
+            subscriber.undeclare()
+            session.close()
+            while True:  # what already arrived is recorded
+                try:
+                    self.write(*self.inbox.get_nowait())
+                except queue.Empty:
+                    break
+            self._close()
+        return list(self.files)

@@ -1,0 +1,126 @@
+"""Zenoh for the daemon, the recorder and ``minihumanoid cmd`` (DESIGN §11, §12).
+
+Sessions are loopback-only by default: multicast scouting off, explicit ``tcp/127.0.0.1``
+endpoints, shared memory off (its lazy start cost one ``put`` 3 ms). The daemon listens on
+``telemetry.listen``; the recorder and ``cmd`` connect to it. Only processes that can reach
+those endpoints can command the robot — see docs/daemon.md for Zenoh's access control and
+TLS on a robot that is on a network.
+
+Telemetry leaves the loop thread through ``TelemetryPublisher.offer`` — a non-blocking hand
+off to a bounded queue; a publisher thread calls ``put`` with congestion control DROP
+(BLOCK stalls a publisher for 5 s behind a frozen subscriber). Each sample carries an
+attachment ``(sequence, log_time_ns)`` so a subscriber can count what the network dropped;
+what the full queue dropped is counted here and published.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import queue
+import struct
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+ATTACHMENT = struct.Struct("<qq")  # (sequence per topic, log time ns)
+
+
+def session_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+    """A peer configuration with scouting off and only the given endpoints."""
+    config = zenoh.Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    config.insert_json5("transport/shared_memory/enabled", "false")
+    return config
+
+
+def open_session(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Session:
+    return zenoh.open(session_config(listen, connect))
+
+
+def telemetry_key(prefix: str, robot: str, topic: str) -> str:
+    return f"{prefix}/{robot}/telemetry/{topic}"
+
+
+def command_key(prefix: str, robot: str, name: str) -> str:
+    return f"{prefix}/{robot}/cmd/{name}"
+
+
+def liveliness_key(prefix: str, robot: str) -> str:
+    return f"{prefix}/{robot}/alive"
+
+
+@dataclass
+class PublisherCounters:
+    offered: int = 0  # handed to the queue by the loop
+    published: int = 0  # put by the publisher thread
+    dropped: int = 0  # the queue was full: never published
+
+
+class TelemetryPublisher:
+    """A bounded queue and the thread that publishes it; ``offer`` never blocks."""
+
+    def __init__(
+        self, session: zenoh.Session, prefix: str, robot: str, topics: Sequence[str], size: int
+    ) -> None:
+        self._queue: queue.Queue[tuple[int, bytes, int] | None] = queue.Queue(maxsize=size)
+        self._names = list(topics)
+        self._publishers = [
+            session.declare_publisher(
+                telemetry_key(prefix, robot, topic),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            for topic in topics
+        ]
+        self._index = {topic: i for i, topic in enumerate(topics)}
+        self._sequence = [0] * len(topics)
+        self.counters = PublisherCounters()
+        self._thread = threading.Thread(target=self._run, name="telemetry-publisher", daemon=True)
+        self._thread.start()
+
+    def offer(self, topic: str, payload: bytes, log_time_ns: int) -> bool:
+        """Hand one encoded message to the publisher thread; False if the queue was full."""
+        self.counters.offered += 1
+        try:
+            self._queue.put_nowait((self._index[topic], payload, log_time_ns))
+        except queue.Full:
+            self.counters.dropped += 1
+            return False
+        return True
+
+    @property
+    def depth(self) -> int:
+        return self._queue.qsize()
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            index, payload, log_time_ns = item
+            self._sequence[index] += 1
+            try:
+                self._publishers[index].put(
+                    payload, attachment=ATTACHMENT.pack(self._sequence[index], log_time_ns)
+                )
+                self.counters.published += 1
+            except zenoh.ZError as exc:  # the session is closing
+                log.debug("telemetry put failed: %s", exc)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Publish what is queued (up to ``timeout_s``), then stop the thread."""
+        with contextlib.suppress(queue.Full):
+            self._queue.put(None, timeout=timeout_s)
+        self._thread.join(timeout_s)
+        for publisher in self._publishers:
+            publisher.undeclare()
