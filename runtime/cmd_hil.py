@@ -8,12 +8,22 @@ import signal
 
 from minihumanoid.runtime.cli import positive_float
 from minihumanoid.runtime.cmd_run import load_or_exit
+from minihumanoid.runtime.cmd_sim import fault_spec
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="hardware in the loop: the PyBullet robot on the configured CAN channels")
     p.add_argument("--config", required=True, metavar="FILE", help="configuration TOML (the daemon's)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S simulated seconds")
+    p.add_argument(
+        "--inject",
+        action="append",
+        default=[],
+        type=fault_spec,
+        metavar="KIND[:TARGET]@S",
+        help="inject a fault S seconds after the release from the gantry (servo_silent:JOINT, "
+        "servo_error:JOINT, bus_flood:BUS, imu_silent); repeatable",
+    )
     p.set_defaults(handler=run)
 
 
@@ -24,13 +34,6 @@ def run(args: argparse.Namespace) -> int:
     stop = []
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda n, f: stop.append(n))
-    status = run_hil(config, args.duration, lambda: bool(stop))
-    released = (
-        "never released" if status.released_at_s is None else f"released at {status.released_at_s:.2f} s"
-    )
-    fell = "no fall" if status.fell_at_s is None else f"fell at {status.fell_at_s:.2f} s"
-    print(
-        f"hil: {status.sim_s:.1f} s simulated, {released}, {fell}; {status.late_steps} late steps, "
-        f"max lateness {status.max_lateness_us:.0f} us"
-    )
+    status = run_hil(config, args.duration, lambda: bool(stop), tuple(args.inject))
+    print(status.describe(), flush=True)
     return 0

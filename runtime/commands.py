@@ -116,7 +116,7 @@ def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpd
             name: _number(data, name, limit[name], units[name]) if name in data else 0.0 for name in allowed
         }
         return CommandUpdate(key, values)
-    if key not in data or not data:
+    if allowed[0] not in data:
         raise CommandRejected(f"{key}: missing field {allowed[0]!r}")
     if key == "height":
         return CommandUpdate(key, {"d_z": _number(data, "d_z", limits.d_z_range_m, "m")})

@@ -233,6 +233,25 @@ def loopback_only_namespace(net_dev: str = "/proc/self/net/dev") -> bool:
     return [line.split(":", 1)[0].strip() for line in lines] == ["lo"]
 
 
+def interface_parameters(interface: str) -> set[str] | None:
+    """The keyword settings python-can's ``interface`` bus class takes (None: its module
+    cannot be imported here, e.g. a vendor driver is missing; then nothing is checked)."""
+    import importlib
+    import inspect
+
+    module_name, class_name = can.interfaces.BACKENDS[interface]
+    try:
+        bus_class = getattr(importlib.import_module(module_name), class_name)
+    except Exception:  # noqa: BLE001 - a vendor library that fails to load in its own way
+        return None
+    names = set()
+    for cls in (bus_class, can.BusABC):
+        for p in inspect.signature(cls.__init__).parameters.values():
+            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self":
+                names.add(p.name)
+    return names
+
+
 def _bus(name: str, data: Any) -> dict[str, Any]:
     key = f"buses.{name}"
     if not isinstance(data, dict):
@@ -241,10 +260,17 @@ def _bus(name: str, data: Any) -> dict[str, Any]:
         if required not in data:
             raise ConfigError(f"{key}.{required}: missing")
     settings: dict[str, Any] = {}
+    interface = check_value(f"{key}.interface", BUS_KEYS["interface"], data["interface"])
+    accepted = interface_parameters(interface)
     for option, value in data.items():
         spec = BUS_KEYS.get(option)
         if spec is not None:
             settings[option] = check_value(f"{key}.{option}", spec, value)
+        elif accepted is not None and option not in accepted:
+            allowed = ", ".join(sorted(set(BUS_KEYS) | accepted))
+            raise ConfigError(
+                f"{key}.{option}: not a setting of python-can's {interface} bus (settings: {allowed})"
+            )
         elif isinstance(value, str | int | float | bool):
             settings[option] = value  # python-can's own settings, passed through
         else:

@@ -24,6 +24,7 @@ import logging
 import math
 import queue
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from types import FrameType
@@ -57,6 +58,7 @@ from minihumanoid.runtime.zenoh_link import (
 log = logging.getLogger("minihumanoid.daemon")
 
 DAEMON_PHASES = (*PHASES, "publish")
+GIL_SWITCH_INTERVAL_S = 2e-4
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
 TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 
@@ -352,6 +354,9 @@ class Daemon:
     def run(self, scenario=None) -> DaemonResult:
         """The whole lifecycle; never leaves the servos enabled."""
         reason, code = "stopped", 0
+        # a thread waiting for the GIL waits up to the switch interval (5 ms by default): the
+        # loop waking from its sleep must not wait behind the publisher thread that long
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         gc.collect()
         gc.freeze()  # everything built so far is never scanned again
         gc.disable()
@@ -359,13 +364,14 @@ class Daemon:
             self.open()
             d_z = self.config["lifecycle"]["d_z_m"]
             q_stance = stance_configuration(self.robot, d_z)
+            # built before the servos are enabled: nothing slow between two periods later on
+            controller = Controller(self.robot, controller_config_from(self.config), q_stance)
             self.configure()
             if self.stop_reason:
                 raise DaemonFault(f"{self.stop_reason} before enable")
             q_measured = self.enable()
             self.stand_up(q_measured, q_stance[7:])
             if not self.stop_reason:
-                controller = Controller(self.robot, controller_config_from(self.config), q_stance)
                 self.operate(controller, scenario)
             reason = self.stop_reason or "stopped"
         except DaemonFault as exc:

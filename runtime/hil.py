@@ -5,7 +5,9 @@ The physics runs in 1 ms steps paced to the wall clock (absolute deadlines); bet
 the servos answer and take every frame that has arrived; the IMU reports at the control
 rate. The robot starts in the initial stance hanging on a gantry, as a robot is brought
 up; it is released once every servo is enabled with its full gains (the daemon's enable
-ramp), and from then on it stands or falls on its own.
+ramp), and from then on it stands or falls on its own. Faults (``--inject``) count from the
+release; when every servo's watchdog has tripped (the daemon stopped commanding), the
+status says how long after the last command.
 """
 
 from __future__ import annotations
@@ -22,13 +24,17 @@ from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.daemon import tilt_rad
 from minihumanoid.runtime.loop_clock import LoopClock
-from minihumanoid.sim.servo_emulator import STATE_ENABLED, ServoEmulation
+from minihumanoid.sim.faults import InjectedFault
+from minihumanoid.sim.servo_emulator import STATE_DISABLED, STATE_ENABLED, ServoEmulation
 from minihumanoid.sim.whole_body import WholeBodySim
 
 log = logging.getLogger("minihumanoid.hil")
 
 PHYSICS_STEP_S = 1e-3
 RELEASE_AFTER_S = 0.2  # full gains this long before the gantry lets go
+# behind the wall clock, up to this many physics steps run back to back; beyond, the
+# simulation slows down (counted as skipped) rather than take the CPU from the loop under test
+CATCH_UP_STEPS = 5
 
 
 @dataclass
@@ -36,14 +42,36 @@ class HilStatus:
     sim_s: float = 0.0
     released_at_s: float | None = None
     fell_at_s: float | None = None
-    late_steps: int = 0  # physics steps that started after their deadline
+    late_steps: int = 0  # physics steps that started a whole step after their deadline
+    skipped_ms: int = 0  # wall-clock milliseconds the simulation fell behind (not simulated)
     max_lateness_us: float = 0.0
+    watchdog_after_s: float | None = None  # every servo at zero gains, this long after the last command
+    disabled_servos: int = 0  # at the end
+
+    def describe(self) -> str:
+        released = (
+            "never released" if self.released_at_s is None else f"released at {self.released_at_s:.2f} s"
+        )
+        fell = "no fall" if self.fell_at_s is None else f"fell at {self.fell_at_s:.2f} s"
+        watchdog = (
+            "watchdog not tripped"
+            if self.watchdog_after_s is None
+            else f"watchdog: every servo at zero gains {self.watchdog_after_s * 1e3:.0f} ms after the last "
+            "command"
+        )
+        return (
+            f"hil: {self.sim_s:.1f} s simulated, {released}, {fell}; {self.late_steps} late steps, "
+            f"max lateness {self.max_lateness_us:.0f} us, {self.skipped_ms} ms skipped; {watchdog}; "
+            f"{self.disabled_servos} servos disabled"
+        )
 
 
 class HardwareInTheLoop:
     """The simulated robot on real (or virtual, or multicast) CAN channels."""
 
-    def __init__(self, config: DaemonConfig, watchdog_s: float = 0.1) -> None:
+    def __init__(
+        self, config: DaemonConfig, watchdog_s: float = 0.1, faults: tuple[InjectedFault, ...] = ()
+    ) -> None:
         robot = load_robot_model(config["robot"]["urdf"] or None)
         self.table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
         q0 = stance_configuration(robot, config["lifecycle"]["d_z_m"])
@@ -60,6 +88,7 @@ class HardwareInTheLoop:
         self.fall_tilt_rad = config["safety"]["fall_tilt_rad"]
         self.status = HilStatus()
         self._enabled_since_s: float | None = None
+        self._faults = faults  # injected once released (times from the release)
 
     def step(self, k: int) -> None:
         """One physics step with the servos in the loop (and the IMU every ``imu_every``)."""
@@ -80,7 +109,13 @@ class HardwareInTheLoop:
                 self.sim.physics.hold_base(False)
                 self.status.released_at_s = now
                 log.info("t=%.2f s: every servo enabled with full gains; released from the gantry", now)
-        elif self.status.fell_at_s is None and k % 50 == 0:
+                for fault in self._faults:
+                    servos.inject(InjectedFault(fault.kind, now + fault.t_s, fault.target, fault.code))
+        released = self.status.released_at_s is not None
+        if released and self.status.watchdog_after_s is None and servos.watchdog_tripped.all():
+            self.status.watchdog_after_s = now - float(servos.last_command_s.max())
+            log.warning("t=%.2f s: servo watchdog: every servo at zero gains", now)
+        if self.status.released_at_s is not None and self.status.fell_at_s is None and k % 50 == 0:
             _, orientation = self.sim.physics.base_pose()
             if tilt_rad(orientation) > self.fall_tilt_rad:
                 self.status.fell_at_s = now
@@ -88,7 +123,7 @@ class HardwareInTheLoop:
 
     def run(self, duration_s: float | None = None, should_stop=lambda: False) -> HilStatus:
         """Real time until ``duration_s`` (None: until ``should_stop``)."""
-        clock = LoopClock(1.0 / PHYSICS_STEP_S, catch_up=True)  # physics never skips time
+        clock = LoopClock(1.0 / PHYSICS_STEP_S, catch_up=CATCH_UP_STEPS)
         k = 0
         next_report = 5.0
         while not should_stop() and (duration_s is None or self.status.sim_s < duration_s):
@@ -97,6 +132,7 @@ class HardwareInTheLoop:
                 self.status.late_steps += 1
             self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
             self.step(k)
+            self.status.skipped_ms = clock.skipped
             k += 1
             if self.status.sim_s >= next_report:
                 log.info(
@@ -113,11 +149,14 @@ class HardwareInTheLoop:
         self.sim.physics.close()
 
 
-def run_hil(config: DaemonConfig, duration_s: float | None, should_stop) -> HilStatus:
-    hil = HardwareInTheLoop(config)
+def run_hil(
+    config: DaemonConfig, duration_s: float | None, should_stop, faults: tuple[InjectedFault, ...] = ()
+) -> HilStatus:
+    hil = HardwareInTheLoop(config, faults=faults)
     try:
         started = time.monotonic()
         status = hil.run(duration_s, should_stop)
+        status.disabled_servos = int(np.count_nonzero(hil.sim.robot.state == STATE_DISABLED))
         log.info("hil done: %.1f s simulated in %.1f s", status.sim_s, time.monotonic() - started)
         return status
     finally:

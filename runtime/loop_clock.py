@@ -18,10 +18,11 @@ import numpy as np
 
 
 class LoopClock:
-    """Absolute deadlines at ``rate_hz``. ``catch_up``: run missed deadlines back to back
-    instead of skipping them (a simulation that must keep up with the wall clock)."""
+    """Absolute deadlines at ``rate_hz``. ``catch_up``: run up to that many missed deadlines
+    back to back before skipping the rest (a simulation keeping up with the wall clock
+    without taking every CPU it can when it cannot)."""
 
-    def __init__(self, rate_hz: float, catch_up: bool = False) -> None:
+    def __init__(self, rate_hz: float, catch_up: int = 0) -> None:
         self.catch_up = catch_up
         self.period_ns = int(round(1e9 / rate_hz))
         self.deadline_ns = time.monotonic_ns()
@@ -44,10 +45,10 @@ class LoopClock:
         else:  # the last cycle ran past this deadline
             self.overruns += 1
             self.consecutive_overruns += 1
-            missed = (now - self.deadline_ns) // self.period_ns
-            if missed and not self.catch_up:  # never run missed cycles back to back
-                self.skipped += int(missed)
-                self.deadline_ns += int(missed) * self.period_ns
+            missed = int((now - self.deadline_ns) // self.period_ns) - self.catch_up
+            if missed > 0:  # never run (more than catch_up) missed cycles back to back
+                self.skipped += missed
+                self.deadline_ns += missed * self.period_ns
         return time.monotonic_ns() - self.deadline_ns
 
     def remaining_ns(self) -> int:

@@ -132,7 +132,7 @@ class EmulatedRobot:
         """Handle every frame waiting on every bus: commands, special frames; answer each."""
         now = self.physics.t_s
         self._activate_faults()
-        theta, omega = self._encoder()
+        theta = omega = None  # read only when a frame needs an answer
         answered: list[int] = []
         for bus_name, bus in self.buses.items():
             while (message := bus.recv(0.0)) is not None:
@@ -143,6 +143,8 @@ class EmulatedRobot:
                 if self.silent[joint]:
                     continue
                 data = bytes(message.data)
+                if theta is None:
+                    theta, omega = self._encoder()
                 special = SPECIAL_FRAMES.get(data)
                 if special is not None:
                     self._special(joint, data, theta)

@@ -1,0 +1,161 @@
+"""The daemon's configuration and commands: validation up front, errors that name the key,
+nothing sent on a bad file, commands rejected with their reason."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import can
+import pytest
+
+from minihumanoid.runtime.cli import main
+from minihumanoid.runtime.commands import CommandLimits, CommandRejected, RateLimiter, parse_command
+from minihumanoid.runtime.config import ConfigError, load_config, loopback_only_namespace
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT_TOML = (ROOT / "configs" / "robot.toml").read_text()
+
+
+def virtual_config(channel_prefix: str) -> str:
+    """configs/robot.toml with python-can virtual buses (in-process, no network)."""
+    text = ROBOT_TOML
+    for i in range(3):
+        text = text.replace(
+            f'interface = "socketcan"\nchannel = "can{i}"',
+            f'interface = "virtual"\nchannel = "{channel_prefix}{i}"',
+        )
+    return text
+
+
+def check_config(tmp_path: Path, text: str, capsys) -> tuple[int, str]:
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit) as exc:
+        main(["check-config", str(path)])
+    return exc.value.code, capsys.readouterr().err
+
+
+def test_shipped_configs_validate() -> None:
+    for name in ("robot.toml", "hil-vcan.toml"):
+        config = load_config(ROOT / "configs" / name)
+        assert config.rate_hz == 250.0 and set(config.buses) == {"left_leg", "right_leg", "arms"}
+        assert config["telemetry"]["listen"] == ["tcp/127.0.0.1:7447"]  # loopback only by default
+    if not loopback_only_namespace():  # udp_multicast would reach the network: refused here
+        with pytest.raises(ConfigError, match=r"^buses.left_leg.interface: udp_multicast sends"):
+            load_config(ROOT / "configs" / "hil-udp.toml")
+
+
+def test_check_config_ok(tmp_path, capsys) -> None:
+    assert main(["check-config", str(ROOT / "configs" / "robot.toml")]) == 0
+    assert "ok — robot minihumanoid, 250 Hz" in capsys.readouterr().out
+
+
+BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
+    ("rate_hz = 250.0", "rat_hz = 250.0", r"loop.rat_hz: unknown key"),
+    ("rate_hz = 250.0", 'rate_hz = "fast"', r"loop.rate_hz: expected a number, got 'fast'"),
+    ("rate_hz = 250.0", "rate_hz = 5000.0", r"loop.rate_hz: 5000.0 is outside \[1, 2000\]"),
+    ("rate_hz = 250.0", "rate_hz = 1000.0", r"loop.rate_hz: bus left_leg: 6 servos, .* exceeds the 80 %"),
+    ("K = [300.0, 300.0, 300.0]", "K = [300.0, 300.0]", r"controller.K: expected 3 values, got 2"),
+    ('coupling = "vlf"', 'coupling = "loose"', r"controller.coupling: 'loose' is not one of vlf, reset"),
+    ("fall_tilt_rad = 0.5", "fall_tilt_rad = nan", r"safety.fall_tilt_rad: nan is outside"),
+    ("sched_fifo = true", "sched_fifo = 1", r"realtime.sched_fifo: expected true or false, got 1"),
+    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', r"telemetry.listen: 'localhost' is not"),
+    ('source = "zenoh"', 'source = "scenario"', r"commands.scenario: missing"),
+    ("[buses.arms]", "[buses.spare]", r"buses.arms: missing; joints left_shoulder_pitch"),
+    ('channel = "can2"', 'channel = "can2"\nbitrat = 1', r"buses.arms.bitrat: not a setting of .*socketcan"),
+    ('interface = "socketcan"', 'interface = "canbus9000"', r"buses.left_leg.interface: 'canbus9000' is not"),
+    ("[robot]", "[robots]\n[robot]", r"robots: unknown section"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "message"), BAD_CONFIGS)
+def test_bad_configs_exit_2_naming_the_key(tmp_path, capsys, old, new, message) -> None:
+    assert old in ROBOT_TOML
+    code, err = check_config(tmp_path, ROBOT_TOML.replace(old, new, 1), capsys)
+    assert code == 2
+    assert re.search(message, err), err
+    assert err.count("\n") == 1  # one line
+
+
+def test_an_extra_bus_is_refused(tmp_path, capsys) -> None:
+    text = ROBOT_TOML + '\n[buses.spare]\ninterface = "socketcan"\nchannel = "can3"\n'
+    code, err = check_config(tmp_path, text, capsys)
+    assert code == 2 and "buses.spare: no joint is on this bus" in err
+
+
+def test_udp_multicast_buses_need_distinct_ports(tmp_path, capsys) -> None:
+    text = ROBOT_TOML
+    for i in range(3):
+        text = text.replace(
+            f'interface = "socketcan"\nchannel = "can{i}"',
+            f'interface = "udp_multicast"\nchannel = "239.74.163.{i + 2}"\nallow_network = true',
+        )
+    code, err = check_config(tmp_path, text, capsys)
+    assert code == 2 and "buses.right_leg.port: 43113 is also the port of bus left_leg" in err
+
+
+def test_a_bad_config_sends_nothing(tmp_path, capsys) -> None:
+    """The daemon validates before it opens a bus: a listener on the configured channel sees
+    no frame."""
+    text = virtual_config("mh-badconfig-").replace("d_z_m = 0.26", "d_z_m = 2.6")
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    listener = can.Bus(interface="virtual", channel="mh-badconfig-0")
+    try:
+        with pytest.raises(SystemExit) as exc:
+            main(["run", "--config", str(path)])
+        assert exc.value.code == 2
+        assert "lifecycle.d_z_m: 2.6 is outside [0.15, 0.4]" in capsys.readouterr().err
+        assert listener.recv(0.2) is None
+    finally:
+        listener.shutdown()
+
+
+LIMITS = CommandLimits()
+
+
+@pytest.mark.parametrize(
+    ("key", "payload", "reason"),
+    [
+        ("velocity", b'{"vx": NaN}', "vx: must be finite, got nan"),
+        ("velocity", b'{"vx": Infinity}', "vx: must be finite"),
+        ("velocity", b'{"vx": 0.5}', "vx: 0.5 m/s is outside [-0.3, 0.3]"),
+        ("velocity", b'{"vx": "fast"}', "vx: expected a number, got 'fast'"),
+        ("velocity", b'{"vx": true}', "vx: expected a number, got True"),
+        ("velocity", b'{"speed": 0.1}', "velocity: unknown field 'speed'"),
+        ("velocity", b"[0.1, 0, 0]", "velocity: expected a JSON object, got list"),
+        ("velocity", b"vx=0.1", "velocity: payload is not JSON"),
+        ("height", b'{"d_z": 0.05}', "d_z: 0.05 m is outside [0.15, 0.4]"),
+        ("height", b"{}", "height: missing field 'd_z'"),
+        ("mode", b'{"mode": "run"}', "mode: 'run' is not one of walk, stand, stop"),
+        ("mode", b'{"mode": 1}', "mode: 1 is not one of walk, stand, stop"),
+        ("jump", b"{}", "unknown command 'jump'"),
+    ],
+)
+def test_bad_commands_are_rejected_with_the_reason(key, payload, reason) -> None:
+    with pytest.raises(CommandRejected) as exc:
+        parse_command(key, payload, LIMITS)
+    assert reason in str(exc.value)
+
+
+def test_good_commands_update_the_gait_command() -> None:
+    from minihumanoid.controllers.gait import GaitCommand
+
+    command = GaitCommand(height_m=0.26, mode="stand")
+    command = parse_command("velocity", b'{"vx": 0.1, "yaw_rate": -0.2}', LIMITS).apply(command)
+    command = parse_command("height", b'{"d_z": 0.3}', LIMITS).apply(command)
+    command = parse_command("mode", b'{"mode": "walk"}', LIMITS).apply(command)
+    assert command == GaitCommand(0.1, 0.0, -0.2, 0.3, "walk")
+    stop = parse_command("mode", b'{"mode": "stop"}', LIMITS)
+    assert stop.stops and stop.apply(command).mode == "stand"  # the lifecycle disables after
+    assert not math.isnan(command.vx_m_s)
+
+
+def test_commands_are_rate_limited_per_key() -> None:
+    limiter = RateLimiter(max_rate_hz=10.0)
+    assert limiter.allow("velocity", 0.0)
+    assert not limiter.allow("velocity", 0.05)  # 20 Hz: too fast
+    assert limiter.allow("height", 0.05)  # another key has its own budget
+    assert limiter.allow("velocity", 0.1)

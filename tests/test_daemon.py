@@ -1,0 +1,281 @@
+"""The daemon end to end, across processes: ``hil`` (PyBullet robot on CAN), ``run`` (the
+daemon), ``record`` and ``cmd``, on python-can udp_multicast inside a private network
+namespace that only has loopback (skipped, with the reason, where one cannot be made)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from minihumanoid.runtime.netns import in_loopback_namespace, namespace_available
+from minihumanoid.runtime.telemetry.recording import read_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+DRIVER = Path(__file__).with_name("hil_driver.py")
+NAMESPACE_PROBLEM = namespace_available()
+pytestmark = pytest.mark.skipif(
+    NAMESPACE_PROBLEM is not None,
+    reason=f"no private network namespace for udp_multicast: {NAMESPACE_PROBLEM}",
+)
+ENDPOINT = "tcp/127.0.0.1:7447"
+WALK = """
+name = "hil-walk"
+duration_s = {duration}
+[[timeline]]
+t = 0.0
+d_z = 0.26
+mode = "stand"
+[[timeline]]
+t = 1.0
+vx = 0.1
+[[timeline]]
+t = {stop}
+vx = 0.0
+mode = "stand"
+"""
+
+
+# a Zenoh subscriber that only counts: the one the test freezes with SIGSTOP
+SUBSCRIBER = """
+import sys, time
+from minihumanoid.runtime.zenoh_link import open_session
+session = open_session((), [sys.argv[1]])
+count = [0]
+subscriber = session.declare_subscriber(sys.argv[2], lambda sample: count.__setitem__(0, count[0] + 1))
+time.sleep(float(sys.argv[3]))
+print(count[0])
+"""
+
+
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "minihumanoid.runtime.cli", *args]
+
+
+def hil_config(tmp_path: Path, walk_s: float | None = None) -> str:
+    """configs/hil-udp.toml; with ``walk_s`` the daemon plays a forward walk of that length."""
+    text = (ROOT / "configs" / "hil-udp.toml").read_text()
+    if walk_s is not None:
+        scenario = tmp_path / "walk.toml"
+        scenario.write_text(WALK.format(duration=walk_s, stop=walk_s - 2.0))
+        text = re.sub(r'^source = "zenoh".*$', 'source = "scenario"', text, flags=re.M)
+        text = re.sub(r'^scenario = "".*$', f'scenario = "{scenario}"', text, flags=re.M)
+    path = tmp_path / "hil.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def run_plan(plan: list, timeout_s: float) -> dict:
+    done = subprocess.run(
+        in_loopback_namespace([sys.executable, str(DRIVER), json.dumps(plan)]),
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def only_file(directory: Path) -> Path:
+    files = sorted(directory.glob("*.mcap"))
+    assert len(files) == 1, files
+    return files[0]
+
+
+def events(rec, kind: str) -> list[str]:
+    return [e.message for e in rec.messages.get("events", []) if e.kind == kind]
+
+
+def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the_loop(tmp_path) -> None:
+    config = hil_config(tmp_path, walk_s=20.0)
+    rec_dir = tmp_path / "rec"
+    result = run_plan(
+        [
+            ["start", "hil", cli("hil", "--config", config)],
+            ["start", "rec", cli("record", "--config", config, "--out", str(rec_dir))],
+            [
+                "start",
+                "frozen",
+                [sys.executable, "-c", SUBSCRIBER, ENDPOINT, "minihumanoid/*/telemetry/com", "45"],
+            ],
+            ["sleep", 1.0],
+            ["start", "run", cli("run", "--json", "--config", config)],
+            ["sleep", 8.0],
+            ["signal", "frozen", "SIGSTOP"],
+            ["mark", "frozen"],
+            ["sleep", 15.0],
+            ["signal", "frozen", "SIGCONT"],
+            ["mark", "thawed"],
+            ["wait", "run", 40.0],
+            ["signal", "hil", "SIGTERM"],
+            ["signal", "rec", "SIGTERM"],
+            ["signal", "frozen", "SIGKILL"],
+            ["wait", "hil", 10.0],
+            ["wait", "rec", 10.0],
+        ],
+        timeout_s=120,
+    )
+    run, hil = result["processes"]["run"], result["processes"]["hil"]
+    assert run["rc"] == 0, run["stderr"][-3000:]
+    summary = json.loads(run["stdout"].strip().splitlines()[-1])
+    assert summary["reason"] == "scenario finished"
+    assert "no fall" in hil["stdout"], hil["stdout"] + hil["stderr"][-2000:]
+    assert "18 servos disabled" in hil["stdout"]
+
+    rec = read_recording(only_file(rec_dir))
+    x = rec.column("com", "actual")[:, 0]
+    assert x[-1] - x[0] > 1.0, x[-1] - x[0]  # 0.1 m/s for 17 s (the estimate; slip unobserved)
+    cycles = summary["cycles"]
+    timing_t = rec.log_times_ns["timing"]
+    overruns = rec.messages["timing"][-1].overruns
+    print(
+        f"\nHIL walk: {cycles} cycles, {overruns} overruns ({overruns / cycles:.2%}), "
+        f"timing {summary['timing']}"
+    )
+    # a sanity bound, not the target: without SCHED_FIFO, on 2 shared cores with the simulated
+    # robot beside it, this machine gives ~5 %; `minihumanoid bench loop` reports the figures
+    assert overruns / cycles < 0.15
+
+    # every published cycle recorded or counted as lost in transport; none lost at the queue
+    with only_file(rec_dir).open("rb") as f:
+        meta = {record.name: record.metadata for record in make_reader(f).iter_metadata()}
+    tally = json.loads(meta["reconciliation"]["topics"])
+    assert tally["timing"]["recorded"] + tally["timing"]["gaps"] == cycles
+    assert meta["reconciliation"]["daemon_dropped"] == "0"
+    assert meta["config"]["toml"].startswith("# Hardware in the loop on python-can udp_multicast")
+
+    # the frozen subscriber did not delay the loop: full rate and on time while it was stopped
+    frozen, thawed = result["marks"]["frozen"], result["marks"]["thawed"]
+    window = [m for m, t in zip(rec.messages["timing"], timing_t, strict=True) if frozen <= t <= thawed]
+    expected = (thawed - frozen) * 1e-9 * 250.0
+    assert len(window) > 0.97 * expected, (len(window), expected)
+    lateness = np.array([m.lateness_us for m in window])
+    assert np.percentile(lateness, 99) < 4000.0, np.percentile(lateness, 99)
+    assert rec.messages["publisher"][-1].dropped == 0
+
+
+def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salvaged(
+    tmp_path,
+) -> None:
+    config = hil_config(tmp_path)
+    killed_dir, rec_dir = tmp_path / "killed", tmp_path / "rec"
+    key = "minihumanoid/minihumanoid/cmd/"
+    result = run_plan(
+        [
+            ["start", "hil", cli("hil", "--config", config)],
+            ["start", "killed", cli("record", "--config", config, "--out", str(killed_dir))],
+            ["start", "rec", cli("record", "--config", config, "--out", str(rec_dir))],
+            ["sleep", 1.0],
+            ["start", "run", cli("run", "--config", config)],
+            ["sleep", 7.0],
+            ["put", key + "velocity", '{"vx": NaN}', ENDPOINT],
+            ["put", key + "velocity", '{"vx": 0.9}', ENDPOINT],
+            ["put", key + "height", '{"d_z": "high"}', ENDPOINT],
+            ["put", key + "mode", '{"mode": "run"}', ENDPOINT],
+            ["start", "cmd", cli("cmd", "height", "0.27")],
+            ["wait", "cmd", 10.0],
+            ["sleep", 1.5],
+            ["signal", "killed", "SIGKILL"],
+            ["mark", "killed"],
+            ["wait", "killed", 5.0],
+            ["sleep", 1.0],
+            ["signal", "run", "SIGTERM"],
+            ["wait", "run", 15.0],
+            ["sleep", 0.5],
+            ["signal", "hil", "SIGTERM"],
+            ["signal", "rec", "SIGTERM"],
+            ["wait", "hil", 10.0],
+            ["wait", "rec", 10.0],
+        ],
+        timeout_s=90,
+    )
+    run, hil = result["processes"]["run"], result["processes"]["hil"]
+    assert run["rc"] == 0, run["stderr"][-3000:]
+    assert "18 servos disabled" in hil["stdout"], hil["stdout"]  # (disabled, it then falls: no gantry)
+
+    rec = read_recording(only_file(rec_dir))
+    rejected = events(rec, "command_rejected")
+    for reason in (
+        "vx: must be finite",
+        "vx: 0.9 m/s is outside [-0.3, 0.3]",
+        "d_z: expected a number, got 'high'",
+        "mode: 'run' is not one of walk, stand, stop",
+    ):
+        assert any(reason in m for m in rejected), (reason, rejected)
+    assert any("d_z 0.270 m" in m for m in events(rec, "command")), events(rec, "command")
+    assert rec.messages["command"][-1].d_z == pytest.approx(0.27)  # the good one took effect
+    lifecycle = events(rec, "lifecycle")
+    stop = [i for i, m in enumerate(lifecycle) if m.startswith("stopping (SIGTERM)")]
+    disabled = [i for i, m in enumerate(lifecycle) if m.startswith("SIGTERM: gains ramped out to damping")]
+    assert stop and disabled and stop[0] < disabled[0], lifecycle
+    assert "(18 of 18 confirm disabled)" in lifecycle[disabled[0]]
+
+    # the recorder killed with SIGKILL: salvaged, readable by an indexed reader, up to 1 s lost
+    broken = only_file(killed_dir)
+    done = subprocess.run(cli("record", "--salvage", str(broken)), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    with broken.open("rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None  # indexed
+        last_ns = max(message.log_time for _, _, message in reader.iter_messages())
+    lost_s = (result["marks"]["killed"] - last_ns) * 1e-9
+    print(f"\nrecorder SIGKILL: the salvaged file ends {lost_s:.2f} s before the kill")
+    assert lost_s < 1.0 + 0.3  # the flush interval, and the kill's own latency
+
+
+def test_sigkill_of_the_daemon_leaves_the_servos_to_their_watchdog(tmp_path) -> None:
+    config = hil_config(tmp_path)
+    result = run_plan(
+        [
+            ["start", "hil", cli("hil", "--config", config)],
+            ["sleep", 1.0],
+            ["start", "run", cli("run", "--config", config)],
+            ["sleep", 7.0],
+            ["signal", "run", "SIGKILL"],
+            ["wait", "run", 5.0],
+            ["sleep", 1.0],
+            ["signal", "hil", "SIGTERM"],
+            ["wait", "hil", 10.0],
+        ],
+        timeout_s=60,
+    )
+    hil = result["processes"]["hil"]["stdout"]
+    match = re.search(r"watchdog: every servo at zero gains (\d+) ms after the last command", hil)
+    assert match, hil
+    assert 100 <= int(match.group(1)) <= 110  # the emulated servos' 100 ms timeout
+
+
+def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disable(tmp_path) -> None:
+    config = hil_config(tmp_path, walk_s=10.0)
+    rec_dir = tmp_path / "rec"
+    result = run_plan(
+        [
+            ["start", "hil", cli("hil", "--config", config, "--inject", "servo_silent:left_knee@5")],
+            ["start", "rec", cli("record", "--config", config, "--out", str(rec_dir))],
+            ["sleep", 1.0],
+            ["start", "run", cli("run", "--config", config)],
+            ["wait", "run", 30.0],
+            ["sleep", 0.5],
+            ["signal", "hil", "SIGTERM"],
+            ["signal", "rec", "SIGTERM"],
+            ["wait", "hil", 10.0],
+            ["wait", "rec", 10.0],
+        ],
+        timeout_s=60,
+    )
+    run = result["processes"]["run"]
+    assert run["rc"] == 1, run["stderr"][-2000:]
+    rec = read_recording(only_file(rec_dir))
+    assert events(rec, "fault") == ["servo left_knee (bus left_leg, id 4) silent for 10 cycles"]
+    final = events(rec, "lifecycle")[-1]
+    assert final.startswith(
+        "fault: servo left_knee (bus left_leg, id 4) silent for 10 cycles: gains ramped out"
+    )
+    assert final.endswith("(17 of 18 confirm disabled)")
+    assert "17 servos disabled" in result["processes"]["hil"]["stdout"]
