@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 
-from minihumanoid.runtime.cli import OneLineErrorParser, positive_int
+from minihumanoid.runtime.cli import OneLineErrorParser, positive_float, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,6 +21,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run_ik)
+    loop = bench_sub.add_parser(
+        "loop", help="the daemon's full cycle against the in-process robot, real time"
+    )
+    loop.add_argument(
+        "--rate", type=positive_float, action="append", metavar="HZ", help="rate (default 250 and 1000)"
+    )
+    loop.add_argument(
+        "--seconds", type=positive_float, default=20.0, metavar="S", help="walk per run (default 20)"
+    )
+    loop.add_argument(
+        "--fifo",
+        choices=("off", "on", "both"),
+        default="both",
+        help="SCHED_FIFO (default both; refused: reported)",
+    )
+    loop.add_argument("--json", action="store_true", help="print one JSON object")
+    loop.set_defaults(handler=run_loop)
 
 
 def run_ik(args: argparse.Namespace) -> int:
@@ -28,4 +45,30 @@ def run_ik(args: argparse.Namespace) -> int:
 
     report = run_benchmark(args.ticks, args.repeat, progress=sys.stderr.isatty())
     print(json.dumps(report, indent=2) if args.json else format_table(report))
+    return 0
+
+
+def run_loop(args: argparse.Namespace) -> int:
+    import logging
+    import tempfile
+    from pathlib import Path
+
+    from minihumanoid.runtime.bench.loop_bench import format_table, run_loop_bench
+
+    logging.getLogger("minihumanoid").setLevel(logging.ERROR)  # the table says it all
+    rates = args.rate or [250.0, 1000.0]
+    fifos = {"off": [False], "on": [True], "both": [False, True]}[args.fifo]
+    results = []
+    with tempfile.TemporaryDirectory() as workdir:
+        for rate in rates:
+            for fifo in fifos:
+                if sys.stderr.isatty():
+                    sys.stderr.write(
+                        f"bench loop: {rate:g} Hz, SCHED_FIFO {'on' if fifo else 'off'}, {args.seconds:g} s\n"
+                    )
+                results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir)))
+    if args.json:
+        print(json.dumps([r.as_dict() for r in results], indent=2))
+    else:
+        print(format_table(results))
     return 0

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from minihumanoid.runtime.cli import positive_float, robot_name
 from minihumanoid.runtime.cmd_run import load_or_exit
+from minihumanoid.runtime.realtime import keep_off_loop_cpus
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -57,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
             config.text,
         )
         options.connect = tuple(telemetry["listen"])  # where the daemon listens
+        keep_off_loop_cpus(config["realtime"]["cpu_affinity"])
     if args.robot:
         options.robot = args.robot
     if args.connect:

@@ -123,6 +123,7 @@ class Daemon:
         self.publisher: TelemetryPublisher | None = None
         self._token = None
         self._subscriber = None
+        self.realtime_status = None
 
     # ---- plumbing -----------------------------------------------------------------------
     def t_s(self) -> float:
@@ -197,6 +198,7 @@ class Daemon:
             self._subscriber = self.session.declare_subscriber(commands, self._on_command)
         rt = config["realtime"]
         status = apply_realtime(rt["sched_fifo"], rt["priority"], rt["lock_memory"], rt["cpu_affinity"])
+        self.realtime_status = status
         for warning in status.warnings:
             self.event("warning", "realtime", warning)
         self.event("info", "lifecycle", f"minihumanoid {__version__} daemon up: {status.describe()}")

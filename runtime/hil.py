@@ -24,6 +24,7 @@ from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.daemon import tilt_rad
 from minihumanoid.runtime.loop_clock import LoopClock
+from minihumanoid.runtime.realtime import keep_off_loop_cpus
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.servo_emulator import STATE_DISABLED, STATE_ENABLED, ServoEmulation
 from minihumanoid.sim.whole_body import WholeBodySim
@@ -152,6 +153,8 @@ class HardwareInTheLoop:
 def run_hil(
     config: DaemonConfig, duration_s: float | None, should_stop, faults: tuple[InjectedFault, ...] = ()
 ) -> HilStatus:
+    cpus = keep_off_loop_cpus(config["realtime"]["cpu_affinity"])
+    log.info("hil on CPUs %s (the loop's: %s)", cpus, config["realtime"]["cpu_affinity"] or "any")
     hil = HardwareInTheLoop(config, faults=faults)
     try:
         started = time.monotonic()

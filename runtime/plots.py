@@ -46,12 +46,22 @@ def _series(rec: Recording) -> dict[str, np.ndarray]:
 
 
 def _title(rec: Recording) -> str:
-    scenario = rec.scenario()
-    k, c = scenario["K"], scenario["C"]
-    return (
-        f"{scenario['name']} — coupling {scenario['coupling']}, K = diag {k[0]:g}, C = diag {c[0]:g}, "
-        f"{scenario['rate_hz']:g} Hz"
-    )
+    if "scenario" in rec.metadata:  # a lockstep run
+        scenario = rec.scenario()
+        name, coupling, k, c, rate = (scenario[key] for key in ("name", "coupling", "K", "C", "rate_hz"))
+    else:  # the daemon's, recorded by `minihumanoid record`: its configuration file
+        import tomllib
+
+        from minihumanoid.runtime.config import SECTIONS
+
+        config = tomllib.loads(rec.metadata.get("config", {}).get("toml", ""))
+        controller = {key: f.default for key, f in SECTIONS["controller"].items()} | config.get(
+            "controller", {}
+        )
+        name = f"daemon ({rec.metadata.get('config', {}).get('robot', 'minihumanoid')})"
+        coupling, k, c = controller["coupling"], controller["K"], controller["C"]
+        rate = config.get("loop", {}).get("rate_hz", SECTIONS["loop"]["rate_hz"].default)
+    return f"{name} — coupling {coupling}, K = diag {k[0]:g}, C = diag {c[0]:g}, {rate:g} Hz"
 
 
 def _panel_axis(ax: plt.Axes, s: dict[str, np.ndarray], axis: int, label: str) -> None:

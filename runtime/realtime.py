@@ -34,6 +34,16 @@ class RealtimeStatus:
         return ", ".join(parts)
 
 
+def keep_off_loop_cpus(loop_cpus: Sequence[int]) -> tuple[int, ...]:
+    """Move this process (a simulator, a recorder) off the CPUs the loop is pinned to, when
+    others are left; returns the CPUs it now runs on (unchanged if none would be left)."""
+    mine = os.sched_getaffinity(0)
+    rest = mine - set(loop_cpus)
+    if loop_cpus and rest:
+        os.sched_setaffinity(0, rest)
+    return tuple(sorted(os.sched_getaffinity(0)))
+
+
 def apply_realtime(
     sched_fifo: bool, priority: int, lock_memory: bool, cpu_affinity: Sequence[int]
 ) -> RealtimeStatus:

@@ -41,6 +41,10 @@ def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
     for needed in (
         "minihumanoid/__init__.py",
         "minihumanoid/controllers/description/minihumanoid.urdf",
+        "minihumanoid/controllers/description/actuators.toml",
+        "minihumanoid/configs/robot.toml",
+        "minihumanoid/configs/hil-udp.toml",
+        "minihumanoid/configs/minihumanoid.service",
         "minihumanoid/controllers/ik/boxqp.c",
         "minihumanoid/runtime/cli.py",
         "minihumanoid/drivers/__init__.py",

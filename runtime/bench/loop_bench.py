@@ -1,0 +1,149 @@
+"""``minihumanoid bench loop``: the daemon's full cycle against the whole-body robot on
+in-process python-can ``virtual`` buses, at a fixed rate, with and without SCHED_FIFO.
+
+The daemon runs as it does on the robot (lifecycle, estimate, COM-ZMP, IK, safety, CAN
+codec, telemetry encoded and handed to a real Zenoh publisher); the simulated robot (the
+``hil`` servos and PyBullet) takes its physics steps in the same thread just before each
+period's deadline, so its time is not counted in the cycle's phases but does use the
+period. Figures: per-phase execution time, full-cycle compute, wake-up lateness p50 / p99 /
+max and overruns. 1 kHz runs on CAN FD (classic CAN at 1 Mbit/s is over its load budget
+at 1 kHz: the layout check refuses it).
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+import tomllib
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from minihumanoid.runtime.config import parse_config
+from minihumanoid.runtime.loop_clock import LoopClock
+
+ROBOT_TOML = Path(__file__).resolve().parents[2] / "configs" / "robot.toml"
+SCENARIO = """
+name = "bench-walk"
+duration_s = {duration}
+[[timeline]]
+t = 0.0
+vx = 0.1
+d_z = 0.26
+"""
+
+
+class SimulatedRobotClock(LoopClock):
+    """The daemon's clock, with the in-process robot's physics run before each wait."""
+
+    def __init__(self, rate_hz: float, hil) -> None:
+        super().__init__(rate_hz)
+        self.hil = hil
+        self.steps_per_period = max(1, int(round(1.0 / (rate_hz * 1e-3))))
+        self.sim_ns = 0
+        self._k = 0
+
+    def wait(self) -> int:
+        started = time.perf_counter_ns()
+        for _ in range(self.steps_per_period):
+            self.hil.step(self._k)
+            self._k += 1
+        self.sim_ns += time.perf_counter_ns() - started
+        return super().wait()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bench_config(rate_hz: float, fifo: bool, scenario_path: Path):
+    """configs/robot.toml on virtual buses (CAN FD above 250 Hz), the bench's walk."""
+    data = tomllib.loads(ROBOT_TOML.read_text())
+    run = uuid.uuid4().hex[:8]
+    for name, bus in data["buses"].items():
+        bus.clear()
+        bus.update(interface="virtual", channel=f"bench-{run}-{name}", bitrate=1_000_000)
+        if rate_hz > 250:
+            bus.update(fd=True, data_bitrate=5_000_000)
+    data["loop"]["rate_hz"] = rate_hz
+    data["loop"]["reply_deadline_us"] = min(1500.0, 0.3e6 / rate_hz)
+    data["realtime"]["sched_fifo"] = fifo
+    data["loop"]["overrun_fault_cycles"] = 100_000  # measured here, not acted upon
+    data["commands"].update(source="scenario", scenario=str(scenario_path))
+    data["telemetry"]["listen"] = [f"tcp/127.0.0.1:{_free_port()}"]
+    return parse_config(data, "<bench>")
+
+
+@dataclass(frozen=True)
+class LoopBenchResult:
+    rate_hz: float
+    fifo_requested: bool
+    fifo_applied: bool
+    cycles: int
+    overruns: int
+    timing: dict[str, dict[str, float]]
+    sim_us_per_cycle: float
+    reason: str
+
+    def as_dict(self) -> dict:
+        return {
+            "rate_hz": self.rate_hz,
+            "sched_fifo": {"requested": self.fifo_requested, "applied": self.fifo_applied},
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "timing_us": self.timing,
+            "sim_us_per_cycle": self.sim_us_per_cycle,
+            "reason": self.reason,
+        }
+
+
+def run_loop_bench(rate_hz: float, seconds: float, fifo: bool, workdir: Path) -> LoopBenchResult:
+    """One run: the daemon walking ``seconds`` at ``rate_hz`` against the in-process robot."""
+    from minihumanoid.runtime.daemon import Daemon
+    from minihumanoid.runtime.hil import HardwareInTheLoop
+    from minihumanoid.sim.scenarios import load_scenario
+
+    scenario_path = workdir / f"bench-walk-{seconds:g}.toml"
+    scenario_path.write_text(SCENARIO.format(duration=seconds))
+    config = bench_config(rate_hz, fifo, scenario_path)
+    hil = HardwareInTheLoop(config)
+    try:
+        daemon = Daemon(config)
+        daemon.clock = clock = SimulatedRobotClock(rate_hz, hil)
+        result = daemon.run(load_scenario(scenario_path))
+        return LoopBenchResult(
+            rate_hz,
+            fifo,
+            daemon.realtime_status is not None and daemon.realtime_status.sched_fifo,
+            result.cycles,
+            result.overruns,
+            result.timing,
+            clock.sim_ns * 1e-3 / max(clock._k // clock.steps_per_period, 1),
+            result.reason,
+        )
+    finally:
+        hil.close()
+
+
+def format_table(results: list[LoopBenchResult]) -> str:
+    """One line per run: compute and lateness percentiles, overruns."""
+    lines = [
+        "rate    SCHED_FIFO     cycles  overruns  compute p50/p99/max (us)   lateness p50/p99/max (us)  "
+        "sim/cycle (us)  phases p50 (us)"
+    ]
+    for r in results:
+        total, late = r.timing["total_us"], r.timing["lateness_us"]
+        fifo = "on" if r.fifo_applied else ("refused" if r.fifo_requested else "off")
+        phases = " ".join(
+            f"{name[:-3]} {r.timing[name]['p50']:.0f}"
+            for name in ("read_us", "estimate_us", "control_us", "ik_us", "write_us", "publish_us")
+        )
+        lines.append(
+            f"{r.rate_hz:5.0f}   {fifo:<12} {r.cycles:7d}  {r.overruns:8d}  "
+            f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}       "
+            f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      "
+            f"{r.sim_us_per_cycle:8.0f}    {phases}"
+        )
+    return "\n".join(lines)
