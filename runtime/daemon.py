@@ -190,14 +190,20 @@ class Daemon:
         config = self.config
         telemetry = config["telemetry"]
         prefix, name = telemetry["key_prefix"], config.robot_name
+        rt = config["realtime"]
+        # CPUs and locked memory first: the threads started below (telemetry, Zenoh's) inherit
+        # the affinity, so the GIL the loop waits for is never held by a thread another CPU's
+        # real-time process keeps off its CPU; SCHED_FIFO last, for the loop thread alone
+        pinned = apply_realtime(False, rt["priority"], rt["lock_memory"], rt["cpu_affinity"])
         self.session = open_session(telemetry["listen"], telemetry["connect"])
         self.publisher = TelemetryPublisher(self.session, prefix, name, list(TOPICS), telemetry["queue_size"])
         self._token = self.session.liveliness().declare_token(liveliness_key(prefix, name))
         if config["commands"]["source"] == "zenoh":
             commands = command_key(prefix, name, "*")
             self._subscriber = self.session.declare_subscriber(commands, self._on_command)
-        rt = config["realtime"]
-        status = apply_realtime(rt["sched_fifo"], rt["priority"], rt["lock_memory"], rt["cpu_affinity"])
+        status = apply_realtime(rt["sched_fifo"], rt["priority"], False, ())
+        status.memory_locked, status.cpus = pinned.memory_locked, pinned.cpus
+        status.warnings[:0] = pinned.warnings
         self.realtime_status = status
         for warning in status.warnings:
             self.event("warning", "realtime", warning)

@@ -24,7 +24,7 @@ from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.daemon import tilt_rad
 from minihumanoid.runtime.loop_clock import LoopClock
-from minihumanoid.runtime.realtime import keep_off_loop_cpus
+from minihumanoid.runtime.realtime import apply_realtime, keep_off_loop_cpus
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.servo_emulator import STATE_DISABLED, STATE_ENABLED, ServoEmulation
 from minihumanoid.sim.whole_body import WholeBodySim
@@ -153,8 +153,14 @@ class HardwareInTheLoop:
 def run_hil(
     config: DaemonConfig, duration_s: float | None, should_stop, faults: tuple[InjectedFault, ...] = ()
 ) -> HilStatus:
-    cpus = keep_off_loop_cpus(config["realtime"]["cpu_affinity"])
-    log.info("hil on CPUs %s (the loop's: %s)", cpus, config["realtime"]["cpu_affinity"] or "any")
+    rt = config["realtime"]
+    cpus = keep_off_loop_cpus(rt["cpu_affinity"])
+    # a robot's servos keep time whatever the host does: the simulation runs real-time too,
+    # one step below the loop's priority, on the CPUs the loop does not use
+    status = apply_realtime(rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
+    for warning in status.warnings:
+        log.warning("hil: %s", warning)
+    log.info("hil on CPUs %s (the loop's: %s), %s", cpus, rt["cpu_affinity"] or "any", status.describe())
     hil = HardwareInTheLoop(config, faults=faults)
     try:
         started = time.monotonic()

@@ -1,10 +1,11 @@
 """Where hardware-in-the-loop processes can share CAN channels without touching a network
 (DESIGN §12): virtual SocketCAN when the kernel has it, otherwise python-can
 ``udp_multicast`` inside a private network namespace with only loopback (an unprivileged
-user namespace: ``unshare -rn``), multicast routed on ``lo``."""
+user namespace as well when not root: ``unshare -n`` or ``-rn``), multicast routed on ``lo``."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from collections.abc import Sequence
@@ -16,8 +17,11 @@ VCAN_CHANNELS = ("vcan0", "vcan1", "vcan2")
 
 
 def in_loopback_namespace(argv: Sequence[str]) -> list[str]:
-    """``argv`` run in a fresh user + network namespace whose only interface is ``lo``."""
-    return ["unshare", "-rn", "sh", "-c", f'{NAMESPACE_SETUP} && exec "$@"', "sh", *argv]
+    """``argv`` run in a fresh network namespace whose only interface is ``lo``: as root a
+    plain one (the processes keep CAP_SYS_NICE: SCHED_FIFO works), otherwise inside a new
+    user namespace too (``unshare -rn``; no real-time scheduling there)."""
+    flags = "-n" if os.geteuid() == 0 else "-rn"
+    return ["unshare", flags, "sh", "-c", f'{NAMESPACE_SETUP} && exec "$@"', "sh", *argv]
 
 
 def namespace_available() -> str | None:

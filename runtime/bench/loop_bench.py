@@ -6,7 +6,7 @@ codec, telemetry encoded and handed to a real Zenoh publisher); the simulated ro
 ``hil`` servos and PyBullet) takes its physics steps in the same thread just before each
 period's deadline, so its time is not counted in the cycle's phases but does use the
 period. Figures: per-phase execution time, full-cycle compute, wake-up lateness p50 / p99 /
-max and overruns. 1 kHz runs on CAN FD (classic CAN at 1 Mbit/s is over its load budget
+max and overruns. 1 kHz runs on CAN FD, 8 Mbit/s data phase (classic CAN at 1 Mbit/s is over its load budget
 at 1 kHz: the layout check refuses it).
 """
 
@@ -66,7 +66,7 @@ def bench_config(rate_hz: float, fifo: bool, scenario_path: Path):
         bus.clear()
         bus.update(interface="virtual", channel=f"bench-{run}-{name}", bitrate=1_000_000)
         if rate_hz > 250:
-            bus.update(fd=True, data_bitrate=5_000_000)
+            bus.update(fd=True, data_bitrate=8_000_000)
     data["loop"]["rate_hz"] = rate_hz
     data["loop"]["reply_deadline_us"] = min(1500.0, 0.3e6 / rate_hz)
     data["realtime"]["sched_fifo"] = fifo
