@@ -36,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="both",
         help="SCHED_FIFO (default both; refused: reported)",
     )
+    loop.add_argument(
+        "--robot", choices=("servos", "pybullet"), default="servos", help="the robot side (default servos)"
+    )
     loop.add_argument("--json", action="store_true", help="print one JSON object")
     loop.set_defaults(handler=run_loop)
 
@@ -66,7 +69,7 @@ def run_loop(args: argparse.Namespace) -> int:
                     sys.stderr.write(
                         f"bench loop: {rate:g} Hz, SCHED_FIFO {'on' if fifo else 'off'}, {args.seconds:g} s\n"
                     )
-                results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir)))
+                results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot))
     if args.json:
         print(json.dumps([r.as_dict() for r in results], indent=2))
     else:

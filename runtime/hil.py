@@ -71,7 +71,11 @@ class HardwareInTheLoop:
     """The simulated robot on real (or virtual, or multicast) CAN channels."""
 
     def __init__(
-        self, config: DaemonConfig, watchdog_s: float = 0.1, faults: tuple[InjectedFault, ...] = ()
+        self,
+        config: DaemonConfig,
+        watchdog_s: float = 0.1,
+        faults: tuple[InjectedFault, ...] = (),
+        servo_level: bool = False,
     ) -> None:
         robot = load_robot_model(config["robot"]["urdf"] or None)
         self.table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
@@ -82,6 +86,7 @@ class HardwareInTheLoop:
             q0,
             config.buses,
             emulation=ServoEmulation(watchdog_s=watchdog_s),
+            servo_level=servo_level,
         )
         self.sim.physics.hold_base(True)
         self.imu_every = max(1, int(round(1.0 / (config.rate_hz * PHYSICS_STEP_S))))

@@ -18,6 +18,7 @@ import numpy as np
 
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.robot_driver import open_bus
+from minihumanoid.sim.joint_physics import JointInertiaPhysics
 from minihumanoid.sim.pybullet_robot import PhysicsParams, PyBulletRobot
 from minihumanoid.sim.servo_emulator import EmulatedRobot, ServoEmulation
 
@@ -51,10 +52,15 @@ class WholeBodySim:
         bus_settings: Mapping[str, Mapping[str, Any]],
         physics: PhysicsParams | None = None,
         emulation: ServoEmulation | None = None,
+        servo_level: bool = False,
     ) -> None:
+        """``servo_level``: the joints alone on a test stand (``joint_physics``), not PyBullet."""
         joint_names = [a.joint for a in table.actuators]
         armature = [a.armature_kg_m2 for a in table.actuators]
-        self.physics = PyBulletRobot(urdf_path, joint_names, q0, armature, physics)
+        if servo_level:
+            self.physics = JointInertiaPhysics(q0, armature, physics)
+        else:
+            self.physics = PyBulletRobot(urdf_path, joint_names, q0, armature, physics)
         self.buses = {name: open_bus(name, bus_settings[name]) for name in table.bus_names}
         self.robot = EmulatedRobot(table, self.buses, self.physics, emulation)
 

@@ -2,10 +2,12 @@
 in-process python-can ``virtual`` buses, at a fixed rate, with and without SCHED_FIFO.
 
 The daemon runs as it does on the robot (lifecycle, estimate, COM-ZMP, IK, safety, CAN
-codec, telemetry encoded and handed to a real Zenoh publisher); the simulated robot (the
-``hil`` servos and PyBullet) takes its physics steps in the same thread just before each
-period's deadline, so its time is not counted in the cycle's phases but does use the
-period. Figures: per-phase execution time, full-cycle compute, wake-up lateness p50 / p99 /
+codec, telemetry encoded and handed to a real Zenoh publisher); the robot — the emulated
+servos of ``hil`` on a test stand (``--robot servos``, the default: the loop is what is
+measured), or the PyBullet whole body (``--robot pybullet``) — takes its 1 ms physics
+steps in the same thread just before each period's deadline (a second thread would only
+fight the loop for the GIL), so its time is not counted in the cycle's phases but does use
+the period. Figures: per-phase execution time, full-cycle compute, wake-up lateness p50 / p99 /
 max and overruns. 1 kHz runs on CAN FD, 8 Mbit/s data phase (classic CAN at 1 Mbit/s is over its load budget
 at 1 kHz: the layout check refuses it).
 """
@@ -79,6 +81,7 @@ def bench_config(rate_hz: float, fifo: bool, scenario_path: Path):
 @dataclass(frozen=True)
 class LoopBenchResult:
     rate_hz: float
+    robot: str
     fifo_requested: bool
     fifo_applied: bool
     cycles: int
@@ -90,6 +93,7 @@ class LoopBenchResult:
     def as_dict(self) -> dict:
         return {
             "rate_hz": self.rate_hz,
+            "robot": self.robot,
             "sched_fifo": {"requested": self.fifo_requested, "applied": self.fifo_applied},
             "cycles": self.cycles,
             "overruns": self.overruns,
@@ -99,8 +103,11 @@ class LoopBenchResult:
         }
 
 
-def run_loop_bench(rate_hz: float, seconds: float, fifo: bool, workdir: Path) -> LoopBenchResult:
-    """One run: the daemon walking ``seconds`` at ``rate_hz`` against the in-process robot."""
+def run_loop_bench(
+    rate_hz: float, seconds: float, fifo: bool, workdir: Path, robot: str = "servos"
+) -> LoopBenchResult:
+    """One run: the daemon walking ``seconds`` at ``rate_hz`` against the in-process robot
+    (``servos``: the emulated servos on a test stand; ``pybullet``: the whole body)."""
     from minihumanoid.runtime.daemon import Daemon
     from minihumanoid.runtime.hil import HardwareInTheLoop
     from minihumanoid.sim.scenarios import load_scenario
@@ -108,13 +115,14 @@ def run_loop_bench(rate_hz: float, seconds: float, fifo: bool, workdir: Path) ->
     scenario_path = workdir / f"bench-walk-{seconds:g}.toml"
     scenario_path.write_text(SCENARIO.format(duration=seconds))
     config = bench_config(rate_hz, fifo, scenario_path)
-    hil = HardwareInTheLoop(config)
+    hil = HardwareInTheLoop(config, servo_level=robot == "servos")
     try:
         daemon = Daemon(config)
         daemon.clock = clock = SimulatedRobotClock(rate_hz, hil)
         result = daemon.run(load_scenario(scenario_path))
         return LoopBenchResult(
             rate_hz,
+            robot,
             fifo,
             daemon.realtime_status is not None and daemon.realtime_status.sched_fifo,
             result.cycles,
@@ -130,8 +138,8 @@ def run_loop_bench(rate_hz: float, seconds: float, fifo: bool, workdir: Path) ->
 def format_table(results: list[LoopBenchResult]) -> str:
     """One line per run: compute and lateness percentiles, overruns."""
     lines = [
-        "rate    SCHED_FIFO     cycles  overruns  compute p50/p99/max (us)   lateness p50/p99/max (us)  "
-        "sim/cycle (us)  phases p50 (us)"
+        "rate  robot     SCHED_FIFO   cycles  overruns  compute p50/p99/max (us)   "
+        "lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
     ]
     for r in results:
         total, late = r.timing["total_us"], r.timing["lateness_us"]
@@ -141,7 +149,7 @@ def format_table(results: list[LoopBenchResult]) -> str:
             for name in ("read_us", "estimate_us", "control_us", "ik_us", "write_us", "publish_us")
         )
         lines.append(
-            f"{r.rate_hz:5.0f}   {fifo:<12} {r.cycles:7d}  {r.overruns:8d}  "
+            f"{r.rate_hz:5.0f} {r.robot:<9} {fifo:<10} {r.cycles:7d}  {r.overruns:8d}  "
             f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}       "
             f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      "
             f"{r.sim_us_per_cycle:8.0f}    {phases}"
