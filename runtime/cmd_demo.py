@@ -58,16 +58,20 @@ def cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "minihumanoid.runtime.cli", *args]
 
 
+def playing_scenario(base: Path, scenario: Path, path: Path) -> Path:
+    """Write to ``path`` the configuration ``base`` with ``scenario`` as the command source."""
+    text = base.read_text()
+    text = re.sub(r'^source = "zenoh".*$', 'source = "scenario"', text, flags=re.M)
+    text = re.sub(r'^scenario = "".*$', f'scenario = "{scenario.resolve()}"', text, flags=re.M)
+    path.write_text(text)
+    return path
+
+
 def demo_config(out: Path, base: Path, duration_s: float) -> Path:
     """``base`` with the demo's scenario as the command source."""
     scenario = out / "demo-scenario.toml"
     scenario.write_text(SCENARIO.format(duration=duration_s, stand=max(duration_s - 1.5, 0.0)))
-    text = base.read_text()
-    text = re.sub(r'^source = "zenoh".*$', 'source = "scenario"', text, flags=re.M)
-    text = re.sub(r'^scenario = "".*$', f'scenario = "{scenario.resolve()}"', text, flags=re.M)
-    path = out / "demo.toml"
-    path.write_text(text)
-    return path
+    return playing_scenario(base, scenario, out / "demo.toml")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -8,22 +8,14 @@ import signal
 
 from minihumanoid.runtime.cli import positive_float
 from minihumanoid.runtime.cmd_run import load_or_exit
-from minihumanoid.runtime.cmd_sim import fault_spec
+from minihumanoid.runtime.cmd_sim import add_inject_argument
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="hardware in the loop: the PyBullet robot on the configured CAN channels")
     p.add_argument("--config", required=True, metavar="FILE", help="configuration TOML (the daemon's)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S simulated seconds")
-    p.add_argument(
-        "--inject",
-        action="append",
-        default=[],
-        type=fault_spec,
-        metavar="KIND[:TARGET]@S",
-        help="inject a fault S seconds after the release from the gantry (servo_silent:JOINT, "
-        "servo_error:JOINT, bus_flood:BUS, imu_silent); repeatable",
-    )
+    add_inject_argument(p, "inject a fault S seconds after the release from the gantry")
     p.set_defaults(handler=run)
 
 

@@ -26,16 +26,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, metavar="S", help="simulated seconds")
     p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name in the topic names")
     p.add_argument("--out", metavar="RUN.mcap", help="recording to write")
+    add_inject_argument(p, "pybullet only: inject a fault S seconds into the walk")
+    p.set_defaults(handler=run)
+
+
+def add_inject_argument(p: argparse.ArgumentParser, when: str) -> None:
+    """``--inject KIND[:TARGET]@S`` (repeatable), as ``sim`` and ``hil`` take it."""
     p.add_argument(
         "--inject",
         action="append",
         default=[],
         type=fault_spec,
         metavar="KIND[:TARGET]@S",
-        help="pybullet only: inject a fault S seconds into the walk (servo_silent:JOINT, "
-        "servo_error:JOINT, bus_flood:BUS, imu_silent); repeatable",
+        help=f"{when} (servo_silent:JOINT, servo_error:JOINT, bus_flood:BUS, imu_silent); repeatable",
     )
-    p.set_defaults(handler=run)
 
 
 def fault_spec(text: str) -> InjectedFault:
