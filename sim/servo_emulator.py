@@ -75,7 +75,7 @@ class EmulatedRobot:
         self._servo_nibble = np.array([a.servo_id & 0xF for a in actuators])
         self._bus_of = [a.bus for a in actuators]
         self.ranges = RangeArrays.from_ranges([a.ranges for a in actuators])
-        self._single_ranges = [RangeArrays.from_ranges([a.ranges]) for a in actuators]
+        self._command_rows = np.zeros((len(actuators), 8), dtype=np.uint8)
         self.direction = np.array([a.direction for a in actuators], dtype=float)
         self.offset_rad = np.array([a.offset_rad for a in actuators])
         self.torque_limit_nm = np.array([a.torque_limit_nm for a in actuators])
@@ -134,6 +134,7 @@ class EmulatedRobot:
         self._activate_faults()
         theta = omega = None  # read only when a frame needs an answer
         answered: list[int] = []
+        commanded: list[int] = []
         for bus_name, bus in self.buses.items():
             while (message := bus.recv(0.0)) is not None:
                 joint = self._joint_of.get((bus_name, message.arbitration_id))
@@ -148,12 +149,15 @@ class EmulatedRobot:
                 special = SPECIAL_FRAMES.get(data)
                 if special is not None:
                     self._special(joint, data, theta)
-                else:
-                    fields = np.frombuffer(data, dtype=np.uint8).reshape(1, 8)
-                    values = np.array(decode_command_fields(fields, self._single_ranges[joint]))[:, 0]
-                    self._pending.append((now + self.emulation.command_latency_s, joint, values))
+                else:  # decoded below, every servo's in one pass
+                    self._command_rows[joint] = np.frombuffer(data, dtype=np.uint8)
+                    commanded.append(joint)
                     self.last_command_s[joint] = now
                 answered.append(joint)
+        if commanded:
+            values = np.array(decode_command_fields(self._command_rows, self.ranges))
+            for joint in commanded:  # (a servo commanded twice in one step takes the last)
+                self._pending.append((now + self.emulation.command_latency_s, joint, values[:, joint]))
         if answered:
             self._reply(np.array(answered), theta, omega)
         for bus_name in self._flooding:

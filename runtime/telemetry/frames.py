@@ -12,7 +12,7 @@ from minihumanoid.runtime.telemetry.types import CanBus, Com, Command, Event, Fe
 
 
 def _v(x: np.ndarray) -> list[float]:
-    return [float(v) for v in x]
+    return np.asarray(x, dtype=float).tolist()  # one C call, not a Python loop per element
 
 
 def _sole_ref(position: np.ndarray, yaw: float) -> list[float]:
