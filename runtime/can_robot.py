@@ -44,6 +44,7 @@ class CanRobot:
         self.reply_deadline_s = reply_deadline_s
         self.kp_scale = 1.0
         self.kd_scale = 1.0
+        self.elapsed_s: float | None = None  # since the last write, when not one period (the daemon sets it)
         self.last_q_cmd: np.ndarray | None = None
         self._zeros = np.zeros(robot.n_joints)
         self._q = robot.neutral_q()
@@ -61,7 +62,7 @@ class CanRobot:
     def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
         """Joint targets with their rate as velocity target (the base is the robot's own)."""
         previous = self.last_q_cmd if self.last_q_cmd is not None else q_cmd_joints
-        dq_cmd = (q_cmd_joints - previous) / self.dt_s
+        dq_cmd = (q_cmd_joints - previous) / (self.elapsed_s or self.dt_s)
         driver = self.driver
         driver.send_targets(
             q_cmd_joints, dq_cmd, driver.kp * self.kp_scale, driver.kd * self.kd_scale, self._zeros

@@ -137,16 +137,16 @@ def sole_anchor(gait: GaitState) -> SoleAnchor:
     return SoleAnchor((left.x, left.y, left.yaw), (right.x, right.y, right.yaw), sole_load_weights(gait))
 
 
-def estimate_state(ctrl: Controller, measurement: Measurement) -> StateEstimate:
+def estimate_state(ctrl: Controller, measurement: Measurement, dt_s: float) -> StateEstimate:
     anchor = sole_anchor(ctrl.state.gait) if measurement.imu_orientation_xyzw is not None else None
-    return ctrl.estimator.estimate(measurement, ctrl.state.estimate, ctrl.config.dt_s, anchor)
+    return ctrl.estimator.estimate(measurement, ctrl.state.estimate, dt_s, anchor)
 
 
-def plan_gait(ctrl: Controller, command: GaitCommand) -> GaitReference:
-    return gait_reference(ctrl.state.gait, command, ctrl.config.gait, ctrl.config.dt_s)
+def plan_gait(ctrl: Controller, command: GaitCommand, dt_s: float) -> GaitReference:
+    return gait_reference(ctrl.state.gait, command, ctrl.config.gait, dt_s)
 
 
-def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReference) -> ComZmpStep:
+def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReference, dt_s: float) -> ComZmpStep:
     polygon = support_polygon(
         gait.support,
         gait.left_sole_m[:2],
@@ -155,9 +155,7 @@ def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReferenc
         gait.right_yaw_rad,
         ctrl.robot.sole_size_m[:2],
     )
-    return com_zmp_step(
-        ctrl.com_params, ctrl.state.model, estimate.com, gait.desired, polygon, ctrl.config.dt_s
-    )
+    return com_zmp_step(ctrl.com_params, ctrl.state.model, estimate.com, gait.desired, polygon, dt_s)
 
 
 def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:
@@ -175,24 +173,33 @@ PHASES = ("read", "estimate", "control", "ik", "write")  # run_cycle's steps, ti
 
 
 def run_cycle(
-    ctrl: Controller, io: RobotIO, command: GaitCommand, cycle: int, marks: np.ndarray | None = None
+    ctrl: Controller,
+    io: RobotIO,
+    command: GaitCommand,
+    cycle: int,
+    marks: np.ndarray | None = None,
+    elapsed_s: float | None = None,
+    t_s: float | None = None,
 ) -> CycleRecord:
     """One control period, DESIGN §2 in order; advances ``ctrl.state``. ``marks`` (int64,
     len(PHASES) + 1), when given, receives ``perf_counter_ns`` at the start and after each
-    phase."""
+    phase. ``elapsed_s``: the time since the last cycle when it was not one period (the
+    daemon after a skipped deadline): the velocity estimate, the gait and the model then
+    advance by the time that really passed. ``t_s``: the cycle's time (default: cycle
+    number times the period, the lockstep's clock)."""
     clock = time.perf_counter_ns
     started = clock()
     if marks is not None:
         marks[0] = started
-    dt = ctrl.config.dt_s
+    dt = ctrl.config.dt_s if elapsed_s is None else elapsed_s
     measurement = io.read()  # CAN rx (servo replies, IMU)
     if marks is not None:
         marks[1] = clock()
-    estimate = estimate_state(ctrl, measurement)
+    estimate = estimate_state(ctrl, measurement, dt)
     if marks is not None:
         marks[2] = clock()
-    gait = plan_gait(ctrl, command)
-    com = step_com_model(ctrl, estimate, gait)  # (7)-(9), (10)(11), (13)(14), integrate
+    gait = plan_gait(ctrl, command, dt)
+    com = step_com_model(ctrl, estimate, gait, dt)  # (7)-(9), (10)(11), (13)(14), integrate
     if marks is not None:
         marks[3] = clock()
     fault = model_divergence(com.state.position_m, estimate.com.position_m)
@@ -217,7 +224,7 @@ def run_cycle(
     )
     return CycleRecord(
         cycle=cycle,
-        t_s=cycle * dt,
+        t_s=cycle * ctrl.config.dt_s if t_s is None else t_s,
         command=command,
         estimate=estimate,
         gait=gait,

@@ -278,6 +278,7 @@ class Daemon:
         last_warning_s, warned_overruns = -math.inf, 0
         stop_at_s: float | None = None
         last_start_ns: int | None = None
+        last_wake_ns: int | None = None
         walk_t0 = self.t_s()
         self.event("info", "lifecycle", f"operating: commands from {self.config['commands']['source']}")
         phase = self._phase_ns
@@ -300,8 +301,15 @@ class Daemon:
                 self.event("info", "lifecycle", f"stopping ({self.stop_reason}): standing, then disable")
             if stop_at_s is not None and t >= stop_at_s:
                 return
+            # after a skipped deadline the cycle advances by the time that passed (up to 3 periods)
+            now_ns = time.monotonic_ns()
+            elapsed_s = None
+            if last_wake_ns is not None and now_ns - last_wake_ns > 1.5 * self.clock.period_ns:
+                elapsed_s = min(now_ns - last_wake_ns, 3 * self.clock.period_ns) * 1e-9
+            last_wake_ns = now_ns
+            self.io.elapsed_s = elapsed_s
             try:
-                record = run_cycle(controller, self.io, self.command, self.cycle, marks)
+                record = run_cycle(controller, self.io, self.command, self.cycle, marks, elapsed_s, t)
             except ValueError as exc:  # a non-finite target: nothing was sent
                 raise DaemonFault(str(exc)) from None
             publish_start = time.perf_counter_ns()
