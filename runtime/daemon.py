@@ -22,7 +22,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import queue
 import signal
 import sys
 import time
@@ -31,6 +30,7 @@ from types import FrameType
 
 import msgspec
 import numpy as np
+import zenoh
 
 from minihumanoid import __version__
 from minihumanoid.controllers.gait import GaitCommand
@@ -60,6 +60,7 @@ log = logging.getLogger("minihumanoid.daemon")
 DAEMON_PHASES = (*PHASES, "publish")
 GIL_SWITCH_INTERVAL_S = 2e-4
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
+COMMAND_CHANNEL_CAPACITY = 256  # commands between two cycles, at most (more wait in Zenoh)
 TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 
 
@@ -112,7 +113,6 @@ class Daemon:
         self.cycle = 0
         self.t0_ns = time.monotonic_ns()
         self.command = GaitCommand(height_m=config["lifecycle"]["d_z_m"], mode="stand")
-        self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self._encoder = msgspec.json.Encoder()
         self.clock = LoopClock(config.rate_hz)
         self.stats = TimingStats(DAEMON_PHASES, capacity=int(config.rate_hz * 600))
@@ -137,17 +137,12 @@ class Daemon:
         if self.publisher is not None:
             self.publisher.offer(TOPIC_OF[type(message)], self._encoder.encode(message), time.time_ns())
 
-    def _on_command(self, sample) -> None:  # Zenoh's thread: hand over, nothing else
-        key = str(sample.key_expr).rsplit("/", 1)[-1]
-        self._inbox.put((key, sample.payload.to_bytes()))
-
     def _drain_commands(self) -> None:
-        while True:
-            try:
-                key, payload = self._inbox.get_nowait()
-            except queue.Empty:
-                return
-            self.apply_command(key, payload)
+        """Every command that arrived since the last cycle (never waits)."""
+        if self._subscriber is None:
+            return
+        while (sample := self._subscriber.try_recv()) is not None:
+            self.apply_command(str(sample.key_expr).rsplit("/", 1)[-1], sample.payload.to_bytes())
 
     def apply_command(self, key: str, payload: bytes) -> bool:
         """Validate and apply one command; a rejected one is logged and published."""
@@ -199,8 +194,11 @@ class Daemon:
         self.publisher = TelemetryPublisher(self.session, prefix, name, list(TOPICS), telemetry["queue_size"])
         self._token = self.session.liveliness().declare_token(liveliness_key(prefix, name))
         if config["commands"]["source"] == "zenoh":
+            # commands wait in Zenoh's channel until the loop takes them: no Python callback on
+            # Zenoh's threads (one holding the GIL's turn at undeclare deadlocks: zenoh-python#434)
             commands = command_key(prefix, name, "*")
-            self._subscriber = self.session.declare_subscriber(commands, self._on_command)
+            channel = zenoh.handlers.FifoChannel(COMMAND_CHANNEL_CAPACITY)
+            self._subscriber = self.session.declare_subscriber(commands, channel)
         status = apply_realtime(rt["sched_fifo"], rt["priority"], False, ())
         status.memory_locked, status.cpus = pinned.memory_locked, pinned.cpus
         status.warnings[:0] = pinned.warnings

@@ -11,21 +11,20 @@ telemetry over Zenoh, writing MCAP (DESIGN §11).
   daemon's own counts (offered, published, dropped at its queue) from its last
   ``publisher`` message.
 
-Zenoh's callback thread only queues samples; the writing happens on the recorder's main
-thread.
+Samples wait in Zenoh's FIFO channel; the recorder's main thread pulls and writes them.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import queue
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
 import msgspec
+import zenoh
 
 from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import default_urdf_path
@@ -37,6 +36,8 @@ from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_
 log = logging.getLogger("minihumanoid.recorder")
 
 FLUSH_INTERVAL_S = 1.0
+CHANNEL_CAPACITY = 1 << 16  # samples (~20 s of telemetry at 250 Hz) waiting for the writer
+IDLE_SLEEP_S = 1e-3
 
 
 @dataclass
@@ -63,7 +64,6 @@ class Recorder:
 
     def __init__(self, options: RecorderOptions) -> None:
         self.options = options
-        self.inbox: queue.SimpleQueue[tuple[str, bytes, bytes | None]] = queue.SimpleQueue()
         self.files: list[Path] = []
         self._file: McapRecorder | None = None
         self._opened_at = 0.0
@@ -132,14 +132,14 @@ class Recorder:
         return too_big or too_long
 
     # ---- messages -----------------------------------------------------------------------
-    def on_sample(self, sample) -> None:  # Zenoh's thread: queue only
+    @staticmethod
+    def unpack(sample) -> tuple[str, bytes, bytes | None]:
+        """(key, payload, attachment) of a Zenoh sample."""
         attachment = sample.attachment
-        self.inbox.put(
-            (
-                str(sample.key_expr),
-                sample.payload.to_bytes(),
-                None if attachment is None else attachment.to_bytes(),
-            )
+        return (
+            str(sample.key_expr),
+            sample.payload.to_bytes(),
+            None if attachment is None else attachment.to_bytes(),
         )
 
     def write(self, key: str, payload: bytes, attachment: bytes | None) -> None:
@@ -165,18 +165,22 @@ class Recorder:
         o.out_dir.mkdir(parents=True, exist_ok=True)
         self.salvage_unfinished()
         session = open_session((), o.connect)
-        subscriber = session.declare_subscriber(telemetry_key(o.key_prefix, o.robot, "**"), self.on_sample)
+        # samples wait in Zenoh's own channel, pulled by this thread: no Python callback on
+        # Zenoh's threads (a callback that needs the GIL while this thread undeclares the
+        # subscriber deadlocks: eclipse-zenoh/zenoh-python#434)
+        subscriber = session.declare_subscriber(
+            telemetry_key(o.key_prefix, o.robot, "**"), zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
+        )
         started = time.monotonic()
         last_flush = started
         try:
             self._open()
             while not should_stop() and (duration_s is None or time.monotonic() - started < duration_s):
-                try:
-                    item = self.inbox.get(timeout=0.05)
-                except queue.Empty:
-                    item = None
-                if item is not None:
-                    self.write(*item)
+                sample = subscriber.try_recv()
+                if sample is None:
+                    time.sleep(IDLE_SLEEP_S)
+                else:
+                    self.write(*self.unpack(sample))
                 now = time.monotonic()
                 if now - last_flush >= FLUSH_INTERVAL_S:
                     self._file.flush()
@@ -185,12 +189,9 @@ class Recorder:
                     self._close()
                     self._open()
         finally:
+            while (sample := subscriber.try_recv()) is not None:  # what already arrived is recorded
+                self.write(*self.unpack(sample))
             subscriber.undeclare()
             session.close()
-            while True:  # what already arrived is recorded
-                try:
-                    self.write(*self.inbox.get_nowait())
-                except queue.Empty:
-                    break
             self._close()
         return list(self.files)

@@ -81,6 +81,12 @@ def run_plan(plan: list, timeout_s: float) -> dict:
     return json.loads(done.stdout)
 
 
+def why(process: dict) -> str:
+    """The lines of a process's log that say what went wrong."""
+    lines = process["stderr"].splitlines()
+    return "\n".join([line for line in lines if "fault" in line or "ERROR" in line or "Error" in line][-10:])
+
+
 def only_file(directory: Path) -> Path:
     files = sorted(directory.glob("*.mcap"))
     assert len(files) == 1, files
@@ -121,11 +127,13 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
         timeout_s=120,
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
-    assert run["rc"] == 0, run["stderr"][-3000:]
+    assert run["rc"] == 0, why(run)
     summary = json.loads(run["stdout"].strip().splitlines()[-1])
     assert summary["reason"] == "scenario finished"
     assert "no fall" in hil["stdout"], hil["stdout"] + hil["stderr"][-2000:]
     assert "18 servos disabled" in hil["stdout"]
+    recorder = result["processes"]["rec"]
+    assert recorder["rc"] == 0, recorder["stderr"][-2000:]
 
     rec = read_recording(only_file(rec_dir))
     x = rec.column("com", "actual")[:, 0]
@@ -192,9 +200,11 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
         timeout_s=90,
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
-    assert run["rc"] == 0, run["stderr"][-3000:]
+    assert run["rc"] == 0, why(run)
     assert "18 servos disabled" in hil["stdout"], hil["stdout"]  # (disabled, it then falls: no gantry)
 
+    recorder = result["processes"]["rec"]
+    assert recorder["rc"] == 0, recorder["stderr"][-2000:]
     rec = read_recording(only_file(rec_dir))
     rejected = events(rec, "command_rejected")
     for reason in (
