@@ -27,3 +27,32 @@ def run_cli(*args: str, timeout: float = 300.0, env: dict | None = None) -> subp
         env={**os.environ, **(env or {})},
         check=False,
     )
+
+
+ROOT = Path(__file__).resolve().parents[1]
+NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8")
+
+
+def mcap_js_check(path: Path):  # -> dict, or pytest.skip
+    """Foxglove's indexed reader (@mcap/core) on ``path``, through tests/js/mcap_check.cjs:
+    its JSON report. Skips when node or the npm packages ``make test`` installs are absent."""
+    import json
+
+    import pytest
+
+    if shutil.which("node") is None:
+        pytest.skip("node is needed for the independent MCAP reader (@mcap/core)")
+    folder = Path(os.environ.get("MINIHUMANOID_NODE_MODULES", ROOT / ".venv" / "npm" / "node_modules"))
+    if not ((folder / "@mcap" / "core").is_dir() and (folder / "ajv").is_dir()):
+        pytest.skip(
+            f"@mcap/core, fzstd and ajv are not installed (make test installs {' '.join(NPM_PACKAGES)})"
+        )
+    proc = subprocess.run(
+        ["node", str(ROOT / "tests" / "js" / "mcap_check.cjs"), str(path), str(folder)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)

@@ -18,6 +18,7 @@ from minihumanoid.runtime.recorder import Recorder, RecorderOptions
 from minihumanoid.runtime.telemetry.salvage import is_finished, salvage
 from minihumanoid.runtime.telemetry.types import Publisher, Timing
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, telemetry_key
+from tests.helpers import mcap_js_check
 
 
 def key(topic: str) -> str:
@@ -96,3 +97,5 @@ for k in range(1, 100000):
     with path.open("rb") as f:
         reader = make_reader(f)
         assert reader.get_summary().statistics.message_count == 2000
+    report = mcap_js_check(path)  # Foxglove's indexed reader opens the salvaged file
+    assert report["messages"] == 2000 and report["firstError"] is None

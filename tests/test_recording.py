@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
 from pathlib import Path
 
 import msgspec
-import pytest
 
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.runtime.telemetry.types import DAEMON_TOPICS, TOPICS, WHOLE_BODY_TOPICS, schema_of
+from tests.helpers import mcap_js_check
 
 ROOT = Path(__file__).resolve().parents[1]
-NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8")
 
 
 def test_channels_schemas_times_metadata_and_urdf(run_recorded, robot: RobotModel) -> None:
@@ -44,32 +41,9 @@ def test_every_topic_has_a_json_schema_that_matches_its_struct() -> None:
         assert set(schema["required"]) <= fields
 
 
-def _node_modules() -> Path | None:
-    """Where ``make test`` installed @mcap/core, fzstd and ajv (or $MINIHUMANOID_NODE_MODULES)."""
-    import os
-
-    folder = Path(os.environ.get("MINIHUMANOID_NODE_MODULES", ROOT / ".venv" / "npm" / "node_modules"))
-    return folder if (folder / "@mcap" / "core").is_dir() and (folder / "ajv").is_dir() else None
-
-
 def test_foxglove_indexed_reader_opens_the_recording(run_recorded) -> None:
-    if shutil.which("node") is None:
-        pytest.skip("node is needed for the independent MCAP reader (@mcap/core)")
-    modules = _node_modules()
-    if modules is None:
-        pytest.skip(
-            f"@mcap/core, fzstd and ajv are not installed (make test installs {' '.join(NPM_PACKAGES)})"
-        )
     rec, _, path = run_recorded("fig6")
-    proc = subprocess.run(
-        ["node", str(ROOT / "tests" / "js" / "mcap_check.cjs"), str(path), str(modules)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout)
+    report = mcap_js_check(path)
     total = sum(len(v) for v in rec.messages.values())
     assert report["messages"] == total and report["statisticsMessageCount"] == str(total)
     assert report["compression"] == ["zstd"] and report["chunks"] > 1
