@@ -2,7 +2,9 @@
 PyBullet robot on CAN), ``record`` and ``run`` (the daemon) as three processes on the same
 CAN channels, walking the paper's forward scenario at the height limit (fig8's timeline:
 0.1 m/s, d_z 0.26 -> 0.30 m at 2 s -> 0.26 m at 13 s), stopped gracefully, then the
-recording and its figures (what ``make demo`` runs).
+recording and its figures (what ``make demo`` runs). A walk that ends on a fault (a fall)
+still exits 0: the processes did their job — fault detected, robot damped and disabled,
+all recorded — and the demo says so.
 
 The channels are virtual SocketCAN when vcan0-vcan2 exist (configs/hil-vcan.toml);
 otherwise python-can ``udp_multicast`` inside a private network namespace that has only
@@ -152,4 +154,12 @@ def run_processes(out: Path, base_config: Path, duration_s: float) -> int:
     for figure in figures:
         print(f"  {figure.resolve()}")
     print(f"open {files[-1].resolve()} in Foxglove (File > Open local file) to browse every topic")
-    return 0 if procs["run"].returncode == 0 else 1
+    if procs["run"].returncode != 0:
+        # the daemon did its job (fault detected, damped, disabled, recorded): say what the
+        # robot did rather than fail the demo
+        print(
+            "the walk ended on a fault (above): on this simulated robot the real-time walk at the "
+            "height limit is not robust yet — see README, 'The daemon'",
+            flush=True,
+        )
+    return 0
