@@ -27,6 +27,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name in the topic names")
     p.add_argument("--out", metavar="RUN.mcap", help="recording to write")
     add_inject_argument(p, "pybullet only: inject a fault S seconds into the walk")
+    p.add_argument(
+        "--compute-delay-ms",
+        type=finite_float,
+        default=0.0,
+        metavar="MS",
+        help="pybullet only: the robot moves on MS between the controller's read and write, as "
+        "while a real-time loop computes (default 0: the plant waits)",
+    )
     p.set_defaults(handler=run)
 
 
@@ -83,6 +91,16 @@ def run(args: argparse.Namespace) -> int:
     if args.inject and scenario.dynamics != "pybullet":
         sys.stderr.write(f"{prog}: error: --inject needs --dynamics pybullet (faults live in CAN robot)\n")
         return 2
+    period_ms = 1e3 / scenario.rate_hz
+    if args.compute_delay_ms and scenario.dynamics != "pybullet":
+        sys.stderr.write(f"{prog}: error: --compute-delay-ms needs --dynamics pybullet\n")
+        return 2
+    if not 0.0 <= args.compute_delay_ms < period_ms:
+        sys.stderr.write(
+            f"{prog}: error: --compute-delay-ms: must be within [0, {period_ms:g}) (the period), "
+            f"got {args.compute_delay_ms:g}\n"
+        )
+        return 2
     out = Path(args.out)
     if scenario.source != "built-in" and out.resolve() == Path(scenario.source).resolve():
         sys.stderr.write(f"{prog}: error: --out {args.out}: is the scenario file itself\n")
@@ -100,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
             robot_name=args.robot,
             progress=terminal_progress(scenario.name),
             faults=tuple(args.inject),
+            compute_delay_s=args.compute_delay_ms * 1e-3,
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")

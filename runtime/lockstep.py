@@ -62,10 +62,12 @@ def run_scenario(
     robot_name: str = "minihumanoid",
     progress: ProgressFn | None = None,
     faults: tuple[InjectedFault, ...] = (),
+    compute_delay_s: float = 0.0,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
-    walk's start)."""
+    walk's start); ``compute_delay_s``: the whole-body robot moves on this long between the
+    controller's read and write, as in real time."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
     config = controller_config(scenario)
@@ -75,10 +77,11 @@ def run_scenario(
     config = controller.config  # resolved (the gait's planning heights from the robot)
     plant = None
     if scenario.dynamics == "pybullet":
-        from minihumanoid.runtime.whole_body_plant import WholeBodyPlant  # PyBullet: only when asked
+        from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
 
-        plant = WholeBodyPlant(robot, q0, scenario.rate_hz, faults)
-        sim = plant.io
+        options = PlantOptions(compute_delay_s=compute_delay_s)
+        plant = WholeBodyPlant(robot, q0, scenario.rate_hz, faults, options)
+        sim = plant.cycle_io
     else:
         sim = KinematicRobot(robot, q0, dt)
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1

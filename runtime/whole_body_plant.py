@@ -33,6 +33,24 @@ FALL_HEIGHT_M = 0.2  # pelvis height below which the robot has fallen
 class PlantOptions:
     ramp_s: float = 0.3  # gains ramp in (enable) and out (safe stop)
     settle_s: float = 0.3  # released from the gantry, standing, before the walk starts
+    # the robot moves on this long between the controller's read and its write, as it does
+    # while a real-time loop computes (0: the plant waits for the controller)
+    compute_delay_s: float = 0.0
+
+
+class DelayedRead:
+    """``RobotIO`` whose robot keeps moving for ``delay_s`` after each read."""
+
+    def __init__(self, io: CanRobot, sim: WholeBodySim, delay_s: float) -> None:
+        self.io, self.sim, self.delay_s = io, sim, delay_s
+
+    def read(self):  # noqa: ANN201 - a Measurement, as CanRobot's
+        measurement = self.io.read()
+        self.sim.advance(self.delay_s)
+        return measurement
+
+    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
+        self.io.write(q_cmd_joints, base_q)
 
 
 def _tilt_rad(quat_xyzw: np.ndarray) -> float:
@@ -71,6 +89,12 @@ class WholeBodyPlant:
             self.advance()
             self.io.read()
         self.events.append(("info", "lifecycle", "servos enabled, gains ramped in, released from the gantry"))
+        delay = self.options.compute_delay_s
+        if not 0.0 <= delay < self.dt_s:
+            raise ValueError(f"compute delay {delay * 1e3:g} ms must be within [0, {self.dt_s * 1e3:g}) ms")
+        # what the control cycle talks to; advance() then runs the rest of the period
+        self.cycle_io = DelayedRead(self.io, self.sim, delay) if delay > 0 else self.io
+        self._delayed = delay > 0
         for fault in faults:  # injected faults count from the walk's start
             self.sim.robot.inject(
                 InjectedFault(fault.kind, fault.t_s + self.sim.physics.t_s, fault.target, fault.code)
@@ -81,8 +105,9 @@ class WholeBodyPlant:
         return max(1, int(round(seconds / self.dt_s)))
 
     def advance(self) -> None:
-        """The robot's side of one period."""
-        self.sim.advance(self.dt_s)
+        """The robot's side of one period (of its rest, after a delayed read)."""
+        delayed = getattr(self, "_delayed", False)
+        self.sim.advance(self.dt_s - self.options.compute_delay_s if delayed else self.dt_s)
 
     def fault(self) -> str | None:
         """The first fault of the buses, or a fall (ground truth), else None."""
@@ -113,6 +138,7 @@ class WholeBodyPlant:
 
     def safe_stop(self) -> str:
         """Gains ramped out to damping, then every servo disabled; says how many confirmed."""
+        self._delayed = False  # the safe stop's ramp runs whole periods
         damp_and_disable(self.io, self._cycles(self.options.ramp_s), self.advance)
         confirmed = sum(int(np.count_nonzero(bus.fresh & (bus.state == 0))) for bus in self.driver.buses)
         return (

@@ -151,3 +151,17 @@ def test_fig8_walks_through_the_rise_to_the_height_limit(tmp_path):
     q, joint_t = rec.column("joints", "q"), rec.column("joints", "t")
     knees = q[joint_t > 3.0][:, [3, 9]]
     assert knees.min(axis=0).max() < 0.05  # each stance knee stretched at some point
+
+
+def test_a_compute_delay_lets_the_robot_move_on_between_read_and_write(stand_scenario, tmp_path):
+    """With --compute-delay-ms the physics runs that long after each read and the rest of
+    the period after the write: the robot still stands, the period is still one period, no
+    bus fault; a delay of a period or more is refused."""
+    summary = run_scenario(stand_scenario(1.0), tmp_path / "d.mcap", compute_delay_s=0.002)
+    assert summary.fault is None
+    rec = read_recording(tmp_path / "d.mcap")
+    t = rec.column("sim", "t")
+    assert np.allclose(np.diff(t[:-1]), 0.004)
+    assert all(m.faults == [] for m in rec.messages["can"])
+    with pytest.raises(ValueError, match=r"compute delay 5 ms must be within \[0, 4\) ms"):
+        run_scenario(stand_scenario(1.0), tmp_path / "e.mcap", compute_delay_s=0.005)
