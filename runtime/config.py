@@ -11,7 +11,8 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [buses.X]    python-can settings of bus X   interface, channel, bitrate, fd, ...
     [loop]       rate_hz, reply_deadline_us, overrun_fault_cycles, warn_interval_s
     [realtime]   sched_fifo, priority, lock_memory, cpu_affinity
-    [controller] coupling, K, C, pole_factors, vertical_bandwidth_rad_s, com_velocity_cutoff_hz
+    [controller] coupling, K, C, pole_factors, vertical_bandwidth_rad_s, com_velocity_cutoff_hz,
+                 latency_compensation_s
     [ik]         joint_acceleration_limit_rad_s2
     [lifecycle]  answer_timeout_s, ramp_s, stand_up_s, d_z_m
     [safety]     fall_tilt_rad, silent_fault_cycles, imu_silent_fault_cycles
@@ -96,6 +97,7 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "pole_factors": Field("list[float]", [1.5, 1.5], 0.1, 10.0, length=2),
         "vertical_bandwidth_rad_s": Field("float", 10.0, 0.1, 100.0),
         "com_velocity_cutoff_hz": Field("float", 20.0, 0.1, 1000.0),
+        "latency_compensation_s": Field("float", 0.0025, 0.0, 0.05),
     },
     "ik": {
         "joint_acceleration_limit_rad_s2": Field("float", 200.0, 1.0, 1e5),

@@ -60,6 +60,10 @@ class ControllerConfig:
     joint_acceleration_limit_rad_s2: float | None = 200.0
     # low-pass of the estimated COM velocity (None: raw finite difference, for exact simulations)
     com_velocity_cutoff_hz: float | None = None
+    # the robot's COM as the model sees it, predicted this far ahead (p + v tau): the time
+    # between the measurement and the command taking effect, beyond one period (a real-time
+    # loop's compute time and the bus); 0 in a lockstep whose plant waits for the controller
+    latency_compensation_s: float = 0.0
     gait: GaitParams = field(default_factory=GaitParams)
 
     @property
@@ -146,6 +150,16 @@ def plan_gait(ctrl: Controller, command: GaitCommand, dt_s: float) -> GaitRefere
     return gait_reference(ctrl.state.gait, command, ctrl.config.gait, dt_s)
 
 
+def predicted_com(ctrl: Controller, estimate: StateEstimate) -> ComState:
+    """The robot's COM when this cycle's command takes effect: p_G + tau dp_G (first order;
+    tau = ``latency_compensation_s``). It is what (7)-(9) and (14) see as the actual COM."""
+    tau = ctrl.config.latency_compensation_s
+    com = estimate.com
+    if tau == 0.0:
+        return com
+    return ComState(com.position_m + com.velocity_m_s * tau, com.velocity_m_s)
+
+
 def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReference, dt_s: float) -> ComZmpStep:
     polygon = support_polygon(
         gait.support,
@@ -155,7 +169,8 @@ def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReferenc
         gait.right_yaw_rad,
         ctrl.robot.sole_size_m[:2],
     )
-    return com_zmp_step(ctrl.com_params, ctrl.state.model, estimate.com, gait.desired, polygon, dt_s)
+    actual = predicted_com(ctrl, estimate)
+    return com_zmp_step(ctrl.com_params, ctrl.state.model, actual, gait.desired, polygon, dt_s)
 
 
 def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:

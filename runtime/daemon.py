@@ -93,6 +93,7 @@ def controller_config_from(config: DaemonConfig) -> ControllerConfig:
         pole_factors=tuple(c["pole_factors"]),
         vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"],
         com_velocity_cutoff_hz=c["com_velocity_cutoff_hz"],
+        latency_compensation_s=c["latency_compensation_s"],
         joint_acceleration_limit_rad_s2=config["ik"]["joint_acceleration_limit_rad_s2"],
     )
 

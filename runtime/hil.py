@@ -12,6 +12,7 @@ status says how long after the last command.
 
 from __future__ import annotations
 
+import gc
 import logging
 import time
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ RELEASE_AFTER_S = 0.2  # full gains this long before the gantry lets go
 # behind the wall clock, up to this many physics steps run back to back; beyond, the
 # simulation slows down (counted as skipped) rather than take the CPU from the loop under test
 CATCH_UP_STEPS = 5
+GC_EVERY_STEPS = 1000  # young-generation collection, in a step's slack
 
 
 @dataclass
@@ -132,23 +134,35 @@ class HardwareInTheLoop:
         clock = LoopClock(1.0 / PHYSICS_STEP_S, catch_up=CATCH_UP_STEPS)
         k = 0
         next_report = 5.0
-        while not should_stop() and (duration_s is None or self.status.sim_s < duration_s):
-            lateness_ns = clock.wait()
-            if lateness_ns > 1_000_000:  # a whole step late: count it
-                self.status.late_steps += 1
-            self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
-            self.step(k)
-            self.status.skipped_ms = clock.skipped
-            k += 1
-            if self.status.sim_s >= next_report:
-                log.info(
-                    "t=%.0f s: %d late steps, max lateness %.0f us",
-                    self.status.sim_s,
-                    self.status.late_steps,
-                    self.status.max_lateness_us,
-                )
-                next_report += 5.0
+        gc.collect()
+        gc.freeze()  # as in the daemon: no full collection in the middle of a physics step
+        gc.disable()
+        try:
+            while not should_stop() and (duration_s is None or self.status.sim_s < duration_s):
+                self._real_time_step(clock, k)
+                k += 1
+                if k % GC_EVERY_STEPS == 0 and clock.remaining_ns() > clock.period_ns // 2:
+                    gc.collect(1)
+                if self.status.sim_s >= next_report:
+                    log.info(
+                        "t=%.0f s: %d late steps, max lateness %.0f us",
+                        self.status.sim_s,
+                        self.status.late_steps,
+                        self.status.max_lateness_us,
+                    )
+                    next_report += 5.0
+        finally:
+            gc.enable()
         return self.status
+
+    def _real_time_step(self, clock: LoopClock, k: int) -> None:
+        """Wait for the step's deadline, then take it."""
+        lateness_ns = clock.wait()
+        if lateness_ns > 1_000_000:  # a whole step late: count it
+            self.status.late_steps += 1
+        self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
+        self.step(k)
+        self.status.skipped_ms = clock.skipped
 
     def close(self) -> None:
         self.sim.close()

@@ -44,14 +44,16 @@ class RunSummary:
 WHOLE_BODY_COM_VELOCITY_CUTOFF_HZ = 20.0  # the estimate's velocity filter behind real encoders
 
 
-def controller_config(scenario: Scenario) -> ControllerConfig:
-    """The controller for a scenario."""
+def controller_config(scenario: Scenario, compute_delay_s: float = 0.0) -> ControllerConfig:
+    """The controller for a scenario; a plant that moves on while the controller computes
+    (``compute_delay_s``) is compensated by as much."""
     return ControllerConfig(
         rate_hz=scenario.rate_hz,
         coupling=scenario.coupling,
         vlf_stiffness=scenario.K,
         vlf_damping=scenario.C,
         com_velocity_cutoff_hz=WHOLE_BODY_COM_VELOCITY_CUTOFF_HZ if scenario.dynamics == "pybullet" else None,
+        latency_compensation_s=compute_delay_s,
     )
 
 
@@ -70,7 +72,7 @@ def run_scenario(
     controller's read and write, as in real time."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
-    config = controller_config(scenario)
+    config = controller_config(scenario, compute_delay_s)
     dt = config.dt_s
     q0 = stance_configuration(robot, scenario.timeline[0].d_z)
     controller = Controller(robot, config, q0)
