@@ -165,3 +165,22 @@ def test_a_compute_delay_lets_the_robot_move_on_between_read_and_write(stand_sce
     assert all(m.faults == [] for m in rec.messages["can"])
     with pytest.raises(ValueError, match=r"compute delay 5 ms must be within \[0, 4\) ms"):
         run_scenario(stand_scenario(1.0), tmp_path / "e.mcap", compute_delay_s=0.005)
+
+
+def test_fig8_with_a_real_time_loop_delay_walks_on_with_latency_compensation(tmp_path):
+    """The robot moves on 2.5 ms between read and write (as in real time): with the model
+    seeing the COM predicted by as much, fig8 walks past the rise to the limit, where it
+    fell at 4.2-4.4 s without (README, 'The daemon')."""
+    from dataclasses import replace
+
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    summary = run_scenario(
+        replace(BUILTIN["fig8"], duration_s=6.0), tmp_path / "d.mcap", compute_delay_s=0.0025
+    )
+    assert summary.fault is None
+    rec = read_recording(tmp_path / "d.mcap")
+    assert rec.config()["latency_compensation_s"] == 0.0025
+    com = rec.column("sim", "com")[: len(rec.column("com", "t"))]
+    assert com[-1, 0] - com[0, 0] > 0.45  # 0.1 m/s
+    assert com[-250:, 2].mean() > 0.28  # still at the limit
