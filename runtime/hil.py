@@ -123,7 +123,8 @@ class HardwareInTheLoop:
         if released and self.status.watchdog_after_s is None and servos.watchdog_tripped.all():
             self.status.watchdog_after_s = now - float(servos.last_command_s.max())
             log.warning("t=%.2f s: servo watchdog: every servo at zero gains", now)
-        if self.status.released_at_s is not None and self.status.fell_at_s is None and k % 50 == 0:
+        walking = self.status.released_at_s is not None and bool(np.any(servos.state == STATE_ENABLED))
+        if walking and self.status.fell_at_s is None and k % 50 == 0:  # (disabled, it sinks: no fall)
             _, orientation = self.sim.physics.base_pose()
             if tilt_rad(orientation) > self.fall_tilt_rad:
                 self.status.fell_at_s = now

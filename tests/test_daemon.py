@@ -201,7 +201,7 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
     assert run["rc"] == 0, why(run)
-    assert "18 servos disabled" in hil["stdout"], hil["stdout"]  # (disabled, it then falls: no gantry)
+    assert "18 servos disabled" in hil["stdout"] and "no fall" in hil["stdout"], hil["stdout"]
 
     recorder = result["processes"]["rec"]
     assert recorder["rc"] == 0, recorder["stderr"][-2000:]
