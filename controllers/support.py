@@ -64,9 +64,14 @@ def support_polygon(
 
 def contains(polygon: np.ndarray, point: np.ndarray, tolerance: float = 1e-9) -> bool:
     """True if ``point`` lies in the convex counter-clockwise ``polygon`` (or on its border)."""
-    edges = np.roll(polygon, -1, axis=0) - polygon
+    edges = _next_vertices(polygon) - polygon
     rel = np.asarray(point, dtype=float)[:2] - polygon
-    return bool(np.all(edges[:, 0] * rel[:, 1] - edges[:, 1] * rel[:, 0] >= -tolerance))
+    return bool((edges[:, 0] * rel[:, 1] - edges[:, 1] * rel[:, 0] >= -tolerance).all())
+
+
+def _next_vertices(polygon: np.ndarray) -> np.ndarray:
+    """Each vertex's successor (np.roll(polygon, -1, axis=0), a few times cheaper)."""
+    return np.concatenate((polygon[1:], polygon[:1]))
 
 
 def nearest_point(polygon: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -75,7 +80,7 @@ def nearest_point(polygon: np.ndarray, point: np.ndarray) -> np.ndarray:
     if contains(polygon, p):
         return p.copy()
     best, best_d2 = p, np.inf
-    for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+    for a, b in zip(polygon, _next_vertices(polygon), strict=True):
         ab = b - a
         t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0))
         candidate = a + t * ab
