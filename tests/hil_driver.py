@@ -9,6 +9,7 @@ A plan is a JSON list of steps::
     ["wait", NAME, TIMEOUT_S]          wait for it to exit
     ["put", KEY, PAYLOAD_STR, ENDPOINT]  one Zenoh put (a command)
     ["mark", LABEL]                    record the wall clock (time.time_ns) under LABEL
+    ["alive", KEY, ENDPOINT, LABEL]    how many liveliness tokens match KEY, under LABEL
 
 The output holds each process's exit code and output, and the marks.
 """
@@ -57,6 +58,18 @@ def main() -> int:
                 session.close()
             elif kind == "mark":
                 marks[step[1]] = time.time_ns()
+            elif kind == "alive":
+                from minihumanoid.runtime.zenoh_link import open_session
+
+                try:
+                    session = open_session((), [step[2]])
+                except Exception:  # noqa: BLE001 - nobody listens there: no token
+                    marks[step[3]] = 0
+                    continue
+                time.sleep(0.5)
+                replies = list(session.liveliness().get(step[1], timeout=2.0))
+                marks[step[3]] = sum(1 for reply in replies if reply.ok is not None)
+                session.close()
             else:
                 raise ValueError(f"unknown step {kind!r}")
     finally:

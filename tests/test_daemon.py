@@ -184,6 +184,7 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             ["put", key + "mode", '{"mode": "run"}', ENDPOINT],
             ["start", "cmd", cli("cmd", "height", "0.27")],
             ["wait", "cmd", 10.0],
+            ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive while running"],
             ["sleep", 1.5],
             ["signal", "killed", "SIGKILL"],
             ["mark", "killed"],
@@ -191,6 +192,7 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             ["sleep", 1.0],
             ["signal", "run", "SIGTERM"],
             ["wait", "run", 15.0],
+            ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive after exit"],
             ["sleep", 0.5],
             ["signal", "hil", "SIGTERM"],
             ["signal", "rec", "SIGTERM"],
@@ -221,6 +223,8 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     disabled = [i for i, m in enumerate(lifecycle) if m.startswith("SIGTERM: gains ramped out to damping")]
     assert stop and disabled and stop[0] < disabled[0], lifecycle
     assert "(18 of 18 confirm disabled)" in lifecycle[disabled[0]]
+    # the liveliness token: there while the daemon runs, gone when it has exited
+    assert result["marks"]["alive while running"] == 1 and result["marks"]["alive after exit"] == 0
 
     # the recorder killed with SIGKILL: salvaged, readable by an indexed reader, up to 1 s lost
     broken = only_file(killed_dir)
