@@ -116,7 +116,8 @@ class Daemon:
         self.command = GaitCommand(height_m=config["lifecycle"]["d_z_m"], mode="stand")
         self._encoder = msgspec.json.Encoder()
         self.clock = LoopClock(config.rate_hz)
-        self.stats = TimingStats(DAEMON_PHASES, capacity=int(config.rate_hz * 600))
+        # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
+        self.stats = TimingStats(DAEMON_PHASES, capacity=int(min(config.rate_hz * 600, 150_000)))
         self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
         self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
         self._buses: dict = {}
@@ -131,7 +132,7 @@ class Daemon:
         return (time.monotonic_ns() - self.t0_ns) * 1e-9
 
     def event(self, level: str, kind: str, message: str) -> None:
-        getattr(log, {"info": "info", "warning": "warning", "error": "error"}[level])("%s: %s", kind, message)
+        getattr(log, level)("%s: %s", kind, message)  # level: info, warning or error
         self.publish(Event(self.t_s(), level, kind, message))
 
     def publish(self, message: msgspec.Struct) -> None:
