@@ -12,7 +12,7 @@ import pytest
 
 from minihumanoid.runtime.cli import main
 from minihumanoid.runtime.commands import CommandLimits, CommandRejected, RateLimiter, parse_command
-from minihumanoid.runtime.config import ConfigError, load_config, loopback_only_namespace
+from minihumanoid.runtime.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_TOML = (ROOT / "configs" / "robot.toml").read_text()
@@ -42,9 +42,6 @@ def test_shipped_configs_validate() -> None:
         config = load_config(ROOT / "configs" / name)
         assert config.rate_hz == 250.0 and set(config.buses) == {"left_leg", "right_leg", "arms"}
         assert config["telemetry"]["listen"] == ["tcp/127.0.0.1:7447"]  # loopback only by default
-    if not loopback_only_namespace():  # udp_multicast would reach the network: refused here
-        with pytest.raises(ConfigError, match=r"^buses.left_leg.interface: udp_multicast sends"):
-            load_config(ROOT / "configs" / "hil-udp.toml")
 
 
 def test_check_config_ok(tmp_path, capsys) -> None:
@@ -83,17 +80,6 @@ def test_an_extra_bus_is_refused(tmp_path, capsys) -> None:
     text = ROBOT_TOML + '\n[buses.spare]\ninterface = "socketcan"\nchannel = "can3"\n'
     code, err = check_config(tmp_path, text, capsys)
     assert code == 2 and "buses.spare: no joint is on this bus" in err
-
-
-def test_udp_multicast_buses_need_distinct_ports(tmp_path, capsys) -> None:
-    text = ROBOT_TOML
-    for i in range(3):
-        text = text.replace(
-            f'interface = "socketcan"\nchannel = "can{i}"',
-            f'interface = "udp_multicast"\nchannel = "239.74.163.{i + 2}"\nallow_network = true',
-        )
-    code, err = check_config(tmp_path, text, capsys)
-    assert code == 2 and "buses.right_leg.port: 43113 is also the port of bus left_leg" in err
 
 
 def test_a_bad_config_sends_nothing(tmp_path, capsys) -> None:

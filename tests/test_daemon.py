@@ -289,3 +289,34 @@ def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disabl
     )
     assert final.endswith("(17 of 18 confirm disabled)")
     assert "17 servos disabled" in result["processes"]["hil"]["stdout"]
+
+
+def test_udp_multicast_is_refused_outside_a_loopback_only_namespace() -> None:
+    """Validated here, in the test's own network namespace (nothing is opened or sent): the
+    udp_multicast layout would reach every network of the host, so it is refused."""
+    from minihumanoid.runtime.config import ConfigError, load_config, loopback_only_namespace
+
+    if loopback_only_namespace():
+        pytest.skip("this process already runs in a loopback-only namespace")
+    with pytest.raises(ConfigError, match=r"^buses.left_leg.interface: udp_multicast sends"):
+        load_config(ROOT / "configs" / "hil-udp.toml")
+
+
+def test_udp_multicast_layout_checked_inside_the_private_namespace(tmp_path) -> None:
+    """Inside the namespace the shipped layout validates; buses sharing a port do not."""
+    ok = subprocess.run(
+        in_loopback_namespace(cli("check-config", str(ROOT / "configs" / "hil-udp.toml"))),
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ok.returncode == 0, ok.stderr
+    shared = tmp_path / "shared-port.toml"
+    shared.write_text(
+        re.sub(r"^port = 4311[45]$", "port = 43113", Path(hil_config(tmp_path)).read_text(), flags=re.M)
+    )
+    bad = subprocess.run(
+        in_loopback_namespace(cli("check-config", str(shared))), capture_output=True, text=True, timeout=60
+    )
+    assert bad.returncode == 2
+    assert "buses.right_leg.port: 43113 is also the port of bus left_leg" in bad.stderr, bad.stderr
