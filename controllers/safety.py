@@ -3,6 +3,7 @@ outside the joint limits, nothing faster than the joint velocity limits."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,3 +43,10 @@ def model_divergence(model_position_m: np.ndarray, actual_position_m: np.ndarray
     if gap > MODEL_DIVERGENCE_LIMIT_M:
         return f"COM-ZMP model diverged: |ref p_G - p_G| = {gap:.3f} m > {MODEL_DIVERGENCE_LIMIT_M} m"
     return None
+
+
+def tilt_rad(quat_xyzw: np.ndarray) -> float:
+    """Angle between a body's z axis and the vertical, from its orientation (x, y, z, w):
+    what a fall check compares with its limit."""
+    x, y = float(quat_xyzw[0]), float(quat_xyzw[1])
+    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))

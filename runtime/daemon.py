@@ -35,6 +35,7 @@ import zenoh
 from minihumanoid import __version__
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
+from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.mit_protocol import DISABLE
@@ -75,12 +76,6 @@ class DaemonResult:
     cycles: int
     overruns: int
     timing: dict[str, dict[str, float]]
-
-
-def tilt_rad(quat_xyzw: np.ndarray) -> float:
-    """Angle between the body's z axis and the vertical."""
-    x, y = float(quat_xyzw[0]), float(quat_xyzw[1])
-    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
 
 
 def controller_config_from(config: DaemonConfig) -> ControllerConfig:
@@ -319,23 +314,20 @@ class Daemon:
             self._check_faults()
             for message in detector.events(record):
                 self.publish(message)
-            for message in cycle_messages(record, joint_names, coupling):
-                if type(message) is not Timing:
-                    self.publish(message)
+            timing = Timing(
+                t=t,
+                cycle=self.cycle,
+                compute_us=record.compute_us,
+                period_us=None if last_start_ns is None else (int(marks[0]) - last_start_ns) * 1e-3,
+                lateness_us=lateness_ns * 1e-3,
+                overruns=self.clock.overruns,
+                # publish: the previous cycle's (this one's is being measured)
+                phase_us={name: float(phase[k]) * 1e-3 for k, name in enumerate(DAEMON_PHASES)},
+            )
+            for message in cycle_messages(record, joint_names, coupling, timing):
+                self.publish(message)
             for message in can_bus_messages(self.driver.buses, self.loads, t):
                 self.publish(message)
-            summary_phase = {name: float(phase[k]) * 1e-3 for k, name in enumerate(DAEMON_PHASES)}
-            self.publish(
-                Timing(
-                    t=t,
-                    cycle=self.cycle,
-                    compute_us=record.compute_us,
-                    period_us=None if last_start_ns is None else (int(marks[0]) - last_start_ns) * 1e-3,
-                    lateness_us=lateness_ns * 1e-3,
-                    overruns=self.clock.overruns,
-                    phase_us=summary_phase,
-                )
-            )
             pub = self.publisher
             if pub is not None:
                 c = pub.counters

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from minihumanoid.controllers.robot_model import load_robot_model
+from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
-from minihumanoid.runtime.daemon import tilt_rad
 from minihumanoid.runtime.loop_clock import LoopClock
 from minihumanoid.runtime.realtime import apply_realtime, keep_off_loop_cpus
 from minihumanoid.sim.faults import InjectedFault

@@ -10,13 +10,13 @@ safe stop: gains ramped out to damping, then disable.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import msgspec
 import numpy as np
 
 from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
@@ -51,12 +51,6 @@ class DelayedRead:
 
     def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
         self.io.write(q_cmd_joints, base_q)
-
-
-def _tilt_rad(quat_xyzw: np.ndarray) -> float:
-    """Angle between the pelvis's z axis and the vertical."""
-    x, y, _, _ = quat_xyzw
-    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
 
 
 class WholeBodyPlant:
@@ -115,7 +109,7 @@ class WholeBodyPlant:
         if faults:
             return faults[0]
         truth = self.sim.ground_truth()
-        tilt = _tilt_rad(truth.base_quat_xyzw)
+        tilt = tilt_rad(truth.base_quat_xyzw)
         if tilt > FALL_TILT_RAD or truth.base_pos_m[2] < FALL_HEIGHT_M:
             return f"fall: torso tilt {tilt:.2f} rad, pelvis {truth.base_pos_m[2]:.3f} m high"
         return None

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import pinocchio as pin
 
 from minihumanoid.sim.pybullet_robot import PhysicsParams
 
@@ -49,14 +50,7 @@ class JointInertiaPhysics:
         return np.zeros(3), np.zeros(3)
 
     def rotation_matrix(self, quaternion_xyzw: np.ndarray) -> np.ndarray:
-        x, y, z, w = quaternion_xyzw
-        return np.array(
-            [
-                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-            ]
-        )
+        return pin.Quaternion(np.asarray(quaternion_xyzw, dtype=float)).toRotationMatrix()
 
     def hold_base(self, held: bool) -> None:
         """The pelvis is always held: nothing to do."""
