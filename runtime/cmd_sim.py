@@ -35,6 +35,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="pybullet only: the robot moves on MS between the controller's read and write, as "
         "while a real-time loop computes (default 0: the plant waits)",
     )
+    p.add_argument(
+        "--compensation-ms",
+        type=finite_float,
+        default=None,
+        metavar="MS",
+        help="how far ahead the model predicts the robot's COM (default: the compute delay)",
+    )
     p.set_defaults(handler=run)
 
 
@@ -95,6 +102,11 @@ def run(args: argparse.Namespace) -> int:
     if args.compute_delay_ms and scenario.dynamics != "pybullet":
         sys.stderr.write(f"{prog}: error: --compute-delay-ms needs --dynamics pybullet\n")
         return 2
+    if args.compensation_ms is not None and not 0.0 <= args.compensation_ms <= 50.0:
+        sys.stderr.write(
+            f"{prog}: error: --compensation-ms: must be within [0, 50], got {args.compensation_ms:g}\n"
+        )
+        return 2
     if not 0.0 <= args.compute_delay_ms < period_ms:
         sys.stderr.write(
             f"{prog}: error: --compute-delay-ms: must be within [0, {period_ms:g}) (the period), "
@@ -119,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
             progress=terminal_progress(scenario.name),
             faults=tuple(args.inject),
             compute_delay_s=args.compute_delay_ms * 1e-3,
+            latency_compensation_s=None if args.compensation_ms is None else args.compensation_ms * 1e-3,
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")

@@ -44,16 +44,16 @@ class RunSummary:
 WHOLE_BODY_COM_VELOCITY_CUTOFF_HZ = 20.0  # the estimate's velocity filter behind real encoders
 
 
-def controller_config(scenario: Scenario, compute_delay_s: float = 0.0) -> ControllerConfig:
-    """The controller for a scenario; a plant that moves on while the controller computes
-    (``compute_delay_s``) is compensated by as much."""
+def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -> ControllerConfig:
+    """The controller for a scenario, its model seeing the robot's COM predicted
+    ``latency_compensation_s`` ahead."""
     return ControllerConfig(
         rate_hz=scenario.rate_hz,
         coupling=scenario.coupling,
         vlf_stiffness=scenario.K,
         vlf_damping=scenario.C,
         com_velocity_cutoff_hz=WHOLE_BODY_COM_VELOCITY_CUTOFF_HZ if scenario.dynamics == "pybullet" else None,
-        latency_compensation_s=compute_delay_s,
+        latency_compensation_s=latency_compensation_s,
     )
 
 
@@ -65,14 +65,17 @@ def run_scenario(
     progress: ProgressFn | None = None,
     faults: tuple[InjectedFault, ...] = (),
     compute_delay_s: float = 0.0,
+    latency_compensation_s: float | None = None,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
     walk's start); ``compute_delay_s``: the whole-body robot moves on this long between the
-    controller's read and write, as in real time."""
+    controller's read and write, as in real time; ``latency_compensation_s`` how far ahead the
+    model predicts the robot's COM (default: by the compute delay)."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
-    config = controller_config(scenario, compute_delay_s)
+    tau_s = compute_delay_s if latency_compensation_s is None else latency_compensation_s
+    config = controller_config(scenario, tau_s)
     dt = config.dt_s
     q0 = stance_configuration(robot, scenario.timeline[0].d_z)
     controller = Controller(robot, config, q0)

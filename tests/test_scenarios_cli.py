@@ -107,6 +107,9 @@ def test_unparsable_or_missing_files_and_arguments(tmp_path: Path) -> None:
         (["sim", "fig6", "--coupling", "magnet", "--out", "x.mcap"], "invalid choice"),
         (["sim", "fig6", "--rate", "0", "--out", "x.mcap"], "must be > 0"),
         (["plot", str(tmp_path / "absent.mcap"), "--out", str(tmp_path)], "no such recording"),
+        (["sim", "fig6", "--compute-delay-ms", "2", "--out", "x.mcap"], "needs --dynamics pybullet"),
+        (["sim", "fig8", "--compute-delay-ms", "4", "--out", "x.mcap"], "must be within [0, 4) (the period)"),
+        (["sim", "fig8", "--compensation-ms", "-1", "--out", "x.mcap"], "--compensation-ms: must be within"),
     ):
         proc = run_cli(*args)
         assert proc.returncode == 2, (args, proc.stderr)
