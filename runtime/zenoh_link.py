@@ -39,6 +39,12 @@ def session_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> z
     config.insert_json5("scouting/gossip/enabled", "false")
     config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # a recorder or cmd started before the daemon listens keeps trying, often: every 0.1 s
+    # growing to 0.5 s (Zenoh's default backoff reaches seconds: a recorder started 1 s early
+    # missed a whole 15 s run)
+    config.insert_json5(
+        "connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}'
+    )
     config.insert_json5("transport/shared_memory/enabled", "false")
     return config
 

@@ -266,7 +266,7 @@ def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disabl
     rec_dir = tmp_path / "rec"
     result = run_plan(
         [
-            ["start", "hil", cli("hil", "--config", config, "--inject", "servo_silent:left_knee@5")],
+            ["start", "hil", cli("hil", "--config", config, "--inject", "servo_silent:left_knee@3")],
             ["start", "rec", cli("record", "--config", config, "--out", str(rec_dir))],
             ["sleep", 1.0],
             ["start", "run", cli("run", "--config", config)],
