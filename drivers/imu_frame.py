@@ -16,6 +16,7 @@ rotation), which is what lets w travel implicitly. See ``docs/can.md``.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -50,6 +51,7 @@ STATUS_SENSOR_ERROR = 0x02  # the sensor reports a fault: do not trust the sampl
 QUATERNION_TOLERANCE = 1e-4
 _MAX_ID = 0x7FF
 _SCALES = (QUATERNION_LSB, ANGULAR_RATE_LSB_RAD_S, ACCELERATION_LSB_M_S2)
+_INT16_X3 = struct.Struct(">3h")
 _FIELD_NAMES = ("orientation", "angular rate", "acceleration")
 
 
@@ -83,6 +85,29 @@ class ImuSample:
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or not 0 <= value <= 0xFF:
                 raise ValueError(f"{name} must be an integer 0..255, got {value!r}")
+
+    @classmethod
+    def decoded(
+        cls,
+        orientation_xyzw: np.ndarray,
+        angular_rate_rad_s: np.ndarray,
+        acceleration_m_s2: np.ndarray,
+        sequence: int,
+        status: int,
+    ) -> ImuSample:
+        """A sample from a decoder whose values are finite and in range by construction:
+        the checks of ``__init__`` (13 us, once per cycle) skipped, the arrays made read-only."""
+        sample = object.__new__(cls)
+        for name, array in (
+            ("orientation_xyzw", orientation_xyzw),
+            ("angular_rate_rad_s", angular_rate_rad_s),
+            ("acceleration_m_s2", acceleration_m_s2),
+        ):
+            array.setflags(write=False)
+            object.__setattr__(sample, name, array)
+        object.__setattr__(sample, "sequence", sequence)
+        object.__setattr__(sample, "status", status)
+        return sample
 
     @property
     def saturated(self) -> bool:
@@ -167,17 +192,28 @@ def decode_imu(frames: dict[int, bytes] | Iterable[tuple[int, bytes]], base_id: 
     sequences = {data[6] for data in by_index.values()}
     if len(sequences) != 1:
         raise FrameError("sequence", f"IMU frames carry different sequence counters {sorted(sequences)}")
-    values = [
-        np.frombuffer(by_index[i][:6], dtype=">i2").astype(np.float64) * _SCALES[i]
-        for i in range(IMU_FRAME_COUNT)
-    ]
-    xyz = values[0]
-    squared = float(xyz @ xyz)
+    return _decode_checked(by_index)
+
+
+def _decode_checked(by_index: dict[int, bytes]) -> ImuSample:
+    """The sample of three frames already checked (index -> 8 bytes, one sequence);
+    FrameError ``"quaternion"``. Scalar maths: numpy's per-call cost dominates 9 numbers."""
+    x, y, z = (c * QUATERNION_LSB for c in _INT16_X3.unpack_from(by_index[0]))
+    squared = x * x + y * y + z * z
     if squared > 1.0 + QUATERNION_TOLERANCE:
         raise FrameError("quaternion", f"IMU quaternion x^2 + y^2 + z^2 = {squared:.6f} > 1")
-    q = np.append(xyz, math.sqrt(max(0.0, 1.0 - squared)))
+    w = math.sqrt(max(0.0, 1.0 - squared))
+    norm = math.sqrt(squared + w * w)
+    rate = [c * ANGULAR_RATE_LSB_RAD_S for c in _INT16_X3.unpack_from(by_index[1])]
+    acceleration = [c * ACCELERATION_LSB_M_S2 for c in _INT16_X3.unpack_from(by_index[2])]
     status = by_index[0][7] | by_index[1][7] | by_index[2][7]
-    return ImuSample(q / np.linalg.norm(q), values[1], values[2], sequence=sequences.pop(), status=status)
+    return ImuSample.decoded(
+        np.array([x / norm, y / norm, z / norm, w / norm]),
+        np.array(rate),
+        np.array(acceleration),
+        by_index[0][6],
+        status,
+    )
 
 
 class ImuAssembler:
@@ -214,11 +250,11 @@ class ImuAssembler:
         self._pending[index] = data
         if len(self._pending) < IMU_FRAME_COUNT:
             return None
-        frames = {self.base_id + i: d for i, d in self._pending.items()}
+        frames = self._pending
         self._pending = {}
         self._sequence = None
         try:
-            sample = decode_imu(frames, self.base_id)
+            sample = _decode_checked(frames)
         except FrameError:
             self.malformed += 1
             raise

@@ -48,6 +48,7 @@ __all__ = [
     "decode_reply",
     "decode_reply_fields",
     "encode_command",
+    "encode_command_rows",
     "encode_commands",
     "encode_replies",
     "encode_reply",
@@ -341,7 +342,12 @@ def encode_commands(
     its torque code was moved to the nearest one that is not (see ``docs/can.md``).
     ValueError naming the input and index if any value is not finite.
     """
-    values = _finite_stack(_CMD_NAMES, (p_rad, v_rad_s, kp, kd, t_ff_nm), ranges.n)
+    return encode_command_rows(_finite_stack(_CMD_NAMES, (p_rad, v_rad_s, kp, kd, t_ff_nm), ranges.n), ranges)
+
+
+def encode_command_rows(values: np.ndarray, ranges: RangeArrays) -> tuple[np.ndarray, np.ndarray]:
+    """``encode_commands`` of a (5, n) float64 stack (rows p, v, kp, kd, t_ff) the caller
+    has already checked finite: the whole robot's commands in one pass."""
     codes = ranges._cmd.quantise(values)
     words = np.bitwise_or.reduce(codes << _CMD_SHIFTS, axis=0)
     if words.size and words.max() >= _FIRST_SPECIAL_WORD:  # rare: only near-maximum commands

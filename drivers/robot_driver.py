@@ -16,7 +16,10 @@ import numpy as np
 
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.imu_frame import ImuSample
-from minihumanoid.drivers.servo_bus import STATE_ENABLED, BusPolicy, ServoBus
+from minihumanoid.drivers.mit_protocol import encode_command_rows
+from minihumanoid.drivers.servo_bus import STATE_ENABLED, BusPolicy, ServoArrays, ServoBus
+
+COMMAND_FIELDS = ("q", "dq", "kp", "kd", "tau_ff")  # the rows of a cycle's commands
 
 
 class BusOpenError(RuntimeError):
@@ -40,18 +43,35 @@ class RobotDriver:
     ) -> None:
         self.table = table
         self.n_joints = len(table.actuators)
+        self.policy = policy or BusPolicy()
+        # every servo of every bus in one block, bus after bus: one numpy pass per cycle
+        # encodes, decodes and checks them all; each bus works on its view of the block
+        on_bus = {name: table.on_bus(name) for name in table.bus_names}
+        self.servos = ServoArrays([a for name in table.bus_names for a in on_bus[name]])
         self.buses: list[ServoBus] = []
-        self._indices: list[np.ndarray] = []
+        self._rows: list[slice] = []
+        self._bus_of_servo: list[tuple[ServoBus, int]] = []
+        start = 0
         for name in table.bus_names:
             if name not in buses:
                 raise BusOpenError(f"bus {name}: used by the actuator table but not opened")
             imu = table.imu if table.imu is not None and table.imu.bus == name else None
-            self.buses.append(ServoBus(name, buses[name], table.on_bus(name), imu, policy))
-            self._indices.append(table.joint_indices(name))
-        self.direction = np.array([a.direction for a in table.actuators], dtype=float)
-        self.offset_rad = np.array([a.offset_rad for a in table.actuators])
+            block = self.servos.block(start, on_bus[name])
+            bus = ServoBus(name, buses[name], on_bus[name], imu, self.policy, servos=block)
+            self.buses.append(bus)
+            self._rows.append(slice(start, start + len(on_bus[name])))
+            self._bus_of_servo += [(bus, i) for i in range(len(on_bus[name]))]
+            start += len(on_bus[name])
+        # joint order <-> block order
+        self._order = np.concatenate([table.joint_indices(name) for name in table.bus_names]).astype(np.intp)
+        self._row_of_joint = np.argsort(self._order)
+        direction = np.array([a.direction for a in table.actuators], dtype=float)
+        offset = np.array([a.offset_rad for a in table.actuators])
+        self.direction, self.offset_rad = direction, offset
+        self._row_direction, self._row_offset = direction[self._order], offset[self._order]
         self.kp = np.array([a.kp for a in table.actuators])
         self.kd = np.array([a.kd for a in table.actuators])
+        self._commands = np.empty((len(COMMAND_FIELDS), self.n_joints))  # block order
         self._imu_bus = next((b for b in self.buses if b.imu_mount is not None), None)
 
     # ---- per cycle --------------------------------------------------------------------
@@ -65,15 +85,19 @@ class RobotDriver:
     ) -> None:
         """One command per joint (joint frame, robot joint order). Checks every value is
         finite before anything is sent on any bus."""
-        for name, values in (("q", q_rad), ("dq", dq_rad_s), ("kp", kp), ("kd", kd), ("tau_ff", tau_ff_nm)):
-            if not np.all(np.isfinite(values)):
-                bad = int(np.flatnonzero(~np.isfinite(values))[0])
-                raise ValueError(f"{name}[{self.table.actuators[bad].joint}] is not finite; nothing sent")
-        p_servo = self.direction * q_rad + self.offset_rad
-        v_servo = self.direction * dq_rad_s
-        t_servo = self.direction * tau_ff_nm
-        for bus, idx in zip(self.buses, self._indices, strict=True):
-            bus.send_commands(p_servo[idx], v_servo[idx], kp[idx], kd[idx], t_servo[idx])
+        rows = self._commands
+        for row, values in zip(rows, (q_rad, dq_rad_s, kp, kd, tau_ff_nm), strict=True):
+            np.take(values, self._order, out=row)
+        rows[(0, 1, 4),] *= self._row_direction  # joint frame -> servo frame
+        rows[0] += self._row_offset
+        if not np.isfinite(rows).all():
+            field, row = (int(i) for i in np.argwhere(~np.isfinite(rows))[0])
+            joint = self.servos.actuators[row].joint
+            raise ValueError(f"{COMMAND_FIELDS[field]}[{joint}] is not finite; nothing sent")
+        frames, adjusted = encode_command_rows(rows, self.servos.ranges)
+        any_adjusted = bool(adjusted.any())
+        for bus, block in zip(self.buses, self._rows, strict=True):
+            bus.send_frames(frames[block], int(np.count_nonzero(adjusted[block])) if any_adjusted else 0)
 
     def send_special(self, frame: bytes) -> None:
         """A special frame (enable, disable, ...) to every servo on every bus."""
@@ -81,9 +105,18 @@ class RobotDriver:
             bus.send_special(frame)
 
     def collect(self, deadline_s: float | None) -> None:
-        """Replies of every bus until the monotonic deadline (``None``: what has arrived)."""
+        """Replies of every bus until the monotonic deadline (``None``: what has arrived),
+        then every servo decoded and checked at once."""
         for bus in self.buses:
-            bus.collect(deadline_s)
+            bus.receive(deadline_s)
+        for row, reason in self.servos.decode_fresh():
+            bus, index = self._bus_of_servo[row]
+            bus.reject([(index, reason)])
+        for bus in self.buses:
+            bus.account()
+        for row, reason in self.servos.account(self.policy.silent_fault_cycles):
+            bus, index = self._bus_of_servo[row]
+            bus.latch([(index, reason)])
 
     def expect_enabled(self, enabled: bool) -> None:
         """From now on a servo reporting itself disabled is (or is no longer) a fault."""
@@ -93,20 +126,15 @@ class RobotDriver:
     # ---- state ------------------------------------------------------------------------
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Latest accepted (q, dq, tau) per joint, joint frame."""
-        p = np.empty(self.n_joints)
-        v = np.empty(self.n_joints)
-        t = np.empty(self.n_joints)
-        for bus, idx in zip(self.buses, self._indices, strict=True):
-            p[idx] = bus.position_rad
-            v[idx] = bus.velocity_rad_s
-            t[idx] = bus.torque_nm
+        rows, s = self._row_of_joint, self.servos
+        p, v, t = s.position_rad[rows], s.velocity_rad_s[rows], s.torque_nm[rows]
         return (p - self.offset_rad) * self.direction, v * self.direction, t * self.direction
 
     def all_replied(self) -> bool:
-        return all(bus.ever_replied.all() for bus in self.buses)
+        return bool(self.servos.ever_replied.all())
 
     def all_enabled(self) -> bool:
-        return all(bool(np.all(bus.state == STATE_ENABLED)) for bus in self.buses)
+        return bool(np.all(self.servos.state == STATE_ENABLED))
 
     @property
     def imu(self) -> ImuSample | None:

@@ -11,6 +11,12 @@ counted per servo and per bus. Faults latch and are never cleared here:
 * a servo reporting a vendor error code (or reporting itself disabled while enabled),
 * the IMU without a complete sample for ``imu_silent_fault_cycles`` cycles,
 * malformed frames above ``flood_frames_per_cycle`` for ``flood_fault_cycles`` cycles.
+
+Frames are handled one by one in Python (``ServoBus.receive``); everything per servo —
+decoding, checking, counting — is numpy over a ``ServoArrays`` block. A bus alone checks
+its own block (``ServoBus.collect``); ``RobotDriver`` gives each bus a view of one
+robot-wide block and checks all servos of all buses in one pass (numpy's cost is per
+call, not per servo).
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from minihumanoid.drivers.actuators import Actuator, ImuMount
 from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT, ImuAssembler, ImuSample
 from minihumanoid.drivers.mit_protocol import (
     ERROR_STATES,
+    FRAME_BYTES,
     STATE_NAMES,
     FrameError,
     RangeArrays,
@@ -63,8 +70,140 @@ class BusCounters:
     imu_samples: int = 0
 
 
+# the per-servo arrays a bus writes while it receives and the checks read (views in a block)
+_SHARED = (
+    "raw",
+    "awaiting",
+    "fresh",
+    "position_rad",
+    "velocity_rad_s",
+    "torque_nm",
+    "state",
+    "temperature_c",
+    "ever_replied",
+    "silent_cycles",
+    "missing",
+    "late",
+    "duplicated",
+    "malformed",
+    "faulted",
+    "expect_enabled",
+)
+
+
+class ServoArrays:
+    """Per-servo state of a contiguous block of servos (servo frame), and the vectorised
+    checks of a cycle's replies. ``block`` gives a sub-block whose arrays are views."""
+
+    def __init__(
+        self, actuators: Sequence[Actuator], parent: ServoArrays | None = None, start: int = 0
+    ) -> None:
+        self.actuators = tuple(actuators)
+        n = len(self.actuators)
+        self.ranges = RangeArrays.from_ranges([a.ranges for a in self.actuators])
+        self.id_nibble = np.array([a.servo_id & 0x0F for a in self.actuators])
+        lower = np.array([a.direction * a.lower_rad + a.offset_rad for a in self.actuators])
+        upper = np.array([a.direction * a.upper_rad + a.offset_rad for a in self.actuators])
+        self.p_low = np.minimum(lower, upper) - RANGE_MARGIN_RAD
+        self.p_high = np.maximum(lower, upper) + RANGE_MARGIN_RAD
+        if parent is not None:
+            rows = slice(start, start + n)
+            self.raw_bytes = parent.raw_bytes[FRAME_BYTES * start : FRAME_BYTES * (start + n)]
+            for name in _SHARED:
+                setattr(self, name, getattr(parent, name)[rows])
+            return
+        # the replies' bytes as they arrive (a memoryview: a frame is stored by slice assignment)
+        self.raw_bytes = memoryview(bytearray(FRAME_BYTES * n))
+        self.raw = np.frombuffer(self.raw_bytes, dtype=np.uint8).reshape(n, FRAME_BYTES)
+        self.awaiting = np.zeros(n, dtype=bool)  # commanded, no reply yet
+        self.fresh = np.zeros(n, dtype=bool)  # replied this cycle
+        # the latest accepted reply per servo
+        self.position_rad = np.zeros(n)
+        self.velocity_rad_s = np.zeros(n)
+        self.torque_nm = np.zeros(n)
+        self.state = np.full(n, -1)
+        self.temperature_c = np.zeros(n)
+        self.ever_replied = np.zeros(n, dtype=bool)
+        self.silent_cycles = np.zeros(n, dtype=np.int64)
+        self.missing = np.zeros(n, dtype=np.int64)
+        self.late = np.zeros(n, dtype=np.int64)
+        self.duplicated = np.zeros(n, dtype=np.int64)
+        self.malformed = np.zeros(n, dtype=np.int64)
+        self.faulted = np.zeros(n, dtype=bool)
+        self.expect_enabled = np.zeros(n, dtype=bool)  # a disabled reply is then a fault
+
+    def block(self, start: int, actuators: Sequence[Actuator]) -> ServoArrays:
+        """The servos ``start .. start + len(actuators)``, sharing this block's arrays."""
+        return ServoArrays(actuators, self, start)
+
+    def decode_fresh(self) -> list[tuple[int, str]]:
+        """Decode this cycle's replies into the latest state. Returns the replies not
+        believed, (servo index, reason): an id nibble or state code that does not fit, a
+        position outside the joint's range (one check per reason over all servos)."""
+        fresh = self.fresh
+        if not fresh.any():
+            return []
+        nibble, state, p, v, t, t_mos, _t_rotor = decode_reply_fields(self.raw, self.ranges)
+        id_bad = nibble != self.id_nibble
+        state_bad = ~_KNOWN_STATE[state & 0xF]
+        range_bad = (p < self.p_low) | (p > self.p_high)
+        rejected: list[tuple[int, str]] = []
+        if (fresh & (id_bad | state_bad | range_bad)).any():  # rare: a Python loop
+            for reason, bad in (("id_mismatch", id_bad), ("state", state_bad), ("range", range_bad)):
+                rejected += [(int(i), reason) for i in np.flatnonzero(fresh & bad)]
+                fresh &= ~bad
+        if fresh.all():
+            self.position_rad[:] = p
+            self.velocity_rad_s[:] = v
+            self.torque_nm[:] = t
+            self.state[:] = state
+            self.temperature_c[:] = t_mos
+            self.ever_replied[:] = True
+            return rejected
+        self.position_rad[fresh] = p[fresh]
+        self.velocity_rad_s[fresh] = v[fresh]
+        self.torque_nm[fresh] = t[fresh]
+        self.state[fresh] = state[fresh]
+        self.temperature_c[fresh] = t_mos[fresh]
+        self.ever_replied |= fresh
+        return rejected
+
+    def account(self, silent_fault_cycles: int) -> list[tuple[int, str]]:
+        """End of a cycle: unanswered commands counted missing, silence counted, and the new
+        servo faults returned, (servo index, reason) — each servo latches once."""
+        missed = self.awaiting
+        self.missing += missed
+        self.awaiting[:] = False
+        fresh = self.fresh
+        self.silent_cycles += 1
+        self.silent_cycles *= ~fresh  # a reply this cycle: no longer silent
+        silent = self.silent_cycles >= silent_fault_cycles
+        error = fresh & _ERROR_STATE[self.state & 0xF]
+        disabled = fresh & (self.state == STATE_DISABLED) & self.expect_enabled
+        new = (silent | error | disabled) & ~self.faulted
+        if not new.any():
+            return []
+        faults = []
+        for i in np.flatnonzero(new):  # rare: a Python loop
+            if silent[i]:
+                reason = f"silent for {self.silent_cycles[i]} cycles"
+            elif error[i]:
+                reason = f"reports error 0x{self.state[i]:X} ({STATE_NAMES[int(self.state[i])]})"
+            else:
+                reason = "reports itself disabled"
+            self.faulted[i] = True
+            faults.append((int(i), reason))
+        return faults
+
+
+# lookup tables over the 4-bit state code (np.isin costs ~50 us a call)
+_KNOWN_STATE = np.isin(np.arange(16), sorted(STATE_NAMES))
+_ERROR_STATE = np.isin(np.arange(16), sorted(ERROR_STATES))
+
+
 class ServoBus:
-    """The servos of one bus, in actuator-table order; angles here are the servo's own."""
+    """The servos of one bus, in actuator-table order; angles here are the servo's own.
+    ``servos``: this bus's block of a robot-wide ``ServoArrays`` (default: its own)."""
 
     def __init__(
         self,
@@ -73,23 +212,21 @@ class ServoBus:
         actuators: Sequence[Actuator],
         imu: ImuMount | None = None,
         policy: BusPolicy | None = None,
+        servos: ServoArrays | None = None,
     ) -> None:
         self.name = name
         self.bus = bus
         self.actuators = tuple(actuators)
         self.policy = policy or BusPolicy()
-        n = len(self.actuators)
-        self.ranges = RangeArrays.from_ranges([a.ranges for a in self.actuators])
+        self.servos = servos if servos is not None else ServoArrays(self.actuators)
+        if self.servos.actuators != self.actuators:
+            raise ValueError(f"bus {name}: the servo block does not hold this bus's actuators")
+        for field in _SHARED:  # the per-servo arrays under their usual names (views)
+            setattr(self, field, getattr(self.servos, field))
+        self.ranges = self.servos.ranges
+        self._raw_bytes = self.servos.raw_bytes
         self._index_of_master = {a.master_id: i for i, a in enumerate(self.actuators)}
-        self._id_nibble = np.array([a.servo_id & 0x0F for a in self.actuators])
         self._command_ids = frozenset(a.servo_id for a in self.actuators)
-        # lookup tables over the 4-bit state code (np.isin costs ~50 us a call)
-        self._known_state = np.isin(np.arange(16), sorted(STATE_NAMES))
-        self._error_state = np.isin(np.arange(16), sorted(ERROR_STATES))
-        lower = np.array([a.direction * a.lower_rad + a.offset_rad for a in self.actuators])
-        upper = np.array([a.direction * a.upper_rad + a.offset_rad for a in self.actuators])
-        self._p_low = np.minimum(lower, upper) - RANGE_MARGIN_RAD
-        self._p_high = np.maximum(lower, upper) + RANGE_MARGIN_RAD
         self._messages = [
             can.Message(arbitration_id=a.servo_id, is_extended_id=False, data=bytearray(8), dlc=8)
             for a in self.actuators
@@ -98,33 +235,25 @@ class ServoBus:
         self._imu = ImuAssembler(imu.base_id) if imu is not None else None
         self.imu_sample: ImuSample | None = None
         self.imu_silent_cycles = 0
-
-        # the latest accepted reply per servo (servo frame)
-        self.position_rad = np.zeros(n)
-        self.velocity_rad_s = np.zeros(n)
-        self.torque_nm = np.zeros(n)
-        self.state = np.full(n, -1)
-        self.temperature_c = np.zeros(n)
-        self.fresh = np.zeros(n, dtype=bool)  # replied this cycle
-        self.ever_replied = np.zeros(n, dtype=bool)
-        self.silent_cycles = np.zeros(n, dtype=np.int64)
-        self.missing = np.zeros(n, dtype=np.int64)
-        self.late = np.zeros(n, dtype=np.int64)
-        self.duplicated = np.zeros(n, dtype=np.int64)
-        self.malformed = np.zeros(n, dtype=np.int64)
         self.counters = BusCounters()
         self.malformed_reasons: dict[str, int] = {}
         self.faults: list[str] = []
-        self.expect_enabled = False  # a disabled reply is then a fault
 
-        self._awaiting = np.zeros(n, dtype=bool)
-        self._imu_since_collect = False
-        self._raw = np.zeros((n, 8), dtype=np.uint8)
+        self._got_imu = False  # an IMU sample completed since the last accounting
+        self._waiting_for = 0  # servos commanded and not answered yet
         self._malformed_this_cycle = 0
         self._flood_cycles = 0
-        self._faulted_servo = np.zeros(n, dtype=bool)
         self._imu_faulted = False
         self._flood_faulted = False
+
+    @property
+    def expect_enabled(self) -> bool:
+        """Whether a servo reporting itself disabled is a fault."""
+        return bool(self.servos.expect_enabled.all())
+
+    @expect_enabled.setter
+    def expect_enabled(self, enabled: bool) -> None:
+        self.servos.expect_enabled[:] = enabled
 
     # ---- transmit -------------------------------------------------------------------
     def send_commands(
@@ -138,21 +267,35 @@ class ServoBus:
         """Encode and send one MIT-mode command per servo (servo frame). Raises ValueError
         on a non-finite value before anything is sent (NaN never reaches a servo)."""
         frames, adjusted = encode_commands(p_rad, v_rad_s, kp, kd, t_ff_nm, self.ranges)
-        self.counters.adjusted += int(np.count_nonzero(adjusted))
+        self.send_frames(frames, int(np.count_nonzero(adjusted)))
+
+    def send_frames(self, frames: np.ndarray, adjusted: int = 0) -> None:
+        """Send encoded commands, (n, 8) uint8 in actuator order; ``adjusted``: how many
+        were moved off a special frame."""
+        self.counters.adjusted += adjusted
         self._drain_before_send()
-        for message, frame in zip(self._messages, frames, strict=True):
-            message.data[:] = frame.tobytes()
+        data = frames.tobytes()
+        if len(data) != FRAME_BYTES * len(self._messages):
+            raise ValueError(f"bus {self.name}: {frames.shape} frames for {len(self._messages)} servos")
+        # immutable bytes: python-can's virtual bus deep-copies a bytearray at ~4 us a frame
+        for k, message in enumerate(self._messages):
+            message.data = data[FRAME_BYTES * k : FRAME_BYTES * (k + 1)]
             self._send(message)
-        self._awaiting[:] = True
+        self._start_waiting()
 
     def send_special(self, frame: bytes) -> None:
         """Send a special frame (enable, disable, set zero, clear error) to every servo; each
         answers it like a command."""
         self._drain_before_send()
+        frame = bytes(frame)
         for message in self._messages:
-            message.data[:] = frame
+            message.data = frame
             self._send(message)
-        self._awaiting[:] = True
+        self._start_waiting()
+
+    def _start_waiting(self) -> None:
+        self.awaiting[:] = True
+        self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
 
     def _send(self, message: can.Message) -> None:
         try:
@@ -167,125 +310,51 @@ class ServoBus:
             message = self._recv(0.0)
             if message is None:
                 return
-            self._imu_since_collect |= self._classify(message, after_deadline=True)
+            self._classify(message, after_deadline=True)
 
     # ---- receive --------------------------------------------------------------------
     def collect(self, deadline_s: float | None) -> None:
         """Take replies until every servo answered or the monotonic ``deadline_s`` passed
-        (``None``: only what has already arrived), then account for the cycle."""
+        (``None``: only what has already arrived), then check and account for the cycle."""
+        self.receive(deadline_s)
+        self.reject(self.servos.decode_fresh())
+        self.account()
+        self.latch(self.servos.account(self.policy.silent_fault_cycles))
+
+    def receive(self, deadline_s: float | None) -> None:
+        """The frame part of ``collect``: replies stored raw until the deadline."""
         self.fresh[:] = False
         self._malformed_this_cycle = 0
-        got_imu = self._imu_since_collect  # a sample completed while draining before the send
-        self._imu_since_collect = False
         while True:
             timeout = 0.0 if deadline_s is None else max(deadline_s - time.monotonic(), 0.0)
             # the IMU streams at its own phase: its latest sample is taken, never waited for
-            waiting = self._awaiting.any()
-            if not waiting and deadline_s is not None:
+            if self._waiting_for == 0:
                 timeout = 0.0  # all in: only drain what is already queued
             message = self._recv(timeout)
             if message is None:
-                break
-            got_imu |= self._classify(message, after_deadline=False)
-        self._decode_fresh()
-        self._account(got_imu)
+                return
+            self._classify(message, after_deadline=False)
 
-    def _recv(self, timeout: float) -> can.Message | None:
-        try:
-            return self.bus.recv(timeout)
-        except can.CanError:
-            self.counters.tx_errors += 1
-            return None
+    def reject(self, rejected: list[tuple[int, str]]) -> None:
+        """Count the replies the checks did not believe (index in this bus's block)."""
+        for index, reason in rejected:
+            self._malformed(reason, index)
 
-    def _classify(self, message: can.Message, after_deadline: bool) -> bool:
-        """Sort one received frame; True when it completed an IMU sample."""
-        self.counters.received += 1
-        can_id = message.arbitration_id
-        if message.is_error_frame or message.is_remote_frame or message.is_extended_id:
-            self._malformed("frame_type")
-            return False
-        index = self._index_of_master.get(can_id)
-        if index is not None:
-            if message.dlc != 8:
-                self._malformed("dlc", index)
-            elif after_deadline and not self._awaiting[index] and not self.fresh[index]:
-                self.late[index] += 1  # the answer to a command whose deadline had passed
-                self.counters.late += 1
-            elif self._awaiting[index]:
-                self._raw[index] = np.frombuffer(bytes(message.data), dtype=np.uint8)
-                self._awaiting[index] = False
-                self.fresh[index] = True
-            else:
-                self.duplicated[index] += 1
-                self.counters.duplicated += 1
-            return False
-        if self._imu is not None and 0 <= can_id - self._imu.base_id < IMU_FRAME_COUNT:
-            try:
-                sample = self._imu.feed(can_id, bytes(message.data))
-            except FrameError as error:
-                self._malformed(f"imu_{error.reason}")
-                return False
-            if sample is not None:
-                self.imu_sample = sample
-                self.counters.imu_samples += 1
-                return True
-            return False
-        if can_id in self._command_ids:
-            return False  # a command seen on a bus that echoes (another master): not ours to judge
-        self._malformed("unknown_id")
-        return False
-
-    def _malformed(self, reason: str, index: int | None = None) -> None:
-        self.counters.malformed += 1
-        self._malformed_this_cycle += 1
-        self.malformed_reasons[reason] = self.malformed_reasons.get(reason, 0) + 1
-        if index is not None:
-            self.malformed[index] += 1
-
-    def _decode_fresh(self) -> None:
-        if not self.fresh.any():
-            return
-        nibble, state, p, v, t, t_mos, _t_rotor = decode_reply_fields(self._raw, self.ranges)
-        # one check per reason over all servos; a reply failing one is not believed
-        for reason, bad in (
-            ("id_mismatch", nibble != self._id_nibble),
-            ("state", ~self._known_state[state & 0xF]),
-            ("range", (p < self._p_low) | (p > self._p_high)),
-        ):
-            for i in np.flatnonzero(self.fresh & bad):
-                self._malformed(reason, int(i))
-            self.fresh &= ~bad
-        rows = self.fresh
-        self.position_rad[rows] = p[rows]
-        self.velocity_rad_s[rows] = v[rows]
-        self.torque_nm[rows] = t[rows]
-        self.state[rows] = state[rows]
-        self.temperature_c[rows] = t_mos[rows]
-        self.ever_replied |= rows
-
-    def _account(self, got_imu: bool) -> None:
-        missed = self._awaiting.copy()
-        self.missing[missed] += 1
-        self.counters.missing += int(np.count_nonzero(missed))
-        self._awaiting[:] = False
-        self.silent_cycles[self.fresh] = 0
-        self.silent_cycles[~self.fresh] += 1
-        policy = self.policy
-        silent = self.silent_cycles >= policy.silent_fault_cycles
-        error = self.fresh & self._error_state[self.state & 0xF]
-        disabled = self.fresh & (self.state == STATE_DISABLED) & self.expect_enabled
-        for i in np.flatnonzero((silent | error | disabled) & ~self._faulted_servo):  # rare: a Python loop
-            if silent[i]:
-                reason = f"silent for {self.silent_cycles[i]} cycles"
-            elif error[i]:
-                reason = f"reports error 0x{self.state[i]:X} ({STATE_NAMES[int(self.state[i])]})"
-            else:
-                reason = "reports itself disabled"
-            a = self.actuators[i]
-            self._faulted_servo[i] = True
+    def latch(self, faults: list[tuple[int, str]]) -> None:
+        """Latch new servo faults (index in this bus's block, reason)."""
+        for index, reason in faults:
+            a = self.actuators[index]
             self.faults.append(f"servo {a.joint} (bus {self.name}, id {a.servo_id}) {reason}")
+
+    def account(self) -> None:
+        """The bus's part of the end of a cycle: missing replies, IMU silence, floods (the
+        per-servo part is ``ServoArrays.account`` after this)."""
+        self.counters.missing += self._waiting_for
+        self._waiting_for = 0
+        policy = self.policy
         if self._imu is not None:
-            self.imu_silent_cycles = 0 if got_imu else self.imu_silent_cycles + 1
+            self.imu_silent_cycles = 0 if self._got_imu else self.imu_silent_cycles + 1
+            self._got_imu = False
             if not self._imu_faulted and self.imu_silent_cycles >= policy.imu_silent_fault_cycles:
                 self._imu_faulted = True
                 self.faults.append(f"IMU (bus {self.name}) silent for {self.imu_silent_cycles} cycles")
@@ -299,3 +368,55 @@ class ServoBus:
                 f"bus {self.name} floods malformed frames "
                 f"({self._malformed_this_cycle} in the last cycle, {self._flood_cycles} cycles running)"
             )
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except can.CanError:
+            self.counters.tx_errors += 1
+            return None
+
+    def _classify(self, message: can.Message, after_deadline: bool) -> None:
+        """Sort one received frame (a servo reply is stored raw, an IMU frame assembled)."""
+        self.counters.received += 1
+        can_id = message.arbitration_id
+        if message.is_error_frame or message.is_remote_frame or message.is_extended_id:
+            self._malformed("frame_type")
+            return
+        index = self._index_of_master.get(can_id)
+        if index is not None:
+            if message.dlc != FRAME_BYTES or len(message.data) != FRAME_BYTES:
+                self._malformed("dlc", index)
+            elif after_deadline and not self.awaiting[index] and not self.fresh[index]:
+                self.late[index] += 1  # the answer to a command whose deadline had passed
+                self.counters.late += 1
+            elif self.awaiting[index]:
+                self._raw_bytes[FRAME_BYTES * index : FRAME_BYTES * (index + 1)] = message.data
+                self.awaiting[index] = False
+                self.fresh[index] = True
+                self._waiting_for -= 1
+            else:
+                self.duplicated[index] += 1
+                self.counters.duplicated += 1
+            return
+        if self._imu is not None and 0 <= can_id - self._imu.base_id < IMU_FRAME_COUNT:
+            try:
+                sample = self._imu.feed(can_id, bytes(message.data))
+            except FrameError as error:
+                self._malformed(f"imu_{error.reason}")
+                return
+            if sample is not None:
+                self.imu_sample = sample
+                self.counters.imu_samples += 1
+                self._got_imu = True
+            return
+        if can_id in self._command_ids:
+            return  # a command seen on a bus that echoes (another master): not ours to judge
+        self._malformed("unknown_id")
+
+    def _malformed(self, reason: str, index: int | None = None) -> None:
+        self.counters.malformed += 1
+        self._malformed_this_cycle += 1
+        self.malformed_reasons[reason] = self.malformed_reasons.get(reason, 0) + 1
+        if index is not None:
+            self.malformed[index] += 1

@@ -185,3 +185,43 @@ def test_nan_never_reaches_a_servo(table):
     driver.send_special(ENABLE)
     received = [m for pair in ends.values() for m in iter(lambda p=pair: p[1].recv(0.0), None)]
     assert len(received) == n and all(bytes(m.data) == ENABLE for m in received)
+
+
+def test_the_robot_wide_pass_counts_each_problem_on_its_own_bus_and_servo(table):
+    """RobotDriver decodes and checks all buses in one pass: a bad reply, a silence and
+    the joint states must still land on the right bus, servo and joint."""
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(
+        table, {name: pair[0] for name, pair in ends.items()}, BusPolicy(silent_fault_cycles=2)
+    )
+    servos = {name: _Servos(pair[1], table.on_bus(name)) for name, pair in ends.items()}
+    n = len(table.actuators)
+    q_joint = np.linspace(-0.3, 0.3, n)
+    bad_bus, silent_bus = table.bus_names[1], table.bus_names[-1]
+    for _ in range(2):
+        driver.send_targets(q_joint, np.zeros(n), driver.kp, driver.kd, np.zeros(n))
+        for name, end in servos.items():
+            assert len(end.commands()) == len(end.actuators)
+            for i, a in enumerate(end.actuators):
+                if name == silent_bus and i == 0:
+                    continue
+                p_servo = a.direction * q_joint[table.actuators.index(a)] + a.offset_rad
+                end.reply(i, p_rad=3.5 if (name == bad_bus and i == 1) else p_servo)
+        driver.collect(None)
+    by_name = {bus.name: bus for bus in driver.buses}
+    assert by_name[bad_bus].malformed_reasons == {"range": 2}
+    assert by_name[bad_bus].malformed.tolist()[:2] == [0, 2]
+    assert all(not bus.malformed_reasons for name, bus in by_name.items() if name != bad_bus)
+    bad, silent = table.on_bus(bad_bus)[1], table.on_bus(silent_bus)[0]
+    assert driver.faults == [  # a reply not believed is no reply: that servo is silent too
+        f"servo {a.joint} (bus {a.bus}, id {a.servo_id}) silent for 2 cycles" for a in (bad, silent)
+    ]
+    assert by_name[silent_bus].counters.missing == 2 and by_name[silent_bus].missing[0] == 2
+    q, _, _ = driver.joint_state()
+    believed = [
+        i
+        for i, a in enumerate(table.actuators)
+        if not (a.bus == silent_bus and a is table.on_bus(silent_bus)[0])
+        and not (a.bus == bad_bus and a is table.on_bus(bad_bus)[1])
+    ]
+    assert q[believed] == pytest.approx(q_joint[believed], abs=4e-4)
