@@ -121,18 +121,23 @@ class Estimator:
         data = self._data
         rotation_imu = pin.Quaternion(np.asarray(imu_xyzw, dtype=float)).normalized().toRotationMatrix()
         yaw_sin = yaw_cos = 0.0
-        placements = []
+        sole_sum = np.zeros(3)  # sum of weight * where the plan has the sole
+        in_base_sum = np.zeros(3)  # sum of weight * the sole's position in the base frame
         for frame_id, (x, y, yaw), weight in zip(
             self._sole_ids, (anchor.left_xy_yaw, anchor.right_xy_yaw), anchor.weights, strict=True
         ):
+            if weight == 0.0:  # single support: the swing sole says nothing
+                continue
             in_base = data.oMf[frame_id]
-            predicted = rotation_imu @ in_base.rotation
-            correction = yaw - math.atan2(predicted[1, 0], predicted[0, 0])
+            heading = rotation_imu[:2] @ in_base.rotation[:, 0]  # the sole's x axis, levelled by the IMU
+            correction = yaw - math.atan2(heading[1], heading[0])
             yaw_sin += weight * math.sin(correction)
             yaw_cos += weight * math.cos(correction)
-            placements.append((np.array([x, y, 0.0]), in_base.translation, weight))
+            sole_sum[0] += weight * x
+            sole_sum[1] += weight * y
+            in_base_sum += weight * in_base.translation
         correction = math.atan2(yaw_sin, yaw_cos)
         c, s = math.cos(correction), math.sin(correction)
         rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ rotation_imu
-        position = sum(w * (sole - rotation @ t) for sole, t, w in placements)
-        return pin.SE3(rotation, position)
+        # the weights sum to 1: sum w (sole - R t) = sum w sole - R sum w t
+        return pin.SE3(rotation, sole_sum - rotation @ in_base_sum)

@@ -182,11 +182,10 @@ class EmulatedRobot:
         frames = encode_replies(
             self._servo_nibble, state, theta, omega, self.torque_nm, temperature, temperature, self.ranges
         )
+        data = frames.tobytes()
         for joint in joints:
-            frame = frames[joint]
-            message = can.Message(
-                arbitration_id=int(self._master_id[joint]), is_extended_id=False, data=frame.tobytes()
-            )
+            message = can.Message(arbitration_id=int(self._master_id[joint]), is_extended_id=False, dlc=8)
+            message.data = data[8 * joint : 8 * joint + 8]  # bytes: the virtual bus copies them cheaply
             self.buses[self._bus_of[joint]].send(message)
 
     def _flood(self, bus: can.BusABC) -> None:
