@@ -94,6 +94,8 @@ class EmulatedRobot:
         self._pending: deque[tuple[float, int, np.ndarray]] = deque()  # (apply at, joint, p v kp kd t)
         self.frames_received = 0
         self.torque_nm = np.zeros(n)
+        self._oldest_command_s = -math.inf  # min(last_command_s): the watchdog checks one number
+        self._reading: tuple[float, np.ndarray, np.ndarray] | None = None  # (t_s, theta, omega)
 
         self._faults: list[InjectedFault] = []
         self.silent = np.zeros(n, dtype=bool)
@@ -159,6 +161,7 @@ class EmulatedRobot:
             for joint in commanded:  # (a servo commanded twice in one step takes the last)
                 self._pending.append((now + self.emulation.command_latency_s, joint, values[:, joint]))
         if answered:
+            self._oldest_command_s = float(self.last_command_s.min())
             self._reply(np.array(answered), theta, omega)
         for bus_name in self._flooding:
             self._flood(self.buses[bus_name])
@@ -171,6 +174,7 @@ class EmulatedRobot:
             self.state[joint] = STATE_DISABLED
         elif data == SET_ZERO:
             self.zero_offset[joint] += theta[joint]
+            self._reading = None  # the encoder now reads from the new zero
         elif data == CLEAR_ERROR and self.state[joint] not in (STATE_DISABLED, STATE_ENABLED):
             self.state[joint] = STATE_DISABLED
         self.last_command_s[joint] = self.physics.t_s
@@ -225,11 +229,27 @@ class EmulatedRobot:
 
     # ---- physics side ------------------------------------------------------------------
     def _encoder(self) -> tuple[np.ndarray, np.ndarray]:
-        """Servo-frame angle (quantised encoder, minus the set zero) and rate."""
+        """Servo-frame angle (quantised encoder, minus the set zero) and rate; read once per
+        physics step (a reply and the next step's servo law see the same reading)."""
+        now = self.physics.t_s
+        if self._reading is not None and self._reading[0] == now:
+            return self._reading[1], self._reading[2]
         theta_joint, omega_joint = self.physics.joint_state()
         theta = self.direction * theta_joint + self.offset_rad - self.zero_offset
         theta = np.round(theta / self.encoder_step_rad) * self.encoder_step_rad
-        return theta, self.direction * omega_joint
+        omega = self.direction * omega_joint
+        self._reading = (now, theta, omega)
+        return theta, omega
+
+    def _trip_watchdogs(self, now: float) -> None:
+        """Zero gains and damping for every servo whose last valid command is too old."""
+        newly = (now - self.last_command_s > self.emulation.watchdog_s) & ~self.watchdog_tripped
+        if newly.any():
+            self.kp[newly] = 0.0
+            self.kd[newly] = self.emulation.watchdog_kd
+            self.t_ff[newly] = 0.0
+            self.v_target[newly] = 0.0
+            self.watchdog_tripped |= newly
 
     def step(self, duration_s: float) -> None:
         """Advance the physics by ``duration_s`` (whole physics steps), servos in the loop."""
@@ -246,17 +266,13 @@ class EmulatedRobot:
                     self.t_ff[joint],
                 ) = values
                 self.watchdog_tripped[joint] = False
-            tripped = now - self.last_command_s > self.emulation.watchdog_s
-            newly = tripped & ~self.watchdog_tripped
-            if newly.any():  # zero gains, damping
-                self.kp[newly] = 0.0
-                self.kd[newly] = self.emulation.watchdog_kd
-                self.t_ff[newly] = 0.0
-                self.v_target[newly] = 0.0
-                self.watchdog_tripped |= newly
+            if now - self._oldest_command_s > self.emulation.watchdog_s:  # some servo's has run out
+                self._trip_watchdogs(now)
             theta, omega = self._encoder()
-            torque = self.kp * (self.p_target - theta) + self.kd * (self.v_target - omega) + self.t_ff
-            active = (self.state == STATE_ENABLED) & (self.forced_state < 0)
-            torque = np.where(active, np.clip(torque, -self.torque_limit_nm, self.torque_limit_nm), 0.0)
+            torque = self.kp * (self.p_target - theta)
+            torque += self.kd * (self.v_target - omega)
+            torque += self.t_ff
+            np.clip(torque, -self.torque_limit_nm, self.torque_limit_nm, out=torque)
+            torque *= (self.state == STATE_ENABLED) & (self.forced_state < 0)  # the others give none
             self.torque_nm = torque
             self.physics.step(self.direction * torque)
