@@ -288,11 +288,17 @@ def _zmp_plan(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: floa
 
 def _dcm_now(segments: list, zeta: float) -> np.ndarray:
     """Backward recursion of xi over the ZMP segments, ending at rest on the last ZMP."""
-    xi = segments[-1].end
+    # per axis in Python floats: numpy's per-call cost on 2-vectors is ~20x the arithmetic
+    xi_x, xi_y = (float(v) for v in segments[-1].end)
     for seg in reversed(segments):
-        slope = (seg.end - seg.start) / seg.duration_s if seg.duration_s > 0 else np.zeros(2)
-        xi = seg.start + slope / zeta + math.exp(-zeta * seg.duration_s) * (xi - seg.end - slope / zeta)
-    return xi
+        (start_x, start_y), (end_x, end_y) = seg.start.tolist(), seg.end.tolist()
+        duration = seg.duration_s
+        slope_x = (end_x - start_x) / duration if duration > 0 else 0.0
+        slope_y = (end_y - start_y) / duration if duration > 0 else 0.0
+        decay = math.exp(-zeta * duration)
+        xi_x = start_x + slope_x / zeta + decay * (xi_x - end_x - slope_x / zeta)
+        xi_y = start_y + slope_y / zeta + decay * (xi_y - end_y - slope_y / zeta)
+    return np.array([xi_x, xi_y])
 
 
 def _swing_pose(start: Pose2, target: Pose2, tau: float, params: GaitParams) -> tuple[np.ndarray, float]:
