@@ -385,8 +385,11 @@ class IkData:
     # -- reporting ------------------------------------------------------------------
     def task_errors(self) -> dict[str, float]:
         """Residual norm of every task at the current configuration (targets of the last solve)."""
-        e = self.residual_at_q
-        return {slot.task.name: float(np.linalg.norm(e[slot.rows])) for slot in self.problem.slots}
+        slots = self.problem.slots
+        # the tasks' rows are consecutive, in slot order (build_ik_problem): every task's sum
+        # of squares in one numpy call (a norm per task costs ~2 us each)
+        squares = np.add.reduceat(np.square(self.residual_at_q), [slot.rows.start for slot in slots])
+        return {slot.task.name: math.sqrt(v) for slot, v in zip(slots, squares.tolist(), strict=True)}
 
 
 class IkSolver:
