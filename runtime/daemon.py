@@ -129,6 +129,8 @@ class Daemon:
     def event(self, level: str, kind: str, message: str) -> None:
         getattr(log, level)("%s: %s", kind, message)  # level: info, warning or error
         self.publish(Event(self.t_s(), level, kind, message))
+        if self.publisher is not None:
+            self.publisher.flush()  # events are rare; outside the walk nothing else flushes
 
     def publish(self, message: msgspec.Struct) -> None:
         if self.publisher is not None:
@@ -332,6 +334,7 @@ class Daemon:
             if pub is not None:
                 c = pub.counters
                 self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth))
+                pub.flush()  # the cycle's messages to the publisher thread, in one wake-up
             phase[-1] = time.perf_counter_ns() - publish_start
             self.stats.add(int(marks[0]), lateness_ns, phase)
             last_start_ns = int(marks[0])

@@ -15,10 +15,9 @@ what the full queue dropped is counted here and published.
 
 from __future__ import annotations
 
-import contextlib
+import collections
 import json
 import logging
-import queue
 import struct
 import threading
 from collections.abc import Sequence
@@ -73,12 +72,23 @@ class PublisherCounters:
 
 
 class TelemetryPublisher:
-    """A bounded queue and the thread that publishes it; ``offer`` never blocks."""
+    """A bounded queue and the thread that publishes it; ``offer`` never blocks.
+
+    The loop offers a cycle's messages, then ``flush`` hands them over as one batch: the
+    publisher thread wakes once, after the loop's work (a wake-up per message had it take
+    the GIL from the loop in the middle of the cycle, up to the switch interval each time).
+    """
 
     def __init__(
         self, session: zenoh.Session, prefix: str, robot: str, topics: Sequence[str], size: int
     ) -> None:
-        self._queue: queue.Queue[tuple[int, bytes, int] | None] = queue.Queue(maxsize=size)
+        self._size = size  # messages queued at most (pending + handed over, not yet put)
+        self._pending: list[tuple[int, bytes, int]] = []  # offered since the last flush
+        self._batches: collections.deque[list[tuple[int, bytes, int]] | None] = collections.deque()
+        self._wake = threading.Event()
+        # depth = handed over - put; each counter has one writer thread (no lost updates)
+        self._handed_over = 0
+        self._put = 0
         self._names = list(topics)
         self._publishers = [
             session.declare_publisher(
@@ -95,38 +105,55 @@ class TelemetryPublisher:
         self._thread.start()
 
     def offer(self, topic: str, payload: bytes, log_time_ns: int) -> bool:
-        """Hand one encoded message to the publisher thread; False if the queue was full."""
+        """Queue one encoded message for the next ``flush``; False (counted as dropped) if
+        the queue is full."""
         self.counters.offered += 1
-        try:
-            self._queue.put_nowait((self._index[topic], payload, log_time_ns))
-        except queue.Full:
+        if self.depth >= self._size:
             self.counters.dropped += 1
             return False
+        self._pending.append((self._index[topic], payload, log_time_ns))
         return True
+
+    def flush(self) -> None:
+        """Hand what was offered to the publisher thread (one wake-up)."""
+        if self._pending:
+            batch, self._pending = self._pending, []
+            self._handed_over += len(batch)
+            self._batches.append(batch)
+            self._wake.set()
 
     @property
     def depth(self) -> int:
-        return self._queue.qsize()
+        """Messages offered and not yet put."""
+        return self._handed_over + len(self._pending) - self._put
 
     def _run(self) -> None:
         while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            index, payload, log_time_ns = item
-            self._sequence[index] += 1
-            try:
-                self._publishers[index].put(
-                    payload, attachment=ATTACHMENT.pack(self._sequence[index], log_time_ns)
-                )
-                self.counters.published += 1
-            except zenoh.ZError as exc:  # the session is closing
-                log.debug("telemetry put failed: %s", exc)
+            self._wake.wait()
+            self._wake.clear()  # a batch appended after this sets it again
+            while self._batches:
+                batch = self._batches.popleft()
+                if batch is None:
+                    return
+                for index, payload, log_time_ns in batch:
+                    self._publish(index, payload, log_time_ns)
+
+    def _publish(self, index: int, payload: bytes, log_time_ns: int) -> None:
+        self._sequence[index] += 1
+        try:
+            self._publishers[index].put(
+                payload, attachment=ATTACHMENT.pack(self._sequence[index], log_time_ns)
+            )
+            self.counters.published += 1
+        except zenoh.ZError as exc:  # the session is closing
+            log.debug("telemetry put failed: %s", exc)
+        self._put += 1
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Publish what is queued (up to ``timeout_s``), then stop the thread."""
-        with contextlib.suppress(queue.Full):
-            self._queue.put(None, timeout=timeout_s)
+        self.flush()
+        self._batches.append(None)
+        self._wake.set()
         self._thread.join(timeout_s)
         for publisher in self._publishers:
             publisher.undeclare()
