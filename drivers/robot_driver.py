@@ -88,7 +88,8 @@ class RobotDriver:
         rows = self._commands
         for row, values in zip(rows, (q_rad, dq_rad_s, kp, kd, tau_ff_nm), strict=True):
             np.take(values, self._order, out=row)
-        rows[(0, 1, 4),] *= self._row_direction  # joint frame -> servo frame
+        for field in (0, 1, 4):  # q, dq, tau_ff: joint frame -> servo frame
+            rows[field] *= self._row_direction
         rows[0] += self._row_offset
         if not np.isfinite(rows).all():
             field, row = (int(i) for i in np.argwhere(~np.isfinite(rows))[0])
