@@ -39,6 +39,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     loop.add_argument(
         "--robot", choices=("servos", "pybullet"), default="servos", help="the robot side (default servos)"
     )
+    loop.add_argument(
+        "--baseline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also time an empty cycle on the same clock: the machine's floor (default on)",
+    )
     loop.add_argument("--json", action="store_true", help="print one JSON object")
     loop.set_defaults(handler=run_loop)
 
@@ -56,22 +62,33 @@ def run_loop(args: argparse.Namespace) -> int:
     import tempfile
     from pathlib import Path
 
-    from minihumanoid.runtime.bench.loop_bench import format_table, run_loop_bench
+    from minihumanoid.runtime.bench.loop_bench import (
+        format_baseline,
+        format_table,
+        run_loop_bench,
+        run_machine_baseline,
+    )
 
     logging.getLogger("minihumanoid").setLevel(logging.ERROR)  # the table says it all
     rates = args.rate or [250.0, 1000.0]
     fifos = {"off": [False], "on": [True], "both": [False, True]}[args.fifo]
-    results = []
+    results, baselines = [], []
     with tempfile.TemporaryDirectory() as workdir:
         for rate in rates:
             for fifo in fifos:
+                what = f"{rate:g} Hz, SCHED_FIFO {'on' if fifo else 'off'}, {args.seconds:g} s"
+                if args.baseline:
+                    if sys.stderr.isatty():
+                        sys.stderr.write(f"bench loop: empty cycle, {what}\n")
+                    baselines.append(run_machine_baseline(rate, args.seconds, fifo))
                 if sys.stderr.isatty():
-                    sys.stderr.write(
-                        f"bench loop: {rate:g} Hz, SCHED_FIFO {'on' if fifo else 'off'}, {args.seconds:g} s\n"
-                    )
+                    sys.stderr.write(f"bench loop: {what}\n")
                 results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot))
     if args.json:
-        print(json.dumps([r.as_dict() for r in results], indent=2))
+        report = {"runs": [r.as_dict() for r in results], "machine": [b.as_dict() for b in baselines]}
+        print(json.dumps(report, indent=2))
     else:
         print(format_table(results))
+        if baselines:
+            print(format_baseline(baselines))
     return 0

@@ -93,7 +93,8 @@ class TimingStats:
         return values[: min(self.count, self.capacity)]
 
     @staticmethod
-    def _percentiles(values: np.ndarray) -> Percentiles:
+    def percentiles(values: np.ndarray) -> Percentiles:
+        """p50, p99 and max of ``values`` (zeros when empty)."""
         if len(values) == 0:
             return Percentiles(0.0, 0.0, 0.0)
         p50, p99 = np.percentile(values, [50, 99])
@@ -103,11 +104,11 @@ class TimingStats:
         """Percentiles (µs) of lateness, period (after the first cycle), each phase, total."""
         periods = self._window(self.period_us)
         out = {
-            "lateness_us": self._percentiles(self._window(self.lateness_us)).as_dict(),
-            "period_us": self._percentiles(periods[periods > 0]).as_dict(),
-            "total_us": self._percentiles(self._window(self.total_us)).as_dict(),
+            "lateness_us": self.percentiles(self._window(self.lateness_us)).as_dict(),
+            "period_us": self.percentiles(periods[periods > 0]).as_dict(),
+            "total_us": self.percentiles(self._window(self.total_us)).as_dict(),
         }
         window = self._window(self.phase_us)
         for k, name in enumerate(self.phases):
-            out[f"{name}_us"] = self._percentiles(window[:, k]).as_dict()
+            out[f"{name}_us"] = self.percentiles(window[:, k]).as_dict()
         return out

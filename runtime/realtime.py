@@ -7,10 +7,11 @@ runs anyway and the caller gets a warning that says what was refused and how to 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -78,3 +79,18 @@ def apply_realtime(
                 "scheduler; grant CAP_SYS_NICE or LimitRTPRIO (see minihumanoid.service)"
             )
     return status
+
+
+@contextlib.contextmanager
+def scheduling_restored() -> Iterator[None]:
+    """Put this thread's scheduling policy, priority and CPU affinity back as they were on
+    exit (a benchmark runs the loop with and without SCHED_FIFO in one process)."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    cpus = os.sched_getaffinity(0)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, param)
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, cpus)

@@ -4,6 +4,7 @@ are printed, not asserted: this machine is shared)."""
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -45,8 +46,18 @@ def test_timing_statistics_from_preallocated_buffers() -> None:
 
 
 def test_bench_loop_runs_the_daemon_against_the_in_process_robot(capsys) -> None:
-    assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--fifo", "off", "--json"]) == 0
-    (run,) = json.loads(capsys.readouterr().out)
+    policy = os.sched_getscheduler(0)
+    assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--fifo", "both", "--json"]) == 0
+    # each run starts as asked: the daemon's SCHED_FIFO does not outlive its run
+    assert os.sched_getscheduler(0) == policy
+    report = json.loads(capsys.readouterr().out)
+    off, on = report["runs"]
+    assert off["sched_fifo"] == {"requested": False, "applied": False} and on["sched_fifo"]["requested"]
+    for machine in report["machine"]:  # the empty cycle on the same clock: the machine's floor
+        assert machine["cycles"] == 250 and machine["overruns"] <= machine["cycles"]
+        late = machine["lateness_us"]
+        assert 0 < late["p50"] <= late["p99"] <= late["max"]
+    run = off
     assert run["rate_hz"] == 250.0 and run["robot"] == "servos"
     assert run["reason"] == "scenario finished"
     assert run["cycles"] >= 200  # 1 s walked + the stop, at 250 Hz (skipped cycles excluded)

@@ -14,6 +14,8 @@ at 1 kHz: the layout check refuses it).
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import socket
 import time
 import tomllib
@@ -21,8 +23,11 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from minihumanoid.runtime.config import parse_config
-from minihumanoid.runtime.loop_clock import LoopClock
+from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
+from minihumanoid.runtime.realtime import apply_realtime, scheduling_restored
 
 ROBOT_TOML = Path(__file__).resolve().parents[2] / "configs" / "robot.toml"
 SCENARIO = """
@@ -116,7 +121,9 @@ def run_loop_bench(
     scenario_path.write_text(SCENARIO.format(duration=seconds))
     config = bench_config(rate_hz, fifo, scenario_path)
     hil = HardwareInTheLoop(config, servo_level=robot == "servos")
-    try:
+    # the daemon leaves this thread SCHED_FIFO: the next run must start as asked
+    with scheduling_restored(), contextlib.ExitStack() as cleanup:
+        cleanup.callback(hil.close)
         daemon = Daemon(config)
         daemon.clock = clock = SimulatedRobotClock(rate_hz, hil)
         result = daemon.run(load_scenario(scenario_path))
@@ -131,8 +138,63 @@ def run_loop_bench(
             clock.sim_ns * 1e-3 / max(clock._k // clock.steps_per_period, 1),
             result.reason,
         )
-    finally:
-        hil.close()
+
+
+@dataclass(frozen=True)
+class BaselineResult:
+    """The machine's own timing floor: the loop's clock with an empty cycle."""
+
+    rate_hz: float
+    fifo_requested: bool
+    fifo_applied: bool
+    cycles: int
+    overruns: int
+    lateness_us: dict[str, float]
+    stalls_over_1ms: int  # wake-ups at least 1 ms late
+
+    def as_dict(self) -> dict:
+        return {
+            "rate_hz": self.rate_hz,
+            "sched_fifo": {"requested": self.fifo_requested, "applied": self.fifo_applied},
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "lateness_us": self.lateness_us,
+            "stalls_over_1ms": self.stalls_over_1ms,
+        }
+
+
+def run_machine_baseline(rate_hz: float, seconds: float, fifo: bool) -> BaselineResult:
+    """What cyclictest measures: ``LoopClock`` at ``rate_hz`` for ``seconds`` doing nothing
+    (SCHED_FIFO at the shipped priority when asked). No cycle of the daemon can be more on
+    time than this; overruns here are the machine's (a virtual machine's vCPU descheduled)."""
+    priority = tomllib.loads(ROBOT_TOML.read_text())["realtime"]["priority"]
+    n = max(1, int(round(seconds * rate_hz)))
+    lateness_us = np.empty(n)
+    with scheduling_restored():
+        status = apply_realtime(fifo, priority, False, ())
+        clock = LoopClock(rate_hz)
+        gc.disable()
+        try:
+            for k in range(n):
+                lateness_us[k] = clock.wait() * 1e-3
+        finally:
+            gc.enable()
+    summary = TimingStats.percentiles(lateness_us).as_dict()
+    stalls = int(np.count_nonzero(lateness_us >= 1000.0))
+    return BaselineResult(rate_hz, fifo, status.sched_fifo, n, clock.overruns, summary, stalls)
+
+
+def format_baseline(results: list[BaselineResult]) -> str:
+    """The machine's floor, one line per rate and scheduling."""
+    lines = ["machine (empty cycle)  SCHED_FIFO   cycles  overruns  lateness p50/p99/max (us)  late >= 1 ms"]
+    for r in results:
+        fifo = "on" if r.fifo_applied else ("refused" if r.fifo_requested else "off")
+        late = r.lateness_us
+        lines.append(
+            f"{r.rate_hz:5.0f} Hz               {fifo:<10} {r.cycles:7d}  {r.overruns:8d}  "
+            f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      {r.stalls_over_1ms:6d}"
+        )
+    return "\n".join(lines)
 
 
 def format_table(results: list[LoopBenchResult]) -> str:
