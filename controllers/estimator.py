@@ -139,5 +139,5 @@ class Estimator:
         correction = math.atan2(yaw_sin, yaw_cos)
         c, s = math.cos(correction), math.sin(correction)
         rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ rotation_imu
-        # the weights sum to 1: sum w (sole - R t) = sum w sole - R sum w t
+        # the weighted mean of the soles' base positions: sum w (sole - R t) = sum w sole - R sum w t
         return pin.SE3(rotation, sole_sum - rotation @ in_base_sum)

@@ -86,10 +86,17 @@ class RobotDriver:
         """One command per joint (joint frame, robot joint order). Checks every value is
         finite before anything is sent on any bus."""
         rows = self._commands
-        for row, values in zip(rows, (q_rad, dq_rad_s, kp, kd, tau_ff_nm), strict=True):
-            np.take(values, self._order, out=row)
-        for field in (0, 1, 4):  # q, dq, tau_ff: joint frame -> servo frame
-            rows[field] *= self._row_direction
+        for name, row, values in zip(COMMAND_FIELDS, rows, (q_rad, dq_rad_s, kp, kd, tau_ff_nm), strict=True):
+            try:  # one value per joint, or one for all
+                joint_values = np.broadcast_to(np.asarray(values, dtype=float), (self.n_joints,))
+            except ValueError:
+                shape = np.shape(values)
+                raise ValueError(
+                    f"{name} must have {self.n_joints} values, got shape {shape}; nothing sent"
+                ) from None
+            np.take(joint_values, self._order, out=row)
+        for index in (0, 1, 4):  # q, dq, tau_ff: joint frame -> servo frame
+            rows[index] *= self._row_direction
         rows[0] += self._row_offset
         if not np.isfinite(rows).all():
             field, row = (int(i) for i in np.argwhere(~np.isfinite(rows))[0])
@@ -113,11 +120,11 @@ class RobotDriver:
         for row, reason in self.servos.decode_fresh():
             bus, index = self._bus_of_servo[row]
             bus.reject([(index, reason)])
-        for bus in self.buses:
-            bus.account()
         for row, reason in self.servos.account(self.policy.silent_fault_cycles):
             bus, index = self._bus_of_servo[row]
             bus.latch([(index, reason)])
+        for bus in self.buses:  # each bus lists its servos' faults before its own (as alone)
+            bus.account()
 
     def expect_enabled(self, enabled: bool) -> None:
         """From now on a servo reporting itself disabled is (or is no longer) a fault."""

@@ -222,7 +222,8 @@ class ServoBus:
         if self.servos.actuators != self.actuators:
             raise ValueError(f"bus {name}: the servo block does not hold this bus's actuators")
         for field in _SHARED:  # the per-servo arrays under their usual names (views)
-            setattr(self, field, getattr(self.servos, field))
+            if field != "expect_enabled":  # a property of the bus (below)
+                setattr(self, field, getattr(self.servos, field))
         self.ranges = self.servos.ranges
         self._raw_bytes = self.servos.raw_bytes
         self._index_of_master = {a.master_id: i for i, a in enumerate(self.actuators)}
@@ -318,8 +319,8 @@ class ServoBus:
         (``None``: only what has already arrived), then check and account for the cycle."""
         self.receive(deadline_s)
         self.reject(self.servos.decode_fresh())
-        self.account()
         self.latch(self.servos.account(self.policy.silent_fault_cycles))
+        self.account()
 
     def receive(self, deadline_s: float | None) -> None:
         """The frame part of ``collect``: replies stored raw until the deadline."""
@@ -347,8 +348,8 @@ class ServoBus:
             self.faults.append(f"servo {a.joint} (bus {self.name}, id {a.servo_id}) {reason}")
 
     def account(self) -> None:
-        """The bus's part of the end of a cycle: missing replies, IMU silence, floods (the
-        per-servo part is ``ServoArrays.account`` after this)."""
+        """The bus's part of the end of a cycle, after ``ServoArrays.account`` (a bus lists
+        its servos' faults before its own): missing replies, IMU silence, floods."""
         self.counters.missing += self._waiting_for
         self._waiting_for = 0
         policy = self.policy

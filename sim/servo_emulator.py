@@ -273,6 +273,7 @@ class EmulatedRobot:
             torque += self.kd * (self.v_target - omega)
             torque += self.t_ff
             np.clip(torque, -self.torque_limit_nm, self.torque_limit_nm, out=torque)
-            torque *= (self.state == STATE_ENABLED) & (self.forced_state < 0)  # the others give none
+            active = (self.state == STATE_ENABLED) & (self.forced_state < 0)
+            np.copyto(torque, 0.0, where=~active)  # disabled or in error: no torque at all
             self.torque_nm = torque
             self.physics.step(self.direction * torque)

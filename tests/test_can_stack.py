@@ -191,9 +191,8 @@ def test_the_robot_wide_pass_counts_each_problem_on_its_own_bus_and_servo(table)
     """RobotDriver decodes and checks all buses in one pass: a bad reply, a silence and
     the joint states must still land on the right bus, servo and joint."""
     ends = {name: _pair(name) for name in table.bus_names}
-    driver = RobotDriver(
-        table, {name: pair[0] for name, pair in ends.items()}, BusPolicy(silent_fault_cycles=2)
-    )
+    policy = BusPolicy(silent_fault_cycles=2, imu_silent_fault_cycles=2)
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()}, policy)
     servos = {name: _Servos(pair[1], table.on_bus(name)) for name, pair in ends.items()}
     n = len(table.actuators)
     q_joint = np.linspace(-0.3, 0.3, n)
@@ -213,8 +212,12 @@ def test_the_robot_wide_pass_counts_each_problem_on_its_own_bus_and_servo(table)
     assert by_name[bad_bus].malformed.tolist()[:2] == [0, 2]
     assert all(not bus.malformed_reasons for name, bus in by_name.items() if name != bad_bus)
     bad, silent = table.on_bus(bad_bus)[1], table.on_bus(silent_bus)[0]
+    assert (
+        table.imu.bus == silent_bus
+    )  # nobody sends IMU frames here: that bus's own fault, after its servos'
     assert driver.faults == [  # a reply not believed is no reply: that servo is silent too
-        f"servo {a.joint} (bus {a.bus}, id {a.servo_id}) silent for 2 cycles" for a in (bad, silent)
+        *(f"servo {a.joint} (bus {a.bus}, id {a.servo_id}) silent for 2 cycles" for a in (bad, silent)),
+        f"IMU (bus {silent_bus}) silent for 2 cycles",
     ]
     assert by_name[silent_bus].counters.missing == 2 and by_name[silent_bus].missing[0] == 2
     q, _, _ = driver.joint_state()
@@ -225,3 +228,18 @@ def test_the_robot_wide_pass_counts_each_problem_on_its_own_bus_and_servo(table)
         and not (a.bus == bad_bus and a is table.on_bus(bad_bus)[1])
     ]
     assert q[believed] == pytest.approx(q_joint[believed], abs=4e-4)
+
+
+def test_targets_of_the_wrong_shape_are_refused_before_anything_is_sent(table):
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    n = len(table.actuators)
+    for bad in (np.zeros(n + 1), np.zeros(n - 1)):
+        with pytest.raises(
+            ValueError, match=rf"q must have {n} values, got shape \({len(bad)},\); nothing sent"
+        ):
+            driver.send_targets(bad, np.zeros(n), driver.kp, driver.kd, np.zeros(n))
+    assert all(pair[1].recv(0.0) is None for pair in ends.values())
+    driver.send_targets(np.zeros(n), 0.0, np.full(n, 10), driver.kd, 0.0)  # a scalar for all, integer gains
+    received = [m for pair in ends.values() for m in iter(lambda p=pair: p[1].recv(0.0), None)]
+    assert len(received) == n

@@ -115,6 +115,8 @@ def build_ik_problem(robot: RobotModel, tasks: list[Task]) -> IkProblem:
     slots, residuals, weights = [], [], []
     row, col = 0, 0
     for task in tasks:
+        if task.dim < 1:  # IkData.task_errors sums consecutive row blocks (reduceat)
+            raise ValueError(f"IK task {task.name!r} has no residual rows")
         expr = task.residual(sk, targets[col : col + task.target_size])
         slots.append(TaskSlot(task, slice(row, row + task.dim), slice(col, col + task.target_size)))
         residuals.append(expr)

@@ -122,7 +122,7 @@ def run_loop_bench(
     config = bench_config(rate_hz, fifo, scenario_path)
     hil = HardwareInTheLoop(config, servo_level=robot == "servos")
     # the daemon leaves this thread SCHED_FIFO: the next run must start as asked
-    with scheduling_restored(), contextlib.ExitStack() as cleanup:
+    with contextlib.ExitStack() as cleanup, scheduling_restored():  # restored, then closed
         cleanup.callback(hil.close)
         daemon = Daemon(config)
         daemon.clock = clock = SimulatedRobotClock(rate_hz, hil)
@@ -167,18 +167,21 @@ def run_machine_baseline(rate_hz: float, seconds: float, fifo: bool) -> Baseline
     """What cyclictest measures: ``LoopClock`` at ``rate_hz`` for ``seconds`` doing nothing
     (SCHED_FIFO at the shipped priority when asked). No cycle of the daemon can be more on
     time than this; overruns here are the machine's (a virtual machine's vCPU descheduled)."""
-    priority = tomllib.loads(ROBOT_TOML.read_text())["realtime"]["priority"]
+    realtime = tomllib.loads(ROBOT_TOML.read_text())["realtime"]
     n = max(1, int(round(seconds * rate_hz)))
     lateness_us = np.empty(n)
     with scheduling_restored():
-        status = apply_realtime(fifo, priority, False, ())
+        # as the daemon runs (memory locked, as the shipped config asks; it stays locked)
+        status = apply_realtime(fifo, realtime["priority"], realtime["lock_memory"], ())
         clock = LoopClock(rate_hz)
+        gc_was_enabled = gc.isenabled()
         gc.disable()
         try:
             for k in range(n):
                 lateness_us[k] = clock.wait() * 1e-3
         finally:
-            gc.enable()
+            if gc_was_enabled:
+                gc.enable()
     summary = TimingStats.percentiles(lateness_us).as_dict()
     stalls = int(np.count_nonzero(lateness_us >= 1000.0))
     return BaselineResult(rate_hz, fifo, status.sched_fifo, n, clock.overruns, summary, stalls)
