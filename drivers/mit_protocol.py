@@ -14,9 +14,10 @@ decodes (and a float64 shortcut would be one code off on some values). The layou
 special frames, the state codes and the arithmetic are documented in ``docs/can.md``.
 
 The vectorised functions (``encode_commands``, ``encode_replies``, ``decode_reply_fields``,
-``decode_command_fields``) are the per-cycle path: one numpy pass over all servos of a bus,
-no Python loop per servo. The scalar ones are conveniences with the same maths, written
-independently so the tests can hold one against the other.
+``decode_command_fields``) are the per-cycle path: one numpy pass over all servos (of a bus,
+or of every bus at once: ``RobotDriver``), no Python loop per servo. The scalar ones are
+conveniences with the same maths, written independently so the tests can hold one
+against the other.
 """
 
 from __future__ import annotations
@@ -334,7 +335,7 @@ def encode_commands(
     t_ff_nm: object,
     ranges: RangeArrays,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Commands of all servos of a bus in one pass.
+    """Commands of n servos (a bus's, or the whole robot's) in one pass.
 
     Each input is an (n,) array (or a scalar for all); values are clamped to the servo's
     range, then quantised in float32 as the firmware does. Returns the frames, uint8
