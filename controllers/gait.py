@@ -83,6 +83,22 @@ class GaitParams:
     planning_height_m: tuple[float, float] = (0.0, math.inf)
     max_step_m: tuple[float, float] = (0.08, 0.06)  # |dx|, |dy| of the frame per step
     max_step_yaw_rad: float = 0.3
+    # the desired COM height: at most ``height_ceiling_m`` (None: the command, even beyond
+    # reach, as the paper asks) and moving toward the command at most ``height_rate_m_s``
+    # (None: a step when the command steps, which no pendulum follows)
+    height_ceiling_m: float | None = None
+    height_rate_m_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("single_support_s", "double_support_s", "shift_s", "close_s", "stance_width_m"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"gait {name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("height_ceiling_m", "height_rate_m_s"):
+            value = getattr(self, name)
+            if value is not None and not value > 0.0:
+                raise ValueError(f"gait {name} must be > 0 (or None), got {value!r}")
+        if self.preview_steps < 1:
+            raise ValueError(f"gait preview_steps must be >= 1, got {self.preview_steps!r}")
 
     @property
     def step_s(self) -> float:
@@ -330,10 +346,23 @@ def _knee_bends(state: GaitState, params: GaitParams) -> tuple[float, float]:
     return bend[SUPPORT_LEFT], bend[SUPPORT_RIGHT]
 
 
+def desired_height(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> float:
+    """This cycle's desired COM height: the command under ``height_ceiling_m``, reached
+    from the last one at ``height_rate_m_s``."""
+    height = cmd.height_m
+    if params.height_ceiling_m is not None:
+        height = min(height, params.height_ceiling_m)
+    if params.height_rate_m_s is not None:
+        last, step = float(state.com_m[2]), params.height_rate_m_s * dt_s
+        height = last + min(max(height - last, -step), step)
+    return height
+
+
 def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitReference:
     """The references of this cycle for ``state`` (before it advances)."""
     low, high = params.planning_height_m
-    zeta = pendulum_zeta(min(max(cmd.height_m, low), high))
+    height = desired_height(state, cmd, params, dt_s)
+    zeta = pendulum_zeta(min(max(height, low), high))
     zmp_plan, segments = _zmp_plan(state, cmd, params, dt_s)
     xi_plan = _dcm_now(segments, zeta) if segments else zmp_plan
     com_xy = state.com_m[:2]
@@ -360,7 +389,7 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
         else:
             left, left_yaw = position, yaw
     desired = ComDesired(
-        position_m=np.array([com_xy[0], com_xy[1], cmd.height_m]),
+        position_m=np.array([com_xy[0], com_xy[1], height]),
         velocity_m_s=np.array([velocity_xy[0], velocity_xy[1], 0.0]),
         zmp_m=np.asarray(zmp, dtype=float),
         zeta_rad_s=zeta,
@@ -390,7 +419,7 @@ def gait_advance(
     com_xy = zmp + (xi - zmp) * math.sinh(zeta * dt_s) + (state.com_m[:2] - zmp) * math.exp(-zeta * dt_s)
     state = replace(
         state,
-        com_m=np.array([com_xy[0], com_xy[1], cmd.height_m]),
+        com_m=np.array([com_xy[0], com_xy[1], reference.desired.position_m[2]]),
         xi_m=zmp + (xi - zmp) * math.exp(zeta * dt_s),
         zeta_rad_s=zeta,
         cycle_in_phase=state.cycle_in_phase + 1,

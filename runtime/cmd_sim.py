@@ -8,6 +8,7 @@ from pathlib import Path
 
 from minihumanoid.controllers.com_zmp import COUPLING_MODES
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
+from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
 from minihumanoid.sim.faults import InjectedFault, parse_fault
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
@@ -42,7 +43,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="MS",
         help="how far ahead the model predicts the robot's COM (default: the compute delay)",
     )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        type=assignment,
+        metavar="KEY=VALUE",
+        help="a controller option for this run, e.g. pole_factors=[0.3,0.3], gait.double_support_s=0.3, "
+        "ankle_damping=on (runtime/controller_overrides.py); repeatable",
+    )
     p.set_defaults(handler=run)
+
+
+def assignment(text: str) -> tuple[str, object]:
+    try:
+        return parse_assignment(text)
+    except OverrideError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_inject_argument(p: argparse.ArgumentParser, when: str) -> None:
@@ -95,6 +112,13 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
+    from minihumanoid.runtime.cycle import ControllerConfig
+
+    try:  # checked before anything runs: a bad option names itself
+        apply_overrides(ControllerConfig(), args.set)
+    except OverrideError as exc:
+        sys.stderr.write(f"{prog}: error: --set {exc}\n")
+        return 2
     if args.inject and scenario.dynamics != "pybullet":
         sys.stderr.write(f"{prog}: error: --inject needs --dynamics pybullet (faults live in CAN robot)\n")
         return 2
@@ -132,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
             faults=tuple(args.inject),
             compute_delay_s=args.compute_delay_ms * 1e-3,
             latency_compensation_s=None if args.compensation_ms is None else args.compensation_ms * 1e-3,
+            controller_overrides=tuple(args.set),
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")

@@ -17,6 +17,13 @@ from typing import Protocol
 
 import numpy as np
 
+from minihumanoid.controllers.ankle_damping import (
+    AnkleDampingParams,
+    ankle_joint_indices,
+    damping_step,
+    desired_ankle_torques,
+    desired_sole_cops,
+)
 from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep, com_zmp_step
 from minihumanoid.controllers.estimator import Estimator, Measurement, SoleAnchor, StateEstimate
 from minihumanoid.controllers.gait import (
@@ -64,6 +71,8 @@ class ControllerConfig:
     # between the measurement and the command taking effect, beyond one period (a real-time
     # loop's compute time and the bus); 0 in a lockstep whose plant waits for the controller
     latency_compensation_s: float = 0.0
+    # ankle damping control of the loaded soles (None: stiff ankles, the IK's angles)
+    ankle_damping: AnkleDampingParams | None = None
     gait: GaitParams = field(default_factory=GaitParams)
 
     @property
@@ -77,6 +86,8 @@ class ControllerState:
     model: ComState  # ref p_G, ref dp_G
     estimate: StateEstimate | None
     q_cmd: np.ndarray  # last joint command sent
+    # ankle damping offsets (left pitch, roll, right pitch, roll), added to the IK's angles
+    ankle_offsets: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
 @dataclass(frozen=True)
@@ -116,6 +127,8 @@ class Controller:
             coupling=config.coupling,
         )
         self.estimator = Estimator(robot, config.com_velocity_cutoff_hz)
+        self.ankle_data = robot.pin_model.createData()  # ankle damping's Jacobian workspace
+        self.ankle_indices = ankle_joint_indices(robot)
         ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
         self.ik = WholeBodyIk(robot, ik_options, walking=True)
         self.ik.data.set_weight(COM, COM_AXIS_WEIGHTS)
@@ -184,6 +197,27 @@ def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) ->
     return result, ik.q.copy()
 
 
+def ankle_damping(
+    ctrl: Controller, estimate: StateEstimate, gait: GaitReference, com: ComZmpStep, dt_s: float
+) -> np.ndarray:
+    """The new ankle offsets: the measured ankle torques toward those of the model's ZMP
+    and vertical force shared by the plan's load weights (controllers/ankle_damping.py)."""
+    params = ctrl.config.ankle_damping
+    weights = sole_load_weights(ctrl.state.gait)
+    cops = desired_sole_cops(
+        (gait.left_sole_m[:2], gait.right_sole_m[:2]),
+        (gait.left_yaw_rad, gait.right_yaw_rad),
+        weights,
+        com.zmp_ref_m if params.zmp_source == "model" else gait.desired.zmp_m,
+        ctrl.robot.sole_size_m[:2],
+        params.cop_margin,
+    )
+    forces = (weights[0] * com.fz_ref_n, weights[1] * com.fz_ref_n)
+    tau_des = desired_ankle_torques(ctrl.robot, ctrl.ankle_data, estimate.q, cops, forces)
+    tau_meas = np.asarray(estimate.tau_joints_nm)[ctrl.ankle_indices]
+    return damping_step(params, ctrl.state.ankle_offsets, tau_des, tau_meas, weights, dt_s)
+
+
 PHASES = ("read", "estimate", "control", "ik", "write")  # run_cycle's steps, timed by ``marks``
 
 
@@ -221,6 +255,11 @@ def run_cycle(
     # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
     com_target = com.state.position_m if fault is None else estimate.com.position_m
     ik_result, q_ref = solve_ik(ctrl, gait, com_target)
+    ankle_offsets = ctrl.state.ankle_offsets
+    if ctrl.config.ankle_damping is not None and fault is None:
+        ankle_offsets = ankle_damping(ctrl, estimate, gait, com, dt)
+        q_ref = q_ref.copy()
+        q_ref[7 + ctrl.ankle_indices] += ankle_offsets
     safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
     base = q_ref[:7]
     if fault is not None:  # nothing new is sent on a fault: the last command holds
@@ -236,6 +275,7 @@ def run_cycle(
         model=com.state,
         estimate=estimate,
         q_cmd=safe.q_cmd,
+        ankle_offsets=ankle_offsets,
     )
     return CycleRecord(
         cycle=cycle,

@@ -6,13 +6,14 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
@@ -66,16 +67,18 @@ def run_scenario(
     faults: tuple[InjectedFault, ...] = (),
     compute_delay_s: float = 0.0,
     latency_compensation_s: float | None = None,
+    controller_overrides: Sequence[tuple[str, object]] = (),
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
     walk's start); ``compute_delay_s``: the whole-body robot moves on this long between the
     controller's read and write, as in real time; ``latency_compensation_s`` how far ahead the
-    model predicts the robot's COM (default: by the compute delay)."""
+    model predicts the robot's COM (default: by the compute delay); ``controller_overrides``:
+    (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py)."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
     tau_s = compute_delay_s if latency_compensation_s is None else latency_compensation_s
-    config = controller_config(scenario, tau_s)
+    config = apply_overrides(controller_config(scenario, tau_s), controller_overrides)
     dt = config.dt_s
     q0 = stance_configuration(robot, scenario.timeline[0].d_z)
     controller = Controller(robot, config, q0)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import textwrap
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from minihumanoid.sim.scenarios import BUILTIN, ScenarioError, load_scenario
 from tests.helpers import run_cli
@@ -273,3 +275,30 @@ def test_report_prints_the_figures_of_a_run(run_recorded, tmp_path: Path) -> Non
     bad.write_text("nope")
     proc = run_cli("report", str(bad))
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_set_changes_a_controller_option_for_one_run_and_refuses_bad_ones(tmp_path: Path) -> None:
+    out = tmp_path / "set.mcap"
+    proc = run_cli(
+        "sim", "fig6", "--duration", "0.5", "--out", str(out),
+        "--set", "pole_factors=[1.0,2.0]", "--set", "gait.double_support_s=0.2", "--set", "ankle_damping=on",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-400:]
+    with out.open("rb") as f:
+        meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    config = json.loads(meta["config"]["json"])  # what the run used, in the recording
+    assert config["pole_factors"] == [1.0, 2.0] and config["gait"]["double_support_s"] == 0.2
+    assert config["ankle_damping"]["damping_nm_s_rad"] > 0
+    for bad, message in [
+        ("nope=1", "--set nope: no such option"),
+        ("K=[1,1,1]", "--set K: set by the scenario; use --K"),
+        ("pole_factors=[0.3]", "--set pole_factors: expected a list of 2 numbers"),
+        ("pole_factors=[0,1]", "--set pole_factors: mass, pole factors and vertical bandwidth must be > 0"),
+        ("gait.double_support_s=-1", "--set gait.double_support_s: gait double_support_s must be > 0"),
+        ("gait.preview_steps=2.5", "--set gait.preview_steps: expected an integer"),
+        ("ankle_damping.recovery_s=nan", "--set ankle_damping.recovery_s: expected a finite number"),
+        ("ankle_damping=maybe", "--set ankle_damping: expected on or off"),
+    ]:
+        proc = run_cli("sim", "fig6", "--out", str(tmp_path / "x.mcap"), "--set", bad)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], (bad, proc.stderr)

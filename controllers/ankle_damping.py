@@ -1,0 +1,122 @@
+"""Ankle damping control of the loaded soles (Kajita et al., ZMP-based damping control).
+
+A position-controlled robot walks on stiff ankles: when the contact cannot give the
+centre of pressure (CoP) the model asks for, the sole rocks about an edge. Damping control
+makes the stance ankles compliant to the *torque* the model's ZMP implies: each ankle's
+pitch/roll command is offset by ``delta``, integrated as
+
+    d delta / dt = w (tau_des - tau_meas) / D - delta / T_recover,  |delta| <= limit
+
+with ``tau_meas`` the servo's reported joint torque, ``tau_des`` the torque that holds
+the sole against the ground force the model implies (vertical force ``w f_z`` at the
+sole's share of the model ZMP, ``w`` the plan's load weight) and ``tau_des - tau_meas``
+reduced by lowering the position target (tau = kp (p - theta) + ...). A swing sole
+(w = 0) only recovers.
+
+``tau_des = -(J_sole^T W)_ankle``: the ground wrench W on the sole, expressed at the sole
+frame in world axes, mapped to the ankle joints through the sole's frame Jacobian of the
+estimated configuration (the foot's own weight neglected). Pure given the Pinocchio
+``Data`` workspace.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from minihumanoid.controllers.robot_model import RobotModel
+
+ANKLE_JOINTS = ("left_ankle_pitch", "left_ankle_roll", "right_ankle_pitch", "right_ankle_roll")
+
+
+@dataclass(frozen=True)
+class AnkleDampingParams:
+    damping_nm_s_rad: float = 20.0  # D: torque error per offset rate
+    recovery_s: float = 0.5  # T_recover: the offset returns to zero with this time constant
+    limit_rad: float = 0.15  # |offset| bound
+    cop_margin: float = 0.9  # desired CoP kept inside this fraction of the sole
+    gain_scale_pitch: float = 1.0  # per-axis scaling of 1/D
+    gain_scale_roll: float = 1.0
+    # whose ZMP the soles are to carry: "model" (the COM-ZMP model's ref p_Z) or "plan"
+    # (the pattern generator's desired ZMP, free of the coupling's feedback)
+    zmp_source: str = "model"
+
+    def __post_init__(self) -> None:
+        if not (self.damping_nm_s_rad > 0.0 and self.recovery_s > 0.0 and self.limit_rad >= 0.0):
+            raise ValueError("ankle damping D and T_recover must be > 0, the limit >= 0")
+        if not 0.0 < self.cop_margin <= 1.0:
+            raise ValueError(f"ankle damping cop_margin must be in (0, 1], got {self.cop_margin!r}")
+        if self.zmp_source not in ("model", "plan"):
+            raise ValueError(f"ankle damping zmp_source must be 'model' or 'plan', got {self.zmp_source!r}")
+
+
+def ankle_joint_indices(robot: RobotModel) -> np.ndarray:
+    return np.array([robot.joint_index(name) for name in ANKLE_JOINTS])
+
+
+def desired_sole_cops(
+    soles_xy: tuple[np.ndarray, np.ndarray],
+    yaws: tuple[float, float],
+    weights: tuple[float, float],
+    zmp_xy: np.ndarray,
+    sole_size: tuple[float, float],
+    margin: float,
+) -> list[np.ndarray]:
+    """Each sole's CoP: its centre shifted by the ZMP's offset from the load-weighted centre
+    (so the weighted CoPs sum to the ZMP), kept inside the sole."""
+    centre = weights[0] * np.asarray(soles_xy[0]) + weights[1] * np.asarray(soles_xy[1])
+    shift = np.asarray(zmp_xy) - centre
+    out = []
+    for xy, yaw in zip(soles_xy, yaws, strict=True):
+        c, s = math.cos(yaw), math.sin(yaw)
+        local = np.array([c * shift[0] + s * shift[1], -s * shift[0] + c * shift[1]])
+        half = 0.5 * margin * np.asarray(sole_size[:2])
+        local = np.clip(local, -half, half)
+        out.append(np.asarray(xy) + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]]))
+    return out
+
+
+def desired_ankle_torques(
+    robot: RobotModel,
+    data: pin.Data,
+    q: np.ndarray,
+    cops: list[np.ndarray],
+    forces_n: tuple[float, float],
+) -> np.ndarray:
+    """tau_des of the four ankle joints (left pitch, roll, right pitch, roll)."""
+    model = robot.pin_model
+    pin.computeJointJacobians(model, data, q)
+    pin.updateFramePlacements(model, data)
+    tau = np.zeros(4)
+    for side, (name, cop, fz) in enumerate(zip(("left_sole", "right_sole"), cops, forces_n, strict=True)):
+        if fz <= 0.0:
+            continue
+        fid = robot.frame_ids[name]
+        origin = data.oMf[fid].translation
+        force = np.array([0.0, 0.0, fz])
+        arm = np.array([cop[0] - origin[0], cop[1] - origin[1], 0.0])
+        wrench = np.concatenate([force, np.cross(arm, force)])
+        jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+        gen = jac.T @ wrench
+        for k in range(2):
+            j = robot.joint_index(ANKLE_JOINTS[2 * side + k])
+            tau[2 * side + k] = -gen[6 + j]
+    return tau
+
+
+def damping_step(
+    params: AnkleDampingParams,
+    offsets: np.ndarray,
+    tau_des: np.ndarray,
+    tau_meas: np.ndarray,
+    weights: tuple[float, float],
+    dt_s: float,
+) -> np.ndarray:
+    """One step of the damping law, bounded."""
+    w = np.array([weights[0], weights[0], weights[1], weights[1]])
+    scale = np.array([params.gain_scale_pitch, params.gain_scale_roll] * 2)
+    rate = w * scale * (tau_des - tau_meas) / params.damping_nm_s_rad - offsets / params.recovery_s
+    return np.clip(offsets + rate * dt_s, -params.limit_rad, params.limit_rad)

@@ -1,0 +1,122 @@
+"""``minihumanoid sim --set KEY=VALUE``: a controller option changed for one run.
+
+KEY names a field of ``ControllerConfig`` (``pole_factors``, ``vertical_bandwidth_rad_s``,
+...), of its pattern generator (``gait.double_support_s``, ``gait.height_rate_m_s``, ...)
+or of its ankle damping (``ankle_damping.damping_nm_s_rad``, ...; ``ankle_damping=on``
+turns it on with its defaults, ``off`` turns it off). VALUE is JSON (``0.3``,
+``[0.3, 0.3]``, ``null``, ``true``) or a bare word. The type is checked against the
+field's default; the scenario's own options (rate, coupling, K, C) keep their flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the CLI parses --set before it imports the controller
+    from minihumanoid.runtime.cycle import ControllerConfig
+
+# options of the scenario, with their own flags (the paper's K and C among them)
+SCENARIO_FLAGS = {
+    "rate_hz": "--rate",
+    "coupling": "--coupling",
+    "vlf_stiffness": "--K",
+    "vlf_damping": "--C",
+    "K": "--K",
+    "C": "--C",
+}
+NESTED = ("gait", "ankle_damping")
+
+
+class OverrideError(ValueError):
+    """A ``--set`` that names no option or gives it a value of the wrong kind."""
+
+
+def parse_assignment(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` -> (key, value), the value decoded as JSON when it is JSON."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise OverrideError(f"{text!r}: expected KEY=VALUE")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def _coerce(key: str, default: object, value: object) -> object:
+    """``value`` as the kind of ``default`` (a None default takes a number or null)."""
+    if isinstance(default, bool) or isinstance(value, bool):
+        if isinstance(default, bool) and isinstance(value, bool):
+            return value
+        raise OverrideError(f"{key}: expected {type(default).__name__}, got {value!r}")
+    if isinstance(default, tuple):
+        if not isinstance(value, list) or len(value) != len(default):
+            raise OverrideError(f"{key}: expected a list of {len(default)} numbers, got {value!r}")
+        return tuple(
+            _coerce(f"{key}[{i}]", d, v) for i, (d, v) in enumerate(zip(default, value, strict=True))
+        )
+    if isinstance(default, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, int):
+            raise OverrideError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if default is None or isinstance(default, float):
+        if value is None and default is None:
+            return None
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            raise OverrideError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise OverrideError(f"{key}: expected a word, got {value!r}")
+        return value
+    raise OverrideError(f"{key}: cannot be set from the command line")
+
+
+def _replace(obj: object, path: str, field: str, value: object) -> object:
+    names = {f.name for f in dataclasses.fields(obj)}
+    if field not in names:
+        known = ", ".join(sorted(names - set(SCENARIO_FLAGS)))
+        raise OverrideError(f"{path}{field}: no such option (known: {known})")
+    try:  # the option's own checks (__post_init__)
+        return dataclasses.replace(obj, **{field: _coerce(path + field, getattr(obj, field), value)})
+    except OverrideError:
+        raise
+    except ValueError as exc:
+        raise OverrideError(f"{path}{field}: {exc}") from None
+
+
+def apply_overrides(config: ControllerConfig, assignments: Sequence[tuple[str, object]]) -> ControllerConfig:
+    """``config`` with each (key, value) applied in order; OverrideError names a bad one."""
+    from minihumanoid.controllers.ankle_damping import AnkleDampingParams
+    from minihumanoid.controllers.com_zmp import ComZmpParams
+
+    for key, value in assignments:
+        head, _, rest = key.partition(".")
+        if head in SCENARIO_FLAGS:
+            raise OverrideError(f"{key}: set by the scenario; use {SCENARIO_FLAGS[head]}")
+        if head == "ankle_damping" and not rest:
+            if value not in ("on", "off"):
+                raise OverrideError(f"{key}: expected on or off, got {value!r}")
+            config = dataclasses.replace(
+                config, ankle_damping=AnkleDampingParams() if value == "on" else None
+            )
+        elif head in NESTED and rest:
+            inner = getattr(config, head)
+            if inner is None:  # ankle_damping.KEY turns it on
+                inner = AnkleDampingParams()
+            config = dataclasses.replace(config, **{head: _replace(inner, f"{head}.", rest, value)})
+        elif head in NESTED:
+            raise OverrideError(f"{key}: give one of its options, {head}.KEY=VALUE")
+        else:
+            config = _replace(config, "", key, value)
+            try:  # what the COM-ZMP model checks of these numbers
+                ComZmpParams(1.0, config.pole_factors, config.vertical_bandwidth_rad_s)
+            except ValueError as exc:
+                raise OverrideError(f"{key}: {exc}") from None
+    return config
