@@ -34,6 +34,8 @@ ANKLE_JOINTS = ("left_ankle_pitch", "left_ankle_roll", "right_ankle_pitch", "rig
 
 @dataclass(frozen=True)
 class AnkleDampingParams:
+    """Gains and bounds of the damping law (module docstring)."""
+
     damping_nm_s_rad: float = 20.0  # D: torque error per offset rate
     recovery_s: float = 0.5  # T_recover: the offset returns to zero with this time constant
     limit_rad: float = 0.15  # |offset| bound
@@ -54,6 +56,7 @@ class AnkleDampingParams:
 
 
 def ankle_joint_indices(robot: RobotModel) -> np.ndarray:
+    """Indices of ``ANKLE_JOINTS`` in the robot's joint vector."""
     return np.array([robot.joint_index(name) for name in ANKLE_JOINTS])
 
 
