@@ -98,6 +98,8 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "vertical_bandwidth_rad_s": Field("float", 10.0, 0.1, 100.0),
         "com_velocity_cutoff_hz": Field("float", 20.0, 0.1, 1000.0),
         "latency_compensation_s": Field("float", 0.0025, 0.0, 0.05),
+        "ankle_damping_nm_s_rad": Field("float", 0.0, 0.0, 1e4),  # D; 0: off (stiff ankles)
+        "ankle_recovery_s": Field("float", 0.5, 0.01, 100.0),  # T_recover of the ankle damping
     },
     "ik": {
         "joint_acceleration_limit_rad_s2": Field("float", 200.0, 1.0, 1e5),

@@ -33,6 +33,7 @@ import numpy as np
 import zenoh
 
 from minihumanoid import __version__
+from minihumanoid.controllers.ankle_damping import AnkleDampingParams
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import tilt_rad
@@ -90,6 +91,9 @@ def controller_config_from(config: DaemonConfig) -> ControllerConfig:
         com_velocity_cutoff_hz=c["com_velocity_cutoff_hz"],
         latency_compensation_s=c["latency_compensation_s"],
         joint_acceleration_limit_rad_s2=config["ik"]["joint_acceleration_limit_rad_s2"],
+        ankle_damping=AnkleDampingParams(c["ankle_damping_nm_s_rad"], c["ankle_recovery_s"])
+        if c["ankle_damping_nm_s_rad"] > 0.0
+        else None,
     )
 
 

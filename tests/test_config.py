@@ -44,6 +44,17 @@ def test_shipped_configs_validate() -> None:
         assert config["telemetry"]["listen"] == ["tcp/127.0.0.1:7447"]  # loopback only by default
 
 
+def test_ankle_damping_is_off_by_default_and_on_with_a_damping(tmp_path) -> None:
+    from minihumanoid.runtime.daemon import controller_config_from
+
+    config = load_config(ROOT / "configs" / "robot.toml")
+    assert controller_config_from(config).ankle_damping is None
+    path = tmp_path / "damped.toml"
+    path.write_text(ROBOT_TOML.replace("ankle_damping_nm_s_rad = 0.0", "ankle_damping_nm_s_rad = 7.0"))
+    damping = controller_config_from(load_config(path)).ankle_damping
+    assert (damping.damping_nm_s_rad, damping.recovery_s) == (7.0, 0.5)
+
+
 def test_check_config_ok(tmp_path, capsys) -> None:
     assert main(["check-config", str(ROOT / "configs" / "robot.toml")]) == 0
     assert "ok — robot minihumanoid, 250 Hz" in capsys.readouterr().out
