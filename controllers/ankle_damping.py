@@ -88,8 +88,10 @@ def desired_ankle_torques(
     q: np.ndarray,
     cops: list[np.ndarray],
     forces_n: tuple[float, float],
+    ankle_indices: np.ndarray,
 ) -> np.ndarray:
-    """tau_des of the four ankle joints (left pitch, roll, right pitch, roll)."""
+    """tau_des of the four ankle joints (left pitch, roll, right pitch, roll);
+    ``ankle_indices``: theirs in the joint vector (``ankle_joint_indices``)."""
     model = robot.pin_model
     pin.computeJointJacobians(model, data, q)
     pin.updateFramePlacements(model, data)
@@ -104,9 +106,8 @@ def desired_ankle_torques(
         wrench = np.concatenate([force, np.cross(arm, force)])
         jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
         gen = jac.T @ wrench
-        for k in range(2):
-            j = robot.joint_index(ANKLE_JOINTS[2 * side + k])
-            tau[2 * side + k] = -gen[6 + j]
+        for k in (2 * side, 2 * side + 1):
+            tau[k] = -gen[6 + ankle_indices[k]]
     return tau
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.imu_frame import ImuSample
 from minihumanoid.drivers.mit_protocol import encode_command_rows
-from minihumanoid.drivers.servo_bus import STATE_ENABLED, BusPolicy, ServoArrays, ServoBus
+from minihumanoid.drivers.servo_bus import STATE_DISABLED, STATE_ENABLED, BusPolicy, ServoArrays, ServoBus
 
 COMMAND_FIELDS = ("q", "dq", "kp", "kd", "tau_ff")  # the rows of a cycle's commands
 
@@ -143,6 +143,10 @@ class RobotDriver:
 
     def all_enabled(self) -> bool:
         return bool(np.all(self.servos.state == STATE_ENABLED))
+
+    def confirmed_disabled(self) -> int:
+        """Servos whose reply this cycle says they are disabled (after a DISABLE)."""
+        return int(np.count_nonzero(self.servos.fresh & (self.servos.state == STATE_DISABLED)))
 
     @property
     def imu(self) -> ImuSample | None:

@@ -94,7 +94,7 @@ def _replace(obj: object, path: str, field: str, value: object) -> object:
 def apply_overrides(config: ControllerConfig, assignments: Sequence[tuple[str, object]]) -> ControllerConfig:
     """``config`` with each (key, value) applied in order; OverrideError names a bad one."""
     from minihumanoid.controllers.ankle_damping import AnkleDampingParams
-    from minihumanoid.controllers.com_zmp import ComZmpParams
+    from minihumanoid.runtime.cycle import com_zmp_params
 
     for key, value in assignments:
         head, _, rest = key.partition(".")
@@ -116,7 +116,7 @@ def apply_overrides(config: ControllerConfig, assignments: Sequence[tuple[str, o
         else:
             config = _replace(config, "", key, value)
             try:  # what the COM-ZMP model checks of these numbers
-                ComZmpParams(1.0, config.pole_factors, config.vertical_bandwidth_rad_s)
+                com_zmp_params(config, 1.0)
             except ValueError as exc:
                 raise OverrideError(f"{key}: {exc}") from None
     return config

@@ -108,6 +108,18 @@ class CycleRecord:
     compute_us: float
 
 
+def com_zmp_params(config: ControllerConfig, mass_kg: float) -> ComZmpParams:
+    """The COM-ZMP model's parameters of a configuration (checked: ValueError)."""
+    return ComZmpParams(
+        mass_kg=mass_kg,
+        pole_factors=config.pole_factors,
+        vertical_bandwidth_rad_s=config.vertical_bandwidth_rad_s,
+        vlf_stiffness=config.vlf_stiffness,
+        vlf_damping=config.vlf_damping,
+        coupling=config.coupling,
+    )
+
+
 class Controller:
     """Constant parts of the controller and its explicit state."""
 
@@ -118,16 +130,10 @@ class Controller:
 
             config = replace(config, gait=replace(config.gait, planning_height_m=com_height_range_m(robot)))
         self.config = config  # resolved
-        self.com_params = ComZmpParams(
-            mass_kg=robot.mass_kg,
-            pole_factors=config.pole_factors,
-            vertical_bandwidth_rad_s=config.vertical_bandwidth_rad_s,
-            vlf_stiffness=config.vlf_stiffness,
-            vlf_damping=config.vlf_damping,
-            coupling=config.coupling,
-        )
+        self.com_params = com_zmp_params(config, robot.mass_kg)
         self.estimator = Estimator(robot, config.com_velocity_cutoff_hz)
-        self.ankle_data = robot.pin_model.createData()  # ankle damping's Jacobian workspace
+        # ankle damping's Jacobian workspace, when it is on
+        self.ankle_data = robot.pin_model.createData() if config.ankle_damping is not None else None
         self.ankle_indices = ankle_joint_indices(robot)
         ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
         self.ik = WholeBodyIk(robot, ik_options, walking=True)
@@ -213,7 +219,7 @@ def ankle_damping(
         params.cop_margin,
     )
     forces = (weights[0] * com.fz_ref_n, weights[1] * com.fz_ref_n)
-    tau_des = desired_ankle_torques(ctrl.robot, ctrl.ankle_data, estimate.q, cops, forces)
+    tau_des = desired_ankle_torques(ctrl.robot, ctrl.ankle_data, estimate.q, cops, forces, ctrl.ankle_indices)
     tau_meas = np.asarray(estimate.tau_joints_nm)[ctrl.ankle_indices]
     return damping_step(params, ctrl.state.ankle_offsets, tau_des, tau_meas, weights, dt_s)
 

@@ -360,7 +360,7 @@ class Daemon:
         ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
         damp_and_disable(self.io, ramp, self.clock.wait)
         self.enabled = False
-        confirmed = sum(int(np.count_nonzero(bus.fresh & (bus.state == 0))) for bus in self.driver.buses)
+        confirmed = self.driver.confirmed_disabled()
         return (
             f"{reason}: gains ramped out to damping over {ramp} cycles, servos disabled "
             f"({confirmed} of {self.driver.n_joints} confirm disabled)"

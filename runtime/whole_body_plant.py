@@ -134,7 +134,7 @@ class WholeBodyPlant:
         """Gains ramped out to damping, then every servo disabled; says how many confirmed."""
         self._delayed = False  # the safe stop's ramp runs whole periods
         damp_and_disable(self.io, self._cycles(self.options.ramp_s), self.advance)
-        confirmed = sum(int(np.count_nonzero(bus.fresh & (bus.state == 0))) for bus in self.driver.buses)
+        confirmed = self.driver.confirmed_disabled()
         return (
             f"gains ramped out to damping, servos disabled "
             f"({confirmed} of {self.driver.n_joints} confirm disabled)"

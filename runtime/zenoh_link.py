@@ -89,7 +89,6 @@ class TelemetryPublisher:
         # depth = handed over - put; each counter has one writer thread (no lost updates)
         self._handed_over = 0
         self._put = 0
-        self._names = list(topics)
         self._publishers = [
             session.declare_publisher(
                 telemetry_key(prefix, robot, topic),

@@ -26,6 +26,13 @@ pytestmark = pytest.mark.skipif(
     reason=f"no private network namespace for udp_multicast: {NAMESPACE_PROBLEM}",
 )
 ENDPOINT = "tcp/127.0.0.1:7447"
+# the end of a plan: the simulated robot and the recorder stopped as a user would
+STOP_HIL_AND_RECORDER = [
+    ["signal", "hil", "SIGTERM"],
+    ["signal", "rec", "SIGTERM"],
+    ["wait", "hil", 10.0],
+    ["wait", "rec", 10.0],
+]
 WALK = """
 name = "hil-walk"
 duration_s = {duration}
@@ -118,11 +125,8 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
             ["signal", "frozen", "SIGCONT"],
             ["mark", "thawed"],
             ["wait", "run", 40.0],
-            ["signal", "hil", "SIGTERM"],
-            ["signal", "rec", "SIGTERM"],
             ["signal", "frozen", "SIGKILL"],
-            ["wait", "hil", 10.0],
-            ["wait", "rec", 10.0],
+            *STOP_HIL_AND_RECORDER,
         ],
         timeout_s=120,
     )
@@ -194,10 +198,7 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             ["wait", "run", 15.0],
             ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive after exit"],
             ["sleep", 0.5],
-            ["signal", "hil", "SIGTERM"],
-            ["signal", "rec", "SIGTERM"],
-            ["wait", "hil", 10.0],
-            ["wait", "rec", 10.0],
+            *STOP_HIL_AND_RECORDER,
         ],
         timeout_s=90,
     )
@@ -272,10 +273,7 @@ def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disabl
             ["start", "run", cli("run", "--config", config)],
             ["wait", "run", 30.0],
             ["sleep", 0.5],
-            ["signal", "hil", "SIGTERM"],
-            ["signal", "rec", "SIGTERM"],
-            ["wait", "hil", 10.0],
-            ["wait", "rec", 10.0],
+            *STOP_HIL_AND_RECORDER,
         ],
         timeout_s=60,
     )

@@ -14,7 +14,6 @@ at 1 kHz: the layout check refuses it).
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import socket
 import time
@@ -121,23 +120,24 @@ def run_loop_bench(
     scenario_path.write_text(SCENARIO.format(duration=seconds))
     config = bench_config(rate_hz, fifo, scenario_path)
     hil = HardwareInTheLoop(config, servo_level=robot == "servos")
-    # the daemon leaves this thread SCHED_FIFO: the next run must start as asked
-    with contextlib.ExitStack() as cleanup, scheduling_restored():  # restored, then closed
-        cleanup.callback(hil.close)
-        daemon = Daemon(config)
-        daemon.clock = clock = SimulatedRobotClock(rate_hz, hil)
-        result = daemon.run(load_scenario(scenario_path))
-        return LoopBenchResult(
-            rate_hz,
-            robot,
-            fifo,
-            daemon.realtime_status is not None and daemon.realtime_status.sched_fifo,
-            result.cycles,
-            result.overruns,
-            result.timing,
-            clock.sim_ns * 1e-3 / max(clock._k // clock.steps_per_period, 1),
-            result.reason,
-        )
+    try:
+        with scheduling_restored():  # the daemon leaves this thread SCHED_FIFO
+            daemon = Daemon(config)
+            daemon.clock = clock = SimulatedRobotClock(rate_hz, hil)
+            result = daemon.run(load_scenario(scenario_path))
+    finally:
+        hil.close()
+    return LoopBenchResult(
+        rate_hz,
+        robot,
+        fifo,
+        daemon.realtime_status is not None and daemon.realtime_status.sched_fifo,
+        result.cycles,
+        result.overruns,
+        result.timing,
+        clock.sim_ns * 1e-3 / max(clock._k // clock.steps_per_period, 1),
+        result.reason,
+    )
 
 
 @dataclass(frozen=True)
