@@ -145,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         sys.stderr.write(f"{prog}: error: --out {args.out}: {problem}\n")
         return 2
+    from minihumanoid.drivers.bus_load import BusBudgetError
     from minihumanoid.runtime.lockstep import run_scenario, terminal_progress  # heavy: after the checks
 
     try:
@@ -160,6 +161,9 @@ def run(args: argparse.Namespace) -> int:
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")
+        return 2
+    except BusBudgetError as exc:  # checked as the CAN robot is built, before the recording
+        sys.stderr.write(f"{prog}: error: --rate {scenario.rate_hz:g}: {exc}\n")
         return 2
     print_summary(summary)
     return EXIT_FAULT if summary.fault else 0

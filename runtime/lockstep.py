@@ -18,6 +18,7 @@ from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.types import Event
+from minihumanoid.runtime.whole_body_settings import whole_body_config
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
 from minihumanoid.sim.scenarios import Scenario
@@ -42,20 +43,19 @@ class RunSummary:
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
-WHOLE_BODY_COM_VELOCITY_CUTOFF_HZ = 20.0  # the estimate's velocity filter behind real encoders
-
-
 def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -> ControllerConfig:
     """The controller for a scenario, its model seeing the robot's COM predicted
-    ``latency_compensation_s`` ahead."""
-    return ControllerConfig(
+    ``latency_compensation_s`` ahead: the paper's simplified-dynamics defaults in the
+    kinematic simulation, the whole-body settings (runtime/whole_body_settings.py) behind
+    PyBullet."""
+    config = ControllerConfig(
         rate_hz=scenario.rate_hz,
         coupling=scenario.coupling,
         vlf_stiffness=scenario.K,
         vlf_damping=scenario.C,
-        com_velocity_cutoff_hz=WHOLE_BODY_COM_VELOCITY_CUTOFF_HZ if scenario.dynamics == "pybullet" else None,
         latency_compensation_s=latency_compensation_s,
     )
+    return whole_body_config(config) if scenario.dynamics == "pybullet" else config
 
 
 def run_scenario(

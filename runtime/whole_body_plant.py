@@ -126,6 +126,8 @@ class WholeBodyPlant:
                 com=truth.com_m.tolist(),
                 contact=[n > 0 for n in truth.sole_contacts],
                 contact_points=list(truth.sole_contacts),
+                left_sole=truth.sole_poses[0].tolist(),
+                right_sole=truth.sole_poses[1].tolist(),
             )
         )
         return out

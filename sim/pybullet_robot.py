@@ -22,6 +22,7 @@ import numpy as np
 import pybullet as pb
 
 SOLE_LINKS = ("left_foot", "right_foot")
+SOLE_FRAMES = ("left_sole", "right_sole")  # the URDF's sole frames (centre of the sole's face)
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,7 @@ class PyBulletRobot:
             raise ValueError(f"{urdf_path}: PyBullet finds no joint {missing[0]!r}")
         self.joint_ids = [by_name[n] for n in joint_names]
         self.sole_link_ids = [link_by_name[n] for n in SOLE_LINKS]
+        self.sole_frame_ids = [link_by_name[n] for n in SOLE_FRAMES]
         for link in range(-1, pb.getNumJoints(self.body, physicsClientId=c)):
             pb.changeDynamics(
                 self.body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0, physicsClientId=c
@@ -165,6 +167,17 @@ class PyBulletRobot:
             len(pb.getContactPoints(self.body, self.plane, link, -1, physicsClientId=c))
             for link in self.sole_link_ids
         )
+
+    def sole_poses(self) -> np.ndarray:
+        """[x, y, z, yaw] of the (left, right) sole frames in the world: where the soles
+        really are (slip included), beside where the controller's estimate has them."""
+        c = self.client
+        poses = np.empty((2, 4))
+        states = pb.getLinkStates(self.body, self.sole_frame_ids, physicsClientId=c)
+        for row, state in zip(poses, states, strict=True):
+            row[:3] = state[4]
+            row[3] = pb.getEulerFromQuaternion(state[5], physicsClientId=c)[2]
+        return poses
 
     # ---- stepping -------------------------------------------------------------------------
     def step(self, torque_nm: np.ndarray) -> None:

@@ -39,6 +39,7 @@ class GroundTruth:
     base_quat_xyzw: np.ndarray
     com_m: np.ndarray
     sole_contacts: tuple[int, int]  # contact points of the (left, right) sole
+    sole_poses: np.ndarray  # (left, right) x [x, y, z, yaw] of the sole frames
 
 
 class WholeBodySim:
@@ -73,7 +74,12 @@ class WholeBodySim:
     def ground_truth(self) -> GroundTruth:
         position, orientation = self.physics.base_pose()
         return GroundTruth(
-            self.physics.t_s, position, orientation, self.physics.com(), self.physics.sole_contacts()
+            self.physics.t_s,
+            position,
+            orientation,
+            self.physics.com(),
+            self.physics.sole_contacts(),
+            self.physics.sole_poses(),
         )
 
     def close(self) -> None:

@@ -218,6 +218,8 @@ def test_more_arguments_that_cannot_work(tmp_path: Path) -> None:
         (["demo", "--out", str(a_file)], "not a directory"),
         (["ik", "--com", "1e300", "0", "0.25"], "must be within"),
         (["ik", "--com", "0", "0", "0.25", "--stance-width", "1e308"], "at most 1 m"),
+        # 18 servos on three 1 Mbit/s buses at 500 Hz: the legs' bus would be 81 % loaded
+        (["sim", "fig10", "--rate", "500", "--out", str(tmp_path / "r.mcap")], "bus left_leg: 6 servos"),
     ]
     if Path("/dev/full").exists():
         cases.append((["sim", "fig6", "--duration", "1", "--out", "/dev/full"], "No space left"))

@@ -146,11 +146,56 @@ def test_fig8_walks_through_the_rise_to_the_height_limit(tmp_path):
     advance_m = com[-1, 0] - com[0, 0]
     assert 0.2 < advance_m < 0.45, advance_m  # 0.1 m/s commanded for ~3.5 s of walking
     risen = com[t > 3.0, 2]
-    # at the reach limit (~0.29 m, dipping as each swing knee bends), not the 0.30 m asked
-    assert risen.mean() > 0.285 and risen.min() > 0.265 and risen.max() < 0.295, risen
+    # at the reach limit (~0.29 m, dipping as each swing knee bends and in the 0.3 s double
+    # support, feet apart), not the 0.30 m asked
+    assert risen.mean() > 0.285 and risen.min() > 0.255 and risen.max() < 0.297, risen
     q, joint_t = rec.column("joints", "q"), rec.column("joints", "t")
     knees = q[joint_t > 3.0][:, [3, 9]]
     assert knees.min(axis=0).max() < 0.05  # each stance knee stretched at some point
+
+
+def test_fig10_walks_at_the_height_limit_with_knees_stretched(tmp_path):
+    """K = 10, C = 4 (paper Fig. 9-10), the whole 16 s: upright, at the reach limit with
+    the stance knees stretched, forward at about the commanded 0.1 m/s (a little slower:
+    the soles slip back), the estimate's COM within 1 cm of PyBullet's while both soles
+    are flat — in the soles' frame over the whole run (slip is invisible to any
+    proprioceptive estimate) and in the world over the first 4 s."""
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    summary = run_scenario(BUILTIN["fig10"], tmp_path / "fig10.mcap")
+    assert summary.fault is None and summary.sim_s == 16.0
+    rec = read_recording(tmp_path / "fig10.mcap")
+    t = rec.column("com", "t")
+    n = len(t)  # the ground truth after the walk is the safe stop's
+    com, pelvis = rec.column("sim", "com")[:n], rec.column("sim", "base_pos")[:n]
+    quat = rec.column("sim", "base_quat_xyzw")[:n]
+    assert (1 - 2 * (quat[:, 0] ** 2 + quat[:, 1] ** 2) > np.cos(0.5)).all()  # tilt < 0.5 rad
+    assert pelvis[:, 2].min() > 0.2
+    limit = (t > 4.0) & (t < 12.5)  # d_z = 0.30, beyond reach, from 2 s to 13 s
+    assert 0.285 < com[limit, 2].mean() < 0.295, com[limit, 2].mean()
+    support = np.array(rec.strings("feet", "support"))
+    q = rec.column("joints", "q")
+    steps = 0
+    for side, knee in (("left", 3), ("right", 9)):
+        stance = np.flatnonzero(limit & (support == side))
+        for step in np.split(stance, np.flatnonzero(np.diff(stance) > 1) + 1):
+            if len(step) < 0.35 * 250:  # cut by the window's ends (single support: 0.4 s)
+                continue
+            # every step at the limit: the stance knee stretches (the paper's Fig. 6(d):
+            # "the angles reaching 0") and the COM rises to the top of its reach
+            assert q[step, knee].min() < 0.1 and com[step, 2].max() > 0.29, (side, t[step[0]])
+            steps += 1
+    assert steps >= 10  # 8.5 s of 0.7 s steps
+    speed_m_s = (com[limit][-1, 0] - com[limit][0, 0]) / (t[limit][-1] - t[limit][0])
+    assert 0.08 < speed_m_s < 0.1, speed_m_s
+    flat = (rec.column("sim", "contact_points")[:n] >= 3).all(axis=1) & (support == "double")
+    estimate = rec.column("com", "actual")
+    soles_estimated = 0.5 * (rec.column("feet", "left")[:, :3] + rec.column("feet", "right")[:, :3])
+    soles_true = 0.5 * (rec.column("sim", "left_sole")[:n, :3] + rec.column("sim", "right_sole")[:n, :3])
+    in_soles_frame = np.linalg.norm((estimate - soles_estimated) - (com - soles_true), axis=1)
+    assert in_soles_frame[flat].max() < 0.01, in_soles_frame[flat].max()
+    early = flat & (t < 4.0)
+    assert np.linalg.norm(estimate - com, axis=1)[early].max() < 0.01
 
 
 def test_a_compute_delay_lets_the_robot_move_on_between_read_and_write(stand_scenario, tmp_path):

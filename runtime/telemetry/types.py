@@ -115,6 +115,8 @@ class Sim(msgspec.Struct, frozen=True):
     com: Vec  # the robot's COM (m)
     contact: list[bool]  # (left, right) sole touches the ground
     contact_points: list[int]  # (left, right) contact points (4: flat on the ground)
+    left_sole: Vec  # [x, y, z, yaw] of the sole frame: where it really is, slip included
+    right_sole: Vec
 
 
 class Publisher(msgspec.Struct, frozen=True):
