@@ -12,7 +12,8 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [loop]       rate_hz, reply_deadline_us, overrun_fault_cycles, warn_interval_s
     [realtime]   sched_fifo, priority, lock_memory, cpu_affinity
     [controller] coupling, K, C, pole_factors, vertical_bandwidth_rad_s, com_velocity_cutoff_hz,
-                 latency_compensation_s
+                 latency_compensation_s, ankle_damping_nm_s_rad, ankle_recovery_s
+    [gait]       single_support_s, double_support_s
     [ik]         joint_acceleration_limit_rad_s2
     [lifecycle]  answer_timeout_s, ramp_s, stand_up_s, d_z_m
     [safety]     fall_tilt_rad, silent_fault_cycles, imu_silent_fault_cycles
@@ -38,6 +39,8 @@ from typing import Any
 import can
 
 from minihumanoid.controllers.com_zmp import COUPLING_MODES
+from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.runtime import whole_body_settings as whole_body
 
 
 class ConfigError(ValueError):
@@ -94,12 +97,18 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "coupling": Field("str", "vlf", choices=COUPLING_MODES),
         "K": Field("list[float]", [300.0, 300.0, 300.0], 0.0, 1e5, length=3),
         "C": Field("list[float]", [40.0, 40.0, 40.0], 0.0, 1e4, length=3),
-        "pole_factors": Field("list[float]", [1.5, 1.5], 0.1, 10.0, length=2),
-        "vertical_bandwidth_rad_s": Field("float", 10.0, 0.1, 100.0),
-        "com_velocity_cutoff_hz": Field("float", 20.0, 0.1, 1000.0),
+        # the whole-body settings (runtime/whole_body_settings.py) are the defaults
+        "pole_factors": Field("list[float]", list(whole_body.POLE_FACTORS), 0.1, 10.0, length=2),
+        "vertical_bandwidth_rad_s": Field("float", 0.0, 0.0, 100.0),  # w_z; 0: sqrt(0.4 K_z)
+        "com_velocity_cutoff_hz": Field("float", whole_body.COM_VELOCITY_CUTOFF_HZ, 0.1, 1000.0),
         "latency_compensation_s": Field("float", 0.0025, 0.0, 0.05),
-        "ankle_damping_nm_s_rad": Field("float", 0.0, 0.0, 1e4),  # D; 0: off (stiff ankles)
-        "ankle_recovery_s": Field("float", 0.5, 0.01, 100.0),  # T_recover of the ankle damping
+        # D; 0: off (stiff ankles)
+        "ankle_damping_nm_s_rad": Field("float", whole_body.ANKLE_DAMPING_NM_S_RAD, 0.0, 1e4),
+        "ankle_recovery_s": Field("float", whole_body.ANKLE_RECOVERY_S, 0.01, 100.0),  # its T_recover
+    },
+    "gait": {
+        "single_support_s": Field("float", GaitParams.single_support_s, 0.05, 5.0),
+        "double_support_s": Field("float", whole_body.DOUBLE_SUPPORT_S, 0.02, 5.0),
     },
     "ik": {
         "joint_acceleration_limit_rad_s2": Field("float", 200.0, 1.0, 1e5),
@@ -309,6 +318,11 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
     low, high = values["commands"]["d_z_range_m"]
     if low >= high:
         raise ConfigError(f"commands.d_z_range_m: lower {low} must be below upper {high}")
+    controller = values["controller"]
+    if controller["vertical_bandwidth_rad_s"] == 0.0 and not controller["K"][2] > 0.0:
+        raise ConfigError(
+            "controller.vertical_bandwidth_rad_s: 0 takes w_z from the VLF's K_z, which is 0; set it"
+        )
     if values["commands"]["source"] == "scenario" and not values["commands"]["scenario"]:
         raise ConfigError("commands.scenario: missing (commands.source is 'scenario')")
     ports: dict[int, str] = {}

@@ -34,7 +34,7 @@ import zenoh
 
 from minihumanoid import __version__
 from minihumanoid.controllers.ankle_damping import AnkleDampingParams
-from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.gait import GaitCommand, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.controllers.whole_body_ik import stance_configuration
@@ -50,6 +50,7 @@ from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.types import TOPICS, Event, Publisher, Timing
+from minihumanoid.runtime.whole_body_settings import vertical_bandwidth_rad_s
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
     command_key,
@@ -80,20 +81,21 @@ class DaemonResult:
 
 
 def controller_config_from(config: DaemonConfig) -> ControllerConfig:
-    c = config["controller"]
+    c, gait = config["controller"], config["gait"]
     return ControllerConfig(
         rate_hz=config.rate_hz,
         coupling=c["coupling"],
         vlf_stiffness=tuple(c["K"]),
         vlf_damping=tuple(c["C"]),
         pole_factors=tuple(c["pole_factors"]),
-        vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"],
+        vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"] or vertical_bandwidth_rad_s(c["K"][2]),
         com_velocity_cutoff_hz=c["com_velocity_cutoff_hz"],
         latency_compensation_s=c["latency_compensation_s"],
         joint_acceleration_limit_rad_s2=config["ik"]["joint_acceleration_limit_rad_s2"],
         ankle_damping=AnkleDampingParams(c["ankle_damping_nm_s_rad"], c["ankle_recovery_s"])
         if c["ankle_damping_nm_s_rad"] > 0.0
         else None,
+        gait=GaitParams(single_support_s=gait["single_support_s"], double_support_s=gait["double_support_s"]),
     )
 
 

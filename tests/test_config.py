@@ -12,7 +12,7 @@ import pytest
 
 from minihumanoid.runtime.cli import main
 from minihumanoid.runtime.commands import CommandLimits, CommandRejected, RateLimiter, parse_command
-from minihumanoid.runtime.config import load_config
+from minihumanoid.runtime.config import ConfigError, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_TOML = (ROOT / "configs" / "robot.toml").read_text()
@@ -44,15 +44,26 @@ def test_shipped_configs_validate() -> None:
         assert config["telemetry"]["listen"] == ["tcp/127.0.0.1:7447"]  # loopback only by default
 
 
-def test_ankle_damping_is_off_by_default_and_on_with_a_damping(tmp_path) -> None:
+def test_the_whole_body_settings_are_the_defaults_and_each_can_be_changed(tmp_path) -> None:
     from minihumanoid.runtime.daemon import controller_config_from
 
-    config = load_config(ROOT / "configs" / "robot.toml")
-    assert controller_config_from(config).ankle_damping is None
-    path = tmp_path / "damped.toml"
-    path.write_text(ROBOT_TOML.replace("ankle_damping_nm_s_rad = 0.0", "ankle_damping_nm_s_rad = 7.0"))
-    damping = controller_config_from(load_config(path)).ankle_damping
-    assert (damping.damping_nm_s_rad, damping.recovery_s) == (7.0, 0.5)
+    shipped = controller_config_from(load_config(ROOT / "configs" / "robot.toml"))
+    assert (shipped.ankle_damping.damping_nm_s_rad, shipped.ankle_damping.recovery_s) == (7.0, 0.5)
+    assert shipped.pole_factors == (0.5, 0.5) and shipped.gait.double_support_s == 0.3
+    assert shipped.vertical_bandwidth_rad_s == pytest.approx((0.4 * 300.0) ** 0.5)  # 0: from K_z
+    path = tmp_path / "changed.toml"
+    text = ROBOT_TOML.replace("ankle_damping_nm_s_rad = 7.0", "ankle_damping_nm_s_rad = 0.0")
+    text = text.replace("vertical_bandwidth_rad_s = 0.0", "vertical_bandwidth_rad_s = 10.0")
+    text = text.replace("double_support_s = 0.3", "double_support_s = 0.1")
+    path.write_text(text)
+    changed = controller_config_from(load_config(path))
+    assert changed.ankle_damping is None and changed.vertical_bandwidth_rad_s == 10.0
+    assert changed.gait.double_support_s == 0.1
+    path.write_text(ROBOT_TOML.replace("K = [300.0, 300.0, 300.0]", "K = [300.0, 300.0, 0.0]"))
+    with pytest.raises(
+        ConfigError, match=r"^controller.vertical_bandwidth_rad_s: 0 takes w_z from the VLF's K_z"
+    ):
+        load_config(path)
 
 
 def test_check_config_ok(tmp_path, capsys) -> None:
