@@ -13,6 +13,8 @@ from pathlib import Path
 from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
+from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
@@ -74,7 +76,8 @@ def run_scenario(
     walk's start); ``compute_delay_s``: the whole-body robot moves on this long between the
     controller's read and write, as in real time; ``latency_compensation_s`` how far ahead the
     model predicts the robot's COM (default: by the compute delay); ``controller_overrides``:
-    (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py)."""
+    (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py). A whole-body
+    scenario whose rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
     tau_s = compute_delay_s if latency_compensation_s is None else latency_compensation_s
@@ -85,6 +88,8 @@ def run_scenario(
     config = controller.config  # resolved (the gait's planning heights from the robot)
     plant = None
     if scenario.dynamics == "pybullet":
+        # the robot's start-up check, before PyBullet loads: a rate beyond a bus's budget is refused
+        check_bus_budget(bus_loads(robot_actuator_table(robot), scenario.rate_hz), scenario.rate_hz)
         from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
 
         options = PlantOptions(compute_delay_s=compute_delay_s)

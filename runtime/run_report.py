@@ -1,7 +1,10 @@
 """The figures of a recorded run: what ``minihumanoid report`` prints and the README
-quotes — per command phase the COM heights reached, the knees, the model-robot gap,
-and over the run the distance walked, how well the soles were held, the IK statuses and
-the joint accelerations."""
+quotes — per command phase the COM heights reached, the knees (lowest, and the range of
+each full stance's lowest stance knee), the model-robot gap, and over the run the
+distance walked, how well the soles were held, the IK statuses and the joint
+accelerations. A whole-body run adds PyBullet's ground truth: the true distance and
+speed, the torso's tilt, how far the soles slipped and the estimate's error while both
+soles are flat (in the world, and in the soles' frame, where slip does not enter)."""
 
 from __future__ import annotations
 
@@ -20,6 +23,50 @@ def _phases(rec: Recording) -> list[tuple[float, float, float]]:
     return [(float(t[a]), float(t[b - 1]), float(d_z[a])) for a, b in zip(changes, changes[1:], strict=False)]
 
 
+SINGLE_SUPPORT_MIN_S = 0.35  # a stance this long is a whole step (not cut by a phase's ends)
+
+
+def _stances(support: np.ndarray, t: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(knee column 0 left / 1 right, cycle indices) of each whole single-support stance."""
+    stances = []
+    for column, side in enumerate(("left", "right")):
+        cycles = np.flatnonzero(support == side)
+        for run in np.split(cycles, np.flatnonzero(np.diff(cycles) > 1) + 1):
+            if len(run) and t[run[-1]] - t[run[0]] >= SINGLE_SUPPORT_MIN_S:
+                stances.append((column, run))
+    return stances
+
+
+def _whole_body(rec: Recording, t: np.ndarray, support: np.ndarray) -> tuple[dict, np.ndarray] | None:
+    """Ground truth against the run, and the true COM per cycle (the ``sim`` topic's first
+    len(t) samples are the walk's; the rest are the safe stop's)."""
+    n = len(t)
+    if len(rec.messages.get("sim", [])) < n or n < 2:
+        return None
+    com = rec.column("sim", "com")[:n]
+    quat = rec.column("sim", "base_quat_xyzw")[:n]
+    tilt = np.arccos(np.clip(1.0 - 2.0 * (quat[:, 0] ** 2 + quat[:, 1] ** 2), -1.0, 1.0))
+    estimate = rec.column("com", "actual")
+    flat = (rec.column("sim", "contact_points")[:n] >= 3).all(axis=1) & (support == "double")
+    soles_true = np.stack([rec.column("sim", f"{side}_sole")[:n] for side in ("left", "right")])
+    soles_estimated = np.stack([rec.column("feet", side) for side in ("left", "right")])
+    world = np.linalg.norm(estimate - com, axis=1)
+    in_soles = np.linalg.norm(
+        (estimate - soles_estimated[:, :, :3].mean(axis=0)) - (com - soles_true[:, :, :3].mean(axis=0)),
+        axis=1,
+    )
+    slip = np.linalg.norm(soles_true[:, -1, :2] - soles_estimated[:, -1, :2], axis=1)
+    return {
+        "true_displacement_m": [float(x) for x in com[-1] - com[0]],
+        "true_speed_m_s": float((com[-1, 0] - com[0, 0]) / (t[-1] - t[0])),
+        "tilt_max_rad": float(tilt.max()),
+        "estimate_error_flat_max_m": float(world[flat].max()) if flat.any() else None,
+        "estimate_error_flat_soles_frame_max_m": float(in_soles[flat].max()) if flat.any() else None,
+        "sole_slip_end_m": [float(x) for x in slip],  # true sole - estimated, (left, right), xy
+        "sole_yaw_slip_end_rad": [float(x) for x in soles_true[:, -1, 3] - soles_estimated[:, -1, 5]],
+    }, com
+
+
 def run_report(rec: Recording) -> dict:
     """The run's figures as plain data."""
     t = rec.column("com", "t")
@@ -28,20 +75,35 @@ def run_report(rec: Recording) -> dict:
     q = rec.column("joints", "q")
     knees = q[:, [names.index("left_knee"), names.index("right_knee")]]
     gap = np.linalg.norm(ref - actual, axis=1)
+    support = np.array(rec.strings("feet", "support"))
+    stances = _stances(support, t)
+    whole_body, true_com = _whole_body(rec, t, support) or (None, None)
     phases = []
     for start, end, d_z in _phases(rec):
         m = (t >= start) & (t <= end)
-        phases.append(
-            {
-                "t_s": [start, end],
-                "d_z_m": d_z,
-                "com_z_actual_m": [float(actual[m, 2].min()), float(actual[m, 2].max())],
-                "com_z_ref_m": [float(ref[m, 2].min()), float(ref[m, 2].max())],
-                "knee_min_rad": float(knees[m].min()),
-                "gap_max_m": float(gap[m].max()),
-                "gap_mean_m": float(gap[m].mean()),
-            }
-        )
+        stance_minima = [
+            knees[run, c].min() for c, run in stances if t[run[0]] >= start and t[run[-1]] <= end
+        ]
+        phase = {
+            "t_s": [start, end],
+            "d_z_m": d_z,
+            "com_z_actual_m": [float(actual[m, 2].min()), float(actual[m, 2].max())],
+            "com_z_ref_m": [float(ref[m, 2].min()), float(ref[m, 2].max())],
+            "knee_min_rad": float(knees[m].min()),
+            # the lowest stance knee of each whole stance in the phase: [lowest, highest]
+            "stance_knee_min_rad": [float(min(stance_minima)), float(max(stance_minima))]
+            if stance_minima
+            else None,
+            "gap_max_m": float(gap[m].max()),
+            "gap_mean_m": float(gap[m].mean()),
+        }
+        if true_com is not None and m.sum() > 1:
+            inside = np.flatnonzero(m)
+            phase["true_speed_m_s"] = float(
+                (true_com[inside[-1], 0] - true_com[inside[0], 0]) / (t[inside[-1]] - t[inside[0]])
+            )
+            phase["true_com_z_mean_m"] = float(true_com[m, 2].mean())
+        phases.append(phase)
     left, right = rec.column("feet", "left"), rec.column("feet", "right")
     applied = 0.0
     for side, now in (("left", left), ("right", right)):
@@ -66,6 +128,7 @@ def run_report(rec: Recording) -> dict:
         "acceleration_max_rad_s2": float(accelerations.max()),
         "faults": [e.message for e in rec.messages.get("events", []) if e.kind == "fault"],
         "phases": phases,
+        "whole_body": whole_body,
     }
 
 
@@ -82,13 +145,36 @@ def format_report(report: dict) -> str:
         f"infeasible {statuses['infeasible']}",
         f"  joint accel       {report['acceleration_within_limit'] * 100:.1f} % of cycles within "
         f"{ACCELERATION_LIMIT_RAD_S2:g} rad/s^2, max {report['acceleration_max_rad_s2']:.0f}",
-        f"  {'phase (s)':<14}{'d_z m':>7}{'actual z m':>18}{'ref z m':>18}{'knee min':>10}{'gap max cm':>11}",
     ]
+    body = report["whole_body"]
+    if body is not None:
+        tdx, tdy, _ = body["true_displacement_m"]
+        slip_l, slip_r = body["sole_slip_end_m"]
+        lines += [
+            f"  ground truth      moved x {tdx:+.3f} m, y {tdy:+.3f} m ({body['true_speed_m_s']:.3f} m/s), "
+            f"tilt max {body['tilt_max_rad']:.3f} rad",
+            f"  soles slipped     by the end {slip_l * 1000:.1f} / {slip_r * 1000:.1f} mm (left / right), "
+            f"yaw {body['sole_yaw_slip_end_rad'][0]:+.3f} / {body['sole_yaw_slip_end_rad'][1]:+.3f} rad",
+        ]
+        if body["estimate_error_flat_max_m"] is not None:
+            lines.append(
+                f"  estimate (flat)   COM error max {body['estimate_error_flat_max_m'] * 1000:.1f} mm, "
+                f"{body['estimate_error_flat_soles_frame_max_m'] * 1000:.1f} mm in the soles' frame"
+            )
+    extra = f"{'true v m/s':>11}" if body is not None else ""
+    lines.append(
+        f"  {'phase (s)':<14}{'d_z m':>7}{'actual z m':>18}{'ref z m':>18}{'knee min':>10}"
+        f"{'stance knee':>14}{'gap max cm':>11}{extra}"
+    )
     for p in report["phases"]:
         a, r = p["com_z_actual_m"], p["com_z_ref_m"]
+        stance = p["stance_knee_min_rad"]
+        stance_text = f"{stance[0]:.3f}-{stance[1]:.3f}" if stance else "-"
+        true_v = f"{p['true_speed_m_s']:>11.3f}" if "true_speed_m_s" in p else ""
         lines.append(
             f"  {p['t_s'][0]:5.2f}-{p['t_s'][1]:<8.2f}{p['d_z_m']:>7.3f}{a[0]:>9.4f}{a[1]:>9.4f}"
-            f"{r[0]:>9.4f}{r[1]:>9.4f}{p['knee_min_rad']:>10.3f}{p['gap_max_m'] * 100:>11.2f}"
+            f"{r[0]:>9.4f}{r[1]:>9.4f}{p['knee_min_rad']:>10.3f}{stance_text:>14}"
+            f"{p['gap_max_m'] * 100:>11.2f}{true_v}"
         )
     for fault in report["faults"]:
         lines.append(f"  fault: {fault}")

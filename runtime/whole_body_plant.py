@@ -17,7 +17,7 @@ import numpy as np
 
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import tilt_rad
-from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
+from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.telemetry.frames import can_bus_messages
@@ -68,8 +68,7 @@ class WholeBodyPlant:
         self.dt_s = 1.0 / rate_hz
         table = robot_actuator_table(robot)
         settings = virtual_bus_settings(table)
-        self.loads = bus_loads(table, rate_hz, settings)
-        check_bus_budget(self.loads, rate_hz)
+        self.loads = bus_loads(table, rate_hz, settings)  # within budget: run_scenario checked
         self.sim = WholeBodySim(str(robot.urdf_path), table, q0, settings)
         self._host_buses = {name: open_bus(name, settings[name]) for name in table.bus_names}
         self.driver = RobotDriver(table, self._host_buses)

@@ -10,6 +10,7 @@ from minihumanoid.drivers.mit_protocol import ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, enable_servos, robot_actuator_table
 from minihumanoid.runtime.lockstep import run_scenario
+from minihumanoid.runtime.run_report import run_report
 from minihumanoid.runtime.telemetry.recording import read_recording
 from minihumanoid.sim.faults import InjectedFault, parse_fault
 from minihumanoid.sim.scenarios import load_scenario
@@ -196,6 +197,10 @@ def test_fig10_walks_at_the_height_limit_with_knees_stretched(tmp_path):
     assert in_soles_frame[flat].max() < 0.01, in_soles_frame[flat].max()
     early = flat & (t < 4.0)
     assert np.linalg.norm(estimate - com, axis=1)[early].max() < 0.01
+    # `minihumanoid report` prints the same figures from the ground truth
+    truth = run_report(rec)["whole_body"]
+    assert truth["estimate_error_flat_soles_frame_max_m"] == pytest.approx(in_soles_frame[flat].max())
+    assert truth["tilt_max_rad"] < 0.5 and 0.08 < truth["true_speed_m_s"] < 0.1
 
 
 def test_a_compute_delay_lets_the_robot_move_on_between_read_and_write(stand_scenario, tmp_path):
