@@ -91,23 +91,23 @@ def desired_ankle_torques(
     ankle_indices: np.ndarray,
 ) -> np.ndarray:
     """tau_des of the four ankle joints (left pitch, roll, right pitch, roll);
-    ``ankle_indices``: theirs in the joint vector (``ankle_joint_indices``)."""
-    model = robot.pin_model
-    pin.computeJointJacobians(model, data, q)
-    pin.updateFramePlacements(model, data)
+    ``ankle_indices``: theirs in the joint vector (``ankle_joint_indices``).
+
+    The ground's force on a sole is vertical, f_z at the sole's CoP c. A joint's
+    generalised force from it is its world Jacobian column (linear part v, angular part
+    w, at the world origin) against that wrench: v_z f_z + w . (c x f) =
+    f_z (v_z + w_x c_y - w_y c_x) — the same as -(J_sole^T W) of the module docstring,
+    without forming the sole's Jacobian."""
+    pin.computeJointJacobians(robot.pin_model, data, q)
+    jacobian = data.J
     tau = np.zeros(4)
-    for side, (name, cop, fz) in enumerate(zip(("left_sole", "right_sole"), cops, forces_n, strict=True)):
+    for side, (cop, fz) in enumerate(zip(cops, forces_n, strict=True)):
         if fz <= 0.0:
             continue
-        fid = robot.frame_ids[name]
-        origin = data.oMf[fid].translation
-        force = np.array([0.0, 0.0, fz])
-        arm = np.array([cop[0] - origin[0], cop[1] - origin[1], 0.0])
-        wrench = np.concatenate([force, np.cross(arm, force)])
-        jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        gen = jac.T @ wrench
+        cx, cy = float(cop[0]), float(cop[1])
         for k in (2 * side, 2 * side + 1):
-            tau[k] = -gen[6 + ankle_indices[k]]
+            v_z, w_x, w_y = jacobian[2:5, 6 + ankle_indices[k]]
+            tau[k] = -fz * (v_z + w_x * cy - w_y * cx)
     return tau
 
 

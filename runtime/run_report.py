@@ -1,8 +1,8 @@
 """The figures of a recorded run: what ``minihumanoid report`` prints and the README
-quotes — per command phase the COM heights reached, the knees (lowest, and the range of
-each full stance's lowest stance knee), the model-robot gap, and over the run the
-distance walked, how well the soles were held, the IK statuses and the joint
-accelerations. A whole-body run adds PyBullet's ground truth: the true distance and
+quotes — per command phase the COM heights reached, the knees (the lowest, and the
+median and range of each whole stance's lowest stance knee), the model-robot gap, and
+over the run the distance walked, how well the soles were held, the IK statuses and the
+joint accelerations. A whole-body run adds PyBullet's ground truth: the true distance and
 speed, the torso's tilt, how far the soles slipped and the estimate's error while both
 soles are flat (in the world, and in the soles' frame, where slip does not enter)."""
 
@@ -90,8 +90,8 @@ def run_report(rec: Recording) -> dict:
             "com_z_actual_m": [float(actual[m, 2].min()), float(actual[m, 2].max())],
             "com_z_ref_m": [float(ref[m, 2].min()), float(ref[m, 2].max())],
             "knee_min_rad": float(knees[m].min()),
-            # the lowest stance knee of each whole stance in the phase: [lowest, highest]
-            "stance_knee_min_rad": [float(min(stance_minima)), float(max(stance_minima))]
+            # the lowest stance knee of each whole stance in the phase: [lowest, median, highest]
+            "stance_knee_min_rad": [float(x) for x in np.percentile(stance_minima, [0, 50, 100])]
             if stance_minima
             else None,
             "gap_max_m": float(gap[m].max()),
@@ -164,16 +164,16 @@ def format_report(report: dict) -> str:
     extra = f"{'true v m/s':>11}" if body is not None else ""
     lines.append(
         f"  {'phase (s)':<14}{'d_z m':>7}{'actual z m':>18}{'ref z m':>18}{'knee min':>10}"
-        f"{'stance knee':>14}{'gap max cm':>11}{extra}"
+        f"{'stance knee [range]':>22}{'gap max cm':>11}{extra}"
     )
     for p in report["phases"]:
         a, r = p["com_z_actual_m"], p["com_z_ref_m"]
         stance = p["stance_knee_min_rad"]
-        stance_text = f"{stance[0]:.3f}-{stance[1]:.3f}" if stance else "-"
+        stance_text = f"{stance[1]:.3f} [{stance[0]:.3f}-{stance[2]:.3f}]" if stance else "-"
         true_v = f"{p['true_speed_m_s']:>11.3f}" if "true_speed_m_s" in p else ""
         lines.append(
             f"  {p['t_s'][0]:5.2f}-{p['t_s'][1]:<8.2f}{p['d_z_m']:>7.3f}{a[0]:>9.4f}{a[1]:>9.4f}"
-            f"{r[0]:>9.4f}{r[1]:>9.4f}{p['knee_min_rad']:>10.3f}{stance_text:>14}"
+            f"{r[0]:>9.4f}{r[1]:>9.4f}{p['knee_min_rad']:>10.3f}{stance_text:>22}"
             f"{p['gap_max_m'] * 100:>11.2f}{true_v}"
         )
     for fault in report["faults"]:

@@ -7,7 +7,8 @@ model's the moment it is asked to. A robot on compliant servos and slipping sole
 and with the VLF that lag is fed back: substituting the robot = model - delta into
 (7), (8) and (13) adds ((1 + q1 q2) zeta^2 - K) delta to the model's horizontal
 acceleration and (w_z^2 - K_z) delta_z to its vertical one. With K = 10 (paper Fig. 9-10)
-both are positive: the lag is fed back, not damped. These settings keep both small:
+both are positive: the lag is fed back, not damped. These settings make the horizontal
+term small and the vertical one negative:
 
 * horizontal poles at -0.5 zeta (``pole_factors``): (1 + q1 q2) zeta^2 drops from ~122 to
   ~47 s^-2, and the feedback's gain at the robot's sway resonance (~2.8 Hz) with it;
