@@ -13,10 +13,11 @@ sole's share of the model ZMP, ``w`` the plan's load weight) and ``tau_des - tau
 reduced by lowering the position target (tau = kp (p - theta) + ...). A swing sole
 (w = 0) only recovers.
 
-``tau_des = -(J_sole^T W)_ankle``: the ground wrench W on the sole, expressed at the sole
-frame in world axes, mapped to the ankle joints through the sole's frame Jacobian of the
-estimated configuration (the foot's own weight neglected). Pure given the Pinocchio
-``Data`` workspace.
+``tau_des = -(J_sole^T W)_ankle``: the ground wrench W on the sole mapped to the ankle
+joints through the estimated configuration's Jacobian (the foot's own weight neglected).
+The force is vertical at the sole's CoP, so only the ankle joints' own world Jacobian
+columns are needed, not the sole's frame Jacobian (``desired_ankle_torques``). Pure given
+the Pinocchio ``Data`` workspace.
 """
 
 from __future__ import annotations

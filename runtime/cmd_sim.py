@@ -137,6 +137,15 @@ def run(args: argparse.Namespace) -> int:
             f"got {args.compute_delay_ms:g}\n"
         )
         return 2
+    from minihumanoid.controllers.robot_model import default_robot_model
+    from minihumanoid.drivers.bus_load import BusBudgetError
+    from minihumanoid.runtime.lockstep import check_scenario_buses, run_scenario, terminal_progress
+
+    try:  # before the output file is made
+        check_scenario_buses(scenario, default_robot_model())
+    except BusBudgetError as exc:
+        sys.stderr.write(f"{prog}: error: --rate {scenario.rate_hz:g}: {exc}\n")
+        return 2
     out = Path(args.out)
     if scenario.source != "built-in" and out.resolve() == Path(scenario.source).resolve():
         sys.stderr.write(f"{prog}: error: --out {args.out}: is the scenario file itself\n")
@@ -145,9 +154,6 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         sys.stderr.write(f"{prog}: error: --out {args.out}: {problem}\n")
         return 2
-    from minihumanoid.drivers.bus_load import BusBudgetError
-    from minihumanoid.runtime.lockstep import run_scenario, terminal_progress  # heavy: after the checks
-
     try:
         summary = run_scenario(
             scenario,
@@ -161,9 +167,6 @@ def run(args: argparse.Namespace) -> int:
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")
-        return 2
-    except BusBudgetError as exc:  # checked as the CAN robot is built, before the recording
-        sys.stderr.write(f"{prog}: error: --rate {scenario.rate_hz:g}: {exc}\n")
         return 2
     print_summary(summary)
     return EXIT_FAULT if summary.fault else 0

@@ -73,6 +73,13 @@ def _endpoint_rule(values: list[str]) -> str | None:
     return None
 
 
+def _zero_or_at_least(low: float) -> Callable[[float], str | None]:
+    def rule(value: float) -> str | None:
+        return None if value == 0.0 or value >= low else f"{value!r} must be 0 (derived) or at least {low:g}"
+
+    return rule
+
+
 SECTIONS: dict[str, dict[str, Field]] = {
     "robot": {
         "name": Field("str", "minihumanoid", check=_name_rule),
@@ -99,7 +106,8 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "C": Field("list[float]", [40.0, 40.0, 40.0], 0.0, 1e4, length=3),
         # the whole-body settings (runtime/whole_body_settings.py) are the defaults
         "pole_factors": Field("list[float]", list(whole_body.POLE_FACTORS), 0.1, 10.0, length=2),
-        "vertical_bandwidth_rad_s": Field("float", 0.0, 0.0, 100.0),  # w_z; 0: sqrt(0.4 K_z)
+        # w_z; 0: sqrt(0.4 K_z) under VLF coupling (10 under reset / none)
+        "vertical_bandwidth_rad_s": Field("float", 0.0, 0.0, 100.0, check=_zero_or_at_least(0.1)),
         "com_velocity_cutoff_hz": Field("float", whole_body.COM_VELOCITY_CUTOFF_HZ, 0.1, 1000.0),
         "latency_compensation_s": Field("float", 0.0025, 0.0, 0.05),
         # D; 0: off (stiff ankles)
@@ -318,11 +326,6 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
     low, high = values["commands"]["d_z_range_m"]
     if low >= high:
         raise ConfigError(f"commands.d_z_range_m: lower {low} must be below upper {high}")
-    controller = values["controller"]
-    if controller["vertical_bandwidth_rad_s"] == 0.0 and not controller["K"][2] > 0.0:
-        raise ConfigError(
-            "controller.vertical_bandwidth_rad_s: 0 takes w_z from the VLF's K_z, which is 0; set it"
-        )
     if values["commands"]["source"] == "scenario" and not values["commands"]["scenario"]:
         raise ConfigError("commands.scenario: missing (commands.source is 'scenario')")
     ports: dict[int, str] = {}

@@ -3,7 +3,8 @@
 KEY names a field of ``ControllerConfig`` (``pole_factors``, ``vertical_bandwidth_rad_s``,
 ...), of its pattern generator (``gait.double_support_s``, ``gait.height_rate_m_s``, ...)
 or of its ankle damping (``ankle_damping.damping_nm_s_rad``, ...; ``ankle_damping=on``
-turns it on with its defaults, ``off`` turns it off). VALUE is JSON (``0.3``,
+turns it on — with the whole-body settings' gains, or as it is when on already — and
+``off`` turns it off). VALUE is JSON (``0.3``,
 ``[0.3, 0.3]``, ``null``, ``true``) or a bare word. The type is checked against the
 field's default; the scenario's own options (rate, coupling, K, C) keep their flags.
 """
@@ -17,6 +18,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the CLI parses --set before it imports the controller
+    from minihumanoid.controllers.ankle_damping import AnkleDampingParams
     from minihumanoid.runtime.cycle import ControllerConfig
 
 # options of the scenario, with their own flags (the paper's K and C among them)
@@ -91,9 +93,19 @@ def _replace(obj: object, path: str, field: str, value: object) -> object:
         raise OverrideError(f"{path}{field}: {exc}") from None
 
 
+def _damping_on(config: ControllerConfig) -> AnkleDampingParams:
+    """The ankle damping turned on: as it is when on already, else the whole-body settings'
+    gains (runtime/whole_body_settings.py)."""
+    from minihumanoid.controllers.ankle_damping import AnkleDampingParams
+    from minihumanoid.runtime import whole_body_settings as whole_body
+
+    if config.ankle_damping is not None:
+        return config.ankle_damping
+    return AnkleDampingParams(whole_body.ANKLE_DAMPING_NM_S_RAD, whole_body.ANKLE_RECOVERY_S)
+
+
 def apply_overrides(config: ControllerConfig, assignments: Sequence[tuple[str, object]]) -> ControllerConfig:
     """``config`` with each (key, value) applied in order; OverrideError names a bad one."""
-    from minihumanoid.controllers.ankle_damping import AnkleDampingParams
     from minihumanoid.runtime.cycle import com_zmp_params
 
     for key, value in assignments:
@@ -103,13 +115,11 @@ def apply_overrides(config: ControllerConfig, assignments: Sequence[tuple[str, o
         if head == "ankle_damping" and not rest:
             if value not in ("on", "off"):
                 raise OverrideError(f"{key}: expected on or off, got {value!r}")
-            config = dataclasses.replace(
-                config, ankle_damping=AnkleDampingParams() if value == "on" else None
-            )
+            config = dataclasses.replace(config, ankle_damping=_damping_on(config) if value == "on" else None)
         elif head in NESTED and rest:
             inner = getattr(config, head)
             if inner is None:  # ankle_damping.KEY turns it on
-                inner = AnkleDampingParams()
+                inner = _damping_on(config)
             config = dataclasses.replace(config, **{head: _replace(inner, f"{head}.", rest, value)})
         elif head in NESTED:
             raise OverrideError(f"{key}: give one of its options, {head}.KEY=VALUE")

@@ -50,7 +50,7 @@ from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.types import TOPICS, Event, Publisher, Timing
-from minihumanoid.runtime.whole_body_settings import vertical_bandwidth_rad_s
+from minihumanoid.runtime.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
     command_key,
@@ -88,7 +88,10 @@ def controller_config_from(config: DaemonConfig) -> ControllerConfig:
         vlf_stiffness=tuple(c["K"]),
         vlf_damping=tuple(c["C"]),
         pole_factors=tuple(c["pole_factors"]),
-        vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"] or vertical_bandwidth_rad_s(c["K"][2]),
+        vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"]
+        or coupled_vertical_bandwidth_rad_s(
+            c["coupling"], c["K"][2], ControllerConfig.vertical_bandwidth_rad_s
+        ),
         com_velocity_cutoff_hz=c["com_velocity_cutoff_hz"],
         latency_compensation_s=c["latency_compensation_s"],
         joint_acceleration_limit_rad_s2=config["ik"]["joint_acceleration_limit_rad_s2"],

@@ -60,6 +60,14 @@ def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -
     return whole_body_config(config) if scenario.dynamics == "pybullet" else config
 
 
+def check_scenario_buses(scenario: Scenario, robot: RobotModel) -> None:
+    """The CAN robot's start-up check for a whole-body scenario, before anything is built
+    or loaded: ``BusBudgetError`` (naming the bus and its load) when the scenario's rate
+    would overload a bus."""
+    if scenario.dynamics == "pybullet":
+        check_bus_budget(bus_loads(robot_actuator_table(robot), scenario.rate_hz), scenario.rate_hz)
+
+
 def run_scenario(
     scenario: Scenario,
     out: str | Path,
@@ -80,6 +88,7 @@ def run_scenario(
     scenario whose rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
+    check_scenario_buses(scenario, robot)
     tau_s = compute_delay_s if latency_compensation_s is None else latency_compensation_s
     config = apply_overrides(controller_config(scenario, tau_s), controller_overrides)
     dt = config.dt_s
@@ -88,8 +97,6 @@ def run_scenario(
     config = controller.config  # resolved (the gait's planning heights from the robot)
     plant = None
     if scenario.dynamics == "pybullet":
-        # the robot's start-up check, before PyBullet loads: a rate beyond a bus's budget is refused
-        check_bus_budget(bus_loads(robot_actuator_table(robot), scenario.rate_hz), scenario.rate_hz)
         from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
 
         options = PlantOptions(compute_delay_s=compute_delay_s)
@@ -137,9 +144,10 @@ def run_scenario(
                 recorder.write(message, t_ns)
             fault = record.fault
             if plant is not None:
-                plant.advance()
+                # the ground truth of the moment the cycle measured, before the physics moves on
                 for message in plant.messages(t):
                     recorder.write(message, t_ns)
+                plant.advance()
                 fault = fault or plant.fault()
             if fault is not None:  # the safe state: stop here (whole body: damp, then disable)
                 recorder.write(Event(t, "error", "fault", f"{fault}; run stopped"), t_ns)

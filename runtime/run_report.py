@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.runtime.telemetry.recording import Recording
 
 ACCELERATION_LIMIT_RAD_S2 = 200.0  # ControllerConfig's default
@@ -23,48 +25,62 @@ def _phases(rec: Recording) -> list[tuple[float, float, float]]:
     return [(float(t[a]), float(t[b - 1]), float(d_z[a])) for a, b in zip(changes, changes[1:], strict=False)]
 
 
-SINGLE_SUPPORT_MIN_S = 0.35  # a stance this long is a whole step (not cut by a phase's ends)
+WHOLE_STANCE = 0.85  # a stance this much of the gait's single support is a whole one
 
 
-def _stances(support: np.ndarray, t: np.ndarray) -> list[tuple[int, np.ndarray]]:
-    """(knee column 0 left / 1 right, cycle indices) of each whole single-support stance."""
+def _single_support_s(rec: Recording) -> float:
+    """The gait's single-support time the run was made with (the default if unrecorded)."""
+    try:
+        return float(rec.config()["gait"]["single_support_s"])
+    except (KeyError, TypeError, ValueError):
+        return GaitParams.single_support_s
+
+
+def _stances(support: np.ndarray, t: np.ndarray, single_support_s: float) -> list[tuple[int, np.ndarray]]:
+    """(knee column 0 left / 1 right, cycle indices) of each whole single-support stance:
+    at least ``WHOLE_STANCE`` of ``single_support_s`` (not cut by the run's ends)."""
     stances = []
     for column, side in enumerate(("left", "right")):
         cycles = np.flatnonzero(support == side)
         for run in np.split(cycles, np.flatnonzero(np.diff(cycles) > 1) + 1):
-            if len(run) and t[run[-1]] - t[run[0]] >= SINGLE_SUPPORT_MIN_S:
+            if len(run) and t[run[-1]] - t[run[0]] >= WHOLE_STANCE * single_support_s:
                 stances.append((column, run))
     return stances
 
 
 def _whole_body(rec: Recording, t: np.ndarray, support: np.ndarray) -> tuple[dict, np.ndarray] | None:
     """Ground truth against the run, and the true COM per cycle (the ``sim`` topic's first
-    len(t) samples are the walk's; the rest are the safe stop's)."""
+    len(t) samples are the walk's, each taken when its cycle measured; the rest are the
+    safe stop's)."""
     n = len(t)
     if len(rec.messages.get("sim", [])) < n or n < 2:
         return None
+    sim = rec.messages["sim"][:n]
     com = rec.column("sim", "com")[:n]
-    quat = rec.column("sim", "base_quat_xyzw")[:n]
-    tilt = np.arccos(np.clip(1.0 - 2.0 * (quat[:, 0] ** 2 + quat[:, 1] ** 2), -1.0, 1.0))
     estimate = rec.column("com", "actual")
     flat = (rec.column("sim", "contact_points")[:n] >= 3).all(axis=1) & (support == "double")
-    soles_true = np.stack([rec.column("sim", f"{side}_sole")[:n] for side in ("left", "right")])
-    soles_estimated = np.stack([rec.column("feet", side) for side in ("left", "right")])
     world = np.linalg.norm(estimate - com, axis=1)
-    in_soles = np.linalg.norm(
-        (estimate - soles_estimated[:, :, :3].mean(axis=0)) - (com - soles_true[:, :, :3].mean(axis=0)),
-        axis=1,
-    )
-    slip = np.linalg.norm(soles_true[:, -1, :2] - soles_estimated[:, -1, :2], axis=1)
-    return {
+    figures = {
         "true_displacement_m": [float(x) for x in com[-1] - com[0]],
         "true_speed_m_s": float((com[-1, 0] - com[0, 0]) / (t[-1] - t[0])),
-        "tilt_max_rad": float(tilt.max()),
+        "tilt_max_rad": max(tilt_rad(np.asarray(m.base_quat_xyzw)) for m in sim),
         "estimate_error_flat_max_m": float(world[flat].max()) if flat.any() else None,
-        "estimate_error_flat_soles_frame_max_m": float(in_soles[flat].max()) if flat.any() else None,
-        "sole_slip_end_m": [float(x) for x in slip],  # true sole - estimated, (left, right), xy
-        "sole_yaw_slip_end_rad": [float(x) for x in soles_true[:, -1, 3] - soles_estimated[:, -1, 5]],
-    }, com
+        "estimate_error_flat_soles_frame_max_m": None,
+        "sole_slip_end_m": None,  # true sole - estimated, (left, right), xy
+        "sole_yaw_slip_end_rad": None,
+    }
+    if sim[0].left_sole is None:  # recorded before the true soles were
+        return figures, com
+    soles_true = np.stack([rec.column("sim", f"{side}_sole")[:n] for side in ("left", "right")])
+    soles_estimated = np.stack([rec.column("feet", side) for side in ("left", "right")])
+    centre_true, centre_estimated = soles_true[:, :, :3].mean(axis=0), soles_estimated[:, :, :3].mean(axis=0)
+    in_soles = np.linalg.norm((estimate - centre_estimated) - (com - centre_true), axis=1)
+    yaw_slip = soles_true[:, -1, 3] - soles_estimated[:, -1, 5]
+    figures["estimate_error_flat_soles_frame_max_m"] = float(in_soles[flat].max()) if flat.any() else None
+    slip = np.linalg.norm(soles_true[:, -1, :2] - soles_estimated[:, -1, :2], axis=1)
+    figures["sole_slip_end_m"] = [float(x) for x in slip]
+    figures["sole_yaw_slip_end_rad"] = [float(x) for x in np.angle(np.exp(1j * yaw_slip))]  # within +-pi
+    return figures, com
 
 
 def run_report(rec: Recording) -> dict:
@@ -76,7 +92,7 @@ def run_report(rec: Recording) -> dict:
     knees = q[:, [names.index("left_knee"), names.index("right_knee")]]
     gap = np.linalg.norm(ref - actual, axis=1)
     support = np.array(rec.strings("feet", "support"))
-    stances = _stances(support, t)
+    stances = _stances(support, t, _single_support_s(rec))
     whole_body, true_com = _whole_body(rec, t, support) or (None, None)
     phases = []
     for start, end, d_z in _phases(rec):
@@ -149,17 +165,21 @@ def format_report(report: dict) -> str:
     body = report["whole_body"]
     if body is not None:
         tdx, tdy, _ = body["true_displacement_m"]
-        slip_l, slip_r = body["sole_slip_end_m"]
-        lines += [
+        lines.append(
             f"  ground truth      moved x {tdx:+.3f} m, y {tdy:+.3f} m ({body['true_speed_m_s']:.3f} m/s), "
-            f"tilt max {body['tilt_max_rad']:.3f} rad",
-            f"  soles slipped     by the end {slip_l * 1000:.1f} / {slip_r * 1000:.1f} mm (left / right), "
-            f"yaw {body['sole_yaw_slip_end_rad'][0]:+.3f} / {body['sole_yaw_slip_end_rad'][1]:+.3f} rad",
-        ]
-        if body["estimate_error_flat_max_m"] is not None:
+            f"tilt max {body['tilt_max_rad']:.3f} rad"
+        )
+        if body["sole_slip_end_m"] is not None:
+            (slip_l, slip_r), (yaw_l, yaw_r) = body["sole_slip_end_m"], body["sole_yaw_slip_end_rad"]
             lines.append(
-                f"  estimate (flat)   COM error max {body['estimate_error_flat_max_m'] * 1000:.1f} mm, "
-                f"{body['estimate_error_flat_soles_frame_max_m'] * 1000:.1f} mm in the soles' frame"
+                f"  soles slipped     by the end {slip_l * 1000:.1f} / {slip_r * 1000:.1f} mm "
+                f"(left / right), yaw {yaw_l:+.3f} / {yaw_r:+.3f} rad"
+            )
+        if body["estimate_error_flat_max_m"] is not None:
+            soles_frame = body["estimate_error_flat_soles_frame_max_m"]
+            lines.append(
+                f"  estimate (flat)   COM error max {body['estimate_error_flat_max_m'] * 1000:.1f} mm"
+                + (f", {soles_frame * 1000:.1f} mm in the soles' frame" if soles_frame is not None else "")
             )
     extra = f"{'true v m/s':>11}" if body is not None else ""
     lines.append(

@@ -28,7 +28,7 @@ term small and the vertical one negative:
 Measured with these (README, "The whole body behind CAN"): fig10 (K = 10, C = 4) walks
 its 16 s at the limit with knees stretched; fig8 (K = 300, C = 40) walks too. Plain
 numbers here, so the daemon's configuration schema can quote them without importing
-the controller.
+Pinocchio (the ankle damping's module needs it).
 """
 
 from __future__ import annotations
@@ -49,11 +49,13 @@ ANKLE_RECOVERY_S = 0.5
 COM_VELOCITY_CUTOFF_HZ = 20.0
 
 
-def vertical_bandwidth_rad_s(vlf_stiffness_z: float) -> float:
-    """w_z = sqrt(0.4 K_z): the vertical feedback's bandwidth for a VLF stiffness K_z."""
-    if not vlf_stiffness_z > 0.0:
-        raise ValueError(f"the vertical bandwidth follows K_z > 0; got K_z = {vlf_stiffness_z!r}")
-    return math.sqrt(VERTICAL_BANDWIDTH_SQUARED_PER_K * vlf_stiffness_z)
+def coupled_vertical_bandwidth_rad_s(coupling: str, vlf_stiffness_z: float, otherwise_rad_s: float) -> float:
+    """w_z = sqrt(0.4 K_z) when the model is coupled to the robot by VLF with K_z > 0;
+    ``otherwise_rad_s`` when it is not (``reset``, ``none``, K_z = 0: no vertical spring for
+    the feedback to be matched to)."""
+    if coupling == "vlf" and vlf_stiffness_z > 0.0:
+        return math.sqrt(VERTICAL_BANDWIDTH_SQUARED_PER_K * vlf_stiffness_z)
+    return otherwise_rad_s
 
 
 def whole_body_config(config: ControllerConfig) -> ControllerConfig:
@@ -62,14 +64,13 @@ def whole_body_config(config: ControllerConfig) -> ControllerConfig:
     w_z otherwise)."""
     from minihumanoid.controllers.ankle_damping import AnkleDampingParams
 
-    k_z = config.vlf_stiffness[2]
-    coupled = config.coupling == "vlf" and k_z > 0.0
+    w_z = coupled_vertical_bandwidth_rad_s(
+        config.coupling, config.vlf_stiffness[2], config.vertical_bandwidth_rad_s
+    )
     return replace(
         config,
         pole_factors=POLE_FACTORS,
-        vertical_bandwidth_rad_s=vertical_bandwidth_rad_s(k_z)
-        if coupled
-        else config.vertical_bandwidth_rad_s,
+        vertical_bandwidth_rad_s=w_z,
         com_velocity_cutoff_hz=COM_VELOCITY_CUTOFF_HZ,
         ankle_damping=AnkleDampingParams(ANKLE_DAMPING_NM_S_RAD, ANKLE_RECOVERY_S),
         gait=replace(config.gait, double_support_s=DOUBLE_SUPPORT_S),

@@ -59,11 +59,29 @@ def test_the_whole_body_settings_are_the_defaults_and_each_can_be_changed(tmp_pa
     changed = controller_config_from(load_config(path))
     assert changed.ankle_damping is None and changed.vertical_bandwidth_rad_s == 10.0
     assert changed.gait.double_support_s == 0.1
-    path.write_text(ROBOT_TOML.replace("K = [300.0, 300.0, 300.0]", "K = [300.0, 300.0, 0.0]"))
+    # w_z from K_z only under VLF coupling, as the lockstep does; 10 rad/s otherwise
+    path.write_text(ROBOT_TOML.replace('coupling = "vlf"', 'coupling = "reset"'))
+    assert controller_config_from(load_config(path)).vertical_bandwidth_rad_s == 10.0
+    path.write_text(ROBOT_TOML.replace("vertical_bandwidth_rad_s = 0.0", "vertical_bandwidth_rad_s = 0.01"))
     with pytest.raises(
-        ConfigError, match=r"^controller.vertical_bandwidth_rad_s: 0 takes w_z from the VLF's K_z"
+        ConfigError, match=r"^controller.vertical_bandwidth_rad_s: 0.01 must be 0 \(derived\)"
     ):
         load_config(path)
+
+
+def test_the_lockstep_takes_the_whole_body_settings_behind_pybullet_only() -> None:
+    from dataclasses import replace
+
+    from minihumanoid.runtime.lockstep import controller_config
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    fig10 = controller_config(BUILTIN["fig10"])
+    assert fig10.vertical_bandwidth_rad_s == pytest.approx(2.0) and fig10.pole_factors == (0.5, 0.5)
+    assert fig10.ankle_damping is not None and fig10.gait.double_support_s == 0.3
+    assert controller_config(replace(BUILTIN["fig10"], coupling="reset")).vertical_bandwidth_rad_s == 10.0
+    kinematic = controller_config(BUILTIN["fig6"])  # the paper's simplified-dynamics values
+    assert kinematic.vertical_bandwidth_rad_s == 10.0 and kinematic.pole_factors == (1.5, 1.5)
+    assert kinematic.ankle_damping is None and kinematic.gait.double_support_s == 0.1
 
 
 def test_check_config_ok(tmp_path, capsys) -> None:

@@ -86,3 +86,15 @@ def test_the_same_scenario_twice_gives_identical_telemetry(run_recorded, tmp_pat
     second = read_recording(second_path)
     for topic in set(TOPICS) - set(WHOLE_BODY_TOPICS) - set(DAEMON_TOPICS):
         assert _values(first, topic) == _values(second, topic), topic
+
+
+def test_a_sim_sample_recorded_before_the_true_soles_still_decodes() -> None:
+    """Whole-body recordings made before ``sim`` carried the true sole poses stay readable."""
+    import msgspec
+
+    from minihumanoid.runtime.telemetry.types import TOPICS
+
+    old = b'{"t":0.0,"base_pos":[0,0,0.28],"base_quat_xyzw":[0,0,0,1],"com":[0,0,0.26],'
+    old += b'"contact":[true,true],"contact_points":[4,4]}'
+    sample = msgspec.json.Decoder(TOPICS["sim"]).decode(old)
+    assert sample.left_sole is None and sample.right_sole is None and sample.contact_points == [4, 4]

@@ -269,6 +269,9 @@ def test_report_prints_the_figures_of_a_run(run_recorded, tmp_path: Path) -> Non
     assert upper["knee_min_rad"] <= 0.02 and upper["com_z_actual_m"][1] > 0.29
     assert report["ik_status_cycles"]["infeasible"] == 0
     assert report["gap_max_m"] < 0.03 and report["displacement_m"][0] > 0.85
+    lowest, median, highest = upper["stance_knee_min_rad"]  # each whole stance's lowest knee
+    assert lowest <= median <= highest and median < 0.05  # the stance knees stretch at the limit
+    assert report["whole_body"] is None  # a kinematic run has no ground truth beside it
     com = rec.column("com", "actual")
     assert report["displacement_m"][0] == float(com[-1, 0] - com[0, 0])  # computed from the recording
     text = run_cli("report", str(path))
@@ -290,7 +293,7 @@ def test_set_changes_a_controller_option_for_one_run_and_refuses_bad_ones(tmp_pa
         meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
     config = json.loads(meta["config"]["json"])  # what the run used, in the recording
     assert config["pole_factors"] == [1.0, 2.0] and config["gait"]["double_support_s"] == 0.2
-    assert config["ankle_damping"]["damping_nm_s_rad"] > 0
+    assert config["ankle_damping"]["damping_nm_s_rad"] == 7.0  # on: the whole-body settings' gain
     for bad, message in [
         ("nope=1", "--set nope: no such option"),
         ("K=[1,1,1]", "--set K: set by the scenario; use --K"),

@@ -180,7 +180,7 @@ def test_fig10_walks_at_the_height_limit_with_knees_stretched(tmp_path):
     for side, knee in (("left", 3), ("right", 9)):
         stance = np.flatnonzero(limit & (support == side))
         for step in np.split(stance, np.flatnonzero(np.diff(stance) > 1) + 1):
-            if len(step) < 0.35 * 250:  # cut by the window's ends (single support: 0.4 s)
+            if t[step[-1]] - t[step[0]] < 0.35:  # cut by the window's ends (single support: 0.4 s)
                 continue
             # every step at the limit: the stance knee stretches (the paper's Fig. 6(d):
             # "the angles reaching 0") and the COM rises to the top of its reach

@@ -115,8 +115,10 @@ class Sim(msgspec.Struct, frozen=True):
     com: Vec  # the robot's COM (m)
     contact: list[bool]  # (left, right) sole touches the ground
     contact_points: list[int]  # (left, right) contact points (4: flat on the ground)
-    left_sole: Vec  # [x, y, z, yaw] of the sole frame: where it really is, slip included
-    right_sole: Vec
+    # [x, y, z, yaw] of the sole frames: where they really are, slip included (None in
+    # recordings made before they were recorded)
+    left_sole: Vec | None = None
+    right_sole: Vec | None = None
 
 
 class Publisher(msgspec.Struct, frozen=True):
