@@ -264,8 +264,7 @@ def run_cycle(
     ankle_offsets = ctrl.state.ankle_offsets
     if ctrl.config.ankle_damping is not None and fault is None:
         ankle_offsets = ankle_damping(ctrl, estimate, gait, com, dt)
-        q_ref = q_ref.copy()
-        q_ref[7 + ctrl.ankle_indices] += ankle_offsets
+        q_ref[7 + ctrl.ankle_indices] += ankle_offsets  # q_ref is solve_ik's own copy
     safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
     base = q_ref[:7]
     if fault is not None:  # nothing new is sent on a fault: the last command holds

@@ -107,10 +107,10 @@ class WholeBodyPlant:
         faults = self.driver.faults
         if faults:
             return faults[0]
-        truth = self.sim.ground_truth()
-        tilt = tilt_rad(truth.base_quat_xyzw)
-        if tilt > FALL_TILT_RAD or truth.base_pos_m[2] < FALL_HEIGHT_M:
-            return f"fall: torso tilt {tilt:.2f} rad, pelvis {truth.base_pos_m[2]:.3f} m high"
+        position, orientation = self.sim.physics.base_pose()  # the pelvis is all a fall needs
+        tilt = tilt_rad(orientation)
+        if tilt > FALL_TILT_RAD or position[2] < FALL_HEIGHT_M:
+            return f"fall: torso tilt {tilt:.2f} rad, pelvis {position[2]:.3f} m high"
         return None
 
     def messages(self, t_s: float) -> list[msgspec.Struct]:
