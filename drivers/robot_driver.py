@@ -8,7 +8,8 @@ Opening buses goes through ``can.Bus(**settings)`` with python-can's own setting
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import can
@@ -39,9 +40,15 @@ class RobotDriver:
     """Joint-level exchange over every bus of an actuator table (resolved to the robot)."""
 
     def __init__(
-        self, table: ActuatorTable, buses: Mapping[str, can.BusABC], policy: BusPolicy | None = None
+        self,
+        table: ActuatorTable,
+        buses: Mapping[str, can.BusABC],
+        policy: BusPolicy | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``clock``: seconds, for the silence and stall rules (a lockstep passes its own)."""
         self.table = table
+        self.clock = clock
         self.n_joints = len(table.actuators)
         self.policy = policy or BusPolicy()
         # every servo of every bus in one block, bus after bus: one numpy pass per cycle
@@ -57,7 +64,7 @@ class RobotDriver:
                 raise BusOpenError(f"bus {name}: used by the actuator table but not opened")
             imu = table.imu if table.imu is not None and table.imu.bus == name else None
             block = self.servos.block(start, on_bus[name])
-            bus = ServoBus(name, buses[name], on_bus[name], imu, self.policy, servos=block)
+            bus = ServoBus(name, buses[name], on_bus[name], imu, self.policy, servos=block, clock=clock)
             self.buses.append(bus)
             self._rows.append(slice(start, start + len(on_bus[name])))
             self._bus_of_servo += [(bus, i) for i in range(len(on_bus[name]))]
@@ -120,11 +127,12 @@ class RobotDriver:
         for row, reason in self.servos.decode_fresh():
             bus, index = self._bus_of_servo[row]
             bus.reject([(index, reason)])
-        for row, reason in self.servos.account(self.policy.silent_fault_cycles):
+        now_s = self.clock()
+        for row, reason in self.servos.account(now_s, self.policy, self._rows):
             bus, index = self._bus_of_servo[row]
             bus.latch([(index, reason)])
         for bus in self.buses:  # each bus lists its servos' faults before its own (as alone)
-            bus.account()
+            bus.account(now_s)
 
     def expect_enabled(self, enabled: bool) -> None:
         """From now on a servo reporting itself disabled is (or is no longer) a fault."""
@@ -144,13 +152,20 @@ class RobotDriver:
     def all_enabled(self) -> bool:
         return bool(np.all(self.servos.state == STATE_ENABLED))
 
-    def confirmed_disabled(self) -> int:
-        """Servos whose reply this cycle says they are disabled (after a DISABLE)."""
-        return int(np.count_nonzero(self.servos.fresh & (self.servos.state == STATE_DISABLED)))
+    def confirmed_disabled(self) -> np.ndarray:
+        """Which servos' reply this cycle says they are disabled (after a DISABLE), block order."""
+        return self.servos.fresh & (self.servos.state == STATE_DISABLED)
 
     @property
     def imu(self) -> ImuSample | None:
         return None if self._imu_bus is None else self._imu_bus.imu_sample
+
+    def stalls_over(self) -> list:
+        """The stalls (every servo of a bus silent at once) that ended since the last call."""
+        out = [stall for bus in self.buses for stall in bus.stalls_over]
+        for bus in self.buses:
+            bus.stalls_over.clear()
+        return out
 
     @property
     def faults(self) -> list[str]:

@@ -1,34 +1,43 @@
 """One CAN bus and the servos (and IMU) on it: send a cycle's targets, collect the replies
-against a deadline, count everything that went wrong (DESIGN §9).
+against a deadline, count everything that went wrong (DESIGN §9, §10).
 
 Nothing here raises into the control loop. Every reply is checked: a missing reply (none
 by the deadline), a late one (it came after the deadline, before the next send), a
 duplicated one (a second reply to one command), a malformed one (wrong DLC, unknown id,
 id nibble or state code that does not fit, position outside the joint's range) — each is
-counted per servo and per bus. Faults latch and are never cleared here:
+counted per servo and per bus. Faults latch and are never cleared here, and they say what
+happened:
 
-* a servo silent for ``silent_fault_cycles`` consecutive cycles,
-* a servo reporting a vendor error code (or reporting itself disabled while enabled),
-* the IMU without a complete sample for ``imu_silent_fault_cycles`` cycles,
+* a servo is silent when it has left ``silent_fault_commands`` commands actually sent
+  unanswered, the first of them at least ``silent_fault_s`` ago (a late reply is an
+  answer; a loop that stalls sends nothing, so its stall is no servo's silence);
+* every servo of a bus silent at once is a stall of the bus or of the robot side (a
+  simulator descheduled, a cable): counted with its length, a fault only when it lasts
+  ``stall_fault_s`` (the servos' own watchdog drops their gains about then);
+* a servo reporting a vendor error code (or reporting itself disabled while enabled);
+* the IMU without a complete sample for ``imu_silent_fault_cycles`` cycles and at least
+  ``imu_silent_fault_s`` (outside a stall of its bus);
 * malformed frames above ``flood_frames_per_cycle`` for ``flood_fault_cycles`` cycles.
 
-Frames are handled one by one in Python (``ServoBus.receive``); everything per servo —
-decoding, checking, counting — is numpy over a ``ServoArrays`` block. A bus alone checks
-its own block (``ServoBus.collect``); ``RobotDriver`` gives each bus a view of one
-robot-wide block and checks all servos of all buses in one pass (numpy's cost is per
-call, not per servo).
+Time comes from the clock the bus is given (the monotonic clock; a lockstep simulation
+passes its own). Frames are handled one by one in Python (``ServoBus.receive``);
+everything per servo — decoding, checking, counting — is numpy over a ``ServoArrays``
+block. A bus alone checks its own block (``ServoBus.collect``); ``RobotDriver`` gives each
+bus a view of one robot-wide block and checks all servos of all buses in one pass (numpy's
+cost is per call, not per servo).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import can
 import numpy as np
 
 from minihumanoid.drivers.actuators import Actuator, ImuMount
+from minihumanoid.drivers.echo_filter import drop_own_frames
 from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT, ImuAssembler, ImuSample
 from minihumanoid.drivers.mit_protocol import (
     ERROR_STATES,
@@ -47,12 +56,25 @@ RANGE_MARGIN_RAD = 0.2  # a reported angle this far outside the joint's range is
 
 @dataclass(frozen=True)
 class BusPolicy:
-    """When counted problems become faults."""
+    """When counted problems become faults (the daemon's defaults and their reasons:
+    ``docs/daemon.md``; these are a bare bus's, by count alone)."""
 
-    silent_fault_cycles: int = 3
+    silent_fault_commands: int = 3
+    silent_fault_s: float = 0.0
+    stall_fault_s: float = 0.1
     imu_silent_fault_cycles: int = 5
+    imu_silent_fault_s: float = 0.0
     flood_frames_per_cycle: int = 8
     flood_fault_cycles: int = 3
+
+
+@dataclass
+class Stall:
+    """Every servo of a bus silent at once: since when, and (once over) how long."""
+
+    bus: str
+    started_s: float
+    length_s: float = 0.0
 
 
 @dataclass
@@ -68,6 +90,8 @@ class BusCounters:
     adjusted: int = 0  # commands moved off a special frame
     tx_errors: int = 0
     imu_samples: int = 0
+    stalls: int = 0  # every servo silent at once, then answering again
+    longest_stall_ms: float = 0.0
 
 
 # the per-servo arrays a bus writes while it receives and the checks read (views in a block)
@@ -75,13 +99,17 @@ _SHARED = (
     "raw",
     "awaiting",
     "fresh",
+    "late_pending",
+    "late_taken",
     "position_rad",
     "velocity_rad_s",
     "torque_nm",
     "state",
     "temperature_c",
     "ever_replied",
-    "silent_cycles",
+    "unanswered",
+    "unanswered_since_s",
+    "silent",
     "missing",
     "late",
     "duplicated",
@@ -116,7 +144,11 @@ class ServoArrays:
         self.raw_bytes = memoryview(bytearray(FRAME_BYTES * n))
         self.raw = np.frombuffer(self.raw_bytes, dtype=np.uint8).reshape(n, FRAME_BYTES)
         self.awaiting = np.zeros(n, dtype=bool)  # commanded, no reply yet
-        self.fresh = np.zeros(n, dtype=bool)  # replied this cycle
+        self.fresh = np.zeros(n, dtype=bool)  # replied this cycle (on time, or late since the last)
+        # a late reply's bytes are kept for the next cycle (the servo's newest state); taken:
+        # this cycle's fresh data is such a late reply, not an answer to this cycle's command
+        self.late_pending = np.zeros(n, dtype=bool)
+        self.late_taken = np.zeros(n, dtype=bool)
         # the latest accepted reply per servo
         self.position_rad = np.zeros(n)
         self.velocity_rad_s = np.zeros(n)
@@ -124,13 +156,21 @@ class ServoArrays:
         self.state = np.full(n, -1)
         self.temperature_c = np.zeros(n)
         self.ever_replied = np.zeros(n, dtype=bool)
-        self.silent_cycles = np.zeros(n, dtype=np.int64)
+        # commands sent since the servo last answered (on time or late), the first one's time
+        self.unanswered = np.zeros(n, dtype=np.int64)
+        self.unanswered_since_s = np.zeros(n)
+        self.silent = np.zeros(n, dtype=bool)  # by the policy's rule, at the last accounting
         self.missing = np.zeros(n, dtype=np.int64)
         self.late = np.zeros(n, dtype=np.int64)
         self.duplicated = np.zeros(n, dtype=np.int64)
         self.malformed = np.zeros(n, dtype=np.int64)
         self.faulted = np.zeros(n, dtype=bool)
         self.expect_enabled = np.zeros(n, dtype=bool)  # a disabled reply is then a fault
+
+    def note_sent(self, now_s: float) -> None:
+        """A command (or special frame) went to every servo of this block at ``now_s``."""
+        self.unanswered += 1
+        np.copyto(self.unanswered_since_s, now_s, where=self.unanswered == 1)
 
     def block(self, start: int, actuators: Sequence[Actuator]) -> ServoArrays:
         """The servos ``start .. start + len(actuators)``, sharing this block's arrays."""
@@ -168,25 +208,32 @@ class ServoArrays:
         self.ever_replied |= fresh
         return rejected
 
-    def account(self, silent_fault_cycles: int) -> list[tuple[int, str]]:
-        """End of a cycle: unanswered commands counted missing, silence counted, and the new
-        servo faults returned, (servo index, reason) — each servo latches once."""
+    def account(self, now_s: float, policy: BusPolicy, buses: Sequence[slice] = ()) -> list[tuple[int, str]]:
+        """End of a cycle: unanswered commands counted missing, silence judged, and the new
+        servo faults returned, (servo index, reason) — each servo latches once. ``buses``:
+        the rows of each bus in this block (default: one bus); a bus whose every servo is
+        silent is stalled, which is no servo's fault (``ServoBus.account`` judges it)."""
         missed = self.awaiting
         self.missing += missed
         self.awaiting[:] = False
         fresh = self.fresh
-        self.silent_cycles += 1
-        self.silent_cycles *= ~fresh  # a reply this cycle: no longer silent
-        silent = self.silent_cycles >= silent_fault_cycles
+        self.unanswered *= ~(fresh & ~self.late_taken)  # an answer to this cycle's command
+        silent = self.silent
+        np.greater_equal(self.unanswered, policy.silent_fault_commands, out=silent)
+        silent &= now_s - self.unanswered_since_s >= policy.silent_fault_s
         error = fresh & _ERROR_STATE[self.state & 0xF]
         disabled = fresh & (self.state == STATE_DISABLED) & self.expect_enabled
         new = (silent | error | disabled) & ~self.faulted
         if not new.any():
             return []
+        for rows in buses or (slice(None),):
+            if silent[rows].all():
+                new[rows] &= ~silent[rows]  # stalled: not a silence of each servo
         faults = []
         for i in np.flatnonzero(new):  # rare: a Python loop
             if silent[i]:
-                reason = f"silent for {self.silent_cycles[i]} cycles"
+                waited_ms = (now_s - self.unanswered_since_s[i]) * 1e3
+                reason = f"silent: no reply to {self.unanswered[i]} commands over {waited_ms:.0f} ms"
             elif error[i]:
                 reason = f"reports error 0x{self.state[i]:X} ({STATE_NAMES[int(self.state[i])]})"
             else:
@@ -213,8 +260,10 @@ class ServoBus:
         imu: ImuMount | None = None,
         policy: BusPolicy | None = None,
         servos: ServoArrays | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.name = name
+        self.clock = clock
         self.bus = bus
         self.actuators = tuple(actuators)
         self.policy = policy or BusPolicy()
@@ -228,6 +277,8 @@ class ServoBus:
         self._raw_bytes = self.servos.raw_bytes
         self._index_of_master = {a.master_id: i for i, a in enumerate(self.actuators)}
         self._command_ids = frozenset(a.servo_id for a in self.actuators)
+        # our own commands echoed back (udp_multicast) dropped before python-can sees them
+        self.echo_filtered = drop_own_frames(bus, self._command_ids)
         self._messages = [
             can.Message(arbitration_id=a.servo_id, is_extended_id=False, data=bytearray(8), dlc=8)
             for a in self.actuators
@@ -239,12 +290,16 @@ class ServoBus:
         self.counters = BusCounters()
         self.malformed_reasons: dict[str, int] = {}
         self.faults: list[str] = []
+        self.stall: Stall | None = None  # every servo silent now
+        self.stalls_over: list[Stall] = []  # ended stalls not yet reported (the daemon takes them)
 
         self._got_imu = False  # an IMU sample completed since the last accounting
+        self._last_imu_s = clock()  # when the last accounting had one
         self._waiting_for = 0  # servos commanded and not answered yet
         self._malformed_this_cycle = 0
         self._flood_cycles = 0
         self._imu_faulted = False
+        self._stall_faulted = False
         self._flood_faulted = False
 
     @property
@@ -295,6 +350,7 @@ class ServoBus:
         self._start_waiting()
 
     def _start_waiting(self) -> None:
+        self.servos.note_sent(self.clock())
         self.awaiting[:] = True
         self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
 
@@ -319,12 +375,15 @@ class ServoBus:
         (``None``: only what has already arrived), then check and account for the cycle."""
         self.receive(deadline_s)
         self.reject(self.servos.decode_fresh())
-        self.latch(self.servos.account(self.policy.silent_fault_cycles))
-        self.account()
+        now_s = self.clock()
+        self.latch(self.servos.account(now_s, self.policy))
+        self.account(now_s)
 
     def receive(self, deadline_s: float | None) -> None:
         """The frame part of ``collect``: replies stored raw until the deadline."""
-        self.fresh[:] = False
+        np.copyto(self.fresh, self.late_pending)  # late replies since the last cycle: data
+        np.copyto(self.late_taken, self.late_pending)
+        self.late_pending[:] = False
         self._malformed_this_cycle = 0
         while True:
             timeout = 0.0 if deadline_s is None else max(deadline_s - time.monotonic(), 0.0)
@@ -347,18 +406,30 @@ class ServoBus:
             a = self.actuators[index]
             self.faults.append(f"servo {a.joint} (bus {self.name}, id {a.servo_id}) {reason}")
 
-    def account(self) -> None:
+    def account(self, now_s: float) -> None:
         """The bus's part of the end of a cycle, after ``ServoArrays.account`` (a bus lists
-        its servos' faults before its own): missing replies, IMU silence, floods."""
+        its servos' faults before its own): missing replies, stalls, IMU silence, floods."""
         self.counters.missing += self._waiting_for
         self._waiting_for = 0
         policy = self.policy
+        stalled = self._account_stall(now_s)
         if self._imu is not None:
-            self.imu_silent_cycles = 0 if self._got_imu else self.imu_silent_cycles + 1
+            if self._got_imu:
+                self.imu_silent_cycles, self._last_imu_s = 0, now_s
+            else:
+                self.imu_silent_cycles += 1
             self._got_imu = False
-            if not self._imu_faulted and self.imu_silent_cycles >= policy.imu_silent_fault_cycles:
+            silent_s = now_s - self._last_imu_s
+            if (
+                not self._imu_faulted
+                and not stalled  # the IMU is quiet with the rest of its bus: the stall says so
+                and self.imu_silent_cycles >= policy.imu_silent_fault_cycles
+                and silent_s >= policy.imu_silent_fault_s
+            ):
                 self._imu_faulted = True
-                self.faults.append(f"IMU (bus {self.name}) silent for {self.imu_silent_cycles} cycles")
+                self.faults.append(
+                    f"IMU (bus {self.name}) silent for {self.imu_silent_cycles} cycles ({silent_s * 1e3:.0f} ms)"
+                )
         if self._malformed_this_cycle > policy.flood_frames_per_cycle:
             self._flood_cycles += 1
         else:
@@ -369,6 +440,29 @@ class ServoBus:
                 f"bus {self.name} floods malformed frames "
                 f"({self._malformed_this_cycle} in the last cycle, {self._flood_cycles} cycles running)"
             )
+
+    def _account_stall(self, now_s: float) -> bool:
+        """Every servo silent at once: a stall, started when the oldest unanswered command
+        was sent; a fault once it lasts ``stall_fault_s``. Returns whether the bus is stalled."""
+        servos = self.servos
+        if len(self.actuators) and servos.silent.all():
+            if self.stall is None:
+                self.stall = Stall(self.name, float(servos.unanswered_since_s.min()))
+            length_s = now_s - self.stall.started_s
+            if length_s >= self.policy.stall_fault_s and not self._stall_faulted:
+                self._stall_faulted = True
+                self.faults.append(
+                    f"bus {self.name} stalled: no servo answered for {length_s * 1e3:.0f} ms "
+                    f"({int(servos.unanswered.min())} commands; the bus or the robot side stopped)"
+                )
+            return True
+        if self.stall is not None:  # answering again
+            self.stall.length_s = now_s - self.stall.started_s
+            self.counters.stalls += 1
+            self.counters.longest_stall_ms = max(self.counters.longest_stall_ms, self.stall.length_s * 1e3)
+            self.stalls_over.append(self.stall)
+            self.stall = None
+        return False
 
     def _recv(self, timeout: float) -> can.Message | None:
         try:
@@ -388,13 +482,22 @@ class ServoBus:
         if index is not None:
             if message.dlc != FRAME_BYTES or len(message.data) != FRAME_BYTES:
                 self._malformed("dlc", index)
-            elif after_deadline and not self.awaiting[index] and not self.fresh[index]:
+            elif (
+                after_deadline
+                and not self.awaiting[index]
+                and (not self.fresh[index] or self.late_taken[index])  # last cycle: no answer of its own
+            ):
                 self.late[index] += 1  # the answer to a command whose deadline had passed
                 self.counters.late += 1
+                self.unanswered[index] = 0  # late, but an answer: the servo is not silent
+                # and the servo's newest state: decoded with the next cycle's replies
+                self._raw_bytes[FRAME_BYTES * index : FRAME_BYTES * (index + 1)] = message.data
+                self.late_pending[index] = True
             elif self.awaiting[index]:
                 self._raw_bytes[FRAME_BYTES * index : FRAME_BYTES * (index + 1)] = message.data
                 self.awaiting[index] = False
                 self.fresh[index] = True
+                self.late_taken[index] = False  # this cycle's answer replaces a late one
                 self._waiting_for -= 1
             else:
                 self.duplicated[index] += 1

@@ -36,12 +36,23 @@ class CanRobot:
     """``RobotIO`` over a ``RobotDriver``; gains scaled by ``kp_scale``/``kd_scale``."""
 
     def __init__(
-        self, driver: RobotDriver, robot: RobotModel, dt_s: float, reply_deadline_s: float | None = None
+        self,
+        driver: RobotDriver,
+        robot: RobotModel,
+        dt_s: float,
+        reply_deadline_s: float | None = None,
+        cycle_start_ns: Callable[[], int] | None = None,
     ) -> None:
+        """``reply_deadline_s``: replies are taken until this long after the cycle's start
+        (None: only what has arrived); ``cycle_start_ns``: the monotonic time the cycle was
+        due (the loop clock's deadline; default: now). A cycle that starts late then waits
+        no longer for its replies than a punctual one: a reply that misses the deadline is
+        late, and a late reply still answers (it is taken before the next send)."""
         self.driver = driver
         self.robot = robot
         self.dt_s = dt_s
         self.reply_deadline_s = reply_deadline_s
+        self.cycle_start_ns = cycle_start_ns
         self.kp_scale = 1.0
         self.kd_scale = 1.0
         self.elapsed_s: float | None = None  # since the last write, when not one period (the daemon sets it)
@@ -50,7 +61,10 @@ class CanRobot:
         self._q = robot.neutral_q()
 
     def read(self) -> Measurement:
-        deadline = None if self.reply_deadline_s is None else time.monotonic() + self.reply_deadline_s
+        deadline = None
+        if self.reply_deadline_s is not None:
+            start_s = time.monotonic() if self.cycle_start_ns is None else self.cycle_start_ns() * 1e-9
+            deadline = start_s + self.reply_deadline_s
         self.driver.collect(deadline)
         q_joints, dq, tau = self.driver.joint_state()
         self._q[7:] = q_joints
@@ -90,8 +104,13 @@ def enable_servos(io: CanRobot, q_hold: np.ndarray, ramp_cycles: int, between: C
         io.read()
 
 
-def damp_and_disable(io: CanRobot, ramp_cycles: int, between: Callable[[], None]) -> None:
-    """The safe stop: stiffness ramped out to pure damping at the last target, then DISABLE."""
+def damp_and_disable(
+    io: CanRobot, ramp_cycles: int, between: Callable[[], None], confirm_cycles: int = 25
+) -> int:
+    """The safe stop: stiffness ramped out to pure damping at the last target, then DISABLE,
+    sent again each cycle (up to ``confirm_cycles``) to the servos that have not yet
+    confirmed it: a reply delayed past one deadline is still a confirmation. Returns how
+    many servos confirmed."""
     q_hold = io.last_q_cmd if io.last_q_cmd is not None else io.driver.joint_state()[0]
     start = io.kp_scale
     io.driver.expect_enabled(False)
@@ -101,6 +120,12 @@ def damp_and_disable(io: CanRobot, ramp_cycles: int, between: Callable[[], None]
         io.hold(q_hold)
         between()
         io.read()
-    io.driver.send_special(DISABLE)
-    between()
-    io.read()
+    confirmed = np.zeros(io.driver.n_joints, dtype=bool)
+    for _ in range(confirm_cycles + 1):
+        io.driver.send_special(DISABLE)  # idempotent: a servo that confirmed stays disabled
+        between()
+        io.read()
+        confirmed |= io.driver.confirmed_disabled()
+        if confirmed.all():
+            break
+    return int(np.count_nonzero(confirmed))

@@ -16,7 +16,8 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [gait]       single_support_s, double_support_s
     [ik]         joint_acceleration_limit_rad_s2
     [lifecycle]  answer_timeout_s, ramp_s, stand_up_s, d_z_m
-    [safety]     fall_tilt_rad, silent_fault_cycles, imu_silent_fault_cycles
+    [safety]     fall_tilt_rad, silent_fault_commands, silent_fault_ms, stall_fault_ms,
+                 imu_silent_fault_cycles, imu_silent_fault_ms
     [commands]   source, scenario, max_rate_hz, vx/vy/yaw_rate limits, d_z range
     [telemetry]  listen, connect, key_prefix, queue_size
 
@@ -129,8 +130,13 @@ SECTIONS: dict[str, dict[str, Field]] = {
     },
     "safety": {
         "fall_tilt_rad": Field("float", 0.5, 0.05, 1.5),
-        "silent_fault_cycles": Field("int", 3, 1, 10_000),
+        # a servo is silent after this many commands unanswered over at least this long
+        "silent_fault_commands": Field("int", 5, 1, 10_000),
+        "silent_fault_ms": Field("float", 20.0, 0.0, 10_000.0),
+        # every servo of a bus silent at once (a stall) this long is a fault: the servo watchdog
+        "stall_fault_ms": Field("float", 100.0, 1.0, 10_000.0),
         "imu_silent_fault_cycles": Field("int", 5, 1, 10_000),
+        "imu_silent_fault_ms": Field("float", 20.0, 0.0, 10_000.0),
     },
     "commands": {
         "source": Field("str", "zenoh", choices=("zenoh", "scenario")),

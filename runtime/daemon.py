@@ -67,6 +67,18 @@ COMMAND_CHANNEL_CAPACITY = 256  # commands between two cycles, at most (more wai
 TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 
 
+def warm_up_numerics() -> None:
+    """The first BLAS/LAPACK call of a process maps OpenBLAS's buffers (32 MiB: 8192 page
+    faults at once under ``mlockall(MCL_FUTURE)``, 15-23 ms measured in the first operating
+    cycle): made here, before the memory is locked."""
+    a = np.eye(3) + 0.1
+    b = a @ a
+    np.linalg.solve(a, b)
+    np.linalg.cholesky(a @ a.T)
+    np.linalg.lstsq(np.ones((6, 3)), np.ones(6), rcond=None)
+    np.linalg.svd(a)
+
+
 class DaemonFault(Exception):
     """A fault: the walk ends in the safe state."""
 
@@ -167,6 +179,10 @@ class Daemon:
         self.command = update.apply(self.command)
         return True
 
+    def _cycle_due_ns(self) -> int:
+        """When the current cycle was due (the clock's deadline it woke for)."""
+        return self.clock.deadline_ns
+
     def request_stop(self, signum: int, frame: FrameType | None = None) -> None:
         self.stop_reason = self.stop_reason or signal.Signals(signum).name
 
@@ -215,13 +231,19 @@ class Daemon:
             self.event("warning", "realtime", warning)
         self.event("info", "lifecycle", f"minihumanoid {__version__} daemon up: {status.describe()}")
         self._buses = {bus: open_bus(bus, config.buses[bus]) for bus in self.table.bus_names}
+        safety = config["safety"]
         policy = BusPolicy(
-            silent_fault_cycles=config["safety"]["silent_fault_cycles"],
-            imu_silent_fault_cycles=config["safety"]["imu_silent_fault_cycles"],
+            silent_fault_commands=safety["silent_fault_commands"],
+            silent_fault_s=safety["silent_fault_ms"] * 1e-3,
+            stall_fault_s=safety["stall_fault_ms"] * 1e-3,
+            imu_silent_fault_cycles=safety["imu_silent_fault_cycles"],
+            imu_silent_fault_s=safety["imu_silent_fault_ms"] * 1e-3,
         )
         self.driver = RobotDriver(self.table, self._buses, policy)
         deadline_s = config["loop"]["reply_deadline_us"] * 1e-6
-        self.io = CanRobot(self.driver, self.robot, self.dt_s, reply_deadline_s=deadline_s)
+        self.io = CanRobot(
+            self.driver, self.robot, self.dt_s, reply_deadline_s=deadline_s, cycle_start_ns=self._cycle_due_ns
+        )
 
     def configure(self) -> None:
         """Every servo answers (a DISABLE each period: safe whatever state they are in)."""
@@ -323,6 +345,13 @@ class Daemon:
             if record.fault is not None:
                 raise DaemonFault(record.fault)
             self._check_faults()
+            for stall in self.driver.stalls_over():  # rare: every servo of a bus silent at once
+                self.event(
+                    "warning",
+                    "stall",
+                    f"bus {stall.bus}: no servo answered for {stall.length_s * 1e3:.0f} ms, then all "
+                    "answered again (a stall of the bus or of the robot side, not a servo fault)",
+                )
             for message in detector.events(record):
                 self.publish(message)
             timing = Timing(
@@ -363,9 +392,8 @@ class Daemon:
     def safe_stop(self, reason: str) -> str:
         """Gains ramped out to damping, then DISABLE; says how many servos confirm."""
         ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
-        damp_and_disable(self.io, ramp, self.clock.wait)
+        confirmed = damp_and_disable(self.io, ramp, self.clock.wait)
         self.enabled = False
-        confirmed = self.driver.confirmed_disabled()
         return (
             f"{reason}: gains ramped out to damping over {ramp} cycles, servos disabled "
             f"({confirmed} of {self.driver.n_joints} confirm disabled)"
@@ -377,15 +405,17 @@ class Daemon:
         # a thread waiting for the GIL waits up to the switch interval (5 ms by default): the
         # loop waking from its sleep must not wait behind the publisher thread that long
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        gc.collect()
-        gc.freeze()  # everything built so far is never scanned again
-        gc.disable()
         try:
-            self.open()
+            # built before the memory is locked and the servos enabled: every first-use cost
+            # (BLAS buffers, compiled functions, allocations) paid before the first period
+            warm_up_numerics()
             d_z = self.config["lifecycle"]["d_z_m"]
             q_stance = stance_configuration(self.robot, d_z)
-            # built before the servos are enabled: nothing slow between two periods later on
             controller = Controller(self.robot, controller_config_from(self.config), q_stance)
+            gc.collect()
+            gc.freeze()  # everything built so far is never scanned again
+            gc.disable()
+            self.open()
             self.configure()
             if self.stop_reason:
                 raise DaemonFault(f"{self.stop_reason} before enable")

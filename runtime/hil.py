@@ -16,6 +16,7 @@ import gc
 import logging
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +39,22 @@ RELEASE_AFTER_S = 0.2  # full gains this long before the gantry lets go
 # simulation slows down (counted as skipped) rather than take the CPU from the loop under test
 CATCH_UP_STEPS = 5
 GC_EVERY_STEPS = 1000  # young-generation collection, in a step's slack
+STALL_S = 0.01  # a physics step this late: the simulator itself was stopped (descheduled, throttled)
+# the cgroup's CPU throttling counters (v2, then v1): a starved simulator says so
+CPU_STAT_FILES = ("/sys/fs/cgroup/cpu.stat", "/sys/fs/cgroup/cpu/cpu.stat", "/sys/fs/cgroup/cpu,cpuacct/cpu.stat")
+
+
+def cgroup_throttled() -> int | None:
+    """How often this machine's cgroup was throttled (``nr_throttled``), None if unknown."""
+    for name in CPU_STAT_FILES:
+        try:
+            for line in Path(name).read_text().splitlines():
+                key, _, value = line.partition(" ")
+                if key == "nr_throttled":
+                    return int(value)
+        except (OSError, ValueError):
+            continue
+    return None
 
 
 @dataclass
@@ -50,6 +67,10 @@ class HilStatus:
     max_lateness_us: float = 0.0
     watchdog_after_s: float | None = None  # every servo at zero gains, this long after the last command
     disabled_servos: int = 0  # at the end
+    cpu_share: float = 0.0  # CPU time of this process over the wall-clock time it ran
+    cpu_us_per_cycle: float = 0.0  # the same per control period
+    stalls: int = 0  # physics steps STALL_S or more late: the simulator itself was stopped
+    throttled: int | None = None  # the cgroup's CPU throttling while it ran (None: unknown)
 
     def describe(self) -> str:
         released = (
@@ -62,10 +83,13 @@ class HilStatus:
             else f"watchdog: every servo at zero gains {self.watchdog_after_s * 1e3:.0f} ms after the last "
             "command"
         )
+        throttled = "unknown" if self.throttled is None else str(self.throttled)
         return (
             f"hil: {self.sim_s:.1f} s simulated, {released}, {fell}; {self.late_steps} late steps, "
             f"max lateness {self.max_lateness_us:.0f} us, {self.skipped_ms} ms skipped; {watchdog}; "
-            f"{self.disabled_servos} servos disabled"
+            f"{self.disabled_servos} servos disabled; CPU {self.cpu_share:.0%} of a core "
+            f"({self.cpu_us_per_cycle:.0f} us a control period), {self.stalls} stalls of its own "
+            f"(>= {STALL_S * 1e3:.0f} ms), cgroup throttled {throttled} times"
         )
 
 
@@ -92,6 +116,7 @@ class HardwareInTheLoop:
         )
         self.sim.physics.hold_base(True)
         self.imu_every = max(1, int(round(1.0 / (config.rate_hz * PHYSICS_STEP_S))))
+        self.control_period_s = 1.0 / config.rate_hz
         self.full_kp = np.array([a.kp for a in self.table.actuators]) * 0.95
         self.fall_tilt_rad = config["safety"]["fall_tilt_rad"]
         self.status = HilStatus()
@@ -138,6 +163,7 @@ class HardwareInTheLoop:
         gc.collect()
         gc.freeze()  # as in the daemon: no full collection in the middle of a physics step
         gc.disable()
+        cpu0, wall0, throttled0 = time.process_time(), time.monotonic(), cgroup_throttled()
         try:
             while not should_stop() and (duration_s is None or self.status.sim_s < duration_s):
                 self._real_time_step(clock, k)
@@ -145,22 +171,38 @@ class HardwareInTheLoop:
                 if k % GC_EVERY_STEPS == 0 and clock.remaining_ns() > clock.period_ns // 2:
                     gc.collect(1)
                 if self.status.sim_s >= next_report:
+                    self._account_cpu(cpu0, wall0, throttled0)
                     log.info(
-                        "t=%.0f s: %d late steps, max lateness %.0f us",
+                        "t=%.0f s: %d late steps, max lateness %.0f us, %d stalls; CPU %.0f%% of a core "
+                        "(%.0f us a control period)",
                         self.status.sim_s,
                         self.status.late_steps,
                         self.status.max_lateness_us,
+                        self.status.stalls,
+                        self.status.cpu_share * 100,
+                        self.status.cpu_us_per_cycle,
                     )
                     next_report += 5.0
         finally:
             gc.enable()
+            self._account_cpu(cpu0, wall0, throttled0)
         return self.status
+
+    def _account_cpu(self, cpu0_s: float, wall0_s: float, throttled0: int | None) -> None:
+        wall_s = max(time.monotonic() - wall0_s, 1e-9)
+        self.status.cpu_share = (time.process_time() - cpu0_s) / wall_s
+        self.status.cpu_us_per_cycle = self.status.cpu_share * self.control_period_s * 1e6
+        throttled = cgroup_throttled()
+        self.status.throttled = None if throttled is None or throttled0 is None else throttled - throttled0
 
     def _real_time_step(self, clock: LoopClock, k: int) -> None:
         """Wait for the step's deadline, then take it."""
         lateness_ns = clock.wait()
         if lateness_ns > 1_000_000:  # a whole step late: count it
             self.status.late_steps += 1
+            if lateness_ns >= STALL_S * 1e9:
+                self.status.stalls += 1
+                log.warning("the simulator was stopped %.1f ms (descheduled or throttled)", lateness_ns * 1e-6)
         self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
         self.step(k)
         self.status.skipped_ms = clock.skipped

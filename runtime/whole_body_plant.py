@@ -71,7 +71,8 @@ class WholeBodyPlant:
         self.loads = bus_loads(table, rate_hz, settings)  # within budget: run_scenario checked
         self.sim = WholeBodySim(str(robot.urdf_path), table, q0, settings)
         self._host_buses = {name: open_bus(name, settings[name]) for name in table.bus_names}
-        self.driver = RobotDriver(table, self._host_buses)
+        # silence and stalls judged on the simulation's clock (the lockstep outruns the wall's)
+        self.driver = RobotDriver(table, self._host_buses, clock=lambda: self.sim.physics.t_s)
         self.io = CanRobot(self.driver, robot, self.dt_s)
         self.events: list[tuple[str, str, str]] = []  # (level, kind, message) not yet published
         self.sim.physics.hold_base(True)
@@ -134,8 +135,7 @@ class WholeBodyPlant:
     def safe_stop(self) -> str:
         """Gains ramped out to damping, then every servo disabled; says how many confirmed."""
         self._delayed = False  # the safe stop's ramp runs whole periods
-        damp_and_disable(self.io, self._cycles(self.options.ramp_s), self.advance)
-        confirmed = self.driver.confirmed_disabled()
+        confirmed = damp_and_disable(self.io, self._cycles(self.options.ramp_s), self.advance)
         return (
             f"gains ramped out to damping, servos disabled "
             f"({confirmed} of {self.driver.n_joints} confirm disabled)"

@@ -17,6 +17,7 @@ bus flooded with malformed frames, an IMU going silent.
 from __future__ import annotations
 
 import math
+import select
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -25,6 +26,8 @@ import can
 import numpy as np
 
 from minihumanoid.drivers.actuators import ActuatorTable
+from minihumanoid.drivers.echo_filter import drop_own_frames
+from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT
 from minihumanoid.drivers.imu_frame import ImuSample, encode_imu
 from minihumanoid.drivers.mit_protocol import (
     CLEAR_ERROR,
@@ -50,6 +53,20 @@ class ServoEmulation:
     watchdog_kd: float = 0.2  # Nm s/rad of damping once the watchdog has tripped
     temperature_c: float = 35.0
     flood_frames_per_cycle: int = 20
+
+
+def _bus_fds(buses: Mapping[str, can.BusABC]) -> list[int] | None:
+    """Every bus's file descriptor, or None when one has none (python-can's ``virtual``)."""
+    fds = []
+    for bus in buses.values():
+        try:
+            fd = bus.fileno()
+        except NotImplementedError:
+            return None
+        if fd < 0:
+            return None
+        fds.append(fd)
+    return fds
 
 
 class EmulatedRobot:
@@ -91,7 +108,9 @@ class EmulatedRobot:
         self.zero_offset = np.zeros(n)  # set by SET_ZERO
         self.last_command_s = np.full(n, -math.inf)
         self.watchdog_tripped = np.zeros(n, dtype=bool)
-        self._pending: deque[tuple[float, int, np.ndarray]] = deque()  # (apply at, joint, p v kp kd t)
+        # commands in flight, a batch per receive: (apply at, joints, their p v kp kd t rows)
+        self._pending: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
+        self._targets = (self.p_target, self.v_target, self.kp, self.kd, self.t_ff)
         self.frames_received = 0
         self.torque_nm = np.zeros(n)
         self._oldest_command_s = -math.inf  # min(last_command_s): the watchdog checks one number
@@ -105,6 +124,23 @@ class EmulatedRobot:
         self._imu_sequence = 0
         self._previous_base_velocity: np.ndarray | None = None
         self._imu_bus = self.buses[table.imu.bus] if table.imu is not None else None
+        self._reply_messages = [
+            can.Message(arbitration_id=a.master_id, is_extended_id=False, dlc=8) for a in actuators
+        ]
+        self._reply_buses = [self.buses[a.bus] for a in actuators]
+        base_id = table.imu.base_id if table.imu is not None else 0
+        self._imu_messages = [
+            can.Message(arbitration_id=base_id + i, is_extended_id=False, dlc=8) for i in range(IMU_FRAME_COUNT)
+        ]
+        # what this robot sends (replies, IMU, flood frames) echoed back on udp_multicast:
+        # dropped in the kernel, and a step with nothing to read costs one select()
+        for bus_name, bus in self.buses.items():
+            own = {a.master_id for a in actuators if a.bus == bus_name}
+            own |= {0x7F0 - k for k in range(1, self.emulation.flood_frames_per_cycle, 2)}
+            if table.imu is not None and table.imu.bus == bus_name:
+                own |= set(range(table.imu.base_id, table.imu.base_id + IMU_FRAME_COUNT))
+            drop_own_frames(bus, own)
+        self._fds = _bus_fds(self.buses)
 
     # ---- fault injection --------------------------------------------------------------
     def inject(self, fault: InjectedFault) -> None:
@@ -137,7 +173,11 @@ class EmulatedRobot:
         theta = omega = None  # read only when a frame needs an answer
         answered: list[int] = []
         commanded: list[int] = []
-        for bus_name, bus in self.buses.items():
+        buses = self.buses.items()
+        if self._fds is not None:  # only the buses with something to read
+            ready = set(select.select(self._fds, [], [], 0.0)[0])
+            buses = [(name, bus) for (name, bus), fd in zip(self.buses.items(), self._fds, strict=True) if fd in ready]
+        for bus_name, bus in buses:
             while (message := bus.recv(0.0)) is not None:
                 joint = self._joint_of.get((bus_name, message.arbitration_id))
                 if joint is None or message.dlc != 8 or message.is_extended_id:
@@ -158,8 +198,8 @@ class EmulatedRobot:
                 answered.append(joint)
         if commanded:
             values = np.array(decode_command_fields(self._command_rows, self.ranges))
-            for joint in commanded:  # (a servo commanded twice in one step takes the last)
-                self._pending.append((now + self.emulation.command_latency_s, joint, values[:, joint]))
+            joints = np.array(commanded)  # (a servo commanded twice in one step takes the last)
+            self._pending.append((now + self.emulation.command_latency_s, joints, values[:, joints]))
         if answered:
             self._oldest_command_s = float(self.last_command_s.min())
             self._reply(np.array(answered), theta, omega)
@@ -187,10 +227,10 @@ class EmulatedRobot:
             self._servo_nibble, state, theta, omega, self.torque_nm, temperature, temperature, self.ranges
         )
         data = frames.tobytes()
-        for joint in joints:
-            message = can.Message(arbitration_id=int(self._master_id[joint]), is_extended_id=False, dlc=8)
+        for joint in joints.tolist():
+            message = self._reply_messages[joint]  # python-can encodes it within send: reusable
             message.data = data[8 * joint : 8 * joint + 8]  # bytes: the virtual bus copies them cheaply
-            self.buses[self._bus_of[joint]].send(message)
+            self._reply_buses[joint].send(message)
 
     def _flood(self, bus: can.BusABC) -> None:
         """Frames a host must reject: wrong DLC on a master id, ids nobody owns."""
@@ -224,8 +264,9 @@ class EmulatedRobot:
             status=0,
         )
         self._imu_sequence = (self._imu_sequence + 1) & 0xFF
-        for can_id, data in encode_imu(sample, self.table.imu.base_id):
-            self._imu_bus.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=data))
+        for message, (_, data) in zip(self._imu_messages, encode_imu(sample, self.table.imu.base_id), strict=True):
+            message.data = data
+            self._imu_bus.send(message)
 
     # ---- physics side ------------------------------------------------------------------
     def _encoder(self) -> tuple[np.ndarray, np.ndarray]:
@@ -257,15 +298,10 @@ class EmulatedRobot:
         for _ in range(steps):
             now = self.physics.t_s
             while self._pending and self._pending[0][0] <= now:
-                _, joint, values = self._pending.popleft()
-                (
-                    self.p_target[joint],
-                    self.v_target[joint],
-                    self.kp[joint],
-                    self.kd[joint],
-                    self.t_ff[joint],
-                ) = values
-                self.watchdog_tripped[joint] = False
+                _, joints, values = self._pending.popleft()
+                for target, row in zip(self._targets, values, strict=True):
+                    target[joints] = row  # repeated joints: numpy keeps the last
+                self.watchdog_tripped[joints] = False
             if now - self._oldest_command_s > self.emulation.watchdog_s:  # some servo's has run out
                 self._trip_watchdogs(now)
             theta, omega = self._encoder()

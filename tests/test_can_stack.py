@@ -91,15 +91,28 @@ class _Servos:
         self.bus.send(can.Message(arbitration_id=a.master_id, is_extended_id=False, data=data[:dlc]))
 
 
-def _servo_bus(table, policy=None):
+class _Clock:
+    """The buses' time, advanced by the test: one period per ``_cycle``."""
+
+    def __init__(self) -> None:
+        self.t_s = 100.0
+
+    def __call__(self) -> float:
+        return self.t_s
+
+
+def _servo_bus(table, policy=None, clock=None):
     host_end, servo_end = _pair()
     actuators = table.on_bus("left_leg")[:2]
-    host = ServoBus("left_leg", host_end, actuators, policy=policy or BusPolicy(silent_fault_cycles=3))
+    policy = policy or BusPolicy(silent_fault_commands=3)
+    host = ServoBus("left_leg", host_end, actuators, policy=policy, clock=clock or _Clock())
     return host, _Servos(servo_end, actuators)
 
 
-def _cycle(host: ServoBus, p=(0.0, 0.0)) -> None:
+def _cycle(host: ServoBus, p=(0.0, 0.0), period_s: float = 0.004) -> None:
     n = len(host.actuators)
+    if isinstance(host.clock, _Clock):
+        host.clock.t_s += period_s
     host.send_commands(np.array(p), np.zeros(n), np.full(n, 10.0), np.full(n, 0.5), np.zeros(n))
 
 
@@ -149,7 +162,7 @@ def test_silent_servo_and_error_code_are_latched_faults(table):
             assert all("silent" not in f for f in host.faults)
     assert host.faults == [
         "servo left_hip_yaw (bus left_leg, id 1) reports error 0xA (over_current)",
-        "servo left_hip_roll (bus left_leg, id 2) silent for 3 cycles",
+        "servo left_hip_roll (bus left_leg, id 2) silent: no reply to 3 commands over 8 ms",
     ]
     for _ in range(3):  # answering again clears nothing
         _cycle(host)
@@ -158,6 +171,74 @@ def test_silent_servo_and_error_code_are_latched_faults(table):
         servos.reply(1)
         host.collect(None)
     assert len(host.faults) == 2
+
+
+def test_silence_takes_commands_sent_and_time_and_a_late_reply_is_an_answer(table):
+    """A servo is silent after N commands unanswered over T; a late reply resets it; a
+    loop that stalls (sends nothing) makes no servo silent."""
+    policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.02)
+    host, servos = _servo_bus(table, policy)
+    for cycle in range(12):  # servo 1 answers every command, always after the deadline
+        _cycle(host)
+        servos.commands()
+        servos.reply(0)
+        host.collect(None)
+        servos.reply(1)  # late: drained (and counted late) before the next send
+    assert host.faults == [] and host.late[1] == 11 and host.missing[1] == 12
+    # each late reply is the servo's newest state: taken as data by the next cycle
+    _cycle(host)
+    servos.commands()
+    servos.reply(0)
+    host.collect(None)
+    assert host.fresh.tolist() == [True, True] and host.position_rad[1] == pytest.approx(0.1, abs=4e-4)
+    servos.reply(1)
+    # a loop stall: nothing sent for 200 ms, then the next command answered at once
+    host.clock.t_s += 0.2
+    _cycle(host)
+    servos.commands()
+    servos.reply(0)
+    servos.reply(1)
+    host.collect(None)
+    assert host.faults == []
+    # unanswered commands: three are not silence before the first of them is 20 ms old
+    for cycle in range(6):
+        _cycle(host)
+        servos.commands()
+        servos.reply(0)
+        host.collect(None)
+        assert (host.faults == []) == (cycle < 5), cycle  # the 6th is sent 20 ms after the 1st
+    assert host.faults == ["servo left_hip_roll (bus left_leg, id 2) silent: no reply to 6 commands over 20 ms"]
+
+
+def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(table):
+    policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.01, stall_fault_s=0.1)
+    host, servos = _servo_bus(table, policy)
+    _cycle(host)
+    servos.commands()
+    servos.reply(0)
+    servos.reply(1)
+    host.collect(None)
+    for cycle in range(13):  # nobody answers for 13 periods (52 ms): a simulator descheduled
+        _cycle(host)
+        servos.commands()
+        host.collect(None)
+        assert host.faults == [], cycle
+    assert host.stall is not None and host.stall.started_s == pytest.approx(100.008)
+    _cycle(host)
+    servos.commands()
+    servos.reply(0)
+    servos.reply(1)
+    host.collect(None)
+    assert host.faults == [] and host.stall is None
+    assert [round(s.length_s * 1e3) for s in host.stalls_over] == [52]
+    assert host.counters.stalls == 1 and host.counters.longest_stall_ms == pytest.approx(52.0)
+    for cycle in range(26):  # 104 ms: beyond the servos' watchdog, a fault that says what it is
+        _cycle(host)
+        servos.commands()
+        host.collect(None)
+    assert host.faults == [
+        "bus left_leg stalled: no servo answered for 100 ms (26 commands; the bus or the robot side stopped)"
+    ]
 
 
 def test_a_malformed_flood_becomes_a_fault(table):
@@ -191,13 +272,15 @@ def test_the_robot_wide_pass_counts_each_problem_on_its_own_bus_and_servo(table)
     """RobotDriver decodes and checks all buses in one pass: a bad reply, a silence and
     the joint states must still land on the right bus, servo and joint."""
     ends = {name: _pair(name) for name in table.bus_names}
-    policy = BusPolicy(silent_fault_cycles=2, imu_silent_fault_cycles=2)
-    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()}, policy)
+    policy = BusPolicy(silent_fault_commands=2, imu_silent_fault_cycles=2)
+    clock = _Clock()
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()}, policy, clock=clock)
     servos = {name: _Servos(pair[1], table.on_bus(name)) for name, pair in ends.items()}
     n = len(table.actuators)
     q_joint = np.linspace(-0.3, 0.3, n)
     bad_bus, silent_bus = table.bus_names[1], table.bus_names[-1]
     for _ in range(2):
+        clock.t_s += 0.004
         driver.send_targets(q_joint, np.zeros(n), driver.kp, driver.kd, np.zeros(n))
         for name, end in servos.items():
             assert len(end.commands()) == len(end.actuators)
@@ -216,8 +299,11 @@ def test_the_robot_wide_pass_counts_each_problem_on_its_own_bus_and_servo(table)
         table.imu.bus == silent_bus
     )  # nobody sends IMU frames here: that bus's own fault, after its servos'
     assert driver.faults == [  # a reply not believed is no reply: that servo is silent too
-        *(f"servo {a.joint} (bus {a.bus}, id {a.servo_id}) silent for 2 cycles" for a in (bad, silent)),
-        f"IMU (bus {silent_bus}) silent for 2 cycles",
+        *(
+            f"servo {a.joint} (bus {a.bus}, id {a.servo_id}) silent: no reply to 2 commands over 4 ms"
+            for a in (bad, silent)
+        ),
+        f"IMU (bus {silent_bus}) silent for 2 cycles (8 ms)",
     ]
     assert by_name[silent_bus].counters.missing == 2 and by_name[silent_bus].missing[0] == 2
     q, _, _ = driver.joint_state()
