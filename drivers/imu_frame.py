@@ -51,6 +51,7 @@ STATUS_SENSOR_ERROR = 0x02  # the sensor reports a fault: do not trust the sampl
 QUATERNION_TOLERANCE = 1e-4
 _MAX_ID = 0x7FF
 _SCALES = (QUATERNION_LSB, ANGULAR_RATE_LSB_RAD_S, ACCELERATION_LSB_M_S2)
+_SCALE_PER_VALUE = np.repeat(_SCALES, 3)  # x y z of the quaternion, rate, acceleration
 _INT16_X3 = struct.Struct(">3h")
 _FIELD_NAMES = ("orientation", "angular rate", "acceleration")
 
@@ -129,24 +130,26 @@ def encode_imu(sample: ImuSample, base_id: int) -> list[tuple[int, bytes]]:
     """The three frames of a sample, as (arbitration id, 8 bytes), in id order.
 
     The quaternion is normalised and flipped to w >= 0; values beyond the int16 range are
-    clamped and the saturated bit set. ValueError for a zero quaternion or a bad base id.
+    clamped and the saturated bit set. ValueError for a zero quaternion, a non-finite
+    value or a bad base id. One numpy pass over the nine carried values (a simulated IMU
+    encodes a sample every control period).
     """
     _check_base_id(base_id)
     q = sample.orientation_xyzw
-    norm = float(np.linalg.norm(q))
-    if norm < 1e-6:
+    norm = math.hypot(*q.tolist())
+    if not norm >= 1e-6:  # (NaN too)
         raise ValueError(f"orientation_xyzw must be a unit quaternion, got {q.tolist()}")
-    q = q / norm if q[3] >= 0.0 else -q / norm
-    status = sample.status
-    frames = []
-    for i, values in enumerate((q[:3], sample.angular_rate_rad_s, sample.acceleration_m_s2)):
-        counts = np.rint(values / _SCALES[i])
-        clamped = np.clip(counts, -32768, 32767)
-        if (clamped != counts).any():
-            status |= STATUS_SATURATED
-        frames.append(clamped.astype(">i2").tobytes())
-    tail = bytes([sample.sequence, status])
-    return [(base_id + i, payload + tail) for i, payload in enumerate(frames)]
+    values = np.concatenate(
+        (q[:3] * ((1.0 if q[3] >= 0.0 else -1.0) / norm), sample.angular_rate_rad_s, sample.acceleration_m_s2)
+    )
+    if not np.isfinite(values).all():
+        raise ValueError(f"IMU sample must be finite, got {values.tolist()}")
+    counts = np.rint(values / _SCALE_PER_VALUE)
+    clamped = np.minimum(np.maximum(counts, -32768.0), 32767.0)
+    status = sample.status | (STATUS_SATURATED if (clamped != counts).any() else 0)
+    payload = clamped.astype(">i2").tobytes()
+    tail = bytes((sample.sequence, status))
+    return [(base_id + i, payload[6 * i : 6 * i + 6] + tail) for i in range(IMU_FRAME_COUNT)]
 
 
 def _frame_dict(frames: dict[int, bytes] | Iterable[tuple[int, bytes]]) -> dict[int, bytes]:

@@ -427,9 +427,8 @@ class ServoBus:
                 and silent_s >= policy.imu_silent_fault_s
             ):
                 self._imu_faulted = True
-                self.faults.append(
-                    f"IMU (bus {self.name}) silent for {self.imu_silent_cycles} cycles ({silent_s * 1e3:.0f} ms)"
-                )
+                cycles, ms = self.imu_silent_cycles, silent_s * 1e3
+                self.faults.append(f"IMU (bus {self.name}) silent for {cycles} cycles ({ms:.0f} ms)")
         if self._malformed_this_cycle > policy.flood_frames_per_cycle:
             self._flood_cycles += 1
         else:

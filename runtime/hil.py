@@ -41,7 +41,11 @@ CATCH_UP_STEPS = 5
 GC_EVERY_STEPS = 1000  # young-generation collection, in a step's slack
 STALL_S = 0.01  # a physics step this late: the simulator itself was stopped (descheduled, throttled)
 # the cgroup's CPU throttling counters (v2, then v1): a starved simulator says so
-CPU_STAT_FILES = ("/sys/fs/cgroup/cpu.stat", "/sys/fs/cgroup/cpu/cpu.stat", "/sys/fs/cgroup/cpu,cpuacct/cpu.stat")
+CPU_STAT_FILES = (
+    "/sys/fs/cgroup/cpu.stat",
+    "/sys/fs/cgroup/cpu/cpu.stat",
+    "/sys/fs/cgroup/cpu,cpuacct/cpu.stat",
+)
 
 
 def cgroup_throttled() -> int | None:
@@ -197,12 +201,15 @@ class HardwareInTheLoop:
 
     def _real_time_step(self, clock: LoopClock, k: int) -> None:
         """Wait for the step's deadline, then take it."""
-        lateness_ns = clock.wait()
+        # between steps the servos answer each frame as it comes, as real ones do
+        lateness_ns = clock.wait(self.sim.robot.serve)
         if lateness_ns > 1_000_000:  # a whole step late: count it
             self.status.late_steps += 1
             if lateness_ns >= STALL_S * 1e9:
                 self.status.stalls += 1
-                log.warning("the simulator was stopped %.1f ms (descheduled or throttled)", lateness_ns * 1e-6)
+                log.warning(
+                    "the simulator was stopped %.1f ms (descheduled or throttled)", lateness_ns * 1e-6
+                )
         self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
         self.step(k)
         self.status.skipped_ms = clock.skipped

@@ -11,7 +11,7 @@ phase, with percentiles on demand.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,12 +35,18 @@ class LoopClock:
         self.deadline_ns = time.monotonic_ns()
         self.consecutive_overruns = 0
 
-    def wait(self) -> int:
-        """Sleep until the next deadline; returns the lateness of the wake-up in ns."""
+    def wait(self, idle: Callable[[float], None] | None = None) -> int:
+        """Sleep until the next deadline; returns the lateness of the wake-up in ns.
+        ``idle(timeout_s)``, when given, is called instead of sleeping until the deadline
+        has come: it waits for something to do (at most ``timeout_s``) and does it."""
         self.deadline_ns += self.period_ns
         now = time.monotonic_ns()
         if now < self.deadline_ns:
-            time.sleep((self.deadline_ns - now) * 1e-9)
+            if idle is None:
+                time.sleep((self.deadline_ns - now) * 1e-9)
+            else:
+                while (left_ns := self.deadline_ns - time.monotonic_ns()) > 0:
+                    idle(left_ns * 1e-9)
             self.consecutive_overruns = 0
         else:  # the last cycle ran past this deadline
             self.overruns += 1

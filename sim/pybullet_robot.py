@@ -183,7 +183,11 @@ class PyBulletRobot:
     def step(self, torque_nm: np.ndarray) -> None:
         """Apply joint torques for one physics step."""
         pb.setJointMotorControlArray(  # a list: pybullet reads a numpy array item by item
-            self.body, self.joint_ids, pb.TORQUE_CONTROL, forces=torque_nm.tolist(), physicsClientId=self.client
+            self.body,
+            self.joint_ids,
+            pb.TORQUE_CONTROL,
+            forces=torque_nm.tolist(),
+            physicsClientId=self.client,
         )
         pb.stepSimulation(physicsClientId=self.client)
         self.t_s += self.params.time_step_s

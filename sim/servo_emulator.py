@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import select
+import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -27,8 +28,7 @@ import numpy as np
 
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.echo_filter import drop_own_frames
-from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT
-from minihumanoid.drivers.imu_frame import ImuSample, encode_imu
+from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT, ImuSample, encode_imu
 from minihumanoid.drivers.mit_protocol import (
     CLEAR_ERROR,
     DISABLE,
@@ -96,6 +96,7 @@ class EmulatedRobot:
         self.direction = np.array([a.direction for a in actuators], dtype=float)
         self.offset_rad = np.array([a.offset_rad for a in actuators])
         self.torque_limit_nm = np.array([a.torque_limit_nm for a in actuators])
+        self._negative_torque_limit_nm = -self.torque_limit_nm
         self.encoder_step_rad = 2.0 * math.pi / self.emulation.encoder_counts_per_rev
 
         # servo state (servo frame)
@@ -130,7 +131,8 @@ class EmulatedRobot:
         self._reply_buses = [self.buses[a.bus] for a in actuators]
         base_id = table.imu.base_id if table.imu is not None else 0
         self._imu_messages = [
-            can.Message(arbitration_id=base_id + i, is_extended_id=False, dlc=8) for i in range(IMU_FRAME_COUNT)
+            can.Message(arbitration_id=base_id + i, is_extended_id=False, dlc=8)
+            for i in range(IMU_FRAME_COUNT)
         ]
         # what this robot sends (replies, IMU, flood frames) echoed back on udp_multicast:
         # dropped in the kernel, and a step with nothing to read costs one select()
@@ -176,7 +178,11 @@ class EmulatedRobot:
         buses = self.buses.items()
         if self._fds is not None:  # only the buses with something to read
             ready = set(select.select(self._fds, [], [], 0.0)[0])
-            buses = [(name, bus) for (name, bus), fd in zip(self.buses.items(), self._fds, strict=True) if fd in ready]
+            buses = [
+                (name, bus)
+                for (name, bus), fd in zip(self.buses.items(), self._fds, strict=True)
+                if fd in ready
+            ]
         for bus_name, bus in buses:
             while (message := bus.recv(0.0)) is not None:
                 joint = self._joint_of.get((bus_name, message.arbitration_id))
@@ -205,6 +211,15 @@ class EmulatedRobot:
             self._reply(np.array(answered), theta, omega)
         for bus_name in self._flooding:
             self._flood(self.buses[bus_name])
+
+    def serve(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for a frame on any bus and handle what has come (a
+        servo answers within its own processing time, not at the next physics step).
+        Without file descriptors (python-can ``virtual``), sleep."""
+        if self._fds is None:
+            time.sleep(timeout_s)
+        elif select.select(self._fds, [], [], timeout_s)[0]:
+            self.receive()
 
     def _special(self, joint: int, data: bytes, theta: np.ndarray) -> None:
         if data == ENABLE and self.state[joint] == STATE_DISABLED:
@@ -256,15 +271,14 @@ class EmulatedRobot:
         acceleration = np.zeros(3) if previous is None else (linear - previous) / dt
         self._previous_base_velocity = linear
         gravity = np.array([0.0, 0.0, -self.physics.params.gravity_m_s2])
-        sample = ImuSample(
-            orientation_xyzw=orientation,
-            angular_rate_rad_s=rotation.T @ angular,
-            acceleration_m_s2=rotation.T @ (acceleration - gravity),
-            sequence=self._imu_sequence,
-            status=0,
+        # unchecked: encode_imu refuses a non-finite value (PyBullet's, if it ever blew up)
+        sample = ImuSample.decoded(
+            orientation, rotation.T @ angular, rotation.T @ (acceleration - gravity), self._imu_sequence, 0
         )
         self._imu_sequence = (self._imu_sequence + 1) & 0xFF
-        for message, (_, data) in zip(self._imu_messages, encode_imu(sample, self.table.imu.base_id), strict=True):
+        for message, (_, data) in zip(
+            self._imu_messages, encode_imu(sample, self.table.imu.base_id), strict=True
+        ):
             message.data = data
             self._imu_bus.send(message)
 
@@ -308,7 +322,8 @@ class EmulatedRobot:
             torque = self.kp * (self.p_target - theta)
             torque += self.kd * (self.v_target - omega)
             torque += self.t_ff
-            np.clip(torque, -self.torque_limit_nm, self.torque_limit_nm, out=torque)
+            np.minimum(torque, self.torque_limit_nm, out=torque)  # (np.clip costs 4x as much)
+            np.maximum(torque, self._negative_torque_limit_nm, out=torque)
             active = (self.state == STATE_ENABLED) & (self.forced_state < 0)
             np.copyto(torque, 0.0, where=~active)  # disabled or in error: no torque at all
             self.torque_nm = torque

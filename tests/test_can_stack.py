@@ -178,7 +178,7 @@ def test_silence_takes_commands_sent_and_time_and_a_late_reply_is_an_answer(tabl
     loop that stalls (sends nothing) makes no servo silent."""
     policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.02)
     host, servos = _servo_bus(table, policy)
-    for cycle in range(12):  # servo 1 answers every command, always after the deadline
+    for _ in range(12):  # servo 1 answers every command, always after the deadline
         _cycle(host)
         servos.commands()
         servos.reply(0)
@@ -207,7 +207,9 @@ def test_silence_takes_commands_sent_and_time_and_a_late_reply_is_an_answer(tabl
         servos.reply(0)
         host.collect(None)
         assert (host.faults == []) == (cycle < 5), cycle  # the 6th is sent 20 ms after the 1st
-    assert host.faults == ["servo left_hip_roll (bus left_leg, id 2) silent: no reply to 6 commands over 20 ms"]
+    assert host.faults == [
+        "servo left_hip_roll (bus left_leg, id 2) silent: no reply to 6 commands over 20 ms"
+    ]
 
 
 def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(table):
@@ -232,7 +234,7 @@ def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(tabl
     assert host.faults == [] and host.stall is None
     assert [round(s.length_s * 1e3) for s in host.stalls_over] == [52]
     assert host.counters.stalls == 1 and host.counters.longest_stall_ms == pytest.approx(52.0)
-    for cycle in range(26):  # 104 ms: beyond the servos' watchdog, a fault that says what it is
+    for _ in range(26):  # 104 ms: beyond the servos' watchdog, a fault that says what it is
         _cycle(host)
         servos.commands()
         host.collect(None)

@@ -280,12 +280,18 @@ def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disabl
     run = result["processes"]["run"]
     assert run["rc"] == 1, run["stderr"][-2000:]
     rec = read_recording(only_file(rec_dir))
-    assert events(rec, "fault") == ["servo left_knee (bus left_leg, id 4) silent for 10 cycles"]
-    final = events(rec, "lifecycle")[-1]
-    assert final.startswith(
-        "fault: servo left_knee (bus left_leg, id 4) silent for 10 cycles: gains ramped out"
+    (fault,) = events(rec, "fault")
+    silent = re.fullmatch(
+        r"servo left_knee \(bus left_leg, id 4\) silent: no reply to (\d+) commands over (\d+) ms", fault
     )
-    assert final.endswith("(17 of 18 confirm disabled)")
+    assert silent, fault
+    # the configured rule (10 commands over 40 ms), met within a few periods of it
+    commands, waited_ms = int(silent.group(1)), int(silent.group(2))
+    assert 10 <= commands <= 13 and 40 <= waited_ms <= 52, fault
+    assert events(rec, "stall") == []  # one servo silent is that servo's fault, not a stall
+    final = events(rec, "lifecycle")[-1]
+    assert final.startswith(f"fault: {fault}: gains ramped out"), final
+    assert final.endswith("(17 of 18 confirm disabled)"), final
     assert "17 servos disabled" in result["processes"]["hil"]["stdout"]
 
 

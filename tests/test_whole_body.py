@@ -92,7 +92,11 @@ def test_standing_whole_body_estimate_matches_ground_truth(stand_scenario, tmp_p
 @pytest.mark.parametrize(
     ("fault", "expected", "max_cycles"),
     [
-        ("servo_silent:left_knee@0.2", "servo left_knee (bus left_leg, id 4) silent: no reply to 3 commands", 5),
+        (
+            "servo_silent:left_knee@0.2",
+            "servo left_knee (bus left_leg, id 4) silent: no reply to 3 commands",
+            5,
+        ),
         ("servo_error:right_ankle_pitch@0.2", "servo right_ankle_pitch (bus right_leg, id 5) reports", 3),
         ("bus_flood:arms@0.2", "bus arms floods malformed frames", 5),
         ("imu_silent@0.2", "IMU (bus arms) silent for 5 cycles", 7),
