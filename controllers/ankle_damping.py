@@ -71,15 +71,18 @@ def desired_sole_cops(
 ) -> list[np.ndarray]:
     """Each sole's CoP: its centre shifted by the ZMP's offset from the load-weighted centre
     (so the weighted CoPs sum to the ZMP), kept inside the sole."""
-    centre = weights[0] * np.asarray(soles_xy[0]) + weights[1] * np.asarray(soles_xy[1])
-    shift = np.asarray(zmp_xy) - centre
+    # in Python floats: numpy's per-call cost on 2-vectors is many times the arithmetic
+    w_left, w_right = float(weights[0]), float(weights[1])
+    (lx, ly), (rx, ry) = (float(v) for v in soles_xy[0][:2]), (float(v) for v in soles_xy[1][:2])
+    shift_x = float(zmp_xy[0]) - (w_left * lx + w_right * rx)
+    shift_y = float(zmp_xy[1]) - (w_left * ly + w_right * ry)
+    half_x, half_y = 0.5 * margin * float(sole_size[0]), 0.5 * margin * float(sole_size[1])
     out = []
-    for xy, yaw in zip(soles_xy, yaws, strict=True):
+    for (x, y), yaw in zip(((lx, ly), (rx, ry)), yaws, strict=True):
         c, s = math.cos(yaw), math.sin(yaw)
-        local = np.array([c * shift[0] + s * shift[1], -s * shift[0] + c * shift[1]])
-        half = 0.5 * margin * np.asarray(sole_size[:2])
-        local = np.clip(local, -half, half)
-        out.append(np.asarray(xy) + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1]]))
+        local_x = min(max(c * shift_x + s * shift_y, -half_x), half_x)
+        local_y = min(max(-s * shift_x + c * shift_y, -half_y), half_y)
+        out.append(np.array([x + c * local_x - s * local_y, y + s * local_x + c * local_y]))
     return out
 
 
@@ -124,4 +127,6 @@ def damping_step(
     w = np.array([weights[0], weights[0], weights[1], weights[1]])
     scale = np.array([params.gain_scale_pitch, params.gain_scale_roll] * 2)
     rate = w * scale * (tau_des - tau_meas) / params.damping_nm_s_rad - offsets / params.recovery_s
-    return np.clip(offsets + rate * dt_s, -params.limit_rad, params.limit_rad)
+    offsets = offsets + rate * dt_s
+    np.minimum(offsets, params.limit_rad, out=offsets)  # (np.clip costs several times as much)
+    return np.maximum(offsets, -params.limit_rad, out=offsets)

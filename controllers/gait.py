@@ -26,6 +26,7 @@ control cycles (durations are integer cycle counts), so it is deterministic.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -234,9 +235,11 @@ def _centre(a: Pose2, b: Pose2) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Segment:
+    """A piece of the ZMP plan: from ``start`` to ``end`` (x, y) linearly over ``duration_s``."""
+
     duration_s: float
-    start: np.ndarray
-    end: np.ndarray
+    start: tuple[float, float]
+    end: tuple[float, float]
 
 
 def _plan_step(
@@ -261,60 +264,99 @@ def _plan_step(
     return frame, target, True  # closing step: soles side by side
 
 
-def _zmp_plan(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> tuple[np.ndarray, list]:
-    """The ZMP now and the piecewise-linear ZMP segments from now on."""
-    sole = {SUPPORT_LEFT: state.left, SUPPORT_RIGHT: state.right}
+def _xy(pose: Pose2) -> tuple[float, float]:
+    return (pose.x, pose.y)
+
+
+def _zmp_plan(
+    state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float
+) -> tuple[np.ndarray, _Segment | None, tuple[_Segment, ...]]:
+    """The ZMP now, the rest of the current phase's segment, and the preview after it."""
     if state.phase == STAND:
-        return _centre(state.left, state.right), []
+        return _centre(state.left, state.right), None, ()
     progress = state.cycle_in_phase / state.cycles_in_phase
     remaining_s = (state.cycles_in_phase - state.cycle_in_phase) * dt_s
-    support = state.support
+    sole = _sole(state, state.support)
     if state.phase == CLOSE:
-        start, end = sole[support].xy, _centre(state.left, state.right)
-        now = start + (end - start) * progress
-        return now, [_Segment(remaining_s, now, end)]
-    if state.phase == SINGLE:
-        here = sole[support].xy
-        segments = [_Segment(remaining_s, here, here)]
-        pending = state.swing_target  # lands when this phase ends
+        start, end = _xy(sole), tuple(_centre(state.left, state.right).tolist())
+    elif state.phase == SINGLE:
+        start = end = _xy(sole)
     else:  # SHIFT or DOUBLE: the load moves onto sole[support]
-        start = _centre(state.left, state.right) if state.phase == SHIFT else sole[_other(support)].xy
-        end = sole[support].xy
-        now = start + (end - start) * progress
-        segments = [_Segment(remaining_s, now, end)]
-        pending = None
-    frame, closing = state.frame, state.closing
+        start = (
+            tuple(_centre(state.left, state.right).tolist())
+            if state.phase == SHIFT
+            else _xy(_sole(state, _other(state.support)))
+        )
+        end = _xy(sole)
+    now = (start[0] + (end[0] - start[0]) * progress, start[1] + (end[1] - start[1]) * progress)
+    first = _Segment(remaining_s, now, end)
+    if state.phase == CLOSE:
+        return np.array(now), first, ()
+    preview = _preview(
+        state.phase == SINGLE, state.support, state.left, state.right, state.frame, state.closing,
+        state.swing_target, cmd, params,
+    )  # fmt: skip
+    return np.array(now), first, preview
+
+
+@functools.lru_cache(maxsize=16)
+def _preview(
+    single: bool,
+    support: str,
+    left: Pose2,
+    right: Pose2,
+    frame: Pose2,
+    closing: bool,
+    swing_target: Pose2 | None,
+    cmd: GaitCommand,
+    params: GaitParams,
+) -> tuple[_Segment, ...]:
+    """The ZMP segments after the current phase's: a pure function of what stays constant
+    through a phase, so it is planned once per phase (and command), not every cycle."""
+    sole = {SUPPORT_LEFT: left, SUPPORT_RIGHT: right}
+    pending = swing_target if single else None  # single support: lands when the phase ends
+    segments: list[_Segment] = []
     for _ in range(params.preview_steps):
         if pending is None:  # a transfer has just ended
             step = _plan_step(frame, _other(support), closing, cmd, params, sole[_other(support)])
             if step is None:
-                segments.append(
-                    _Segment(
-                        params.close_s, sole[support].xy, _centre(sole[SUPPORT_LEFT], sole[SUPPORT_RIGHT])
-                    )
-                )
+                centre = _centre(sole[SUPPORT_LEFT], sole[SUPPORT_RIGHT])
+                segments.append(_Segment(params.close_s, _xy(sole[support]), tuple(centre.tolist())))
                 break
             frame, pending, closing = step
-            segments.append(_Segment(params.single_support_s, sole[support].xy, sole[support].xy))
+            segments.append(_Segment(params.single_support_s, _xy(sole[support]), _xy(sole[support])))
         swing = _other(support)  # lands on `pending` and takes the load
-        segments.append(_Segment(params.double_support_s, sole[support].xy, pending.xy))
+        segments.append(_Segment(params.double_support_s, _xy(sole[support]), _xy(pending)))
         sole[swing], support, pending = pending, swing, None
-    return segments[0].start, segments
+    return tuple(segments)
 
 
-def _dcm_now(segments: list, zeta: float) -> np.ndarray:
+def _dcm_step(xi: tuple[float, float], seg: _Segment, zeta: float) -> tuple[float, float]:
+    """One step of the backward recursion of xi over a ZMP segment."""
+    (start_x, start_y), (end_x, end_y), duration = seg.start, seg.end, seg.duration_s
+    slope_x = (end_x - start_x) / duration if duration > 0 else 0.0
+    slope_y = (end_y - start_y) / duration if duration > 0 else 0.0
+    decay = math.exp(-zeta * duration)
+    return (
+        start_x + slope_x / zeta + decay * (xi[0] - end_x - slope_x / zeta),
+        start_y + slope_y / zeta + decay * (xi[1] - end_y - slope_y / zeta),
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def _preview_dcm(preview: tuple[_Segment, ...], zeta: float) -> tuple[float, float]:
+    """xi where the preview starts, ending at rest on its last ZMP (once per phase and height)."""
+    xi = preview[-1].end
+    for seg in reversed(preview):
+        xi = _dcm_step(xi, seg, zeta)
+    return xi
+
+
+def _dcm_now(first: _Segment, preview: tuple[_Segment, ...], zeta: float) -> np.ndarray:
     """Backward recursion of xi over the ZMP segments, ending at rest on the last ZMP."""
-    # per axis in Python floats: numpy's per-call cost on 2-vectors is ~20x the arithmetic
-    xi_x, xi_y = (float(v) for v in segments[-1].end)
-    for seg in reversed(segments):
-        (start_x, start_y), (end_x, end_y) = seg.start.tolist(), seg.end.tolist()
-        duration = seg.duration_s
-        slope_x = (end_x - start_x) / duration if duration > 0 else 0.0
-        slope_y = (end_y - start_y) / duration if duration > 0 else 0.0
-        decay = math.exp(-zeta * duration)
-        xi_x = start_x + slope_x / zeta + decay * (xi_x - end_x - slope_x / zeta)
-        xi_y = start_y + slope_y / zeta + decay * (xi_y - end_y - slope_y / zeta)
-    return np.array([xi_x, xi_y])
+    # in Python floats: numpy's per-call cost on 2-vectors is ~20x the arithmetic
+    xi = _preview_dcm(preview, zeta) if preview else first.end
+    return np.array(_dcm_step(xi, first, zeta))
 
 
 def _swing_pose(start: Pose2, target: Pose2, tau: float, params: GaitParams) -> tuple[np.ndarray, float]:
@@ -363,8 +405,8 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
     low, high = params.planning_height_m
     height = desired_height(state, cmd, params, dt_s)
     zeta = pendulum_zeta(min(max(height, low), high))
-    zmp_plan, segments = _zmp_plan(state, cmd, params, dt_s)
-    xi_plan = _dcm_now(segments, zeta) if segments else zmp_plan
+    zmp_plan, first, preview = _zmp_plan(state, cmd, params, dt_s)
+    xi_plan = _dcm_now(first, preview, zeta) if first is not None else zmp_plan
     com_xy = state.com_m[:2]
     xi = state.xi_m
     if zeta != state.zeta_rad_s:  # a new height: same COM velocity, on the new pendulum

@@ -25,9 +25,12 @@ def safety_filter(
     if not np.isfinite(q_ref_joints).all():
         return SafetyResult(q_prev_cmd.copy(), clamped=False, rejected=True)
     step = robot.velocity_limit_rad_s * dt_s
-    q_cmd = np.clip(q_ref_joints, q_prev_cmd - step, q_prev_cmd + step)
-    q_cmd = np.clip(q_cmd, robot.q_lower_rad, robot.q_upper_rad)
-    return SafetyResult(q_cmd, clamped=bool(np.any(q_cmd != q_ref_joints)), rejected=False)
+    # clip to the rate window, then to the limits (np.minimum/maximum: np.clip costs 3x as much)
+    q_cmd = np.maximum(q_ref_joints, q_prev_cmd - step)
+    np.minimum(q_cmd, q_prev_cmd + step, out=q_cmd)
+    np.maximum(q_cmd, robot.q_lower_rad, out=q_cmd)
+    np.minimum(q_cmd, robot.q_upper_rad, out=q_cmd)
+    return SafetyResult(q_cmd, clamped=bool((q_cmd != q_ref_joints).any()), rejected=False)
 
 
 # The model may lead the robot by a few centimetres (VLF: ~2 mm per 6 mm of shortfall);
@@ -37,9 +40,10 @@ MODEL_DIVERGENCE_LIMIT_M = 0.25
 
 def model_divergence(model_position_m: np.ndarray, actual_position_m: np.ndarray) -> str | None:
     """A fault message when the COM-ZMP model has run away from the robot, else None."""
-    if not np.isfinite(model_position_m).all():
+    model = model_position_m.tolist()
+    if not all(map(math.isfinite, model)):
         return "COM-ZMP model state is not finite"
-    gap = float(np.linalg.norm(model_position_m - actual_position_m))
+    gap = math.dist(model, actual_position_m.tolist())
     if gap > MODEL_DIVERGENCE_LIMIT_M:
         return f"COM-ZMP model diverged: |ref p_G - p_G| = {gap:.3f} m > {MODEL_DIVERGENCE_LIMIT_M} m"
     return None

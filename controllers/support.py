@@ -7,6 +7,7 @@ double support, on the ground plane z = 0. ``nearest_point`` is eq. (10):
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -17,9 +18,10 @@ SUPPORT_LEFT, SUPPORT_RIGHT, SUPPORT_DOUBLE = "left", "right", "double"
 def sole_corners(center_xy: np.ndarray, yaw_rad: float, size_xy: tuple[float, float]) -> np.ndarray:
     """The 4 corners (4x2, counter-clockwise) of a sole rectangle on the ground."""
     half_x, half_y = size_xy[0] / 2, size_xy[1] / 2
-    local = np.array([[half_x, half_y], [-half_x, half_y], [-half_x, -half_y], [half_x, -half_y]])
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return local @ np.array([[c, s], [-s, c]]) + center_xy
+    x, y = float(center_xy[0]), float(center_xy[1])
+    local = ((half_x, half_y), (-half_x, half_y), (-half_x, -half_y), (half_x, -half_y))
+    return np.array([(lx * c - ly * s + x, lx * s + ly * c + y) for lx, ly in local])
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
@@ -52,41 +54,62 @@ def support_polygon(
     right_yaw_rad: float,
     sole_size_xy: tuple[float, float],
 ) -> np.ndarray:
-    """Counter-clockwise vertices of S for the given support phase."""
+    """Counter-clockwise vertices of S for the given support phase (read-only: the double
+    support hull is computed once for where the soles are, not every cycle)."""
     if support == SUPPORT_LEFT:
         return sole_corners(left_xy, left_yaw_rad, sole_size_xy)
     if support == SUPPORT_RIGHT:
         return sole_corners(right_xy, right_yaw_rad, sole_size_xy)
     if support == SUPPORT_DOUBLE:
-        left = sole_corners(left_xy, left_yaw_rad, sole_size_xy)
-        both = np.vstack([left, sole_corners(right_xy, right_yaw_rad, sole_size_xy)])
-        return convex_hull(both)
+        left_x, left_y = (float(v) for v in left_xy[:2])
+        right_x, right_y = (float(v) for v in right_xy[:2])
+        size = (float(sole_size_xy[0]), float(sole_size_xy[1]))
+        return _double_support_hull(
+            left_x, left_y, float(left_yaw_rad), right_x, right_y, float(right_yaw_rad), size
+        )
     raise ValueError(f"support must be 'left', 'right' or 'double', got {support!r}")
+
+
+@functools.lru_cache(maxsize=8)
+def _double_support_hull(
+    left_x: float,
+    left_y: float,
+    left_yaw_rad: float,
+    right_x: float,
+    right_y: float,
+    right_yaw_rad: float,
+    size: tuple[float, float],
+) -> np.ndarray:
+    left = sole_corners(np.array([left_x, left_y]), left_yaw_rad, size)
+    hull = convex_hull(np.vstack([left, sole_corners(np.array([right_x, right_y]), right_yaw_rad, size)]))
+    hull.setflags(write=False)
+    return hull
 
 
 def contains(polygon: np.ndarray, point: np.ndarray, tolerance: float = 1e-9) -> bool:
     """True if ``point`` lies in the convex counter-clockwise ``polygon`` (or on its border)."""
-    edges = _next_vertices(polygon) - polygon
-    rel = np.asarray(point, dtype=float)[:2] - polygon
-    return bool((edges[:, 0] * rel[:, 1] - edges[:, 1] * rel[:, 0] >= -tolerance).all())
-
-
-def _next_vertices(polygon: np.ndarray) -> np.ndarray:
-    """Each vertex's successor (np.roll(polygon, -1, axis=0), a few times cheaper)."""
-    return np.concatenate((polygon[1:], polygon[:1]))
+    # in Python floats: numpy's per-call cost on a few 2-vectors is many times the arithmetic
+    px, py = float(point[0]), float(point[1])
+    vertices = polygon.tolist()
+    for (ax, ay), (bx, by) in zip(vertices, vertices[1:] + vertices[:1], strict=True):
+        if (bx - ax) * (py - ay) - (by - ay) * (px - ax) < -tolerance:
+            return False
+    return True
 
 
 def nearest_point(polygon: np.ndarray, point: np.ndarray) -> np.ndarray:
     """Eq. (10): the point of the convex polygon nearest to ``point`` (itself if inside)."""
-    p = np.asarray(point, dtype=float)[:2]
-    if contains(polygon, p):
-        return p.copy()
-    best, best_d2 = p, np.inf
-    for a, b in zip(polygon, _next_vertices(polygon), strict=True):
-        ab = b - a
-        t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0))
-        candidate = a + t * ab
-        d2 = float(np.dot(p - candidate, p - candidate))
+    px, py = float(point[0]), float(point[1])
+    if contains(polygon, point):
+        return np.array([px, py])
+    vertices = polygon.tolist()
+    best, best_d2 = (px, py), math.inf
+    for (ax, ay), (bx, by) in zip(vertices, vertices[1:] + vertices[:1], strict=True):
+        abx, aby = bx - ax, by - ay
+        t = ((px - ax) * abx + (py - ay) * aby) / max(abx * abx + aby * aby, 1e-300)
+        t = min(max(t, 0.0), 1.0)
+        cx, cy = ax + t * abx, ay + t * aby
+        d2 = (px - cx) * (px - cx) + (py - cy) * (py - cy)
         if d2 < best_d2:
-            best, best_d2 = candidate, d2
-    return best
+            best, best_d2 = (cx, cy), d2
+    return np.array(best)

@@ -8,6 +8,7 @@ at the knee limit the COM is what gives way, never the feet.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,7 @@ def loop_ik_options(dt_s: float, acceleration_limit_rad_s2: float | None = None)
 
 
 KNEES = "knees"
+_WALK_TARGETS = (LEFT_SOLE, RIGHT_SOLE, TORSO, KNEES, COM)  # set each cycle (set_walk_targets)
 KNEE_BEND_WEIGHT = 0.05  # of the knee-bend request, beside the COM's (1, 1, 0.1)
 
 
@@ -97,6 +99,19 @@ class WholeBodyIk:
         self.data.set_posture(ARMS, np.zeros(len(arm_joint_names())))
         self.set_torso_yaw(0.0)
         self.stand(StanceTargets.standing(robot.nominal_stance_width_m))
+        # where each per-cycle target lives in the solver's target vector (the walking IK)
+        self._stage = np.empty_like(self.data.targets)
+        self._walk_slices = None
+        if walking:
+            problem = self.solver.problem
+            pose = [problem.slot(name).targets for name in (LEFT_SOLE, RIGHT_SOLE)]
+            self._walk_slices = (
+                *((slice(t.start, t.start + 3), slice(t.start + 3, t.start + 12)) for t in pose),
+                problem.slot(TORSO).targets,
+                problem.slot(KNEES).targets,
+                problem.slot(COM).targets,
+            )
+            self._walk_rows = [problem.slot(name).targets for name in _WALK_TARGETS]
 
     def stand(self, stance: StanceTargets, com_m: np.ndarray | None = None) -> None:
         """Soles flat at ``stance``, torso upright; COM target default: above the stance centre."""
@@ -127,6 +142,43 @@ class WholeBodyIk:
         [0, 1] (walking IK only). The request fades through its target, so a request that
         is off asks nothing (a knee is never below 0) and leaves every status true."""
         self.data.set_posture(KNEES, np.array([left * bend_rad, right * bend_rad]))
+
+    def set_walk_targets(
+        self,
+        left_m: np.ndarray,
+        left_yaw_rad: float,
+        right_m: np.ndarray,
+        right_yaw_rad: float,
+        torso_yaw_rad: float,
+        knee_bends: tuple[float, float],
+        bend_rad: float,
+        com_m: np.ndarray,
+    ) -> None:
+        """Every per-cycle target of the walking IK at once (``set_soles``,
+        ``set_torso_yaw``, ``set_knee_bends``, ``set_com``), written straight into the
+        solver's target buffer: a staging copy is filled, checked finite in one pass and
+        only then copied in (a non-finite target changes nothing: ValueError)."""
+        if self._walk_slices is None:
+            raise TypeError("set_walk_targets needs the walking IK (walking=True)")
+        left, right, torso, knees, com = self._walk_slices
+        stage = self._stage
+        np.copyto(stage, self.data.targets)
+        for (position, rotation), xyz, yaw in ((left, left_m, left_yaw_rad), (right, right_m, right_yaw_rad)):
+            stage[position] = xyz
+            c, s = math.cos(yaw), math.sin(yaw)
+            stage[rotation] = (c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)  # level, turned by yaw
+        c, s = math.cos(torso_yaw_rad), math.sin(torso_yaw_rad)
+        stage[torso] = (c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)
+        stage[knees] = (knee_bends[0] * bend_rad, knee_bends[1] * bend_rad)
+        stage[com] = com_m
+        if not np.isfinite(stage).all():
+            bad = [
+                name
+                for name, rows in zip(_WALK_TARGETS, self._walk_rows, strict=True)
+                if not np.isfinite(stage[rows]).all()
+            ]
+            raise ValueError(f"target of IK task {bad[0]!r} contains NaN or inf; no target changed")
+        np.copyto(self.data.targets, stage)
 
     def solve(self) -> IkResult:
         return self.solver.solve(self.data)

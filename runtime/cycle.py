@@ -195,10 +195,16 @@ def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReferenc
 def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:
     """Soles (level 0) where the generator wants them, the COM (level 1) at ref p_G."""
     ik = ctrl.ik
-    ik.set_soles(gait.left_sole_m, gait.left_yaw_rad, gait.right_sole_m, gait.right_yaw_rad)
-    ik.set_torso_yaw(gait.torso_yaw_rad)
-    ik.set_knee_bends(*gait.knee_bend, ctrl.config.gait.swing_knee_bend_rad)
-    ik.set_com(com_target_m)
+    ik.set_walk_targets(
+        gait.left_sole_m,
+        gait.left_yaw_rad,
+        gait.right_sole_m,
+        gait.right_yaw_rad,
+        gait.torso_yaw_rad,
+        gait.knee_bend,
+        ctrl.config.gait.swing_knee_bend_rad,
+        com_target_m,
+    )
     result = ik.solve()
     return result, ik.q.copy()
 
