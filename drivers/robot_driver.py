@@ -160,6 +160,14 @@ class RobotDriver:
     def imu(self) -> ImuSample | None:
         return None if self._imu_bus is None else self._imu_bus.imu_sample
 
+    def take_can_ns(self) -> int:
+        """Time spent inside python-can's send and recv on every bus since the last call."""
+        total = 0
+        for bus in self.buses:
+            total += bus.can_ns
+            bus.can_ns = 0
+        return total
+
     def stalls_over(self) -> list:
         """The stalls (every servo of a bus silent at once) that ended since the last call."""
         out = [stall for bus in self.buses for stall in bus.stalls_over]

@@ -288,6 +288,7 @@ class ServoBus:
         self.imu_sample: ImuSample | None = None
         self.imu_silent_cycles = 0
         self.counters = BusCounters()
+        self.can_ns = 0  # time spent inside python-can's send and recv (the loop's share of it)
         self.malformed_reasons: dict[str, int] = {}
         self.faults: list[str] = []
         self.stall: Stall | None = None  # every servo silent now
@@ -355,11 +356,13 @@ class ServoBus:
         self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
 
     def _send(self, message: can.Message) -> None:
+        started = time.perf_counter_ns()
         try:
             self.bus.send(message, timeout=0.0)
             self.counters.sent += 1
         except can.CanError:  # a full or broken bus: counted, the reply will be missing
             self.counters.tx_errors += 1
+        self.can_ns += time.perf_counter_ns() - started
 
     def _drain_before_send(self) -> None:
         """Whatever arrived since the last deadline: late replies, duplicates, the IMU."""
@@ -464,11 +467,14 @@ class ServoBus:
         return False
 
     def _recv(self, timeout: float) -> can.Message | None:
+        started = time.perf_counter_ns()
         try:
             return self.bus.recv(timeout)
         except can.CanError:
             self.counters.tx_errors += 1
             return None
+        finally:  # (waiting for a reply counts too: it is time inside python-can)
+            self.can_ns += time.perf_counter_ns() - started
 
     def _classify(self, message: can.Message, after_deadline: bool) -> None:
         """Sort one received frame (a servo reply is stored raw, an IMU frame assembled)."""

@@ -230,7 +230,8 @@ def ankle_damping(
     return damping_step(params, ctrl.state.ankle_offsets, tau_des, tau_meas, weights, dt_s)
 
 
-PHASES = ("read", "estimate", "control", "ik", "write")  # run_cycle's steps, timed by ``marks``
+# run_cycle's steps, timed by ``marks``; "advance": the next state and the cycle's record
+PHASES = ("read", "estimate", "control", "ik", "write", "advance")
 
 
 def run_cycle(
@@ -288,7 +289,7 @@ def run_cycle(
         q_cmd=safe.q_cmd,
         ankle_offsets=ankle_offsets,
     )
-    return CycleRecord(
+    record = CycleRecord(
         cycle=cycle,
         t_s=cycle * ctrl.config.dt_s if t_s is None else t_s,
         command=command,
@@ -302,3 +303,6 @@ def run_cycle(
         fault=fault,
         compute_us=(time.perf_counter_ns() - started) * 1e-3,
     )
+    if marks is not None:
+        marks[6] = clock()
+    return record

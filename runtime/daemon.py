@@ -60,7 +60,9 @@ from minihumanoid.runtime.zenoh_link import (
 
 log = logging.getLogger("minihumanoid.daemon")
 
-DAEMON_PHASES = (*PHASES, "publish")
+# every part of a cycle, from the wake-up to the end of its telemetry: "commands" (the
+# command drain and the scenario), run_cycle's phases, "publish" (fault checks, telemetry)
+DAEMON_PHASES = ("commands", *PHASES, "publish")
 GIL_SWITCH_INTERVAL_S = 2e-4
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
 COMMAND_CHANNEL_CAPACITY = 256  # commands between two cycles, at most (more wait in Zenoh)
@@ -313,6 +315,7 @@ class Daemon:
         marks = self._marks
         while True:
             lateness_ns = self.clock.wait()
+            wake_ns = time.perf_counter_ns()
             self._drain_commands()
             t = self.t_s()
             if scenario is not None:
@@ -341,7 +344,9 @@ class Daemon:
             except ValueError as exc:  # a non-finite target: nothing was sent
                 raise DaemonFault(str(exc)) from None
             publish_start = time.perf_counter_ns()
-            np.subtract(marks[1:], marks[:-1], out=phase[: len(PHASES)])
+            phase[0] = marks[0] - wake_ns
+            np.subtract(marks[1:], marks[:-1], out=phase[1 : len(PHASES) + 1])
+            can_ns = self.driver.take_can_ns()  # inside python-can: read's and write's share
             if record.fault is not None:
                 raise DaemonFault(record.fault)
             self._check_faults()
@@ -363,6 +368,7 @@ class Daemon:
                 overruns=self.clock.overruns,
                 # publish: the previous cycle's (this one's is being measured)
                 phase_us={name: float(phase[k]) * 1e-3 for k, name in enumerate(DAEMON_PHASES)},
+                can_us=can_ns * 1e-3,
             )
             for message in cycle_messages(record, joint_names, coupling, timing):
                 self.publish(message)
@@ -374,7 +380,7 @@ class Daemon:
                 self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth))
                 pub.flush()  # the cycle's messages to the publisher thread, in one wake-up
             phase[-1] = time.perf_counter_ns() - publish_start
-            self.stats.add(int(marks[0]), lateness_ns, phase)
+            self.stats.add(int(marks[0]), lateness_ns, phase, can_ns)
             last_start_ns = int(marks[0])
             self.cycle += 1
             if self.clock.overruns > warned_overruns and t - last_warning_s >= warn_interval_s:

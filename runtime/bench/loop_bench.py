@@ -201,21 +201,26 @@ def format_baseline(results: list[BaselineResult]) -> str:
 
 
 def format_table(results: list[LoopBenchResult]) -> str:
-    """One line per run: compute and lateness percentiles, overruns."""
+    """One line per run: the whole cycle, the compute targets' measure (the cycle without
+    the time inside python-can's send/recv), python-can's share, lateness, overruns, and
+    every phase (they cover the whole cycle)."""
     lines = [
-        "rate  robot     SCHED_FIFO   cycles  overruns  compute p50/p99/max (us)   "
-        "lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
+        "rate  robot     SCHED_FIFO   cycles  overruns  cycle p50/p99/max (us)   compute excl. python-can "
+        "p50/p99 (us)  python-can p50 (us)  lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
     ]
     for r in results:
         total, late = r.timing["total_us"], r.timing["lateness_us"]
+        compute, can = r.timing["compute_us"], r.timing["python_can_us"]
         fifo = "on" if r.fifo_applied else ("refused" if r.fifo_requested else "off")
         phases = " ".join(
             f"{name[:-3]} {r.timing[name]['p50']:.0f}"
-            for name in ("read_us", "estimate_us", "control_us", "ik_us", "write_us", "publish_us")
+            for name in r.timing
+            if name not in ("lateness_us", "period_us", "total_us", "compute_us", "python_can_us")
         )
         lines.append(
             f"{r.rate_hz:5.0f} {r.robot:<9} {fifo:<10} {r.cycles:7d}  {r.overruns:8d}  "
-            f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}       "
+            f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}     "
+            f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':21s}{can['p50']:6.0f}{'':15s}"
             f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      "
             f"{r.sim_us_per_cycle:8.0f}    {phases}"
         )
