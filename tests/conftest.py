@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 import pytest
@@ -18,11 +17,12 @@ from minihumanoid.controllers.whole_body_ik import (
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Compiled IK libraries go to a test cache unless one is given (``make test`` gives
-    .venv/cache), never to the user's ~/.cache; entries are keyed by their code, so the
-    cache is safe to share between runs."""
+    """Compiled IK libraries go to a cache inside this checkout unless one is given (``make
+    test`` gives .venv/cache): never the user's ~/.cache, never a folder other sessions or
+    checkouts share (entries are keyed by their code, but a shared /tmp folder is another
+    process's to change)."""
     os.environ.setdefault(
-        "MINIHUMANOID_CACHE_DIR", os.path.join(tempfile.gettempdir(), "minihumanoid-test-cache")
+        "MINIHUMANOID_CACHE_DIR", str(config.rootpath / ".pytest_cache" / "minihumanoid-cache")
     )
 
 
@@ -60,14 +60,31 @@ def run_recorded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     cache: dict = {}
     folder = tmp_path_factory.mktemp("runs")
 
-    def run(name: str, **overrides: object):  # noqa: ANN202
+    def run(name: str, expect_fault: str | None = None, **overrides: object):  # noqa: ANN202
+        """``expect_fault``: the start of the fault the run must end on; without it the run
+        must reach its duration with no fault (every caller gets that checked)."""
         key = (name, tuple(sorted(overrides.items())))
         if key not in cache:
             scenario = BUILTIN[name].with_overrides(**overrides)
             label = "-".join([name, *(f"{k}{v}" for k, v in sorted(overrides.items()))])
             path = folder / f"{label}.mcap"
             summary = run_scenario(scenario, path)
-            cache[key] = (read_recording(path), summary, path)
-        return cache[key]
+            cache[key] = (read_recording(path), summary, path, scenario.duration_s)
+        rec, summary, path, duration_s = cache[key]
+        assert_run_ended(summary, duration_s, expect_fault)
+        return rec, summary, path
 
     return run
+
+
+def assert_run_ended(summary, duration_s: float, expect_fault: str | None = None) -> None:  # noqa: ANN001
+    """How a recorded run ended: at its duration without a fault, or on the expected one."""
+    if expect_fault is None:
+        assert summary.fault is None, f"{summary.scenario} ended on a fault: {summary.fault}"
+        assert summary.sim_s >= duration_s - 1e-6, (
+            f"{summary.scenario} stopped at {summary.sim_s} s of {duration_s}"
+        )
+    else:
+        assert summary.fault is not None and summary.fault.startswith(expect_fault), (
+            f"{summary.scenario}: expected a fault starting {expect_fault!r}, got {summary.fault!r}"
+        )

@@ -61,11 +61,9 @@ def main() -> int:
             elif kind == "alive":
                 from minihumanoid.runtime.zenoh_link import open_session
 
-                try:
-                    session = open_session((), [step[2]])
-                except Exception:  # noqa: BLE001 - nobody listens there: no token
-                    marks[step[3]] = 0
-                    continue
+                # (a session opens whether or not anybody listens there: no exception is
+                # expected, and none is hidden — a failure here fails the test)
+                session = open_session((), [step[2]])
                 time.sleep(0.5)
                 replies = list(session.liveliness().get(step[1], timeout=2.0))
                 marks[step[3]] = sum(1 for reply in replies if reply.ok is not None)

@@ -190,3 +190,29 @@ def test_bad_targets_name_what_is_wrong(loop_ik: WholeBodyIk) -> None:
         loop_ik.data.set_position("foot", np.zeros(3))
     with pytest.raises(TypeError, match="COM|ComTask"):
         loop_ik.data.set_rotation(COM, np.eye(3))
+
+
+def test_level0_is_met_within_its_tolerance_and_reported_as_it_is(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    """Against Pinocchio's own FK (not the solver's CasADi twin): at every COM target, the
+    soles are where they were asked to within the feasibility tolerance, and the solver's
+    ``level0_error`` is at least the soles' true position error (it covers their rotation
+    rows too) and no more than the tolerance when it says CONVERGED."""
+    options = IkOptions(max_iterations=50)
+    ik = WholeBodyIk(robot, options)
+    stance = StanceTargets.standing(robot.nominal_stance_width_m)
+    soles = {"left_sole": stance.left_m, "right_sole": stance.right_m}
+    for target in ([0.0, 0.0, 0.25], [0.01, 0.02, 0.27], [0.0, 0.0, 0.33]):  # the last beyond reach
+        ik.data.set_configuration(nominal_q)
+        ik.data.reset_multipliers()
+        ik.stand(stance, np.array(target))
+        result = ik.solve()
+        position, angle = _sole_errors(robot, ik.q, soles)
+        assert position <= options.feasibility_tolerance * math.sqrt(3), (target, position)
+        assert angle <= 10 * options.feasibility_tolerance, (target, angle)
+        assert result.level0_error <= options.feasibility_tolerance, (target, result)
+        assert result.level0_error >= position / math.sqrt(3) - 1e-12, (target, result, position)
+        assert _within_limits(robot, ik.q)
+        if target[2] < 0.3:
+            assert result.status is IkStatus.CONVERGED, (target, result)

@@ -160,7 +160,7 @@ def test_fig7_walks_are_stable_in_the_commanded_direction(
 
 
 def test_coupling_none_runs_away_at_the_limit(run_recorded) -> None:
-    rec, summary, _ = run_recorded("fig6", coupling="none")
+    rec, summary, _ = run_recorded("fig6", expect_fault="COM-ZMP model diverged", coupling="none")
     t = rec.column("com", "t")
     gap = np.linalg.norm(rec.column("com", "ref") - rec.column("com", "actual"), axis=1)
     assert gap[t < 2.0].max() < 0.01  # fine while the target is reachable
