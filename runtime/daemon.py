@@ -313,6 +313,7 @@ class Daemon:
         self.event("info", "lifecycle", f"operating: commands from {self.config['commands']['source']}")
         phase = self._phase_ns
         marks = self._marks
+        self.driver.take_can_ns()  # the lifecycle's is not the loop's
         while True:
             lateness_ns = self.clock.wait()
             wake_ns = time.perf_counter_ns()

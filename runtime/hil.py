@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -219,17 +220,39 @@ class HardwareInTheLoop:
         self.sim.physics.close()
 
 
+HIL_NICE = -10
+
+
+def _raise_priority(nice: int) -> int:
+    """This process's nice value raised to ``nice`` where permitted; returns the one in force."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        log.warning("hil: nice %d refused (%s): the simulator competes with ordinary processes", nice, exc)
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
 def run_hil(
     config: DaemonConfig, duration_s: float | None, should_stop, faults: tuple[InjectedFault, ...] = ()
 ) -> HilStatus:
     rt = config["realtime"]
     cpus = keep_off_loop_cpus(rt["cpu_affinity"])
-    # a robot's servos keep time whatever the host does: the simulation runs real-time too,
-    # one step below the loop's priority, on the CPUs the loop does not use
-    status = apply_realtime(rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
+    # On the CPUs the loop does not use, ahead of ordinary processes (nice -10), but not
+    # SCHED_FIFO: the simulator needs most of a core here (``docs/daemon.md``), and a
+    # real-time process that uses 95 % of one is suspended ~50 ms by the kernel's RT
+    # throttling — every servo and the IMU silent at once. HIL_SCHED_FIFO=1 restores it.
+    nice = _raise_priority(HIL_NICE)
+    fifo = os.environ.get("HIL_SCHED_FIFO") == "1"
+    status = apply_realtime(fifo and rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
     for warning in status.warnings:
         log.warning("hil: %s", warning)
-    log.info("hil on CPUs %s (the loop's: %s), %s", cpus, rt["cpu_affinity"] or "any", status.describe())
+    log.info(
+        "hil on CPUs %s (the loop's: %s), %s, nice %s",
+        cpus,
+        rt["cpu_affinity"] or "any",
+        status.describe(),
+        nice,
+    )
     hil = HardwareInTheLoop(config, faults=faults)
     try:
         started = time.monotonic()

@@ -53,6 +53,7 @@ class ServoEmulation:
     watchdog_kd: float = 0.2  # Nm s/rad of damping once the watchdog has tripped
     temperature_c: float = 35.0
     flood_frames_per_cycle: int = 20
+    turnaround_s: float = 0.25e-3  # from the first frame of a burst to the replies (hil)
 
 
 def _bus_fds(buses: Mapping[str, can.BusABC]) -> list[int] | None:
@@ -213,12 +214,16 @@ class EmulatedRobot:
             self._flood(self.buses[bus_name])
 
     def serve(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` for a frame on any bus and handle what has come (a
-        servo answers within its own processing time, not at the next physics step).
-        Without file descriptors (python-can ``virtual``), sleep."""
+        """Wait up to ``timeout_s`` for a frame on any bus and handle what has come, a
+        burst at a time: a servo answers within its turnaround time, not at the next
+        physics step. Without file descriptors (python-can ``virtual``), sleep."""
         if self._fds is None:
             time.sleep(timeout_s)
         elif select.select(self._fds, [], [], timeout_s)[0]:
+            # the host's commands come as a burst (18 frames over a few hundred us): wait
+            # for the rest of it, as the frames of a real bus take ~135 us each on the wire,
+            # and answer them together (one decode and one encode for all, not one per frame)
+            time.sleep(min(self.emulation.turnaround_s, timeout_s))
             self.receive()
 
     def _special(self, joint: int, data: bytes, theta: np.ndarray) -> None:

@@ -88,10 +88,20 @@ def run_plan(plan: list, timeout_s: float) -> dict:
     return json.loads(done.stdout)
 
 
-def why(process: dict) -> str:
-    """The lines of a process's log that say what went wrong."""
+def why(process: dict, hil: dict | None = None) -> str:
+    """The lines of a process's log that say what went wrong (and the simulated robot's own
+    account of itself: its CPU share, its stalls, whether it was throttled)."""
     lines = process["stderr"].splitlines()
-    return "\n".join([line for line in lines if "fault" in line or "ERROR" in line or "Error" in line][-10:])
+    said = [
+        line for line in lines if "fault" in line or "ERROR" in line or "Error" in line or "stall" in line
+    ]
+    if hil is not None:
+        said += [
+            line
+            for line in (hil["stdout"] + hil["stderr"]).splitlines()
+            if "hil:" in line or "stopped" in line
+        ]
+    return "\n".join(said[-14:])
 
 
 def only_file(directory: Path) -> Path:
@@ -131,7 +141,7 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
         timeout_s=120,
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
-    assert run["rc"] == 0, why(run)
+    assert run["rc"] == 0, why(run, hil)
     summary = json.loads(run["stdout"].strip().splitlines()[-1])
     assert summary["reason"] == "scenario finished"
     assert "no fall" in hil["stdout"], hil["stdout"] + hil["stderr"][-2000:]
@@ -203,7 +213,7 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
         timeout_s=90,
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
-    assert run["rc"] == 0, why(run)
+    assert run["rc"] == 0, why(run, hil)
     assert "18 servos disabled" in hil["stdout"] and "no fall" in hil["stdout"], hil["stdout"]
 
     recorder = result["processes"]["rec"]
