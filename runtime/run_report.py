@@ -8,6 +8,9 @@ soles are flat (in the world, and in the soles' frame, where slip does not enter
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+
 import numpy as np
 
 from minihumanoid.controllers.gait import GaitParams
@@ -23,6 +26,19 @@ def _phases(rec: Recording) -> list[tuple[float, float, float]]:
     d_z = rec.column("command", "d_z")
     changes = [0, *[i for i in range(1, len(t)) if d_z[i] != d_z[i - 1]], len(t)]
     return [(float(t[a]), float(t[b - 1]), float(d_z[a])) for a, b in zip(changes, changes[1:], strict=False)]
+
+
+def _run_name(rec: Recording) -> str:
+    """The scenario's name (a lockstep run), or what the daemon played (its recordings
+    carry its configuration, not a scenario)."""
+    if "scenario" in rec.metadata:
+        return rec.scenario()["name"]
+    try:
+        commands = tomllib.loads(rec.metadata["config"]["toml"])["commands"]
+    except (KeyError, TypeError, ValueError):
+        return "daemon"
+    played = commands.get("scenario") if commands.get("source") == "scenario" else None
+    return f"daemon ({Path(played).stem if played else 'zenoh commands'})"
 
 
 WHOLE_STANCE = 0.85  # a stance this much of the gait's single support is a whole one
@@ -130,7 +146,7 @@ def run_report(rec: Recording) -> dict:
     accelerations = np.abs(np.diff(q, 2, axis=0)).max(axis=1) / dt**2 if len(q) > 2 else np.zeros(1)
     heading = 0.5 * (left[:, 5] + right[:, 5])
     return {
-        "scenario": rec.scenario()["name"],
+        "scenario": _run_name(rec),
         "duration_s": float(t[-1]),
         "displacement_m": [float(x) for x in actual[-1] - actual[0]],
         "heading_change_rad": float(heading[-1] - heading[0]),

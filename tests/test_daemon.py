@@ -176,6 +176,10 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
     assert len(window) > 0.5 * (thawed - frozen) * 1e-9 * 250.0, len(window)
     assert np.diff(window).max() < 100e6, np.diff(window).max()  # never 0.1 s without a cycle
     assert rec.messages["publisher"][-1].dropped == 0
+    # the daemon's recording reads as a run: `report` names what the daemon played
+    done = subprocess.run(cli("report", str(only_file(rec_dir))), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("daemon (walk): "), done.stdout
 
 
 def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salvaged(
