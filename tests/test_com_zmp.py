@@ -53,6 +53,47 @@ def test_pole_placement_gives_the_designed_closed_loop() -> None:
     assert state.position_m[0] == pytest.approx(expected, rel=0.02)
 
 
+@pytest.mark.parametrize("coupling", ["none", "vlf"])
+def test_vertical_feedback_9_is_critically_damped_at_its_bandwidth(coupling: str) -> None:
+    """Eq. (9) alone, robot = model: z'' = w^2 (d_z - z) + 2 w (d_vz - vz), so the height
+    error follows e(t) = e0 (1 + w t) exp(-w t) (critically damped, no overshoot) — with
+    either sign of its damping or stiffness flipped it overshoots or runs away. Under VLF
+    with robot = model, u_t = 0 and nothing changes."""
+    w, e0, dt = 10.0, 0.01, 1e-4
+    params = ComZmpParams(mass_kg=MASS, vertical_bandwidth_rad_s=w, coupling=coupling)
+    state = ComState(np.array([0.0, 0.0, 0.26 + e0]), np.zeros(3))
+    worst = 0.0
+    for k in range(1, round(1.0 / dt) + 1):
+        state = com_zmp_step(params, state, state, _desired(), BIG_SUPPORT, dt).state
+        t = k * dt
+        expected = e0 * (1 + w * t) * math.exp(-w * t)
+        worst = max(worst, abs(state.position_m[2] - 0.26 - expected))
+        assert state.position_m[2] - 0.26 >= -1e-6  # never below the target: no overshoot
+    assert worst < 2e-3 * e0  # the semi-implicit Euler step's error at dt = 0.1 ms
+
+
+def test_vlf_14_alone_is_a_spring_damper_between_model_and_robot() -> None:
+    """Eq. (14) against its closed form: the robot held still at the desired COM (so (7)-(9)
+    ask nothing) and the model displaced by g0, the gap obeys g'' = -K g - C g' (the model's
+    own pendulum term aside, zeroed here by a ZMP under the model): with K = C^2 / 4
+    critically damped, g(t) = g0 (1 + C t / 2) exp(-C t / 2)."""
+    C = 40.0
+    K = C * C / 4
+    params = ComZmpParams(mass_kg=MASS, vlf_stiffness=(K, K, K), vlf_damping=(C, C, C), coupling="vlf")
+    robot = ComState(np.array([0.0, 0.0, 0.26]), np.zeros(3))
+    g0, dt = 0.004, 1e-4
+    model = ComState(np.array([0.0, 0.0, 0.26 + g0]), np.zeros(3))
+    worst = 0.0
+    for k in range(1, round(0.5 / dt) + 1):
+        # the vertical force of (9) is m g here (robot at the target): the model's own
+        # acceleration is zero, so only u_t moves it
+        model = com_zmp_step(params, model, robot, _desired(), BIG_SUPPORT, dt).state
+        t = k * dt
+        expected = g0 * (1 + C * t / 2) * math.exp(-C * t / 2)
+        worst = max(worst, abs(model.position_m[2] - 0.26 - expected))
+    assert worst < 5e-3 * g0
+
+
 def test_feedback_pushes_the_zmp_beyond_a_com_that_runs_ahead() -> None:
     """The paper's convention: for ddx = zeta^2 (x - x_Z) to pull the COM back, a COM ahead
     of its desired value (or faster) must move the ZMP further ahead than the COM."""
