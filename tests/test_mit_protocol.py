@@ -122,9 +122,12 @@ def test_command_packing_follows_the_firmware_layout() -> None:
 def test_decode_command_of_known_frames(hex_frame: str, expected: tuple[float, ...]) -> None:
     cmd = decode_command(bytes.fromhex(hex_frame), DM4310)
     got = (cmd.p_rad, cmd.v_rad_s, cmd.kp, cmd.kd, cmd.t_ff_nm)
-    # float32 maths: within a few float32 ulps of the exact value
-    np.testing.assert_allclose(got, expected, rtol=0, atol=4e-6 * 500)
-    np.testing.assert_allclose(got[:2], expected[:2], rtol=0, atol=1e-5)
+    # float32 maths: within a few float32 ulps of each field's range (far below one code:
+    # kd's step is 1.2e-3, its tolerance here 2e-6)
+    ranges = (DM4310.p_max_rad, DM4310.v_max_rad_s, DM4310.kp_max, DM4310.kd_max, DM4310.t_max_nm)
+    tolerance = [8 * float(np.spacing(np.float32(r))) for r in ranges]
+    for value, want, tol in zip(got, expected, tolerance, strict=True):
+        assert abs(value - want) <= tol, (got, expected, tolerance)
 
 
 def test_decode_of_a_hand_computed_reply() -> None:

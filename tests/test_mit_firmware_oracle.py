@@ -1,0 +1,127 @@
+"""The MIT codec against the firmware's own arithmetic, by a different route than the
+code's: the reference C expressions (bgkatz/motorcontrol ``math_ops.c``; Damiao's example
+code), compiled here with the system C compiler and called through ctypes — single
+precision done by the C compiler, not by numpy. Every code of every field, and random
+values over and beyond each range, for every servo model."""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from minihumanoid.drivers.mit_protocol import RangeArrays, decode_command_fields, encode_commands
+from minihumanoid.drivers.servo_models import ServoRanges, servo_model
+
+MODELS = ["damiao-4310", "damiao-4340", "damiao-8009", "mini-cheetah", "cubemars-ak80-6"]
+FIELDS = ("p", "v", "kp", "kd", "t")
+
+FIRMWARE_C = r"""
+/* math_ops.c of the reference firmware, with the hosts' clamp before it */
+int float_to_uint(float x, float x_min, float x_max, int bits) {
+    float span = x_max - x_min;
+    float offset = x_min;
+    if (x < x_min) x = x_min;
+    if (x > x_max) x = x_max;
+    return (int) ((x - offset) * ((float)((1 << bits) - 1)) / span);
+}
+float uint_to_float(int x_int, float x_min, float x_max, int bits) {
+    float span = x_max - x_min;
+    float offset = x_min;
+    return ((float)x_int) * span / ((float)((1 << bits) - 1)) + offset;
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def firmware(tmp_path_factory: pytest.TempPathFactory) -> ctypes.CDLL:
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler is None:
+        pytest.skip("no C compiler to build the firmware's arithmetic with")
+    folder = tmp_path_factory.mktemp("firmware")
+    source, library = folder / "math_ops.c", folder / "math_ops.so"
+    source.write_text(FIRMWARE_C)
+    # -ffp-contract=off: no fused multiply-add, as the firmware's Cortex-M4F code has none here
+    subprocess.run(
+        [compiler, "-O1", "-ffp-contract=off", "-fPIC", "-shared", "-o", str(library), str(source)],
+        check=True,
+    )
+    lib = ctypes.CDLL(str(library))
+    lib.float_to_uint.argtypes = (ctypes.c_float, ctypes.c_float, ctypes.c_float, ctypes.c_int)
+    lib.float_to_uint.restype = ctypes.c_int
+    lib.uint_to_float.argtypes = (ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.c_int)
+    lib.uint_to_float.restype = ctypes.c_float
+    return lib
+
+
+def _bounds(r: ServoRanges) -> dict[str, tuple[float, float, int]]:
+    return {
+        "p": (-r.p_max_rad, r.p_max_rad, 16),
+        "v": (-r.v_max_rad_s, r.v_max_rad_s, 12),
+        "kp": (0.0, r.kp_max, 12),
+        "kd": (0.0, r.kd_max, 12),
+        "t": (-r.t_max_nm, r.t_max_nm, 12),
+    }
+
+
+def _codes(frames: np.ndarray) -> list[np.ndarray]:
+    """The five codes of (n, 8) command frames, as the firmware's unpack_cmd reads them."""
+    d = frames.astype(np.int64).T
+    return [
+        (d[0] << 8) | d[1],
+        (d[2] << 4) | (d[3] >> 4),
+        ((d[3] & 0xF) << 8) | d[4],
+        (d[5] << 4) | (d[6] >> 4),
+        ((d[6] & 0xF) << 8) | d[7],
+    ]
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_every_field_encodes_as_the_firmware_computes_it(firmware: ctypes.CDLL, model: str) -> None:
+    r = servo_model(model)
+    rng = np.random.default_rng(7)
+    for k, field in enumerate(FIELDS):
+        lo, hi, bits = _bounds(r)[field]
+        span = hi - lo
+        # every code's own value, values between codes, and beyond both ends
+        grid = lo + np.arange(1 << bits) * span / ((1 << bits) - 1)
+        xs = np.concatenate([grid, rng.uniform(lo - 0.1 * span, hi + 0.1 * span, 4000)])
+        n = xs.size
+        values = {f: np.full(n, 0.5 * (_bounds(r)[f][0] + _bounds(r)[f][1])) for f in FIELDS}
+        values[field] = xs
+        frames, adjusted = encode_commands(*(values[f] for f in FIELDS), RangeArrays.from_ranges([r] * n))
+        got = _codes(frames)[k]
+        # float64 -> float (C's conversion on the call, as a host passing a double would do)
+        want = np.array([firmware.float_to_uint(float(x), lo, hi, bits) for x in xs])
+        moved = adjusted  # a command moved off a special frame differs by design (its torque code)
+        assert np.array_equal(got[~moved], want[~moved]), (model, field, np.flatnonzero(got != want)[:5])
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_every_code_decodes_as_the_firmware_computes_it(firmware: ctypes.CDLL, model: str) -> None:
+    """Exactly, to the float32 the firmware returns (no tolerance: the same arithmetic)."""
+    r = servo_model(model)
+    bounds = _bounds(r)
+    codes = np.arange(1 << 16)
+    frames = np.zeros((codes.size, 8), dtype=np.uint8)
+    frames[:, 0], frames[:, 1] = codes >> 8, codes & 0xFF  # p: 16 bits
+    c12 = codes & 0xFFF  # v, kp, kd, t: 12 bits each, every code many times over
+    frames[:, 2] = c12 >> 4
+    frames[:, 3] = ((c12 & 0xF) << 4) | (c12 >> 8)
+    frames[:, 4] = c12 & 0xFF
+    frames[:, 5] = c12 >> 4
+    frames[:, 6] = ((c12 & 0xF) << 4) | (c12 >> 8)
+    frames[:, 7] = c12 & 0xFF
+    decoded = decode_command_fields(frames, RangeArrays.from_ranges([r] * codes.size))
+    for k, field in enumerate(FIELDS):
+        lo, hi, bits = bounds[field]
+        field_codes = codes if bits == 16 else c12
+        first = {}
+        for i, code in enumerate(field_codes.tolist()):
+            first.setdefault(code, i)
+        rows = np.array(list(first.values()))
+        want = np.array([firmware.uint_to_float(int(field_codes[i]), lo, hi, bits) for i in rows])
+        np.testing.assert_array_equal(np.float32(decoded[k][rows]), want.astype(np.float32), err_msg=field)
