@@ -41,6 +41,12 @@ RELEASE_AFTER_S = 0.2  # full gains this long before the gantry lets go
 CATCH_UP_STEPS = 5
 GC_EVERY_STEPS = 1000  # young-generation collection, in a step's slack
 STALL_S = 0.01  # a physics step this late: the simulator itself was stopped (descheduled, throttled)
+# The kernel suspends real-time processes that use 95 % of a CPU over a second (RT
+# throttling, ~50 ms: every servo silent at once). The simulator needs most of a core here,
+# so it keeps its own CPU time below DUTY_LIMIT of every DUTY_WINDOW_S: when a window's
+# budget is spent it idles out the window's rest (at most a few ms: a late reply, not a stall)
+DUTY_LIMIT = 0.85
+DUTY_WINDOW_S = 0.02
 # the cgroup's CPU throttling counters (v2, then v1): a starved simulator says so
 CPU_STAT_FILES = (
     "/sys/fs/cgroup/cpu.stat",
@@ -75,6 +81,7 @@ class HilStatus:
     cpu_share: float = 0.0  # CPU time of this process over the wall-clock time it ran
     cpu_us_per_cycle: float = 0.0  # the same per control period
     stalls: int = 0  # physics steps STALL_S or more late: the simulator itself was stopped
+    duty_pauses: int = 0  # windows whose CPU budget ran out (idled out, DUTY_LIMIT)
     throttled: int | None = None  # the cgroup's CPU throttling while it ran (None: unknown)
 
     def describe(self) -> str:
@@ -93,8 +100,8 @@ class HilStatus:
             f"hil: {self.sim_s:.1f} s simulated, {released}, {fell}; {self.late_steps} late steps, "
             f"max lateness {self.max_lateness_us:.0f} us, {self.skipped_ms} ms skipped; {watchdog}; "
             f"{self.disabled_servos} servos disabled; CPU {self.cpu_share:.0%} of a core "
-            f"({self.cpu_us_per_cycle:.0f} us a control period), {self.stalls} stalls of its own "
-            f"(>= {STALL_S * 1e3:.0f} ms), cgroup throttled {throttled} times"
+            f"({self.cpu_us_per_cycle:.0f} us a control period), {self.duty_pauses} duty pauses, "
+            f"{self.stalls} stalls of its own (>= {STALL_S * 1e3:.0f} ms), cgroup throttled {throttled} times"
         )
 
 
@@ -127,6 +134,7 @@ class HardwareInTheLoop:
         self.status = HilStatus()
         self._enabled_since_s: float | None = None
         self._faults = faults  # injected once released (times from the release)
+        self._window_start_ns, self._window_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
 
     def step(self, k: int) -> None:
         """One physics step with the servos in the loop (and the IMU every ``imu_every``)."""
@@ -213,7 +221,19 @@ class HardwareInTheLoop:
                 )
         self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
         self.step(k)
+        self._keep_duty()
         self.status.skipped_ms = clock.skipped
+
+    def _keep_duty(self) -> None:
+        """Idle out the rest of the window once this window's CPU budget is spent."""
+        now_ns, cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        window_ns = int(DUTY_WINDOW_S * 1e9)
+        if now_ns - self._window_start_ns >= window_ns:
+            self._window_start_ns, self._window_cpu_ns = now_ns, cpu_ns
+        elif cpu_ns - self._window_cpu_ns > DUTY_LIMIT * window_ns:
+            time.sleep((self._window_start_ns + window_ns - now_ns) * 1e-9)
+            self.status.duty_pauses += 1
+            self._window_start_ns, self._window_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
 
     def close(self) -> None:
         self.sim.close()
@@ -237,13 +257,11 @@ def run_hil(
 ) -> HilStatus:
     rt = config["realtime"]
     cpus = keep_off_loop_cpus(rt["cpu_affinity"])
-    # On the CPUs the loop does not use, ahead of ordinary processes (nice -10), but not
-    # SCHED_FIFO: the simulator needs most of a core here (``docs/daemon.md``), and a
-    # real-time process that uses 95 % of one is suspended ~50 ms by the kernel's RT
-    # throttling — every servo and the IMU silent at once. HIL_SCHED_FIFO=1 restores it.
+    # a robot's servos keep time whatever the host does: the simulation runs real-time too,
+    # one step below the loop's priority, on the CPUs the loop does not use, within its duty
+    # limit (DUTY_LIMIT: never RT-throttled); where SCHED_FIFO is refused, at nice -10
     nice = _raise_priority(HIL_NICE)
-    fifo = os.environ.get("HIL_SCHED_FIFO") == "1"
-    status = apply_realtime(fifo and rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
+    status = apply_realtime(rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
     for warning in status.warnings:
         log.warning("hil: %s", warning)
     log.info(
