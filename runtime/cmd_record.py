@@ -10,7 +10,9 @@ from pathlib import Path
 
 from minihumanoid.runtime.cli import positive_float, robot_name
 from minihumanoid.runtime.cmd_run import load_or_exit
-from minihumanoid.runtime.realtime import keep_off_loop_cpus
+from minihumanoid.runtime.realtime import raise_priority
+
+RECORDER_NICE = -5
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -58,7 +60,11 @@ def run(args: argparse.Namespace) -> int:
             config.text,
         )
         options.connect = tuple(telemetry["listen"])  # where the daemon listens
-        keep_off_loop_cpus(config["realtime"]["cpu_affinity"])
+        # every CPU, the loop's too, ahead of ordinary processes: the loop is SCHED_FIFO (an
+        # ordinary process never delays it), and off its CPU the recorder shares what the
+        # simulated robot leaves with everything else — starved there beside a CPU-bound
+        # process, it fell seconds behind and a SIGKILL then lost them
+        raise_priority(RECORDER_NICE, "record")
     if args.robot:
         options.robot = args.robot
     if args.connect:

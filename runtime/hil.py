@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +26,7 @@ from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.loop_clock import LoopClock
-from minihumanoid.runtime.realtime import apply_realtime, keep_off_loop_cpus
+from minihumanoid.runtime.realtime import apply_realtime, keep_off_loop_cpus, raise_priority
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.servo_emulator import STATE_DISABLED, STATE_ENABLED, ServoEmulation
 from minihumanoid.sim.whole_body import WholeBodySim
@@ -240,16 +239,7 @@ class HardwareInTheLoop:
         self.sim.physics.close()
 
 
-HIL_NICE = -10
-
-
-def _raise_priority(nice: int) -> int:
-    """This process's nice value raised to ``nice`` where permitted; returns the one in force."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError as exc:
-        log.warning("hil: nice %d refused (%s): the simulator competes with ordinary processes", nice, exc)
-    return os.getpriority(os.PRIO_PROCESS, 0)
+HIL_NICE = -10  # where SCHED_FIFO is refused
 
 
 def run_hil(
@@ -260,7 +250,7 @@ def run_hil(
     # a robot's servos keep time whatever the host does: the simulation runs real-time too,
     # one step below the loop's priority, on the CPUs the loop does not use, within its duty
     # limit (DUTY_LIMIT: never RT-throttled); where SCHED_FIFO is refused, at nice -10
-    nice = _raise_priority(HIL_NICE)
+    nice = raise_priority(HIL_NICE, "hil")
     status = apply_realtime(rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
     for warning in status.warnings:
         log.warning("hil: %s", warning)

@@ -11,6 +11,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import os
+import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -43,6 +44,16 @@ def keep_off_loop_cpus(loop_cpus: Sequence[int]) -> tuple[int, ...]:
     if loop_cpus and rest:
         os.sched_setaffinity(0, rest)
     return tuple(sorted(os.sched_getaffinity(0)))
+
+
+def raise_priority(nice: int, who: str) -> int:
+    """This process's nice value raised to ``nice`` where permitted (a warning on stderr
+    where not); returns the one in force."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        print(f"minihumanoid {who}: warning: nice {nice} refused ({exc.strerror})", file=sys.stderr)
+    return os.getpriority(os.PRIO_PROCESS, 0)
 
 
 def apply_realtime(
