@@ -1,4 +1,5 @@
-"""Own frames dropped in the kernel on python-can ``udp_multicast`` buses.
+"""Own frames dropped in the kernel on python-can ``udp_multicast`` buses (which this
+project opens only inside a private network namespace with nothing but loopback, DESIGN §12).
 
 A process on a ``udp_multicast`` bus receives every frame it sends (multicast loopback must
 stay on: it is how the other processes on the machine hear it). The daemon would take 18

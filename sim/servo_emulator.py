@@ -135,7 +135,8 @@ class EmulatedRobot:
             can.Message(arbitration_id=base_id + i, is_extended_id=False, dlc=8)
             for i in range(IMU_FRAME_COUNT)
         ]
-        # what this robot sends (replies, IMU, flood frames) echoed back on udp_multicast:
+        # what this robot sends (replies, IMU, flood frames) echoed back on udp_multicast (in
+        # the private network namespace that bus needs, DESIGN §12):
         # dropped in the kernel, and a step with nothing to read costs one select()
         for bus_name, bus in self.buses.items():
             own = {a.master_id for a in actuators if a.bus == bus_name}

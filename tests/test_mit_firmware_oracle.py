@@ -57,33 +57,33 @@ def firmware(tmp_path_factory: pytest.TempPathFactory) -> ctypes.CDLL:
     return lib
 
 
+# each field: (its range as a function of the servo's ranges, bits, where it sits in the
+# 64-bit big-endian frame: the shift of its lowest bit)
+LAYOUT = {
+    "p": (lambda r: (-r.p_max_rad, r.p_max_rad), 16, 48),
+    "v": (lambda r: (-r.v_max_rad_s, r.v_max_rad_s), 12, 36),
+    "kp": (lambda r: (0.0, r.kp_max), 12, 24),
+    "kd": (lambda r: (0.0, r.kd_max), 12, 12),
+    "t": (lambda r: (-r.t_max_nm, r.t_max_nm), 12, 0),
+}
+
+
 def _bounds(r: ServoRanges) -> dict[str, tuple[float, float, int]]:
-    return {
-        "p": (-r.p_max_rad, r.p_max_rad, 16),
-        "v": (-r.v_max_rad_s, r.v_max_rad_s, 12),
-        "kp": (0.0, r.kp_max, 12),
-        "kd": (0.0, r.kd_max, 12),
-        "t": (-r.t_max_nm, r.t_max_nm, 12),
-    }
+    return {field: (*limits(r), bits) for field, (limits, bits, _) in LAYOUT.items()}
 
 
-def _codes(frames: np.ndarray) -> list[np.ndarray]:
-    """The five codes of (n, 8) command frames, as the firmware's unpack_cmd reads them."""
-    d = frames.astype(np.int64).T
-    return [
-        (d[0] << 8) | d[1],
-        (d[2] << 4) | (d[3] >> 4),
-        ((d[3] & 0xF) << 8) | d[4],
-        (d[5] << 4) | (d[6] >> 4),
-        ((d[6] & 0xF) << 8) | d[7],
-    ]
+def _code(frame: bytes, field: str) -> int:
+    """A field's code read from the frame as one 64-bit big-endian word (the layout of
+    DESIGN §9), not by the byte-wise unpacking the code and the other tests use."""
+    _, bits, shift = LAYOUT[field]
+    return (int.from_bytes(frame, "big") >> shift) & ((1 << bits) - 1)
 
 
 @pytest.mark.parametrize("model", MODELS)
 def test_every_field_encodes_as_the_firmware_computes_it(firmware: ctypes.CDLL, model: str) -> None:
     r = servo_model(model)
     rng = np.random.default_rng(7)
-    for k, field in enumerate(FIELDS):
+    for field in FIELDS:
         lo, hi, bits = _bounds(r)[field]
         span = hi - lo
         # every code's own value, values between codes, and beyond both ends
@@ -93,7 +93,7 @@ def test_every_field_encodes_as_the_firmware_computes_it(firmware: ctypes.CDLL, 
         values = {f: np.full(n, 0.5 * (_bounds(r)[f][0] + _bounds(r)[f][1])) for f in FIELDS}
         values[field] = xs
         frames, adjusted = encode_commands(*(values[f] for f in FIELDS), RangeArrays.from_ranges([r] * n))
-        got = _codes(frames)[k]
+        got = np.array([_code(bytes(row), field) for row in frames])
         # float64 -> float (C's conversion on the call, as a host passing a double would do)
         want = np.array([firmware.float_to_uint(float(x), lo, hi, bits) for x in xs])
         moved = adjusted  # a command moved off a special frame differs by design (its torque code)
