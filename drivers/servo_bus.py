@@ -277,8 +277,8 @@ class ServoBus:
         self._raw_bytes = self.servos.raw_bytes
         self._index_of_master = {a.master_id: i for i, a in enumerate(self.actuators)}
         self._command_ids = frozenset(a.servo_id for a in self.actuators)
-        # our own commands echoed back (udp_multicast, only ever inside a private network
-        # namespace: DESIGN §12) dropped before python-can sees them
+        # our own commands echoed back (udp_multicast, used only inside a private
+        # network namespace: DESIGN §12) dropped before python-can sees them
         self.echo_filtered = drop_own_frames(bus, self._command_ids)
         self._messages = [
             can.Message(arbitration_id=a.servo_id, is_extended_id=False, data=bytearray(8), dlc=8)

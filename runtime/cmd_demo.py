@@ -159,7 +159,7 @@ def run_processes(out: Path, base_config: Path, duration_s: float) -> int:
         # robot did rather than fail the demo
         print(
             "the walk ended on a fault (above): on this simulated robot the real-time walk at the "
-            "height limit is not robust yet — see README, 'The daemon'",
+            "height limit is not robust yet — see docs/daemon-measurements.md",
             flush=True,
         )
     return 0

@@ -1,4 +1,4 @@
-"""The figures of a recorded run: what ``minihumanoid report`` prints and the README
+"""The figures of a recorded run: what ``minihumanoid report`` prints and docs/walking.md
 quotes — per command phase the COM heights reached, the knees (the lowest, and the
 median and range of each whole stance's lowest stance knee), the model-robot gap, and
 over the run the distance walked, how well the soles were held, the IK statuses and the

@@ -25,7 +25,7 @@ term small and the vertical one negative:
 * ankle damping control of the stance soles (controllers/ankle_damping.py, D = 7 Nm s/rad):
   the soles yield to the torque the model's ZMP implies instead of rocking about an edge.
 
-Measured with these (README, "The whole body behind CAN"): fig10 (K = 10, C = 4) walks
+Measured with these (docs/walking.md, "The whole body behind CAN"): fig10 (K = 10, C = 4) walks
 its 16 s at the limit with knees stretched; fig8 (K = 300, C = 40) walks too. Plain
 numbers here, so the daemon's configuration schema can quote them without importing
 Pinocchio (the ankle damping's module needs it).

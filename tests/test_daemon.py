@@ -160,7 +160,7 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
         f"timing {summary['timing']}"
     )
     # overruns are reported, not asserted (a timing figure of a shared machine): without
-    # competition they stay below 1 %, under load they reach 30 %; the README has the figures
+    # competition they stay below 1 %, under load they reach 30 %; docs/daemon-measurements.md has the figures
     # every published cycle recorded or counted as lost in transport; none lost at the queue
     with only_file(rec_dir).open("rb") as f:
         meta = {record.name: record.metadata for record in make_reader(f).iter_metadata()}

@@ -224,7 +224,7 @@ def test_a_compute_delay_lets_the_robot_move_on_between_read_and_write(stand_sce
 def test_fig8_with_a_real_time_loop_delay_walks_on_with_latency_compensation(tmp_path):
     """The robot moves on 2.5 ms between read and write (as in real time): with the model
     seeing the COM predicted by as much, fig8 walks past the rise to the limit, where it
-    fell at 4.2-4.4 s without (README, 'The daemon')."""
+    fell at 4.2-4.4 s without (docs/daemon-measurements.md)."""
     from dataclasses import replace
 
     from minihumanoid.sim.scenarios import BUILTIN
