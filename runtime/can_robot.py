@@ -54,6 +54,7 @@ class CanRobot:
         self.reply_deadline_s = reply_deadline_s
         self.cycle_start_ns = cycle_start_ns
         self.kp_scale = 1.0
+        self.sent_kp_scale = 0.0  # the scale of the last command the servos were really sent
         self.kd_scale = 1.0
         self.elapsed_s: float | None = None  # since the last write, when not one period (the daemon sets it)
         self.last_q_cmd: np.ndarray | None = None
@@ -81,6 +82,7 @@ class CanRobot:
         driver.send_targets(
             q_cmd_joints, dq_cmd, driver.kp * self.kp_scale, driver.kd * self.kd_scale, self._zeros
         )
+        self.sent_kp_scale = self.kp_scale
         self.last_q_cmd = np.array(q_cmd_joints)
 
     def hold(self, q_cmd_joints: np.ndarray) -> None:
@@ -112,7 +114,9 @@ def damp_and_disable(
     confirmed it: a reply delayed past one deadline is still a confirmation. Returns how
     many servos confirmed."""
     q_hold = io.last_q_cmd if io.last_q_cmd is not None else io.driver.joint_state()[0]
-    start = io.kp_scale
+    # from the stiffness the servos really hold: the last one sent (a fault may be a scale
+    # that could not be sent, e.g. not finite, and must not stop the safe stop itself)
+    start = io.sent_kp_scale
     io.driver.expect_enabled(False)
     for k in range(1, ramp_cycles + 1):
         io.kp_scale = start * (1.0 - k / ramp_cycles)

@@ -20,19 +20,30 @@ import numpy as np
 class LoopClock:
     """Absolute deadlines at ``rate_hz``. ``catch_up``: run up to that many missed deadlines
     back to back before skipping the rest (a simulation keeping up with the wall clock
-    without taking every CPU it can when it cannot)."""
+    without taking every CPU it can when it cannot). ``now_ns`` and ``sleep_s`` are the
+    clock and the sleep (CLOCK_MONOTONIC by default); a test passes its own to drive time."""
 
-    def __init__(self, rate_hz: float, catch_up: int = 0) -> None:
+    def __init__(
+        self,
+        rate_hz: float,
+        catch_up: int = 0,
+        now_ns: Callable[[], int] = time.monotonic_ns,
+        sleep_s: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"loop rate must be positive, got {rate_hz} Hz")
         self.catch_up = catch_up
         self.period_ns = int(round(1e9 / rate_hz))
-        self.deadline_ns = time.monotonic_ns()
+        self._now_ns = now_ns
+        self._sleep_s = sleep_s
+        self.deadline_ns = now_ns()
         self.overruns = 0
         self.consecutive_overruns = 0
         self.skipped = 0  # deadlines skipped after overruns
 
     def restart(self) -> None:
         """Deadlines from now on (after set-up work that was not part of the loop)."""
-        self.deadline_ns = time.monotonic_ns()
+        self.deadline_ns = self._now_ns()
         self.consecutive_overruns = 0
 
     def wait(self, idle: Callable[[float], None] | None = None) -> int:
@@ -40,12 +51,12 @@ class LoopClock:
         ``idle(timeout_s)``, when given, is called instead of sleeping until the deadline
         has come: it waits for something to do (at most ``timeout_s``) and does it."""
         self.deadline_ns += self.period_ns
-        now = time.monotonic_ns()
+        now = self._now_ns()
         if now < self.deadline_ns:
             if idle is None:
-                time.sleep((self.deadline_ns - now) * 1e-9)
+                self._sleep_s((self.deadline_ns - now) * 1e-9)
             else:
-                while (left_ns := self.deadline_ns - time.monotonic_ns()) > 0:
+                while (left_ns := self.deadline_ns - self._now_ns()) > 0:
                     idle(left_ns * 1e-9)
             self.consecutive_overruns = 0
         else:  # the last cycle ran past this deadline
@@ -55,11 +66,11 @@ class LoopClock:
             if missed > 0:  # never run (more than catch_up) missed cycles back to back
                 self.skipped += missed
                 self.deadline_ns += missed * self.period_ns
-        return time.monotonic_ns() - self.deadline_ns
+        return self._now_ns() - self.deadline_ns
 
     def remaining_ns(self) -> int:
         """Time left until the next deadline."""
-        return self.deadline_ns + self.period_ns - time.monotonic_ns()
+        return self.deadline_ns + self.period_ns - self._now_ns()
 
 
 @dataclass(frozen=True)

@@ -231,32 +231,6 @@ def test_more_arguments_that_cannot_work(tmp_path: Path) -> None:
     assert scenario.read_text() == GOOD  # never overwritten
 
 
-def test_sigterm_stops_a_run_and_leaves_a_readable_recording(tmp_path: Path) -> None:
-    import signal
-    import subprocess
-    import time
-
-    from minihumanoid.runtime.telemetry.recording import read_recording
-    from tests.helpers import cli
-
-    out = tmp_path / "long.mcap"
-    proc = subprocess.Popen(
-        [*cli(), "sim", "fig6", "--duration", "600", "--out", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
-        time.sleep(0.2)  # until the run is well under way
-    proc.send_signal(signal.SIGTERM)
-    _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 143, stderr
-    assert "terminated" in stderr and "Traceback" not in stderr
-    rec = read_recording(out)  # finished properly: summary and index written
-    assert len(rec.messages["com"]) > 100
-
-
 def test_report_prints_the_figures_of_a_run(run_recorded, tmp_path: Path) -> None:
     import json
 

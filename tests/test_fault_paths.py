@@ -1,0 +1,175 @@
+"""The fault paths, each driven to its end: a fall in the lockstep whole body, and the
+daemon's own faults — a fall seen by the IMU, consecutive overruns, a non-finite target —
+with the real daemon (lifecycle, CAN codec on python-can ``virtual`` buses, Zenoh
+telemetry) against the emulated servos in the same thread. Where real time is not the
+point the test brings its own: an IMU that reports a tilt, a clock on which every cycle is
+late. Each fault must end the same way: the reason named, the gains ramped out, every
+servo disabled, exit code 1."""
+
+from __future__ import annotations
+
+import math
+import re
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from minihumanoid.runtime.bench.loop_bench import SCENARIO, SimulatedRobotClock, bench_config
+from minihumanoid.runtime.daemon import Daemon, DaemonResult
+from minihumanoid.runtime.hil import HardwareInTheLoop
+from minihumanoid.runtime.lockstep import run_scenario
+from minihumanoid.runtime.realtime import scheduling_restored
+from minihumanoid.runtime.telemetry.recording import read_recording
+from minihumanoid.sim.scenarios import BUILTIN, load_scenario
+from minihumanoid.sim.servo_emulator import STATE_DISABLED
+from tests.helpers import cli
+
+FAULT_AT_CYCLE = 60  # well into the walk: stood up, operating for a quarter of a second
+
+
+def tilt_of(quat_xyzw: np.ndarray) -> np.ndarray:
+    """The angle between the body's z axis and the vertical (rotation matrix element R22)."""
+    x, y = quat_xyzw[..., 0], quat_xyzw[..., 1]
+    return np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))
+
+
+def test_a_fall_in_the_lockstep_whole_body_stops_the_run_on_the_cycle_it_happens(tmp_path) -> None:
+    # the reset coupling (the model reset to the robot every cycle) cannot hold the whole
+    # body at the limit: it tips over in its first second
+    scenario = BUILTIN["fig10"].with_overrides(coupling="reset", duration_s=3.0)
+    summary = run_scenario(scenario, tmp_path / "fall.mcap")
+    assert summary.fault is not None and summary.fault.startswith("fall: torso tilt"), summary.fault
+    assert 0.3 < summary.sim_s < 2.0, summary.sim_s
+    rec = read_recording(tmp_path / "fall.mcap")
+    # ground truth at the start of each cycle (then one sample after the safe stop)
+    tilt = tilt_of(rec.column("sim", "base_quat_xyzw"))[: summary.cycles]
+    fault_tilt = float(re.match(r"fall: torso tilt ([0-9.]+) rad", summary.fault).group(1))
+    # caught in the cycle the torso passed the limit (it tips ~0.012 rad a cycle by then),
+    # not some cycles later
+    assert tilt.max() < 0.5 <= fault_tilt + 0.005 and fault_tilt - tilt[-1] < 0.03, (tilt[-3:], fault_tilt)
+    kinds, messages = rec.strings("events", "kind"), rec.strings("events", "message")
+    assert kinds.count("fault") == 1
+    stop = messages[kinds.index("lifecycle", kinds.index("fault"))]
+    assert stop.startswith("gains ramped out to damping, servos disabled"), stop
+
+
+def run_daemon(
+    tmp_path, script: Callable[[Daemon, HardwareInTheLoop, SimulatedRobotClock], None], **loop: object
+) -> tuple[DaemonResult, Daemon, HardwareInTheLoop]:
+    """The daemon walking 3 s at 250 Hz on virtual buses against the emulated servos,
+    ``script(daemon, hil, clock)`` called before each of the clock's waits."""
+    path = tmp_path / "walk.toml"
+    path.write_text(SCENARIO.format(duration=3.0))
+    config = bench_config(250.0, False, path)
+    config["loop"].update(loop)
+    hil = HardwareInTheLoop(config, servo_level=True)
+
+    class ScriptedClock(SimulatedRobotClock):
+        def wait(self) -> int:
+            script(daemon, hil, self)
+            return super().wait()
+
+    try:
+        with scheduling_restored():
+            daemon = Daemon(config)
+            daemon.clock = ScriptedClock(config.rate_hz, hil)
+            result = daemon.run(load_scenario(path))
+    finally:
+        hil.close()
+    return result, daemon, hil
+
+
+def assert_safe_state(result: DaemonResult, daemon: Daemon, hil: HardwareInTheLoop, fault: str) -> None:
+    assert result.exit_code == 1, result.reason
+    assert result.reason.startswith(f"fault: {fault}"), result.reason
+    assert FAULT_AT_CYCLE <= result.cycles <= FAULT_AT_CYCLE + 30, result.cycles
+    assert not daemon.enabled
+    assert (hil.sim.robot.state == STATE_DISABLED).all()  # every servo, as the servos see it
+    assert (hil.sim.robot.kp == 0).all()  # the stiffness ramped out before the disable
+
+
+def test_a_fall_seen_by_the_imu_is_a_fault_then_damping_and_disable(tmp_path) -> None:
+    tilted = False
+
+    def script(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
+        nonlocal tilted
+        if daemon.cycle == FAULT_AT_CYCLE and not tilted:  # the IMU now reports a torso at 0.8 rad
+            tilted = True
+            physics = hil.sim.robot.physics
+            upright = physics.base_pose
+
+            def leaning() -> tuple[np.ndarray, np.ndarray]:
+                position, _ = upright()
+                return position, np.array([math.sin(0.4), 0.0, 0.0, math.cos(0.4)])
+
+            physics.base_pose = leaning
+
+    result, daemon, hil = run_daemon(tmp_path, script)
+    assert_safe_state(result, daemon, hil, "fall: the IMU tilts 0.80 rad")
+    assert result.cycles <= FAULT_AT_CYCLE + 3  # the next IMU sample is the fault
+
+
+def test_consecutive_overruns_are_a_fault_then_damping_and_disable(tmp_path) -> None:
+    offset_ns = 0  # how far the fake clock runs ahead of the real one
+
+    def script(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
+        nonlocal offset_ns
+        if daemon.cycle >= FAULT_AT_CYCLE:  # from here on every cycle takes 1.5 periods
+            offset_ns += clock.period_ns * 3 // 2
+
+    def now_ns() -> int:
+        return time.monotonic_ns() + offset_ns
+
+    def script_with_clock(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
+        clock._now_ns = now_ns  # the fake clock drives the deadlines
+        script(daemon, hil, clock)
+
+    result, daemon, hil = run_daemon(tmp_path, script_with_clock, overrun_fault_cycles=12)
+    assert_safe_state(result, daemon, hil, "12 consecutive overruns (limit 12)")
+    # the 12th late cycle is the fault (it runs, then the check ends the walk)
+    assert result.cycles == FAULT_AT_CYCLE + 11
+    assert daemon.clock.skipped > 0  # 1.5 periods late: every other deadline skipped, not run
+
+
+def test_a_non_finite_target_is_a_fault_and_nothing_of_it_is_sent(tmp_path) -> None:
+    sent: list[int] = []  # commands sent on every bus, counted before each wait from the fault on
+
+    def script(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
+        if daemon.cycle == FAULT_AT_CYCLE and not sent:  # a stiffness scale gone NaN
+            daemon.io.kp_scale = float("nan")
+        if daemon.cycle == FAULT_AT_CYCLE and len(sent) < 2:
+            sent.append(sum(bus.counters.sent for bus in daemon.driver.buses))
+
+    result, daemon, hil = run_daemon(tmp_path, script)
+    assert_safe_state(result, daemon, hil, "kp[")
+    assert "is not finite; nothing sent" in result.reason
+    assert result.cycles == FAULT_AT_CYCLE
+    # between the faulty cycle's wait and the next, one command per servo: the safe stop's
+    # first (damping) hold; the faulty cycle itself sent nothing
+    assert sent[1] - sent[0] == daemon.driver.n_joints, sent
+
+
+@pytest.mark.parametrize(
+    ("signal_name", "code", "word"), [("SIGTERM", 143, "terminated"), ("SIGINT", 130, "interrupted")]
+)
+def test_a_signal_stops_a_simulation_with_its_exit_code(tmp_path, signal_name: str, code: int, word: str):
+    out = tmp_path / "long.mcap"
+    proc = subprocess.Popen(
+        [*cli(), "sim", "fig6", "--duration", "600", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+        time.sleep(0.2)  # until the run is well under way
+    proc.send_signal(getattr(signal, signal_name))
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == code, stderr
+    assert word in stderr and "Traceback" not in stderr
+    rec = read_recording(out)  # finished properly: summary and index written
+    assert len(rec.messages["com"]) > 100
