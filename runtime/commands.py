@@ -13,8 +13,10 @@ mode        ``{"mode": "walk" | "stand" | "stop"}``     stop: stand, damp, disab
 
 A command is rejected — logged, published as an ``events`` message, nothing changed — when
 its key is unknown, its payload is not a JSON object of the expected fields, a value is not
-a finite number of the allowed range, a mode is unknown, or it comes faster than
-``max_rate_hz`` per key.
+a finite number of the allowed range, a mode is unknown, the payload is larger than
+``MAX_PAYLOAD_BYTES`` (checked before it is parsed: a valid command is a few dozen bytes),
+or it comes faster than ``max_rate_hz`` per key. Nothing a payload holds makes the parser
+raise anything but ``CommandRejected``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 from minihumanoid.controllers.gait import GaitCommand
 
 COMMAND_KEYS = ("velocity", "height", "mode")
+MAX_PAYLOAD_BYTES = 4096
 DAEMON_MODES = ("walk", "stand", "stop")
 _GAIT_FIELDS = {
     "vx": "vx_m_s",
@@ -82,29 +85,46 @@ class CommandUpdate:
 def _number(payload: dict[str, Any], name: str, limit: tuple[float, float], unit: str) -> float:
     value = payload[name]
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise CommandRejected(f"{name}: expected a number, got {value!r}")
+        raise CommandRejected(f"{name}: expected a number, got {_shown(value)}")
+    try:
+        value = float(value)  # an integer of hundreds of digits is beyond float range
+    except OverflowError:
+        raise CommandRejected(f"{name}: {_shown(value)} is beyond the range of a float") from None
     if not math.isfinite(value):
         raise CommandRejected(f"{name}: must be finite, got {value!r}")
     low, high = limit
     if not low <= value <= high:
         raise CommandRejected(f"{name}: {value:g} {unit} is outside [{low:g}, {high:g}]")
-    return float(value)
+    return value
+
+
+def _shown(value: object, limit: int = 40) -> str:
+    """A value as a log line can show it (a repr cut short: payloads may be hostile)."""
+    if isinstance(value, int) and value.bit_length() > 128:
+        return f"an integer of {len(str(value)) if value.bit_length() < 10_000 else 'thousands of'} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpdate:
     """Validate one command; raises CommandRejected with the reason."""
     if key not in COMMAND_KEYS:
-        raise CommandRejected(f"unknown command {key!r} (commands: {', '.join(COMMAND_KEYS)})")
+        raise CommandRejected(f"unknown command {_shown(key)} (commands: {', '.join(COMMAND_KEYS)})")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        size = len(payload)
+        raise CommandRejected(f"{key}: payload of {size} bytes is over the {MAX_PAYLOAD_BYTES}-byte cap")
     try:
         data = json.loads(payload, parse_constant=lambda name: float(name))  # NaN reaches the check
     except (ValueError, UnicodeDecodeError) as exc:
         raise CommandRejected(f"{key}: payload is not JSON ({exc})") from None
+    except RecursionError:
+        raise CommandRejected(f"{key}: payload is nested too deeply") from None
     if not isinstance(data, dict):
         raise CommandRejected(f"{key}: expected a JSON object, got {type(data).__name__}")
     allowed = {"velocity": ("vx", "vy", "yaw_rate"), "height": ("d_z",), "mode": ("mode",)}[key]
     unknown = sorted(set(data) - set(allowed))
     if unknown:
-        raise CommandRejected(f"{key}: unknown field {unknown[0]!r} (fields: {', '.join(allowed)})")
+        raise CommandRejected(f"{key}: unknown field {_shown(unknown[0])} (fields: {', '.join(allowed)})")
     if key == "velocity":
         limit = {
             "vx": (-limits.vx_max_m_s, limits.vx_max_m_s),
@@ -121,8 +141,8 @@ def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpd
     if key == "height":
         return CommandUpdate(key, {"d_z": _number(data, "d_z", limits.d_z_range_m, "m")})
     mode = data["mode"]
-    if mode not in DAEMON_MODES:
-        raise CommandRejected(f"mode: {mode!r} is not one of {', '.join(DAEMON_MODES)}")
+    if not isinstance(mode, str) or mode not in DAEMON_MODES:
+        raise CommandRejected(f"mode: {_shown(mode)} is not one of {', '.join(DAEMON_MODES)}")
     return CommandUpdate(key, {"mode": mode})
 
 

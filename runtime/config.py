@@ -223,8 +223,11 @@ def check_value(key: str, spec: Field, value: Any) -> Any:
         raise ConfigError(f"{key}: expected {spec.length} values, got {len(items)}")
     for item in items:
         numeric = isinstance(item, int | float) and not isinstance(item, bool)
-        if numeric and (math.isnan(item) or not spec.low <= item <= spec.high):
-            raise ConfigError(f"{key}: {item} is outside [{spec.low:g}, {spec.high:g}]")
+        # (an integer compares exactly, however many digits it has: no float conversion)
+        if numeric and ((isinstance(item, float) and math.isnan(item)) or not spec.low <= item <= spec.high):
+            huge = isinstance(item, int) and abs(item) >= 10**30
+            shown = f"a {len(str(item))}-digit integer" if huge else item
+            raise ConfigError(f"{key}: {shown} is outside [{spec.low:g}, {spec.high:g}]")
         if spec.choices and item not in spec.choices:
             raise ConfigError(f"{key}: {item!r} is not one of {', '.join(spec.choices)}")
     if spec.check is not None:

@@ -186,7 +186,11 @@ def _number(
 ) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ScenarioError(f"{where}: must be a number, got {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer of hundreds of digits
+        digits = len(str(value))
+        raise ScenarioError(f"{where}: an integer of {digits} digits is beyond float range") from None
     if not math.isfinite(x):
         raise ScenarioError(f"{where}: must be finite, got {value!r}")
     if (low is not None and x < low) or (high is not None and x > high):
@@ -245,6 +249,12 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    return parse_scenario(raw, path.stem, str(path))
+
+
+def parse_scenario(raw: dict, name: str = "scenario", source: str = "") -> Scenario:
+    """Validate a parsed TOML scenario (``name``: when it names none); whatever ``raw``
+    holds, the only exception is ``ScenarioError``, naming the offending field."""
     unknown = set(raw) - _TOP_KEYS
     if unknown:
         raise ScenarioError(f"unknown key {sorted(unknown)[0]!r} (known: {', '.join(sorted(_TOP_KEYS))})")
@@ -306,7 +316,7 @@ def load_scenario(path: str | Path) -> Scenario:
         if key in raw and not isinstance(raw[key], str):
             raise ScenarioError(f"{key}: must be a string, got {raw[key]!r}")
     return Scenario(
-        name=raw.get("name", path.stem),
+        name=raw.get("name", name),
         description=raw.get("description", ""),
         duration_s=float(settings["duration_s"]),
         timeline=tuple(points),
@@ -315,7 +325,7 @@ def load_scenario(path: str | Path) -> Scenario:
         K=tuple(float(x) for x in settings["K"]),
         C=tuple(float(x) for x in settings["C"]),
         rate_hz=float(settings["rate_hz"]),
-        source=str(path),
+        source=source,
     )
 
 

@@ -8,8 +8,11 @@ import math
 import numpy as np
 import pinocchio as pin
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from minihumanoid.controllers.ik.solver import IkOptions, IkStatus
+from minihumanoid.controllers.ik.tasks import FrameOrientationTask, FramePoseTask, PostureTask
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.whole_body_ik import (
     COM,
@@ -18,6 +21,7 @@ from minihumanoid.controllers.whole_body_ik import (
     StanceTargets,
     WholeBodyIk,
     com_position_m,
+    loop_ik_options,
 )
 from minihumanoid.runtime.bench.ik_cases import sway_targets
 
@@ -216,3 +220,89 @@ def test_level0_is_met_within_its_tolerance_and_reported_as_it_is(
         assert _within_limits(robot, ik.q)
         if target[2] < 0.3:
             assert result.status is IkStatus.CONVERGED, (target, result)
+
+
+def _true_level0_error(robot: RobotModel, ik: WholeBodyIk) -> float:
+    """Level 0's residual at ``ik.q`` from Pinocchio's forward kinematics and the targets the
+    solver holds, by the task definitions (controllers/ik/tasks.py), not the solver's
+    CasADi: sole positions, ``vee(R R_target^T)`` of soles and torso, arm postures."""
+    model = robot.pin_model
+    data = model.createData()
+    q = ik.q
+    pin.framesForwardKinematics(model, data, q)
+    worst = 0.0
+    for slot in ik.solver.problem.slots:
+        task = slot.task
+        if task.level != 0:
+            continue
+        target = ik.data.targets[slot.targets]
+        if isinstance(task, FramePoseTask | FrameOrientationTask):
+            placement = data.oMf[model.getFrameId(task.frame)]
+            rotation_target = target[-9:].reshape(3, 3, order="F")
+            error = placement.rotation @ rotation_target.T
+            rows = [
+                0.5
+                * np.array([error[2, 1] - error[1, 2], error[0, 2] - error[2, 0], error[1, 0] - error[0, 1]])
+            ]
+            if isinstance(task, FramePoseTask):
+                rows.append(placement.translation - target[:3])
+        else:
+            assert isinstance(task, PostureTask) and task.side == "both", task
+            rows = [np.array([q[7 + robot.joint_index(j)] for j in task.joints]) - target]
+        worst = max(worst, *(float(np.abs(r).max()) for r in rows))
+    return worst
+
+
+walk_ticks = st.lists(
+    st.tuples(
+        st.tuples(
+            st.floats(-0.06, 0.06), st.floats(-0.06, 0.06), st.floats(0.16, 0.36)
+        ),  # COM, some beyond reach
+        st.tuples(st.floats(-0.08, 0.08), st.floats(0.0, 0.06), st.floats(-0.01, 0.08)),  # swing sole offset
+        st.floats(-0.6, 0.6),  # yaw of the soles and torso
+        st.booleans(),  # which sole swings
+    ),
+    min_size=3,
+    max_size=8,
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ticks=walk_ticks)
+def test_any_targets_the_ik_returns_joints_within_limits_and_level0s_true_error(
+    robot: RobotModel, nominal_q: np.ndarray, ticks: list
+) -> None:
+    """Property (hypothesis): for any sequence of walking targets, reachable or not, the
+    walking IK as the 250 Hz loop runs it never leaves the joint limits, reports level 0's
+    true error at the configuration it returns, and its status agrees with that error."""
+    options = loop_ik_options(0.004, 200.0)
+    ik = WalkingIk.get(robot, options)
+    ik.data.set_configuration(nominal_q)
+    ik.data.reset_multipliers()
+    stance = StanceTargets.standing(robot.nominal_stance_width_m)
+    for com, swing, yaw, left_swings in ticks:
+        left, right = stance.left_m.copy(), stance.right_m.copy()
+        (left if left_swings else right)[:] += swing
+        ik.set_walk_targets(left, yaw, right, yaw, yaw, (1.0, 0.0), 0.3, np.array(com))
+        result = ik.solve()
+        assert _within_limits(robot, ik.q), ik.q
+        assert np.isfinite(ik.q).all()
+        true_error = _true_level0_error(robot, ik)
+        assert result.level0_error == pytest.approx(true_error, rel=1e-6, abs=1e-9), (result, true_error)
+        if result.status is not IkStatus.INFEASIBLE:
+            assert true_error <= options.feasibility_tolerance, (result, true_error)
+        else:
+            assert true_error > options.feasibility_tolerance or not math.isfinite(result.lower_error)
+
+
+class WalkingIk:
+    """One walking IK for every example (its build and compile are paid once)."""
+
+    _cache: dict = {}
+
+    @classmethod
+    def get(cls, robot: RobotModel, options: IkOptions) -> WholeBodyIk:
+        key = (id(robot), options)
+        if key not in cls._cache:
+            cls._cache[key] = WholeBodyIk(robot, options, walking=True)
+        return cls._cache[key]

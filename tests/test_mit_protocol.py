@@ -6,6 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from minihumanoid.drivers.mit_protocol import (
     CLEAR_ERROR,
@@ -448,3 +450,33 @@ def test_range_arrays_validate_their_input() -> None:
         RangeArrays([1.0, 2.0], [1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0])
     with pytest.raises(ValueError, match=r"kp_max\[1\] must be finite and > 0"):
         RangeArrays([1.0, 2.0], [1.0, 1.0], [1.0, 1.0], [1.0, 0.0], [1.0, 1.0])
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    model=st.sampled_from(MODELS),
+    field=st.sampled_from(FIELDS),
+    fraction=st.floats(0.0, 1.0),
+    others=st.lists(st.floats(0.0, 0.999), min_size=5, max_size=5),
+)
+def test_any_value_in_range_decodes_to_the_code_just_below_it(
+    model: str, field: str, fraction: float, others: list[float]
+) -> None:
+    """Property (hypothesis): the firmware truncates, so decode(encode(x)) is never above x
+    (beyond float32 rounding) and less than one step below it — whatever the other fields."""
+    r = servo_model(model)
+    bounds = _bounds(r)
+    values = {
+        k: bounds[k][0] + f * (bounds[k][1] - bounds[k][0]) for k, f in zip(FIELDS, others, strict=True)
+    }
+    lo, hi, bits = bounds[field]
+    values[field] = x = lo + fraction * (hi - lo)
+    step = (hi - lo) / ((1 << bits) - 1)
+    frames, adjusted = encode_commands(*([values[k]] for k in FIELDS), RangeArrays.from_ranges([r]))
+    decoded = dict(zip(FIELDS, decode_command_fields(frames, RangeArrays.from_ranges([r])), strict=True))
+    if adjusted[0]:  # moved off a special frame: only the torque field may move, by one code
+        assert field != "t" or abs(decoded["t"][0] - x) <= 2 * step
+        return
+    below = x - float(decoded[field][0])
+    float32_noise = 4 * np.finfo(np.float32).eps * max(abs(lo), abs(hi))
+    assert -float32_noise <= below < step + float32_noise, (x, below, step)
