@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import shutil
 import subprocess
@@ -27,6 +29,21 @@ def run_cli(*args: str, timeout: float = 300.0, env: dict | None = None) -> subp
         env={**os.environ, **(env or {})},
         check=False,
     )
+
+
+def run_main(*args: str) -> subprocess.CompletedProcess:
+    """The CLI run in this process through ``main([...])`` (a subprocess pays ~0.5-1 s of
+    imports each time): its exit code, stdout and stderr, as ``run_cli`` returns them. An
+    exception escaping ``main`` propagates: a traceback fails the test either way."""
+    from minihumanoid.runtime.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's own errors
+            code = exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ import pytest
 
 from minihumanoid.drivers.mit_protocol import ServoCommand, decode_command, encode_command
 from minihumanoid.drivers.servo_models import ServoRanges, servo_model
-from tests.helpers import run_cli
+from tests.helpers import run_cli, run_main
 
 ZERO = ["--p", "0", "--velocity", "0", "--kp", "0", "--kd", "0", "--t", "0"]
 
@@ -23,27 +23,29 @@ def test_encode_zero_command_in_cansend_syntax() -> None:
 def test_encode_the_short_velocity_option_of_the_issue() -> None:
     # `--v` as the issue spells it; the top-level parser must not abbreviate its own
     # --version / --verbose (allow_abbrev=False in runtime/cli.py), or --v is ambiguous
-    proc = run_cli("can", "encode", "--id", "1", "--p", "0", "--v", "0", "--kp", "0", "--kd", "0", "--t", "0")
+    proc = run_main(
+        "can", "encode", "--id", "1", "--p", "0", "--v", "0", "--kp", "0", "--kd", "0", "--t", "0"
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "001#7FFF7FF0000007FF\n"
 
 
 def test_encode_with_a_model_and_with_explicit_ranges() -> None:
     args = ["--p", "1.5", "--velocity", "-2", "--kp", "40", "--kd", "1.2", "--t", "3"]
-    proc = run_cli("can", "encode", "--id", "0x12", *args, "--model", "mini-cheetah")
+    proc = run_main("can", "encode", "--id", "0x12", *args, "--model", "mini-cheetah")
     assert proc.returncode == 0, proc.stderr
     frame, _ = encode_command(ServoCommand(1.5, -2.0, 40.0, 1.2, 3.0), servo_model("mini-cheetah"))
     assert proc.stdout == f"012#{frame.hex().upper()}\n"
     # the same ranges given explicitly give the same frame
-    proc = run_cli("can", "encode", "--id", "18", *args, "--ranges", "12.5", "65", "18", "500", "5")
+    proc = run_main("can", "encode", "--id", "18", *args, "--ranges", "12.5", "65", "18", "500", "5")
     assert proc.stdout == f"012#{frame.hex().upper()}\n"
     # three values: kp and kd keep their defaults (500, 5)
-    proc = run_cli("can", "encode", "--id", "18", *args, "--ranges", "12.5", "65", "18")
+    proc = run_main("can", "encode", "--id", "18", *args, "--ranges", "12.5", "65", "18")
     assert proc.stdout == f"012#{frame.hex().upper()}\n"
 
 
 def test_encode_says_when_it_clamps_and_when_it_moves_off_a_special_frame() -> None:
-    proc = run_cli(
+    proc = run_main(
         "can",
         "encode",
         "--id",
@@ -68,7 +70,7 @@ def test_encode_says_when_it_clamps_and_when_it_moves_off_a_special_frame() -> N
 
 
 def test_decode_a_command() -> None:
-    proc = run_cli("can", "decode", "001#123456789ABCDEF0")
+    proc = run_main("can", "decode", "001#123456789ABCDEF0")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     cmd = decode_command(bytes.fromhex("123456789ABCDEF0"), servo_model("damiao-4310"))
@@ -85,29 +87,29 @@ def test_decode_a_command() -> None:
 
 def test_decode_a_reply_by_its_master_id() -> None:
     # master id 0x11 (servo 1 + 0x10): D0 = enabled << 4 | 1, p = 0x8000, 30 / 32 degC
-    proc = run_cli("can", "decode", "011#1180008008001E20", "--model", "damiao-8009")
+    proc = run_main("can", "decode", "011#1180008008001E20", "--model", "damiao-8009")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["kind"] == "reply" and out["servo_id_nibble"] == 1
     assert (out["state"], out["state_name"], out["is_error"]) == (1, "enabled", False)
     assert out["t_nm"] == pytest.approx(-54 + 0x800 * 108 / 4095, abs=1e-5)
     assert (out["t_mos_c"], out["t_rotor_c"]) == (30, 32)
-    fault = json.loads(run_cli("can", "decode", "011#A180008008001E20").stdout)
+    fault = json.loads(run_main("can", "decode", "011#A180008008001E20").stdout)
     assert (fault["state_name"], fault["is_error"]) == ("over_current", True)
     # the boundary of the auto rule: 0x10 (servo 0's master id) is a reply, 0x0F a command
-    assert json.loads(run_cli("can", "decode", "010#1080008008001E20").stdout)["kind"] == "reply"
-    assert json.loads(run_cli("can", "decode", "00F#1080008008001E20").stdout)["kind"] == "command"
+    assert json.loads(run_main("can", "decode", "010#1080008008001E20").stdout)["kind"] == "reply"
+    assert json.loads(run_main("can", "decode", "00F#1080008008001E20").stdout)["kind"] == "command"
 
 
 def test_decode_special_frames_and_forced_kinds() -> None:
-    out = json.loads(run_cli("can", "decode", "003#FFFFFFFFFFFFFFFC").stdout)
+    out = json.loads(run_main("can", "decode", "003#FFFFFFFFFFFFFFFC").stdout)
     assert (out["kind"], out["special"], out["id"]) == ("special", "enable", 3)
     # a special frame stays special whatever the id
-    assert json.loads(run_cli("can", "decode", "013#FFFFFFFFFFFFFFFB").stdout)["special"] == "clear_error"
-    forced = json.loads(run_cli("can", "decode", "011#7FFF7FF0000007FF", "--kind", "command").stdout)
+    assert json.loads(run_main("can", "decode", "013#FFFFFFFFFFFFFFFB").stdout)["special"] == "clear_error"
+    forced = json.loads(run_main("can", "decode", "011#7FFF7FF0000007FF", "--kind", "command").stdout)
     assert forced["kind"] == "command" and forced["kp"] == 0.0
     explicit = json.loads(
-        run_cli(
+        run_main(
             "can", "decode", "001#7FFF7FF0000007FF", "--ranges", "1", "2", "3", "--kind", "command"
         ).stdout
     )
@@ -116,7 +118,7 @@ def test_decode_special_frames_and_forced_kinds() -> None:
 
 
 def test_decode_help_documents_the_auto_rule() -> None:
-    proc = run_cli("can", "decode", "--help")
+    proc = run_main("can", "decode", "--help")
     assert proc.returncode == 0
     assert "0x10" in proc.stdout and "special" in proc.stdout
 
@@ -150,7 +152,7 @@ def test_decode_help_documents_the_auto_rule() -> None:
     ],
 )
 def test_bad_input_exits_2_with_one_line(args: list[str], message: str) -> None:
-    proc = run_cli("can", *args)
+    proc = run_main("can", *args)
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
     assert proc.stdout == ""
     lines = proc.stderr.strip().splitlines()

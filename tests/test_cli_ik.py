@@ -9,11 +9,11 @@ import pytest
 
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.whole_body_ik import com_position_m
-from tests.helpers import run_cli
+from tests.helpers import run_cli, run_main
 
 
 def test_ik_json_feasible_target(robot: RobotModel) -> None:
-    proc = run_cli("ik", "--com", "0.01", "-0.005", "0.25", "--json")
+    proc = run_main("ik", "--com", "0.01", "-0.005", "0.25", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert set(out) >= {"q", "base", "com", "errors", "iterations", "solve_us", "status"}
@@ -30,7 +30,7 @@ def test_ik_json_feasible_target(robot: RobotModel) -> None:
 
 
 def test_ik_above_the_limit_is_limited_with_the_soles_exact() -> None:
-    proc = run_cli("ik", "--com", "0", "0", "0.30", "--json")
+    proc = run_main("ik", "--com", "0", "0", "0.30", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["status"] == "limited"
@@ -40,7 +40,7 @@ def test_ik_above_the_limit_is_limited_with_the_soles_exact() -> None:
 
 
 def test_ik_stance_width_moves_the_soles(robot: RobotModel) -> None:
-    proc = run_cli("ik", "--com", "0", "0", "0.25", "--stance-width", "0.12", "--json")
+    proc = run_main("ik", "--com", "0", "0", "0.25", "--stance-width", "0.12", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["status"] == "converged"
@@ -66,7 +66,7 @@ def test_ik_human_readable_output() -> None:
     ],
 )
 def test_ik_bad_arguments_exit_2_with_one_line(args: list[str], message: str) -> None:
-    proc = run_cli(*args)
+    proc = run_main(*args)
     assert proc.returncode == 2
     assert proc.stdout == ""
     lines = proc.stderr.strip().splitlines()
@@ -74,7 +74,7 @@ def test_ik_bad_arguments_exit_2_with_one_line(args: list[str], message: str) ->
 
 
 def test_bench_ik_json_has_every_case_and_library() -> None:
-    proc = run_cli("bench", "ik", "--ticks", "60", "--repeat", "1", "--json", timeout=600)
+    proc = run_main("bench", "ik", "--ticks", "60", "--repeat", "1", "--json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert set(report["cases"]) == {"feasible", "above_limit", "below_limit", "sway"}

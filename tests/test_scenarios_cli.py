@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from minihumanoid.sim.scenarios import BUILTIN, ScenarioError, load_scenario
-from tests.helpers import run_cli
+from tests.helpers import run_cli, run_main
 
 GOOD = """
 name = "short"
@@ -91,7 +91,7 @@ def test_malformed_scenario_is_one_line_naming_the_field(
     bad.write_text(GOOD.replace(*change, 1))
     with pytest.raises(ScenarioError, match=field.replace("[", r"\[").replace("]", r"\]")):
         load_scenario(bad)
-    proc = run_cli("sim", str(bad), "--out", str(tmp_path / "never.mcap"))
+    proc = run_main("sim", str(bad), "--out", str(tmp_path / "never.mcap"))
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and field in lines[0], proc.stderr
@@ -113,7 +113,7 @@ def test_unparsable_or_missing_files_and_arguments(tmp_path: Path) -> None:
         (["sim", "fig8", "--compute-delay-ms", "4", "--out", "x.mcap"], "must be within [0, 4) (the period)"),
         (["sim", "fig8", "--compensation-ms", "-1", "--out", "x.mcap"], "--compensation-ms: must be within"),
     ):
-        proc = run_cli(*args)
+        proc = run_main(*args)
         assert proc.returncode == 2, (args, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr, (args, proc.stderr)
 
@@ -162,7 +162,7 @@ def test_paths_and_files_that_cannot_work_exit_2_with_one_line(tmp_path: Path) -
     if Path("/proc").is_dir():
         cases.append((["sim", "fig6", "--out", "/proc/minihumanoid.mcap"], "--out"))
     for args, message in cases:
-        proc = run_cli(*args)
+        proc = run_main(*args)
         assert proc.returncode == 2, (args, proc.returncode, proc.stderr[-500:])
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], (args, proc.stderr)
@@ -173,13 +173,13 @@ def test_a_truncated_recording_is_refused(run_recorded, tmp_path: Path) -> None:
     _, _, path = run_recorded("fig6")
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[:40_000])
-    proc = run_cli("plot", str(cut), "--out", str(tmp_path / "figs"))
+    proc = run_main("plot", str(cut), "--out", str(tmp_path / "figs"))
     assert proc.returncode == 2 and "not a readable MCAP" in proc.stderr, proc.stderr
 
 
 def test_a_run_stopped_by_a_fault_exits_3(tmp_path: Path) -> None:
     out = tmp_path / "none.mcap"
-    proc = run_cli("sim", "nocouple", "--out", str(out))
+    proc = run_main("sim", "nocouple", "--out", str(out))
     assert proc.returncode == 3, proc.stderr
     assert "stopped early" in proc.stdout and "diverged" in proc.stdout
     assert out.is_file()  # the recording up to the fault is kept
@@ -224,7 +224,7 @@ def test_more_arguments_that_cannot_work(tmp_path: Path) -> None:
     if Path("/dev/full").exists():
         cases.append((["sim", "fig6", "--duration", "1", "--out", "/dev/full"], "No space left"))
     for args, message in cases:
-        proc = run_cli(*args)
+        proc = run_main(*args)
         assert proc.returncode == 2, (args, proc.returncode, proc.stderr[-400:])
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], (args, proc.stderr)
@@ -235,7 +235,7 @@ def test_report_prints_the_figures_of_a_run(run_recorded, tmp_path: Path) -> Non
     import json
 
     rec, _, path = run_recorded("fig6")
-    proc = run_cli("report", str(path), "--json")
+    proc = run_main("report", str(path), "--json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
     assert [p["d_z_m"] for p in report["phases"]] == [0.26, 0.30, 0.20, 0.26]
@@ -252,7 +252,7 @@ def test_report_prints_the_figures_of_a_run(run_recorded, tmp_path: Path) -> Non
     assert text.returncode == 0 and "phase (s)" in text.stdout and "soles" in text.stdout
     bad = tmp_path / "bad.mcap"
     bad.write_text("nope")
-    proc = run_cli("report", str(bad))
+    proc = run_main("report", str(bad))
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
 
 
@@ -278,6 +278,6 @@ def test_set_changes_a_controller_option_for_one_run_and_refuses_bad_ones(tmp_pa
         ("ankle_damping.recovery_s=nan", "--set ankle_damping.recovery_s: expected a finite number"),
         ("ankle_damping=maybe", "--set ankle_damping: expected on or off"),
     ]:
-        proc = run_cli("sim", "fig6", "--out", str(tmp_path / "x.mcap"), "--set", bad)
+        proc = run_main("sim", "fig6", "--out", str(tmp_path / "x.mcap"), "--set", bad)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], (bad, proc.stderr)
