@@ -1,6 +1,9 @@
 # minihumanoid — the two commands a new user needs:
-#   make demo   set up .venv, walk the paper's fig6 in the kinematic simulation, record and plot it
+#   make demo   set up .venv; the daemon walks fig8 against the simulated robot over CAN
+#               (hil, record and run as three processes), recorded and plotted
 #   make test   set up .venv and run the whole test suite (what CI runs)
+# and for developers: make lint, make bench (IK against pink, placo, mink), make mutate
+# (mutation testing of the core modules: docs/testing.md)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -11,7 +14,7 @@ NPM_PACKAGES := @mcap/core@2 fzstd@0 ajv@8
 NPM_STAMP := $(VENV)/.npm-installed
 export MINIHUMANOID_CACHE_DIR ?= $(CURDIR)/$(VENV)/cache
 
-.PHONY: test demo lint bench clean
+.PHONY: test demo lint bench mutate clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +42,15 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/minihumanoid bench ik
+
+MUTATE_STAMP := $(VENV)/.mutate-installed
+$(MUTATE_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test,bench,mutate]'
+	touch $@
+
+# mutation testing (mutmut) of the core modules against their fast tests: tools/mutate.py
+mutate: $(MUTATE_STAMP)
+	$(PY) tools/mutate.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

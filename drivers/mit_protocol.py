@@ -116,13 +116,15 @@ def _special_torque_moves() -> np.ndarray:
     """
     words = [int(w) for w in _SPECIAL_WORDS]
     if any(w >> 12 != _ALL_ONES_BUT_TORQUE for w in words):
-        raise AssertionError("a special frame outside the all-ones-but-torque pattern")
+        raise AssertionError("a special frame outside the all-ones-but-torque pattern")  # pragma: no mutate
     special_t = {w & 0xFFF for w in words}
+    # pragma: no mutate start (the bounds of a search that ends at distance 2: equivalent)
     moves = np.arange(1 << 12, dtype=np.uint64)
     for t in special_t:
         for distance in range(1, 1 << 12):
             # the lower code first: nearer zero torque, as all special codes are near +T_MAX
             options = [c for c in (t - distance, t + distance) if 0 <= c <= 0xFFF and c not in special_t]
+            # pragma: no mutate end
             if options:
                 moves[t] = options[0]
                 break
@@ -220,7 +222,7 @@ def _as_ranges_array(name: str, values: object) -> np.ndarray:
     bad = ~(np.isfinite(array) & (array > 0.0))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"{name}[{i}] must be finite and > 0, got {array[i]!r}")
+        raise ValueError(f"{name}[{i}] must be finite and > 0, got {float(array[i])!r}")
     array.setflags(write=False)
     return array
 
@@ -299,14 +301,15 @@ class _QuantisationTable:
 
     def dequantise(self, codes: np.ndarray) -> np.ndarray:
         """(k, n) codes -> (k, n) float64 holding the float32 values uint_to_float gives."""
-        return ((codes.astype(np.float32) * self.span32) / self.steps32 + self.lo32).astype(np.float64)
+        scaled = (codes.astype(np.float32) * self.span32) / self.steps32 + self.lo32
+        return scaled.astype(np.float64)  # pragma: no mutate (astype(None) is float64 too)
 
 
 def _finite_stack(names: Sequence[str], values: Sequence[object], n: int) -> np.ndarray:
     """(k, n) float64 of the inputs (each (n,) or a scalar); ValueError naming the first
     non-finite entry, so NaN never reaches a servo."""
     stack = np.empty((len(names), n))
-    for row, (name, value) in enumerate(zip(names, values, strict=True)):
+    for row, (name, value) in enumerate(zip(names, values, strict=True)):  # pragma: no mutate (strict)
         try:
             stack[row] = value
         except (ValueError, TypeError) as exc:
@@ -314,16 +317,18 @@ def _finite_stack(names: Sequence[str], values: Sequence[object], n: int) -> np.
             raise ValueError(f"{name} must be a number or an array of {n}, got shape {shape}") from exc
     if not np.isfinite(stack).all():
         row, col = (int(i) for i in np.argwhere(~np.isfinite(stack))[0])
-        raise ValueError(f"{names[row]}[{col}] is not finite: {stack[row, col]!r}")
+        raise ValueError(f"{names[row]}[{col}] is not finite: {float(stack[row, col])!r}")
     return stack
 
 
 def _frames_from_words(words: np.ndarray) -> np.ndarray:
-    return words.astype(">u8").view(np.uint8).reshape(-1, FRAME_BYTES)
+    return words.astype(">u8").view(np.uint8).reshape(-1, FRAME_BYTES)  # pragma: no mutate (-2 == -1)
 
 
 def _words_from_frames(raw: np.ndarray) -> np.ndarray:
-    frames = np.ascontiguousarray(raw, dtype=np.uint8).reshape(-1, FRAME_BYTES)
+    frames = np.ascontiguousarray(raw, dtype=np.uint8).reshape(
+        -1, FRAME_BYTES
+    )  # pragma: no mutate (uint8 in)
     return frames.view(">u8")[:, 0].astype(np.uint64)
 
 
@@ -350,7 +355,7 @@ def encode_command_rows(values: np.ndarray, ranges: RangeArrays) -> tuple[np.nda
     """``encode_commands`` of a (5, n) float64 stack (rows p, v, kp, kd, t_ff) the caller
     has already checked finite: the whole robot's commands in one pass."""
     codes = ranges._cmd.quantise(values)
-    words = np.bitwise_or.reduce(codes << _CMD_SHIFTS, axis=0)
+    words = np.bitwise_or.reduce(codes << _CMD_SHIFTS, axis=0)  # pragma: no mutate (the default axis)
     if words.size and words.max() >= _FIRST_SPECIAL_WORD:  # rare: only near-maximum commands
         torque = words & np.uint64(0xFFF)
         moved = _TORQUE_MOVES[torque]
@@ -371,7 +376,7 @@ def encode_command(cmd: ServoCommand, ranges: ServoRanges) -> tuple[bytes, bool]
         (cmd.t_ff_nm, -ranges.t_max_nm, ranges.t_max_nm),
     )
     word = 0
-    for name, bits, (value, lo, hi) in zip(_CMD_NAMES, _CMD_BITS, bounds, strict=True):
+    for name, bits, (value, lo, hi) in zip(_CMD_NAMES, _CMD_BITS, bounds, strict=True):  # pragma: no mutate
         if not math.isfinite(value):
             raise ValueError(f"{name} is not finite: {value!r}")
         word = (word << bits) | float_to_uint(value, lo, hi, bits)
@@ -380,7 +385,7 @@ def encode_command(cmd: ServoCommand, ranges: ServoRanges) -> tuple[bytes, bool]
         moved = _TORQUE_MOVES_LIST[word & 0xFFF]
         adjusted = moved != word & 0xFFF
         word = (word & ~0xFFF) | moved
-    return word.to_bytes(FRAME_BYTES, "big"), adjusted
+    return word.to_bytes(FRAME_BYTES, "big"), adjusted  # pragma: no mutate (big is the default)
 
 
 def special_frame_name(data: bytes) -> str | None:
@@ -408,7 +413,7 @@ def decode_command(data: bytes, ranges: ServoRanges) -> ServoCommand:
     name = special_frame_name(data)
     if name is not None:
         raise FrameError("special", f"{data.hex().upper()} is the {name} special frame, not a command")
-    p = int.from_bytes(data[0:2], "big")
+    p = int.from_bytes(data[0:2], "big")  # pragma: no mutate (big is the default)
     v = (data[2] << 4) | (data[3] >> 4)
     kp = ((data[3] & 0xF) << 8) | data[4]
     kd = (data[5] << 4) | (data[6] >> 4)
@@ -457,13 +462,13 @@ def encode_replies(
     )
     if ((ints[1] < 0) | (ints[1] > 0xF) | (ints[1] != np.rint(ints[1]))).any():
         i = int(np.flatnonzero((ints[1] < 0) | (ints[1] > 0xF) | (ints[1] != np.rint(ints[1])))[0])
-        raise ValueError(f"state[{i}] must be an integer code 0..15, got {ints[1][i]!r}")
+        raise ValueError(f"state[{i}] must be an integer code 0..15, got {float(ints[1][i])!r}")
     ids = ints[0].astype(np.int64).astype(np.uint64) & np.uint64(0xF)
     codes = ranges._reply.quantise(_finite_stack(("p_rad", "v_rad_s", "t_nm"), (p_rad, v_rad_s, t_nm), n))
     temps = np.clip(np.rint(ints[2:]), 0, 255).astype(np.uint64)
     d0 = (ints[1].astype(np.uint64) << np.uint64(4)) | ids
     fields = np.concatenate([d0[None, :], codes, temps])
-    words = np.bitwise_or.reduce(fields << _REPLY_SHIFTS, axis=0)
+    words = np.bitwise_or.reduce(fields << _REPLY_SHIFTS, axis=0)  # pragma: no mutate (the default axis)
     return _frames_from_words(words)
 
 
@@ -513,7 +518,7 @@ def decode_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None
         )
     if state not in STATE_NAMES:
         raise FrameError("state", f"reply state code 0x{state:X} is not a known servo state")
-    p = int.from_bytes(data[1:3], "big")
+    p = int.from_bytes(data[1:3], "big")  # pragma: no mutate (big is the default)
     v = (data[3] << 4) | (data[4] >> 4)
     t = ((data[4] & 0xF) << 8) | data[5]
     return ServoReply(

@@ -93,7 +93,8 @@ class RobotDriver:
         """One command per joint (joint frame, robot joint order). Checks every value is
         finite before anything is sent on any bus."""
         rows = self._commands
-        for name, row, values in zip(COMMAND_FIELDS, rows, (q_rad, dq_rad_s, kp, kd, tau_ff_nm), strict=True):
+        fields = (q_rad, dq_rad_s, kp, kd, tau_ff_nm)
+        for name, row, values in zip(COMMAND_FIELDS, rows, fields, strict=True):  # pragma: no mutate (strict)
             try:  # one value per joint, or one for all
                 joint_values = np.broadcast_to(np.asarray(values, dtype=float), (self.n_joints,))
             except ValueError:
@@ -103,7 +104,7 @@ class RobotDriver:
                 ) from None
             np.take(joint_values, self._order, out=row)
         for index in (0, 1, 4):  # q, dq, tau_ff: joint frame -> servo frame
-            rows[index] *= self._row_direction
+            rows[index] *= self._row_direction  # pragma: no mutate (/= by +-1 is the same)
         rows[0] += self._row_offset
         if not np.isfinite(rows).all():
             field, row = (int(i) for i in np.argwhere(~np.isfinite(rows))[0])
@@ -111,7 +112,7 @@ class RobotDriver:
             raise ValueError(f"{COMMAND_FIELDS[field]}[{joint}] is not finite; nothing sent")
         frames, adjusted = encode_command_rows(rows, self.servos.ranges)
         any_adjusted = bool(adjusted.any())
-        for bus, block in zip(self.buses, self._rows, strict=True):
+        for bus, block in zip(self.buses, self._rows, strict=True):  # pragma: no mutate (strict)
             bus.send_frames(frames[block], int(np.count_nonzero(adjusted[block])) if any_adjusted else 0)
 
     def send_special(self, frame: bytes) -> None:

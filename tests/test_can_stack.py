@@ -4,6 +4,7 @@ the per-cycle exchange and its accounting, and the faults it latches."""
 from __future__ import annotations
 
 import uuid
+from dataclasses import replace
 
 import can
 import numpy as np
@@ -15,8 +16,10 @@ from minihumanoid.drivers.mit_protocol import (
     ENABLE,
     RangeArrays,
     ServoReply,
+    decode_command,
     decode_command_fields,
     encode_reply,
+    special_frame_name,
 )
 from minihumanoid.drivers.robot_driver import RobotDriver
 from minihumanoid.drivers.servo_bus import BusPolicy, ServoBus
@@ -331,3 +334,60 @@ def test_targets_of_the_wrong_shape_are_refused_before_anything_is_sent(table):
     driver.send_targets(np.zeros(n), 0.0, np.full(n, 10), driver.kd, 0.0)  # a scalar for all, integer gains
     received = [m for pair in ends.values() for m in iter(lambda p=pair: p[1].recv(0.0), None)]
     assert len(received) == n
+
+
+def test_what_is_sent_is_each_joint_target_in_its_servos_frame(table):
+    """The frames on the wire, decoded as each servo would: servo angle = direction * joint
+    angle + offset, servo velocity and feed-forward torque = direction * the joint's; gains
+    as they are. Half the servos mounted reversed, every one with its own offset."""
+    actuators = tuple(
+        replace(a, direction=-1 if i % 2 else 1, offset_rad=0.01 * (i + 1))
+        for i, a in enumerate(table.actuators)
+    )
+    mounted = replace(table, actuators=actuators)
+    ends = {name: _pair(name) for name in mounted.bus_names}
+    driver = RobotDriver(mounted, {name: pair[0] for name, pair in ends.items()})
+    n = len(actuators)
+    q, dq, tau = np.linspace(-0.4, 0.4, n), np.linspace(1.0, -1.0, n), np.linspace(-0.5, 0.5, n)
+    kp, kd = np.linspace(5.0, 40.0, n), np.linspace(0.1, 1.0, n)
+    driver.send_targets(q, dq, kp, kd, tau)
+    for name, (_, servo_end) in ends.items():
+        frames = list(iter(lambda e=servo_end: e.recv(0.0), None))
+        on_bus = mounted.on_bus(name)
+        assert len(frames) == len(on_bus)
+        for frame in frames:
+            (a,) = [a for a in on_bus if a.servo_id == frame.arbitration_id]
+            j = actuators.index(a)
+            got = decode_command(bytes(frame.data), a.ranges)
+            step = 2 * a.ranges.p_max_rad / 65535
+            assert got.p_rad == pytest.approx(a.direction * q[j] + a.offset_rad, abs=step), a.joint
+            for value, want, span in [
+                (got.v_rad_s, a.direction * dq[j], 2 * a.ranges.v_max_rad_s),
+                (got.t_ff_nm, a.direction * tau[j], 2 * a.ranges.t_max_nm),
+                (got.kp, kp[j], a.ranges.kp_max),
+                (got.kd, kd[j], a.ranges.kd_max),
+            ]:
+                assert value == pytest.approx(want, abs=span / 4095), a.joint
+    assert all(bus.counters.adjusted == 0 for bus in driver.buses)
+
+
+def test_a_command_moved_off_a_special_frame_is_counted_on_its_own_bus(table):
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    n = len(table.actuators)
+    j = 7  # a joint of the second bus, commanded at every range's maximum: ENABLE's bytes
+    a = table.actuators[j]
+    q, dq, kp, kd, tau = (np.zeros(n) for _ in range(5))
+    assert a.offset_rad == 0.0
+    q[j], dq[j] = (
+        a.direction * a.ranges.p_max_rad,
+        a.direction * a.ranges.v_max_rad_s,
+    )  # servo frame: the maxima
+    kp[j], kd[j] = a.ranges.kp_max, a.ranges.kd_max
+    tau[j] = a.direction * a.ranges.t_max_nm * (1 - 3 / 4095)  # the torque code of ENABLE (0xFFC)
+    for _ in range(2):
+        driver.send_targets(q, dq, kp, kd, tau)
+    counts = {bus.name: bus.counters.adjusted for bus in driver.buses}
+    assert counts == {name: (2 if name == a.bus else 0) for name in counts}, counts
+    frames = [m for m in iter(lambda: ends[a.bus][1].recv(0.0), None) if m.arbitration_id == a.servo_id]
+    assert len(frames) == 2 and all(special_frame_name(bytes(f.data)) is None for f in frames)

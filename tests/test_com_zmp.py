@@ -188,3 +188,47 @@ def test_support_polygon_per_phase() -> None:
     assert contains(double, left) and contains(double, right) and contains(double, (left + right) / 2)
     with pytest.raises(ValueError, match="support"):
         support_polygon("both", left, 0.0, right, 0.0, (0.1, 0.06))
+
+
+@pytest.mark.parametrize("coupling", ["none", "reset"])
+def test_without_vlf_there_is_no_virtual_force_and_the_step_reports_its_commands(coupling: str) -> None:
+    params = ComZmpParams(mass_kg=MASS, coupling=coupling)
+    model = ComState(np.array([0.01, 0.02, 0.27]), np.array([0.1, 0.0, 0.0]))
+    actual = ComState(np.array([0.0, 0.005, 0.26]), np.array([0.02, 0.0, -0.01]))
+    polygon = sole_corners(np.array([0.0, 0.0]), 0.0, (0.10, 0.06))  # the command lies outside it
+    desired = ComDesired(np.array([0.08, 0.0, 0.30]), np.array([0.1, 0.0, 0.0]), np.array([0.09, 0.0]), 6.0)
+    step = com_zmp_step(params, model, actual, desired, polygon, DT)
+    assert step.vlf_accel_m_s2.shape == (3,) and not step.vlf_accel_m_s2.any()
+    # the commands before the constraints (10)(11) are the feedback (7)-(9) itself
+    zmp_cmd, fz_cmd = zmp_feedback(params, desired, actual)
+    np.testing.assert_array_equal(step.zmp_cmd_m, zmp_cmd)
+    assert step.fz_cmd_n == fz_cmd and step.fz_ref_n == fz_cmd  # positive: (11) changes nothing
+    assert not contains(polygon, step.zmp_cmd_m) and contains(polygon, step.zmp_ref_m)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"mass_kg": 0.0}, "mass, pole factors and vertical bandwidth must be > 0"),
+        ({"mass_kg": -1.0}, "mass, pole factors and vertical bandwidth must be > 0"),
+        ({"pole_factors": (1.5, 0.0)}, "mass, pole factors and vertical bandwidth must be > 0"),
+        ({"pole_factors": (-1.0, 1.5)}, "mass, pole factors and vertical bandwidth must be > 0"),
+        ({"vertical_bandwidth_rad_s": 0.0}, "mass, pole factors and vertical bandwidth must be > 0"),
+        ({"vertical_bandwidth_rad_s": -1.0}, "mass, pole factors and vertical bandwidth must be > 0"),
+        ({"vlf_stiffness": (300.0, -1.0, 300.0)}, "VLF stiffness K and damping C must be >= 0"),
+        ({"vlf_damping": (50.0, 50.0, -0.5)}, "VLF stiffness K and damping C must be >= 0"),
+        ({"coupling": "spring"}, "coupling must be one of vlf, reset, none, got 'spring'"),
+    ],
+)
+def test_parameters_that_cannot_work_are_refused(changes: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        ComZmpParams(**{"mass_kg": MASS, **changes})
+
+
+def test_the_smallest_parameters_that_work_are_accepted() -> None:
+    # each bound alone: below 1 is fine, and K = C = 0 (no coupling force) is a valid VLF
+    params = ComZmpParams(
+        mass_kg=0.5, pole_factors=(0.5, 0.5), vertical_bandwidth_rad_s=0.5, vlf_stiffness=(0.0,) * 3,
+        vlf_damping=(0.0,) * 3,
+    )  # fmt: skip
+    assert params.mass_kg == 0.5

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 
 import numpy as np
 import pinocchio as pin
@@ -291,6 +292,8 @@ def test_any_targets_the_ik_returns_joints_within_limits_and_level0s_true_error(
         assert result.level0_error == pytest.approx(true_error, rel=1e-6, abs=1e-9), (result, true_error)
         if result.status is not IkStatus.INFEASIBLE:
             assert true_error <= options.feasibility_tolerance, (result, true_error)
+            # CONVERGED: the lower levels met too; LIMITED: they were not
+            assert (result.lower_error <= options.task_tolerance) is (result.status is IkStatus.CONVERGED)
         else:
             assert true_error > options.feasibility_tolerance or not math.isfinite(result.lower_error)
 
@@ -306,3 +309,105 @@ class WalkingIk:
         if key not in cls._cache:
             cls._cache[key] = WholeBodyIk(robot, options, walking=True)
         return cls._cache[key]
+
+
+# --- the options and the status logic, each bound and branch ----------------------------------
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"max_iterations": 0}, "max_iterations must be >= 1"),
+        *(({name: 0.0}, f"{name} must be > 0") for name in ("step_tolerance", "feasibility_tolerance")),
+        *(({name: -1e-6}, f"{name} must be > 0") for name in ("task_tolerance", "damping_bias")),
+        *(
+            (
+                {name: bad, **({"step_bound_dt_s": 0.004} if name != "step_bound_dt_s" else {})},
+                f"{name} must be > 0 or None",
+            )
+            for name in ("step_bound_dt_s", "carry_over_step", "acceleration_limit_rad_s2")
+            for bad in (0.0, -1.0)
+        ),
+        (
+            {"acceleration_limit_rad_s2": 200.0},
+            r"acceleration_limit_rad_s2 needs step_bound_dt_s \(the period it applies over\)",
+        ),
+    ],
+)
+def test_options_that_cannot_work_are_refused(changes: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=f"^{message}$"):
+        IkOptions(**changes)
+
+
+def test_the_least_options_that_work_are_accepted() -> None:
+    options = IkOptions(max_iterations=1, step_bound_dt_s=0.004, acceleration_limit_rad_s2=200.0)
+    assert options.acceleration_step_rad == pytest.approx(200.0 * 0.004**2)
+    assert IkOptions().acceleration_step_rad == 0.0
+
+
+def _spy_resets(ik: WholeBodyIk) -> list[float]:
+    """Each reset of the multipliers, with how wound up they were when it came."""
+    calls: list[float] = []
+    reset = ik.data.reset_multipliers
+
+    def spy() -> None:
+        calls.append(float(np.abs(ik.data.lam).max()))
+        reset()
+
+    ik.data.reset_multipliers = spy
+    return calls
+
+
+@pytest.mark.parametrize(
+    ("last", "wound_up", "resets"),
+    [
+        (IkStatus.INFEASIBLE, 1.0, True),  # wound up against an infeasible level 0: start afresh
+        (IkStatus.INFEASIBLE, 0.5, False),  # infeasible, not wound up: the multipliers are kept
+        (IkStatus.CONVERGED, 1.0, False),  # wound up but feasible: kept
+        (IkStatus.LIMITED, 1.0, False),
+    ],
+)
+def test_multipliers_restart_only_after_an_infeasible_solve_wound_them_up(
+    robot: RobotModel, nominal_q: np.ndarray, last: IkStatus, wound_up: float, resets: bool
+) -> None:
+    ik = WholeBodyIk(robot, IkOptions(max_iterations=1))
+    ik.data.set_configuration(nominal_q)
+    bound = ik.solver.options.multiplier_max
+    ik.data.lam[:] = 0.0
+    ik.data.lam[0] = -wound_up * bound  # at the bound exactly: that is wound up
+    ik.data.last_status = last
+    calls = _spy_resets(ik)
+    result = ik.solve()
+    assert (calls[:1] == [bound]) is resets, calls
+    assert ik.data.last_status is result.status  # what the next solve decides on
+
+
+def test_the_status_follows_the_errors_at_and_beyond_each_tolerance(
+    robot: RobotModel, nominal_q: np.ndarray, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The Python solve with its errors injected: a tolerance met exactly counts as met,
+    and a non-finite error at either level is INFEASIBLE (and restarts the multipliers)."""
+    options = IkOptions()
+    ik = WholeBodyIk(robot, options)
+    ik.data.set_configuration(nominal_q)
+    ik.data.use_compiled_loop = False
+    feasible, task = options.feasibility_tolerance, options.task_tolerance
+    for level0, lower, status in [
+        (feasible, task, IkStatus.CONVERGED),
+        (feasible, 2 * task, IkStatus.LIMITED),
+        (2 * feasible, 0.0, IkStatus.INFEASIBLE),
+        (0.0, math.nan, IkStatus.INFEASIBLE),
+        (math.inf, 0.0, IkStatus.INFEASIBLE),
+    ]:
+        stats = np.array([0.0, level0, lower])
+        monkeypatch.setattr(ik.solver, "_solve_python", lambda data, s=stats: (3, False, s, 0))
+        ik.data.last_status = IkStatus.CONVERGED
+        calls = _spy_resets(ik)
+        started = time.perf_counter_ns()
+        result = ik.solve()
+        wall_us = (time.perf_counter_ns() - started) * 1e-3
+        assert result.status is status, (level0, lower, result)
+        assert (result.level0_error, result.iterations) == (level0, 3)
+        assert result.lower_error == lower or (math.isnan(lower) and math.isnan(result.lower_error))
+        assert (len(calls) == 1) is (not (math.isfinite(level0) and math.isfinite(lower)))
+        assert 0.0 < result.solve_us <= wall_us

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import re
 import warnings
 
 import numpy as np
@@ -480,3 +482,135 @@ def test_any_value_in_range_decodes_to_the_code_just_below_it(
     below = x - float(decoded[field][0])
     float32_noise = 4 * np.finfo(np.float32).eps * max(abs(lo), abs(hi))
     assert -float32_noise <= below < step + float32_noise, (x, below, step)
+
+
+# --- the codec's own checks: each bound, each field's name, each message --------------------
+
+
+@pytest.mark.parametrize("bits", [1, 12, 24])
+def test_every_width_from_1_to_24_bits_quantises(bits: int) -> None:
+    assert float_to_uint(1.0, -1.0, 1.0, bits) == (1 << bits) - 1
+    assert uint_to_float((1 << bits) - 1, -1.0, 1.0, bits) == 1.0
+
+
+@pytest.mark.parametrize("bits", [0, 25, 12.0, "12"])
+def test_a_width_outside_1_to_24_bits_is_refused(bits: object) -> None:
+    with pytest.raises(ValueError, match=rf"^bits must be an integer in 1\.\.24, got {bits!r}$"):
+        float_to_uint(0.0, -1.0, 1.0, bits)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("x_min", "x_max"), [(-math.inf, 1.0), (-1.0, math.nan), (1.0, -1.0), (1.0, 1.0)])
+def test_a_span_that_is_not_finite_and_increasing_is_refused(x_min: float, x_max: float) -> None:
+    message = rf"^need finite x_min < x_max, got \[{re.escape(repr(x_min))}, {re.escape(repr(x_max))}\]$"
+    with pytest.raises(ValueError, match=message):
+        float_to_uint(0.0, x_min, x_max, 12)
+    with pytest.raises(ValueError, match=message):
+        uint_to_float(0, x_min, x_max, 12)
+
+
+def test_a_code_outside_its_width_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"^code 4096 is outside 0\.\.4095$"):
+        uint_to_float(4096, -1.0, 1.0, 12)
+
+
+@pytest.mark.parametrize(("decode", "what"), [(decode_command, "command"), (decode_reply, "reply")])
+def test_a_frame_of_the_wrong_length_says_which_and_how_long(decode, what: str) -> None:  # noqa: ANN001
+    with pytest.raises(FrameError, match=f"^{what} has 7 bytes, an MIT-mode frame has 8$"):
+        decode(bytes(7), DM4310)
+
+
+def test_messages_of_special_frames_and_foreign_replies() -> None:
+    with pytest.raises(FrameError, match="^FFFFFFFFFFFFFFFC is the enable special frame, not a command$"):
+        decode_command(ENABLE, DM4310)
+    with pytest.raises(FrameError, match=r"nibble 0x2, expected servo 19 \(nibble 0x3\)$"):
+        decode_reply(bytes([0x12, 0x80, 0, 0x80, 0x08, 0, 30, 30]), DM4310, expected_servo_id=19)
+
+
+def test_reply_temperatures_decode_as_integers() -> None:
+    ranges = RangeArrays.from_ranges([DM4310])
+    frames = encode_replies(1, 1, 0.0, 0.0, 0.0, 40, 41, ranges)
+    *_, t_mos, t_rotor = decode_reply_fields(frames, ranges)
+    assert t_mos.dtype == np.int64 and t_rotor.dtype == np.int64 and (t_mos[0], t_rotor[0]) == (40, 41)
+
+
+def test_every_state_code_0_to_15_encodes_and_the_first_one_outside_is_named() -> None:
+    ranges = RangeArrays.from_ranges([DM4310] * 16)
+    frames = encode_replies(np.arange(16), np.arange(16), 0.0, 0.0, 0.0, 30, 30, ranges)
+    assert [f[0] >> 4 for f in frames] == list(range(16))
+    for state in range(16):
+        assert encode_reply(ServoReply(1, state, 0.0, 0.0, 0.0, 30, 30), DM4310)[0] >> 4 == state
+    three = RangeArrays.from_ranges([DM4310] * 3)
+    for states, index, value in (([0, 15, 16], 2, 16.0), ([1, -1, 1], 1, -1.0), ([1, 1, 2.5], 2, 2.5)):
+        with pytest.raises(
+            ValueError, match=rf"^state\[{index}\] must be an integer code 0\.\.15, got {value!r}$"
+        ):
+            encode_replies(1, states, 0.0, 0.0, 0.0, 30, 30, three)
+    for state in (16, -1):
+        with pytest.raises(ValueError, match=rf"^state must be a code 0\.\.15, got {state}$"):
+            encode_reply(ServoReply(1, state, 0.0, 0.0, 0.0, 30, 30), DM4310)
+
+
+def test_vectorised_reply_temperatures_saturate_at_0_and_255_without_touching_their_neighbour() -> None:
+    ranges = RangeArrays.from_ranges([DM4310] * 4)
+    frames = encode_replies(1, 1, 0.0, 0.0, 0.0, [-5, 256, 300, 254.6], [0, 1, 2, 3], ranges)
+    assert frames[:, 6].tolist() == [0, 255, 255, 255] and frames[:, 7].tolist() == [0, 1, 2, 3]
+    assert frames[:, 5].tolist() == [0xFF] * 4  # the torque code's low byte (t = 0: code 2047)
+
+
+@pytest.mark.parametrize(
+    "field", ["servo_id_nibble", "state", "t_mos_c", "t_rotor_c", "p_rad", "v_rad_s", "t_nm"]
+)
+def test_a_non_finite_reply_field_is_named(field: str) -> None:
+    values = {
+        "servo_id_nibble": 1,
+        "state": 1,
+        "p_rad": 0.0,
+        "v_rad_s": 0.0,
+        "t_nm": 0.0,
+        "t_mos_c": 30,
+        "t_rotor_c": 30,
+    }
+    values[field] = [0.0, math.nan]
+    with pytest.raises(ValueError, match=rf"^{field}\[1\] is not finite"):
+        encode_replies(**values, ranges=RangeArrays.from_ranges([DM4310] * 2))
+
+
+@pytest.mark.parametrize("field", ["p_max_rad", "v_max_rad_s", "t_max_nm", "kp_max", "kd_max"])
+def test_each_range_array_is_checked_by_name_and_read_only(field: str) -> None:
+    good = {
+        "p_max_rad": [12.5],
+        "v_max_rad_s": [30.0],
+        "t_max_nm": [10.0],
+        "kp_max": [500.0],
+        "kd_max": [5.0],
+    }
+    with pytest.raises(ValueError, match=rf"^{field}\[0\] must be finite and > 0, got -1\.0$"):
+        RangeArrays(**{**good, field: [-1.0]})
+    with pytest.raises(ValueError, match=rf"^{field} must be one-dimensional, got shape \(1, 1\)$"):
+        RangeArrays(**{**good, field: [[1.0]]})
+    ranges = RangeArrays(**{name: value[0] for name, value in good.items()})  # a scalar: one servo
+    array = getattr(ranges, field)
+    assert array.shape == (1,) and array.dtype == np.float64 and not array.flags.writeable
+    integers = RangeArrays(**{name: [int(value[0]) + 1] for name, value in good.items()})
+    assert getattr(integers, field).dtype == np.float64
+
+
+def test_range_arrays_index_back_to_every_field() -> None:
+    odd = ServoRanges(1.5, 2.5, 3.5, 4.5, 6.5)  # no field equal to a default
+    assert RangeArrays.from_ranges([DM4310, odd])[1] == odd
+
+
+def test_a_field_of_the_wrong_length_is_named_with_its_shape() -> None:
+    with pytest.raises(ValueError, match=r"^v_rad_s must be a number or an array of 3, got shape \(2,\)$"):
+        encode_replies(1, 1, 0.0, [0.0, 0.0], 0.0, 30, 30, RangeArrays.from_ranges([DM4310] * 3))
+
+
+def test_a_bus_of_no_servos_encodes_no_frames() -> None:
+    empty = RangeArrays([], [], [], [], [])
+    frames, adjusted = encode_commands([], [], [], [], [], empty)
+    assert frames.shape == (0, 8) and adjusted.shape == (0,)
+
+
+def test_the_reply_id_is_the_low_nibble_of_any_integer() -> None:
+    frames = encode_replies([0x13, -1, 0x20], 1, 0.0, 0.0, 0.0, 30, 30, RangeArrays.from_ranges([DM4310] * 3))
+    assert [f[0] & 0xF for f in frames] == [0x3, 0xF, 0x0]

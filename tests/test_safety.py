@@ -19,10 +19,12 @@ def test_safety_filter_limits_rates_and_rejects_nan(robot: RobotModel, nominal_q
     nan = previous.copy()
     nan[3] = np.nan
     rejected = safety_filter(robot, nan, previous, dt)
-    assert rejected.rejected and np.array_equal(rejected.q_cmd, previous)
+    assert (
+        rejected.rejected is True and rejected.clamped is False and np.array_equal(rejected.q_cmd, previous)
+    )
     jump = previous + 1.0  # far beyond v_max dt and, for some joints, beyond the limits
     limited = safety_filter(robot, jump, previous, dt)
-    assert limited.clamped and not limited.rejected
+    assert limited.clamped is True and limited.rejected is False
     assert np.all(np.abs(limited.q_cmd - previous) <= robot.velocity_limit_rad_s * dt + 1e-12)
     assert np.all(limited.q_cmd >= robot.q_lower_rad) and np.all(limited.q_cmd <= robot.q_upper_rad)
     fine = safety_filter(robot, previous + 1e-4, previous, dt)
@@ -32,8 +34,12 @@ def test_safety_filter_limits_rates_and_rejects_nan(robot: RobotModel, nominal_q
 def test_model_divergence_fault() -> None:
     here = np.array([0.0, 0.0, 0.26])
     assert model_divergence(here + 0.01, here) is None
-    assert "diverged" in model_divergence(here + [0.0, 0.0, MODEL_DIVERGENCE_LIMIT_M + 0.01], here)
-    assert "not finite" in model_divergence(np.array([np.nan, 0.0, 0.26]), here)
+    assert model_divergence(here + [0.0, 0.0, MODEL_DIVERGENCE_LIMIT_M + 0.01], here) == (
+        "COM-ZMP model diverged: |ref p_G - p_G| = 0.260 m > 0.25 m"
+    )
+    # exactly at the limit is not yet a divergence (0.25 is exact in binary)
+    assert model_divergence(np.array([0.0, 0.0, MODEL_DIVERGENCE_LIMIT_M]), np.zeros(3)) is None
+    assert model_divergence(np.array([np.nan, 0.0, 0.26]), here) == "COM-ZMP model state is not finite"
 
 
 class _RecordingRobot(KinematicRobot):
