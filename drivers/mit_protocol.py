@@ -326,9 +326,8 @@ def _frames_from_words(words: np.ndarray) -> np.ndarray:
 
 
 def _words_from_frames(raw: np.ndarray) -> np.ndarray:
-    frames = np.ascontiguousarray(raw, dtype=np.uint8).reshape(
-        -1, FRAME_BYTES
-    )  # pragma: no mutate (uint8 in)
+    frames = np.ascontiguousarray(raw, dtype=np.uint8)  # pragma: no mutate (callers pass uint8)
+    frames = frames.reshape(-1, FRAME_BYTES)  # pragma: no mutate (reshape(-2, 8) is reshape(-1, 8))
     return frames.view(">u8")[:, 0].astype(np.uint64)
 
 

@@ -16,6 +16,7 @@ import can
 import numpy as np
 
 from minihumanoid.drivers.actuators import ActuatorTable
+from minihumanoid.drivers.faults import Fault
 from minihumanoid.drivers.imu_frame import ImuSample
 from minihumanoid.drivers.mit_protocol import encode_command_rows
 from minihumanoid.drivers.servo_bus import STATE_DISABLED, STATE_ENABLED, BusPolicy, ServoArrays, ServoBus
@@ -129,9 +130,9 @@ class RobotDriver:
             bus, index = self._bus_of_servo[row]
             bus.reject([(index, reason)])
         now_s = self.clock()
-        for row, reason in self.servos.account(now_s, self.policy, self._rows):
+        for row, code, reason in self.servos.account(now_s, self.policy, self._rows):
             bus, index = self._bus_of_servo[row]
-            bus.latch([(index, reason)])
+            bus.latch([(index, code, reason)])
         for bus in self.buses:  # each bus lists its servos' faults before its own (as alone)
             bus.account(now_s)
 
@@ -177,6 +178,6 @@ class RobotDriver:
         return out
 
     @property
-    def faults(self) -> list[str]:
-        """Every latched fault of every bus (never cleared)."""
+    def faults(self) -> list[Fault]:
+        """Every latched fault of every bus (never cleared), each with its code."""
         return [fault for bus in self.buses for fault in bus.faults]

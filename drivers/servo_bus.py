@@ -38,6 +38,7 @@ import numpy as np
 
 from minihumanoid.drivers.actuators import Actuator, ImuMount
 from minihumanoid.drivers.echo_filter import drop_own_frames
+from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT, ImuAssembler, ImuSample
 from minihumanoid.drivers.mit_protocol import (
     ERROR_STATES,
@@ -208,9 +209,11 @@ class ServoArrays:
         self.ever_replied |= fresh
         return rejected
 
-    def account(self, now_s: float, policy: BusPolicy, buses: Sequence[slice] = ()) -> list[tuple[int, str]]:
+    def account(
+        self, now_s: float, policy: BusPolicy, buses: Sequence[slice] = ()
+    ) -> list[tuple[int, FaultCode, str]]:
         """End of a cycle: unanswered commands counted missing, silence judged, and the new
-        servo faults returned, (servo index, reason) — each servo latches once. ``buses``:
+        servo faults returned, (servo index, code, reason) — each servo latches once. ``buses``:
         the rows of each bus in this block (default: one bus); a bus whose every servo is
         silent is stalled, which is no servo's fault (``ServoBus.account`` judges it)."""
         missed = self.awaiting
@@ -233,13 +236,15 @@ class ServoArrays:
         for i in np.flatnonzero(new):  # rare: a Python loop
             if silent[i]:
                 waited_ms = (now_s - self.unanswered_since_s[i]) * 1e3
+                code = FaultCode.SERVO_SILENT
                 reason = f"silent: no reply to {self.unanswered[i]} commands over {waited_ms:.0f} ms"
             elif error[i]:
+                code = FaultCode.SERVO_ERROR
                 reason = f"reports error 0x{self.state[i]:X} ({STATE_NAMES[int(self.state[i])]})"
             else:
-                reason = "reports itself disabled"
+                code, reason = FaultCode.SERVO_DISABLED, "reports itself disabled"
             self.faulted[i] = True
-            faults.append((int(i), reason))
+            faults.append((int(i), code, reason))
         return faults
 
 
@@ -291,7 +296,7 @@ class ServoBus:
         self.counters = BusCounters()
         self.can_ns = 0  # time spent inside python-can's send and recv (the loop's share of it)
         self.malformed_reasons: dict[str, int] = {}
-        self.faults: list[str] = []
+        self.faults: list[Fault] = []
         self.stall: Stall | None = None  # every servo silent now
         self.stalls_over: list[Stall] = []  # ended stalls not yet reported (the daemon takes them)
 
@@ -404,11 +409,11 @@ class ServoBus:
         for index, reason in rejected:
             self._malformed(reason, index)
 
-    def latch(self, faults: list[tuple[int, str]]) -> None:
-        """Latch new servo faults (index in this bus's block, reason)."""
-        for index, reason in faults:
+    def latch(self, faults: list[tuple[int, FaultCode, str]]) -> None:
+        """Latch new servo faults (index in this bus's block, code, reason)."""
+        for index, code, reason in faults:
             a = self.actuators[index]
-            self.faults.append(f"servo {a.joint} (bus {self.name}, id {a.servo_id}) {reason}")
+            self.faults.append(Fault(code, f"servo {a.joint} (bus {self.name}, id {a.servo_id}) {reason}"))
 
     def account(self, now_s: float) -> None:
         """The bus's part of the end of a cycle, after ``ServoArrays.account`` (a bus lists
@@ -432,7 +437,8 @@ class ServoBus:
             ):
                 self._imu_faulted = True
                 cycles, ms = self.imu_silent_cycles, silent_s * 1e3
-                self.faults.append(f"IMU (bus {self.name}) silent for {cycles} cycles ({ms:.0f} ms)")
+                message = f"IMU (bus {self.name}) silent for {cycles} cycles ({ms:.0f} ms)"
+                self.faults.append(Fault(FaultCode.IMU_SILENT, message))
         if self._malformed_this_cycle > policy.flood_frames_per_cycle:
             self._flood_cycles += 1
         else:
@@ -440,8 +446,11 @@ class ServoBus:
         if not self._flood_faulted and self._flood_cycles >= policy.flood_fault_cycles:
             self._flood_faulted = True
             self.faults.append(
-                f"bus {self.name} floods malformed frames "
-                f"({self._malformed_this_cycle} in the last cycle, {self._flood_cycles} cycles running)"
+                Fault(
+                    FaultCode.BUS_FLOOD,
+                    f"bus {self.name} floods malformed frames "
+                    f"({self._malformed_this_cycle} in the last cycle, {self._flood_cycles} cycles running)",
+                )
             )
 
     def _account_stall(self, now_s: float) -> bool:
@@ -455,8 +464,11 @@ class ServoBus:
             if length_s >= self.policy.stall_fault_s and not self._stall_faulted:
                 self._stall_faulted = True
                 self.faults.append(
-                    f"bus {self.name} stalled: no servo answered for {length_s * 1e3:.0f} ms "
-                    f"({int(servos.unanswered.min())} commands; the bus or the robot side stopped)"
+                    Fault(
+                        FaultCode.BUS_STALL,
+                        f"bus {self.name} stalled: no servo answered for {length_s * 1e3:.0f} ms "
+                        f"({int(servos.unanswered.min())} commands; the bus or the robot side stopped)",
+                    )
                 )
             return True
         if self.stall is not None:  # answering again

@@ -60,6 +60,7 @@ def run_daemon(args: argparse.Namespace) -> int:
             json.dumps(
                 {
                     "reason": result.reason,
+                    "fault_code": None if result.fault is None else str(result.fault.code),
                     "cycles": result.cycles,
                     "overruns": result.overruns,
                     "timing": result.timing,

@@ -41,6 +41,7 @@ from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import SafetyResult, model_divergence, safety_filter
 from minihumanoid.controllers.support import support_polygon
 from minihumanoid.controllers.whole_body_ik import COM, WholeBodyIk, loop_ik_options
+from minihumanoid.drivers.faults import Fault, FaultCode
 
 # the IK weighs the COM's height less than its horizontal position: at the kinematic
 # limit the height is what gives way, and the walk (the ZMP) keeps going
@@ -104,7 +105,7 @@ class CycleRecord:
     ik_errors: dict[str, float]
     q_ref: np.ndarray  # IK output (nq)
     safety: SafetyResult
-    fault: str | None  # a fault ends the walk: the runtime goes to its safe state
+    fault: Fault | None  # a fault ends the walk: the runtime goes to its safe state
     compute_us: float
 
 
@@ -264,7 +265,8 @@ def run_cycle(
     com = step_com_model(ctrl, estimate, gait, dt)  # (7)-(9), (10)(11), (13)(14), integrate
     if marks is not None:
         marks[3] = clock()
-    fault = model_divergence(com.state.position_m, estimate.com.position_m)
+    diverged = model_divergence(com.state.position_m, estimate.com.position_m)
+    fault = None if diverged is None else Fault(FaultCode.MODEL_DIVERGED, diverged)
     # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
     com_target = com.state.position_m if fault is None else estimate.com.position_m
     ik_result, q_ref = solve_ik(ctrl, gait, com_target)

@@ -39,6 +39,7 @@ from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
+from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.mit_protocol import DISABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
@@ -82,7 +83,11 @@ def warm_up_numerics() -> None:
 
 
 class DaemonFault(Exception):
-    """A fault: the walk ends in the safe state."""
+    """A fault: the walk ends in the safe state. ``fault``: its message and code."""
+
+    def __init__(self, fault: Fault) -> None:
+        super().__init__(fault)
+        self.fault = fault
 
 
 @dataclass
@@ -92,6 +97,7 @@ class DaemonResult:
     cycles: int
     overruns: int
     timing: dict[str, dict[str, float]]
+    fault: Fault | None = None  # what ended the run, when a fault did (``.code``)
 
 
 def controller_config_from(config: DaemonConfig) -> ControllerConfig:
@@ -149,9 +155,9 @@ class Daemon:
     def t_s(self) -> float:
         return (time.monotonic_ns() - self.t0_ns) * 1e-9
 
-    def event(self, level: str, kind: str, message: str) -> None:
+    def event(self, level: str, kind: str, message: str, code: FaultCode | None = None) -> None:
         getattr(log, level)("%s: %s", kind, message)  # level: info, warning or error
-        self.publish(Event(self.t_s(), level, kind, message))
+        self.publish(Event(self.t_s(), level, kind, str(message), code))
         if self.publisher is not None:
             self.publisher.flush()  # events are rare; outside the walk nothing else flushes
 
@@ -200,10 +206,11 @@ class Daemon:
         if imu is not None:
             tilt = tilt_rad(imu.orientation_xyzw)
             if tilt > self.config["safety"]["fall_tilt_rad"]:
-                raise DaemonFault(f"fall: the IMU tilts {tilt:.2f} rad")
+                raise DaemonFault(Fault(FaultCode.FALL, f"fall: the IMU tilts {tilt:.2f} rad"))
         limit = self.config["loop"]["overrun_fault_cycles"]
         if self.clock.consecutive_overruns >= limit:
-            raise DaemonFault(f"{self.clock.consecutive_overruns} consecutive overruns (limit {limit})")
+            message = f"{self.clock.consecutive_overruns} consecutive overruns (limit {limit})"
+            raise DaemonFault(Fault(FaultCode.OVERRUN, message))
 
     # ---- lifecycle ------------------------------------------------------------------------
     def open(self) -> None:
@@ -255,7 +262,8 @@ class Daemon:
         self.clock.restart()
         while not probe.all_replied():
             if self.stop_reason:
-                raise DaemonFault(f"{self.stop_reason} while waiting for the servos")
+                message = f"{self.stop_reason} while waiting for the servos"
+                raise DaemonFault(Fault(FaultCode.STOPPED_BEFORE_ENABLE, message))
             if time.monotonic() - started > timeout_s:
                 silent = [
                     f"{a.joint} (bus {a.bus}, id {a.servo_id})"
@@ -263,7 +271,8 @@ class Daemon:
                     for a, ok in zip(bus.actuators, bus.ever_replied, strict=True)
                     if not ok
                 ]
-                raise DaemonFault(f"configure: no answer within {timeout_s:g} s from {', '.join(silent)}")
+                message = f"configure: no answer within {timeout_s:g} s from {', '.join(silent)}"
+                raise DaemonFault(Fault(FaultCode.CONFIGURE_TIMEOUT, message))
             probe.send_special(DISABLE)
             self.clock.wait()
             probe.collect(time.monotonic() + self.io.reply_deadline_s)
@@ -343,7 +352,7 @@ class Daemon:
             try:
                 record = run_cycle(controller, self.io, self.command, self.cycle, marks, elapsed_s, t)
             except ValueError as exc:  # a non-finite target: nothing was sent
-                raise DaemonFault(str(exc)) from None
+                raise DaemonFault(Fault(FaultCode.NON_FINITE_TARGET, str(exc))) from None
             publish_start = time.perf_counter_ns()
             phase[0] = marks[0] - wake_ns
             np.subtract(marks[1:], marks[:-1], out=phase[1 : len(PHASES) + 1])
@@ -408,7 +417,7 @@ class Daemon:
 
     def run(self, scenario=None) -> DaemonResult:
         """The whole lifecycle; never leaves the servos enabled."""
-        reason, code = "stopped", 0
+        reason, code, fault = "stopped", 0, None
         # a thread waiting for the GIL waits up to the switch interval (5 ms by default): the
         # loop waking from its sleep must not wait behind the publisher thread that long
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
@@ -425,19 +434,21 @@ class Daemon:
             self.open()
             self.configure()
             if self.stop_reason:
-                raise DaemonFault(f"{self.stop_reason} before enable")
+                raise DaemonFault(Fault(FaultCode.STOPPED_BEFORE_ENABLE, f"{self.stop_reason} before enable"))
             q_measured = self.enable()
             self.stand_up(q_measured, q_stance[7:])
             if not self.stop_reason:
                 self.operate(controller, scenario)
             reason = self.stop_reason or "stopped"
         except DaemonFault as exc:
-            reason, code = f"fault: {exc}", 1
-            self.event("error", "fault", str(exc))
+            fault = exc.fault
+            reason, code = f"fault: {fault}", 1
+            self.event("error", "fault", fault, fault.code)
         except Exception as exc:  # a bug must still end in the safe state
-            reason, code = f"fault: {type(exc).__name__}: {exc}", 1
+            fault = Fault(FaultCode.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}")
+            reason, code = f"fault: {fault}", 1
             log.exception("unexpected error")
-            self.event("error", "fault", reason)
+            self.event("error", "fault", reason, fault.code)
         finally:
             if self.enabled:
                 self.event("info", "lifecycle", self.safe_stop(reason))
@@ -445,7 +456,7 @@ class Daemon:
                 self.event("info", "lifecycle", f"{reason}: servos were not enabled")
             gc.enable()
             self.close()
-        return DaemonResult(code, reason, self.cycle, self.clock.overruns, self.stats.summary())
+        return DaemonResult(code, reason, self.cycle, self.clock.overruns, self.stats.summary(), fault)
 
     def close(self) -> None:
         for bus in self._buses.values():

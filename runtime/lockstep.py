@@ -14,6 +14,7 @@ from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
+from minihumanoid.drivers.faults import Fault
 from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
@@ -36,7 +37,7 @@ class RunSummary:
     sim_s: float
     wall_s: float  # the loop, recording included
     messages: int
-    fault: str | None = None  # why the run stopped early, if it did
+    fault: Fault | None = None  # why the run stopped early, if it did (its .code says which)
     setup_s: float = 0.0  # model, IK (compiled or cached) and start stance, before the loop
 
     @property
@@ -107,7 +108,7 @@ def run_scenario(
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     joint_names = list(robot.joint_names)
     detector = EventDetector()
-    fault: str | None = None
+    fault: Fault | None = None
     started = time.monotonic()
     setup_s = started - setup_started
     with McapRecorder(out, robot_name) as recorder:
@@ -150,7 +151,7 @@ def run_scenario(
                 plant.advance()
                 fault = fault or plant.fault()
             if fault is not None:  # the safe state: stop here (whole body: damp, then disable)
-                recorder.write(Event(t, "error", "fault", f"{fault}; run stopped"), t_ns)
+                recorder.write(Event(t, "error", "fault", f"{fault}; run stopped", fault.code), t_ns)
                 break
             if progress is not None and (cycle % 50 == 0 or cycle == cycles - 1):
                 progress(t, scenario.duration_s, time.monotonic() - started)

@@ -18,6 +18,7 @@ import numpy as np
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.drivers.bus_load import bus_loads
+from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.telemetry.frames import can_bus_messages
@@ -103,7 +104,7 @@ class WholeBodyPlant:
         delayed = getattr(self, "_delayed", False)
         self.sim.advance(self.dt_s - self.options.compute_delay_s if delayed else self.dt_s)
 
-    def fault(self) -> str | None:
+    def fault(self) -> Fault | None:
         """The first fault of the buses, or a fall (ground truth), else None."""
         faults = self.driver.faults
         if faults:
@@ -111,7 +112,7 @@ class WholeBodyPlant:
         position, orientation = self.sim.physics.base_pose()  # the pelvis is all a fall needs
         tilt = tilt_rad(orientation)
         if tilt > FALL_TILT_RAD or position[2] < FALL_HEIGHT_M:
-            return f"fall: torso tilt {tilt:.2f} rad, pelvis {position[2]:.3f} m high"
+            return Fault(FaultCode.FALL, f"fall: torso tilt {tilt:.2f} rad, pelvis {position[2]:.3f} m high")
         return None
 
     def messages(self, t_s: float) -> list[msgspec.Struct]:

@@ -14,6 +14,7 @@ from minihumanoid.controllers.whole_body_ik import (
     loop_ik_options,
     nominal_stance_q,
 )
+from minihumanoid.drivers.faults import FaultCode
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -60,8 +61,8 @@ def run_recorded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     cache: dict = {}
     folder = tmp_path_factory.mktemp("runs")
 
-    def run(name: str, expect_fault: str | None = None, **overrides: object):  # noqa: ANN202
-        """``expect_fault``: the start of the fault the run must end on; without it the run
+    def run(name: str, expect_fault: FaultCode | None = None, **overrides: object):  # noqa: ANN202
+        """``expect_fault``: the code of the fault the run must end on; without it the run
         must reach its duration with no fault (every caller gets that checked)."""
         key = (name, tuple(sorted(overrides.items())))
         if key not in cache:
@@ -77,14 +78,15 @@ def run_recorded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     return run
 
 
-def assert_run_ended(summary, duration_s: float, expect_fault: str | None = None) -> None:  # noqa: ANN001
-    """How a recorded run ended: at its duration without a fault, or on the expected one."""
+def assert_run_ended(summary, duration_s: float, expect_fault: FaultCode | None = None) -> None:  # noqa: ANN001
+    """How a recorded run ended: at its duration without a fault, or on the expected one
+    (by its code, not its wording)."""
     if expect_fault is None:
-        assert summary.fault is None, f"{summary.scenario} ended on a fault: {summary.fault}"
+        assert summary.fault is None, f"{summary.scenario} ended on a fault: {summary.fault!r}"
         assert summary.sim_s >= duration_s - 1e-6, (
             f"{summary.scenario} stopped at {summary.sim_s} s of {duration_s}"
         )
     else:
-        assert summary.fault is not None and summary.fault.startswith(expect_fault), (
-            f"{summary.scenario}: expected a fault starting {expect_fault!r}, got {summary.fault!r}"
+        assert summary.fault is not None and summary.fault.code is expect_fault, (
+            f"{summary.scenario}: expected a {expect_fault.name} fault, got {summary.fault!r}"
         )

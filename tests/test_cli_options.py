@@ -116,9 +116,10 @@ def test_sim_inject_is_a_fault_of_the_named_servo_exit_3(tmp_path, capsys) -> No
     args = ["sim", "fig8", "--duration", "1.0", "--inject", "servo_silent:left_knee@0.3", "--out", str(out)]
     assert main(args) == 3
     rec = read_recording(out)
-    kinds, messages = rec.strings("events", "kind"), rec.strings("events", "message")
-    (fault,) = [m for k, m in zip(kinds, messages, strict=True) if k == "fault"]
-    assert fault.startswith("servo left_knee (bus left_leg, id 4) silent"), fault
+    (fault,) = [e for e in rec.messages["events"] if e.kind == "fault"]
+    assert fault.code == "servo_silent" and fault.message.startswith(
+        "servo left_knee (bus left_leg, id 4) silent"
+    )
     assert "fault" in capsys.readouterr().out
 
 

@@ -295,6 +295,7 @@ def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disabl
     assert run["rc"] == 1, run["stderr"][-2000:]
     rec = read_recording(only_file(rec_dir))
     (fault,) = events(rec, "fault")
+    assert [e.code for e in rec.messages["events"] if e.kind == "fault"] == ["servo_silent"]
     silent = re.fullmatch(
         r"servo left_knee \(bus left_leg, id 4\) silent: no reply to (\d+) commands over (\d+) ms", fault
     )

@@ -18,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.runtime.bench.loop_bench import SCENARIO, SimulatedRobotClock, bench_config
 from minihumanoid.runtime.daemon import Daemon, DaemonResult
 from minihumanoid.runtime.hil import HardwareInTheLoop
@@ -42,7 +43,7 @@ def test_a_fall_in_the_lockstep_whole_body_stops_the_run_on_the_cycle_it_happens
     # body at the limit: it tips over in its first second
     scenario = BUILTIN["fig10"].with_overrides(coupling="reset", duration_s=3.0)
     summary = run_scenario(scenario, tmp_path / "fall.mcap")
-    assert summary.fault is not None and summary.fault.startswith("fall: torso tilt"), summary.fault
+    assert summary.fault is not None and summary.fault.code is FaultCode.FALL, repr(summary.fault)
     assert 0.3 < summary.sim_s < 2.0, summary.sim_s
     rec = read_recording(tmp_path / "fall.mcap")
     # ground truth at the start of each cycle (then one sample after the safe stop)
@@ -53,6 +54,7 @@ def test_a_fall_in_the_lockstep_whole_body_stops_the_run_on_the_cycle_it_happens
     assert tilt.max() < 0.5 <= fault_tilt + 0.005 and fault_tilt - tilt[-1] < 0.03, (tilt[-3:], fault_tilt)
     kinds, messages = rec.strings("events", "kind"), rec.strings("events", "message")
     assert kinds.count("fault") == 1
+    assert [e.code for e in rec.messages["events"] if e.kind == "fault"] == ["fall"]
     stop = messages[kinds.index("lifecycle", kinds.index("fault"))]
     assert stop.startswith("gains ramped out to damping, servos disabled"), stop
 
@@ -83,8 +85,11 @@ def run_daemon(
     return result, daemon, hil
 
 
-def assert_safe_state(result: DaemonResult, daemon: Daemon, hil: HardwareInTheLoop, fault: str) -> None:
+def assert_safe_state(
+    result: DaemonResult, daemon: Daemon, hil: HardwareInTheLoop, code: FaultCode, fault: str
+) -> None:
     assert result.exit_code == 1, result.reason
+    assert result.fault is not None and result.fault.code is code, repr(result.fault)
     assert result.reason.startswith(f"fault: {fault}"), result.reason
     assert FAULT_AT_CYCLE <= result.cycles <= FAULT_AT_CYCLE + 30, result.cycles
     assert not daemon.enabled
@@ -109,7 +114,7 @@ def test_a_fall_seen_by_the_imu_is_a_fault_then_damping_and_disable(tmp_path) ->
             physics.base_pose = leaning
 
     result, daemon, hil = run_daemon(tmp_path, script)
-    assert_safe_state(result, daemon, hil, "fall: the IMU tilts 0.80 rad")
+    assert_safe_state(result, daemon, hil, FaultCode.FALL, "fall: the IMU tilts 0.80 rad")
     assert result.cycles <= FAULT_AT_CYCLE + 3  # the next IMU sample is the fault
 
 
@@ -129,7 +134,7 @@ def test_consecutive_overruns_are_a_fault_then_damping_and_disable(tmp_path) -> 
         script(daemon, hil, clock)
 
     result, daemon, hil = run_daemon(tmp_path, script_with_clock, overrun_fault_cycles=12)
-    assert_safe_state(result, daemon, hil, "12 consecutive overruns (limit 12)")
+    assert_safe_state(result, daemon, hil, FaultCode.OVERRUN, "12 consecutive overruns (limit 12)")
     # the 12th late cycle is the fault (it runs, then the check ends the walk)
     assert result.cycles == FAULT_AT_CYCLE + 11
     assert daemon.clock.skipped > 0  # 1.5 periods late: every other deadline skipped, not run
@@ -145,7 +150,7 @@ def test_a_non_finite_target_is_a_fault_and_nothing_of_it_is_sent(tmp_path) -> N
             sent.append(sum(bus.counters.sent for bus in daemon.driver.buses))
 
     result, daemon, hil = run_daemon(tmp_path, script)
-    assert_safe_state(result, daemon, hil, "kp[")
+    assert_safe_state(result, daemon, hil, FaultCode.NON_FINITE_TARGET, "kp[")
     assert "is not finite; nothing sent" in result.reason
     assert result.cycles == FAULT_AT_CYCLE
     # between the faulty cycle's wait and the next, one command per servo: the safe stop's

@@ -8,6 +8,7 @@ import minihumanoid.runtime.cycle as cycle
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import MODEL_DIVERGENCE_LIMIT_M, model_divergence, safety_filter
+from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector
 from minihumanoid.sim.kinematic import KinematicRobot
@@ -97,5 +98,5 @@ def test_a_fault_sends_nothing_new(robot: RobotModel, nominal_q: np.ndarray) -> 
     )
     before = sim.sent[-1].copy()
     record = run_cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), 10)
-    assert record.fault is not None and "diverged" in record.fault
+    assert record.fault is not None and record.fault.code is FaultCode.MODEL_DIVERGED, repr(record.fault)
     assert np.array_equal(sim.sent[-1], before)  # the last command holds

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial import Delaunay
 
 from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.drivers.faults import FaultCode
 
 
 def _phase(t: np.ndarray, start: float, end: float) -> np.ndarray:
@@ -160,16 +161,16 @@ def test_fig7_walks_are_stable_in_the_commanded_direction(
 
 
 def test_coupling_none_runs_away_at_the_limit(run_recorded) -> None:
-    rec, summary, _ = run_recorded("fig6", expect_fault="COM-ZMP model diverged", coupling="none")
+    rec, summary, _ = run_recorded("fig6", expect_fault=FaultCode.MODEL_DIVERGED, coupling="none")
     t = rec.column("com", "t")
     gap = np.linalg.norm(rec.column("com", "ref") - rec.column("com", "actual"), axis=1)
     assert gap[t < 2.0].max() < 0.01  # fine while the target is reachable
     assert gap[t >= 2.0].max() > 0.05  # the open model winds up once the limit is hit
     # the runaway is caught: a fault event, and the run stops (the simulation's safe state)
-    assert summary.fault is not None and "diverged" in summary.fault
+    assert summary.fault.startswith("COM-ZMP model diverged: |ref p_G - p_G| = ")
     assert summary.sim_s < 10.0
     faults = [e for e in rec.messages["events"] if e.kind == "fault"]
-    assert len(faults) == 1 and faults[0].level == "error"
+    assert len(faults) == 1 and faults[0].level == "error" and faults[0].code == "model_diverged"
 
 
 def test_coupling_reset_runs(run_recorded) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.drivers.mit_protocol import ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, enable_servos, robot_actuator_table
@@ -90,29 +91,38 @@ def test_standing_whole_body_estimate_matches_ground_truth(stand_scenario, tmp_p
 
 
 @pytest.mark.parametrize(
-    ("fault", "expected", "max_cycles"),
+    ("fault", "expected", "max_cycles", "code"),
     [
         (
             "servo_silent:left_knee@0.2",
             "servo left_knee (bus left_leg, id 4) silent: no reply to 3 commands",
             5,
+            FaultCode.SERVO_SILENT,
         ),
-        ("servo_error:right_ankle_pitch@0.2", "servo right_ankle_pitch (bus right_leg, id 5) reports", 3),
-        ("bus_flood:arms@0.2", "bus arms floods malformed frames", 5),
-        ("imu_silent@0.2", "IMU (bus arms) silent for 5 cycles", 7),
+        (
+            "servo_error:right_ankle_pitch@0.2",
+            "servo right_ankle_pitch (bus right_leg, id 5) reports",
+            3,
+            FaultCode.SERVO_ERROR,
+        ),
+        ("bus_flood:arms@0.2", "bus arms floods malformed frames", 5, FaultCode.BUS_FLOOD),
+        ("imu_silent@0.2", "IMU (bus arms) silent for 5 cycles", 7, FaultCode.IMU_SILENT),
     ],
 )
 def test_faults_are_detected_then_the_robot_is_damped_and_disabled(
-    stand_scenario, tmp_path, fault, expected, max_cycles
+    stand_scenario, tmp_path, fault, expected, max_cycles, code
 ):
     injected = parse_fault(fault)
     summary = run_scenario(stand_scenario(1.0), tmp_path / "f.mcap", faults=(injected,))
-    assert summary.fault is not None and summary.fault.startswith(expected), summary.fault
+    assert summary.fault is not None and summary.fault.code is code, repr(summary.fault)
+    assert summary.fault.startswith(expected), summary.fault
     assert injected.t_s < summary.sim_s <= injected.t_s + max_cycles * 0.004 + 1e-9
     rec = read_recording(tmp_path / "f.mcap")
     kinds = rec.strings("events", "kind")
     messages = rec.strings("events", "message")
     assert kinds.count("fault") == 1
+    (event,) = [e for e in rec.messages["events"] if e.kind == "fault"]
+    assert event.code == code and event.message == f"{summary.fault}; run stopped"
     stop = messages[kinds.index("lifecycle", kinds.index("fault"))]
     assert stop.startswith("gains ramped out to damping, servos disabled")
     # the silent servo cannot confirm, the one in error keeps reporting its error code

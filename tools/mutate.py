@@ -1,6 +1,6 @@
 """Mutation testing of the core modules with mutmut 3 (``make mutate``).
 
-    .venv/bin/python tools/mutate.py [--jobs N]
+    .venv/bin/python tools/mutate.py [--jobs N] [--all-mutants]
 
 mutmut 3 names a mutant's module after its file path, and our flat layout puts
 ``minihumanoid.controllers.com_zmp`` at ``controllers/com_zmp.py``: run in place, the names
@@ -113,10 +113,16 @@ def selection() -> tuple[list[str], dict[str, list[str]]]:
     return run, {mutants_of(path, name): tests for (path, name), tests in IMPORT_TIME.items()}
 
 
-def stage() -> None:
+def stage(keep_pragmas: bool = True) -> None:
+    """The staged copy; ``keep_pragmas=False`` drops the ``# pragma: no mutate`` marks of
+    equivalent mutants from it (every mutant, the marked lines' too, is then run)."""
     if STAGE.exists():
         shutil.rmtree(STAGE)
     shutil.copytree(ROOT, STAGE / "src" / PACKAGE, ignore=NOT_COPIED)
+    if not keep_pragmas:
+        for path in TARGETS:
+            staged = STAGE / "src" / PACKAGE / path
+            staged.write_text(staged.read_text().replace("# pragma: no mutate", "# (pragma dropped)"))
     shutil.copytree(ROOT / "tests", STAGE / "tests", ignore=shutil.ignore_patterns("__pycache__"))
     pytest_options = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
     mutmut = {
@@ -161,10 +167,16 @@ def import_time_pass(names: list[str], tests: list[str], jobs: int) -> dict[str,
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.partition("\n\n")[0])
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 2, help="mutants tested at once")
-    jobs = parser.parse_args().jobs
+    parser.add_argument(
+        "--all-mutants",
+        action="store_true",
+        help="also the mutants of lines marked '# pragma: no mutate' (equivalent ones: they survive)",
+    )
+    args = parser.parse_args()
+    jobs = args.jobs
     os.environ.setdefault("MINIHUMANOID_CACHE_DIR", str(ROOT / ".venv" / "cache"))
     started = time.monotonic()
-    stage()
+    stage(keep_pragmas=not args.all_mutants)
     run_globs, fresh = selection()
     log = STAGE / "mutmut.log"
     print(f"mutmut run ({jobs} at once; progress: tail -f {log.relative_to(ROOT)})", flush=True)

@@ -91,7 +91,7 @@ def can_bus_messages(buses: list, loads: dict, t: float) -> list[CanBus]:
                 adjusted=c.adjusted,
                 tx_errors=c.tx_errors,
                 load=loads[bus.name].load,
-                faults=list(bus.faults),
+                faults=[str(fault) for fault in bus.faults],  # the messages (msgspec: plain str)
             )
         )
     return out

@@ -89,6 +89,7 @@ class Event(msgspec.Struct, frozen=True):
     level: str  # info | warning | error
     kind: str  # e.g. start, command, ik_status, end
     message: str
+    code: str | None = None  # a fault's code (drivers/faults.py FaultCode), for kind "fault"
 
 
 class CanBus(msgspec.Struct, frozen=True):
