@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from minihumanoid.runtime.cli import OneLineErrorParser, positive_float, positive_int
 
@@ -18,6 +19,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ticks", type=positive_int, default=2000, help="ticks per case (default 2000)")
     p.add_argument(
         "--repeat", type=positive_int, default=3, help="runs per case; the fastest is kept (default 3)"
+    )
+    p.add_argument(
+        "--walk",
+        metavar="RUN.mcap",
+        help="the recording whose IK targets the walk case replays (default: fig6, recorded first)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run_ik)
@@ -51,8 +57,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run_ik(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.bench.ik_bench import format_table, run_benchmark
+    from minihumanoid.runtime.cmd_plot import open_recording
 
-    report = run_benchmark(args.ticks, args.repeat, progress=sys.stderr.isatty())
+    walk = None
+    if args.walk is not None:
+        walk = open_recording("minihumanoid bench ik", Path(args.walk))
+        if walk is None:
+            return 2
+        if len(walk.messages.get("feet", [])) < 2:
+            sys.stderr.write(
+                f"minihumanoid bench ik: error: --walk {args.walk}: no walk in it (no feet topic)\n"
+            )
+            return 2
+    report = run_benchmark(args.ticks, args.repeat, progress=sys.stderr.isatty(), walk=walk)
     print(json.dumps(report, indent=2) if args.json else format_table(report))
     return 0
 

@@ -63,6 +63,8 @@ def test_ik_human_readable_output() -> None:
         (["ik"], "--com"),
         (["ik", "--com", "0", "0", "0.25", "--stance-width", "-1"], "must be > 0"),
         (["ik", "--com", "a", "0", "0.25"], "not a number"),
+        (["bench", "ik", "--walk", "/nonexistent/run.mcap"], "no such recording"),
+        (["bench", "ik", "--walk", "/proc/self/status"], "not a readable MCAP recording"),
     ],
 )
 def test_ik_bad_arguments_exit_2_with_one_line(args: list[str], message: str) -> None:
@@ -74,10 +76,15 @@ def test_ik_bad_arguments_exit_2_with_one_line(args: list[str], message: str) ->
 
 
 def test_bench_ik_json_has_every_case_and_library() -> None:
-    proc = run_main("bench", "ik", "--ticks", "60", "--repeat", "1", "--json")
+    proc = run_main("bench", "ik", "--ticks", "300", "--repeat", "1", "--json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
-    assert set(report["cases"]) == {"feasible", "above_limit", "below_limit", "sway"}
+    assert set(report["cases"]) == {"feasible", "above_limit", "below_limit", "sway", "walk"}
+    # the walk case: a recorded fig6 walk's targets at the loop's 250 Hz, ours as the loop runs it
+    assert report["case_tick_s"]["walk"] == pytest.approx(0.004) and report["case_tick_s"]["sway"] == 0.001
+    walk = report["cases"]["walk"]["minihumanoid"]
+    assert walk["iterations"]["max"] >= walk["iterations"]["p99"] >= 1  # it does iterate
+    assert walk["ticks_sole_error_over_1um"] <= 3 and walk["worst_sole_error_m"] < 1e-3, walk
     for case, libraries in report["cases"].items():
         assert {"minihumanoid", "pink"} <= set(libraries), (case, report["skipped"])
         for name, figures in libraries.items():

@@ -227,3 +227,55 @@ def test_compiled_loop_and_python_twin_agree_tick_by_tick(robot: RobotModel, nom
     assert {s for s, _ in exits} >= {"converged", "limited"}
     assert max(i for _, i in exits) >= 3 and min(i for _, i in exits) == 0
     assert relaxed_ticks > 0  # the kicks made the acceleration limit give way, in both twins
+
+
+def test_a_box_qp_the_old_method_cycled_on_is_solved_in_a_few_passes(robot: RobotModel) -> None:
+    """A box QP of a fig6 walk (tests/data/box_qp_cycling_case.json, its warm start
+    included) on which adding every violated bound at once cycled until its 50-pass budget
+    ran out: the feasible active-set method solves it, both kernels alike."""
+    import json
+
+    case = json.loads((Path(__file__).parent / "data" / "box_qp_cycling_case.json").read_text())
+    h, g, lo, hi, x0 = (np.array(case[k], dtype=float) for k in ("h", "g", "lo", "hi", "x"))
+    lib = IkSolver(_small_problem(robot)).lib
+    solutions = []
+    for kernel in (lib, None):
+        qp = boxqp.BoxQp(h.copy(), g.copy(), lo.copy(), hi.copy(), kernel)
+        qp.active[:] = case["active"]
+        qp.x[:] = x0
+        passes = qp.solve()
+        assert 0 < passes <= 2 * g.size, passes
+        assert _kkt_violation(h, g, lo, hi, qp.x) < 1e-8
+        solutions.append(qp.x.copy())
+    np.testing.assert_allclose(*solutions, atol=1e-12)
+
+
+def test_box_qp_never_spends_its_budget_from_any_warm_start(robot: RobotModel) -> None:
+    """Tight boxes (most bounds active at the optimum) from random warm starts — active sets
+    and previous solutions that have nothing to do with the problem, as when the IK's
+    linearisation moves between solves: the cost falls at every pass, so the solve ends
+    within a few passes per bound and is exact, compiled or not."""
+    lib = IkSolver(_small_problem(robot)).lib
+    rng = np.random.default_rng(11)
+    worst = 0
+    for trial in range(300):
+        n = int(rng.integers(4, 25))
+        h, g, lo, hi = _random_qp(rng, n)
+        lo, hi = lo * 0.05, hi * 0.05  # tight: the unconstrained step leaves the box
+        active = rng.integers(-1, 2, n).astype(np.int8)
+        active[np.isinf(lo) & (active < 0)] = 0
+        active[np.isinf(hi) & (active > 0)] = 0
+        x0 = rng.normal(size=n)
+        results = []
+        for kernel in (lib, None):
+            qp = boxqp.BoxQp(h.copy(), g.copy(), lo.copy(), hi.copy(), kernel)
+            qp.active[:], qp.x[:] = active, x0
+            passes = qp.solve()
+            assert 0 < passes <= 2 * n + 2, (trial, passes)
+            assert _kkt_violation(h, g, lo, hi, qp.x) < 1e-8, trial
+            assert np.all(qp.x >= lo) and np.all(qp.x <= hi)  # exactly inside: no tolerance
+            results.append((passes, qp.x.copy()))
+            worst = max(worst, passes)
+        assert results[0][0] == results[1][0]
+        np.testing.assert_allclose(results[0][1], results[1][1], atol=1e-9)
+    assert worst > 5  # the cases do need many passes (the test is not vacuous)

@@ -1,8 +1,12 @@
 """Dense box-constrained QP: min 1/2 x^T H x + g^T x  s.t.  lo <= x <= hi.
 
-A primal active-set method on the bounds, warm-started from the previous active set:
-solve the free variables with the bounded ones fixed (Cholesky); add every violated
-bound; release the bound whose multiplier has the wrong sign; repeat. This is where
+A primal active-set method on the bounds (Nocedal & Wright, Algorithm 16.3, for a box),
+warm-started from the previous active set and solution, its iterate always feasible:
+solve the free variables with the bounded ones fixed (Cholesky) and step towards that
+solution as far as the box allows, the first bound in the way becoming active; at the
+free block's minimiser, release the bound whose multiplier has the wrong sign; repeat.
+The cost falls at every step, so the method cannot cycle — adding every violated bound
+at once could, and spent its 50-pass budget 205 times in a 10 s walk. This is where
 joint limits and the per-tick step bound act, so a knee held at its bound stays exactly
 there and the other joints get the best step that remains (rather than a clipped step
 that breaks the feet). ``H`` must be symmetric positive definite (the IK's damping makes
@@ -25,7 +29,6 @@ from scipy.linalg.lapack import dposv
 FREE, AT_LOWER, AT_UPPER = 0, -1, 1
 MAX_PASSES = 50
 BUDGET_SPENT, NUMERICAL_TROUBLE = -1, -2  # return codes besides the pass count
-_BOUND_TOLERANCE = 1e-12
 _BOOSTS = (1e-10, 1e-6, 1e-2)
 
 
@@ -56,30 +59,45 @@ def solve_box_qp(
     x: np.ndarray,
     max_passes: int = MAX_PASSES,
 ) -> int:
-    """Solve into ``x``; ``active`` (int8, FREE/AT_LOWER/AT_UPPER) is read and updated.
+    """Solve into ``x``; ``active`` (int8, FREE/AT_LOWER/AT_UPPER) is read and updated, and
+    ``x`` holds the warm start on entry (clipped into the box: the iterate stays feasible).
 
     Returns the number of passes; ``BUDGET_SPENT`` when the pass budget ran out (``x`` is
-    then clipped into the box, so ``lo <= x <= hi`` always holds); ``NUMERICAL_TROUBLE``
+    then the last feasible iterate: ``lo <= x <= hi`` always holds); ``NUMERICAL_TROUBLE``
     when a block could not be factored even with extra damping (``x`` is then 0).
     """
     g_max = float(np.abs(g).max()) if g.size else 0.0
+    x[:] = np.where(active == AT_LOWER, lo, np.where(active == AT_UPPER, hi, np.clip(x, lo, hi)))
     for passes in range(1, max_passes + 1):
         fixed = active != FREE
         free = ~fixed
-        x[fixed] = np.where(active[fixed] == AT_LOWER, lo[fixed], hi[fixed])
         if free.any():
+            index = np.flatnonzero(free)
             rhs = -g[free] - h[np.ix_(free, fixed)] @ x[fixed]
-            solution = _solve_spd(h[np.ix_(free, free)], rhs)
-            if solution is None:
+            target = _solve_spd(h[np.ix_(free, free)], rhs)
+            if target is None:
                 x[:] = 0.0
                 return NUMERICAL_TROUBLE
-            x[free] = solution
-        below = free & (x < lo - _BOUND_TOLERANCE)
-        above = free & (x > hi + _BOUND_TOLERANCE)
-        if below.any() or above.any():
-            active[below] = AT_LOWER
-            active[above] = AT_UPPER
-            continue
+            # towards the free block's minimiser as far as the box allows: the first bound in
+            # the way becomes active (one at a time, so the cost falls every pass)
+            alpha, blocking, side = 1.0, -1, FREE
+            for k, i in enumerate(index):  # the same order and tests as boxqp.c
+                step = target[k] - x[i]
+                if step < 0.0 and x[i] + step < lo[i]:
+                    t = (lo[i] - x[i]) / step
+                    if t < alpha:
+                        alpha, blocking, side = max(t, 0.0), int(i), AT_LOWER
+                elif step > 0.0 and x[i] + step > hi[i]:
+                    t = (hi[i] - x[i]) / step
+                    if t < alpha:
+                        alpha, blocking, side = max(t, 0.0), int(i), AT_UPPER
+            if blocking < 0:
+                x[index] = target
+            else:
+                x[index] += alpha * (target - x[index])
+                active[blocking] = side
+                x[blocking] = lo[blocking] if side == AT_LOWER else hi[blocking]
+                continue
         if not fixed.any():
             return passes
         gradient = h @ x + g  # = mu_lower - mu_upper at the optimum, mu >= 0

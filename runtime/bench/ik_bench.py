@@ -7,7 +7,12 @@ with ``loop_ik_options``). Only
 ``tick()`` is timed; errors are measured afterwards with Pinocchio on each library's
 configuration, the same way for all. The garbage collector is off while timing, for all.
 
-Figures per library and case: per-tick median and p99 time; ticks to converge (the first
+The ``walk`` case replays the IK targets of a recorded walk (fig6 at the limit, recorded
+first, or ``--walk RUN.mcap``) at its 250 Hz, ours with the loop's acceleration limit: the
+benchmark then times what the loop asks of the IK.
+
+Figures per library and case: per-tick median, p99 and max time (ours: also the
+iterations a tick); ticks to converge (the first
 tick from which the COM error stays within 0.1 mm of its final value and both soles
 within 0.1 mm of their targets; null if never); the worst sole position error after tick
 10; the final COM error; the number of ticks with a sole error above 1 um; and the ratio
@@ -17,8 +22,11 @@ of each library's median time to ours.
 from __future__ import annotations
 
 import gc
+import math
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -33,7 +41,7 @@ from minihumanoid.controllers.whole_body_ik import (
     loop_ik_options,
     nominal_stance_q,
 )
-from minihumanoid.runtime.bench.ik_cases import IkCase, ik_cases
+from minihumanoid.runtime.bench.ik_cases import IkCase, ik_cases, recorded_walk_case
 
 OURS = "minihumanoid"
 TICK_S = 0.001
@@ -42,13 +50,17 @@ SOLE_EXACT_M = 1e-6
 
 
 class MinihumanoidAdapter:
-    """Our IK behind the benchmark's adapter interface (see ``competitors``)."""
+    """Our IK behind the benchmark's adapter interface (see ``competitors``), with the
+    loop's options for ticks of ``dt_s`` (and its acceleration limit, when given)."""
 
     name = OURS
 
-    def __init__(self, robot: RobotModel, dt_s: float = TICK_S) -> None:
+    def __init__(
+        self, robot: RobotModel, dt_s: float = TICK_S, acceleration_limit_rad_s2: float | None = None
+    ) -> None:
         self.robot = robot
-        self.ik = WholeBodyIk(robot, loop_ik_options(dt_s))
+        self.ik = WholeBodyIk(robot, loop_ik_options(dt_s, acceleration_limit_rad_s2))
+        self.iterations: list[int] = []  # per tick, for the figures (not timed)
 
     def reset(self, q0: np.ndarray) -> None:
         self.ik.data.set_configuration(q0)
@@ -62,7 +74,7 @@ class MinihumanoidAdapter:
         self.ik.data.set_posture("arms", np.array([arm_posture[j] for j in arm_joint_names()]))
 
     def tick(self, dt: float) -> None:
-        self.ik.solve()
+        self.last = self.ik.solve()
 
     def configuration(self) -> np.ndarray:
         return self.ik.q.copy()
@@ -89,17 +101,21 @@ def run_case(adapter, robot: RobotModel, case: IkCase, q0: np.ndarray, ticks: in
     times_ns = np.empty(ticks)
     sole_error = np.empty(ticks)
     com_error = np.empty(ticks)
+    iterations = np.zeros(ticks, dtype=int)
+    tick_s = case.tick_s
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
         for k in range(ticks):
-            targets = case.targets(k * TICK_S)
-            adapter.set_targets(
-                (targets.left_sole_m, eye), (targets.right_sole_m, eye), targets.com_m, eye, arms
-            )
+            targets = case.targets(k * tick_s)
+            left = (targets.left_sole_m, _yaw_rotation(targets.left_yaw_rad))
+            right = (targets.right_sole_m, _yaw_rotation(targets.right_yaw_rad))
+            adapter.set_targets(left, right, targets.com_m, eye, arms)
             started = time.perf_counter_ns()
-            adapter.tick(TICK_S)
+            adapter.tick(tick_s)
             times_ns[k] = time.perf_counter_ns() - started
+            if adapter.name == OURS:
+                iterations[k] = adapter.last.iterations
             q = adapter.configuration()
             pin.framesForwardKinematics(model, data, q)
             sole_error[k] = max(
@@ -119,29 +135,73 @@ def run_case(adapter, robot: RobotModel, case: IkCase, q0: np.ndarray, ticks: in
     else:
         ticks_to_converge = int(unsettled[-1] + 1)
     times_us = times_ns * 1e-3
-    return {
+    figures = {
         "median_us": float(np.median(times_us)),
         "p99_us": float(np.percentile(times_us, 99)),
+        "max_us": float(times_us.max()),
         "ticks_to_converge": ticks_to_converge,
         "worst_sole_error_m": float(sole_error[10:].max()) if ticks > 10 else float(sole_error.max()),
         "final_com_error_m": float(com_error[-1]),
         "ticks_sole_error_over_1um": int((sole_error > SOLE_EXACT_M).sum()),
     }
+    if adapter.name == OURS:  # iterations a tick: what bounds the time (a solve's budget)
+        figures["iterations"] = {
+            "mean": float(iterations.mean()),
+            "p99": float(np.percentile(iterations, 99)),
+            "max": int(iterations.max()),
+        }
+    return figures
 
 
-def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False) -> dict:
+def _yaw_rotation(yaw_rad: float) -> np.ndarray:
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def recorded_walk(seconds: float, workdir: Path) -> Path:
+    """The paper's fig6 walk at the limit, recorded by the kinematic lockstep: the
+    ``walk`` case's targets, when no recording is given."""
+    from minihumanoid.runtime.lockstep import run_scenario
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    path = workdir / "fig6-walk.mcap"
+    summary = run_scenario(BUILTIN["fig6"].with_overrides(duration_s=seconds), path)
+    if summary.fault is not None:
+        raise RuntimeError(f"the fig6 walk for the walk case stopped: {summary.fault}")
+    return path
+
+
+def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False, walk=None) -> dict:  # noqa: ANN001
     """Every case on every available library, ``repeat`` times; for each library and case
     the run with the lowest median is kept (shared machines are noisy: the fastest run is
-    the least disturbed one, for every library alike). Returns what ``--json`` prints."""
+    the least disturbed one, for every library alike). ``walk``: the recording whose
+    targets the ``walk`` case replays (default: fig6 recorded first, as long as the ticks).
+    Returns what ``--json`` prints."""
     robot = default_robot_model()
     low_m, high_m = com_height_range_m(robot)
     adapters, skipped = _adapters(robot)
     q0 = nominal_stance_q(WholeBodyIk(robot))
     cases = ik_cases(robot, high_m, low_m)
+    if walk is None:  # a Recording
+        from minihumanoid.runtime.telemetry.recording import read_recording
+
+        if progress:
+            sys.stderr.write("\r  recording the fig6 walk for the walk case")
+            sys.stderr.flush()
+        with tempfile.TemporaryDirectory(prefix="minihumanoid-bench-ik-") as workdir:
+            walk = read_recording(recorded_walk(ticks / 250.0 + 0.1, Path(workdir)))
+            label = "fig6, recorded by the kinematic lockstep"
+    else:
+        label = walk.metadata.get("scenario", {}).get("name", "a recording")
+    cases.append(recorded_walk_case(walk, label))
     results: dict[str, dict[str, dict]] = {}
     for case in cases:
         results[case.name] = {}
-        for adapter in adapters:
+        case_adapters = adapters
+        if case.tick_s != TICK_S or case.acceleration_limit_rad_s2 is not None:  # ours as the loop runs it
+            ours = MinihumanoidAdapter(robot, case.tick_s, case.acceleration_limit_rad_s2)
+            case_adapters = [ours, *(a for a in adapters if a.name != OURS)]
+        for adapter in case_adapters:
             if progress:
                 sys.stderr.write(f"\r  {case.name:<12} {adapter.name:<13}")
                 sys.stderr.flush()
@@ -156,6 +216,7 @@ def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False) ->
         "ticks": ticks,
         "repeat": repeat,
         "tick_s": TICK_S,
+        "case_tick_s": {c.name: c.tick_s for c in cases},
         "cases": results,
         "case_descriptions": {c.name: c.description for c in cases},
         "com_height_range_m": [low_m, high_m],

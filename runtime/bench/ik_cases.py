@@ -1,7 +1,10 @@
 """The IK benchmark's cases: target trajectories shared by the benchmark and the tests.
 
 Every case starts at the nominal stance (soles at +-W/2, torso upright, COM 0.26 m) and
-runs warm-started ticks of ``dt``; ``targets(t)`` gives the sole and COM targets at time t.
+runs warm-started ticks of its ``tick_s``; ``targets(t)`` gives the sole and COM targets at
+time t. The ``walk`` case replays the targets of a recorded walk at its own rate, with our
+IK set as the loop runs it (its acceleration limit): what the benchmark times is then what
+the loop asks of the IK.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ class IkTargets:
     left_sole_m: np.ndarray
     right_sole_m: np.ndarray
     com_m: np.ndarray
+    left_yaw_rad: float = 0.0
+    right_yaw_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -28,6 +33,9 @@ class IkCase:
     name: str
     description: str
     targets: Callable[[float], IkTargets]
+    tick_s: float = 0.001
+    # our IK's acceleration limit in this case (None: the step bound alone, as loop_ik_options)
+    acceleration_limit_rad_s2: float | None = None
 
 
 def sole_positions(robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
@@ -79,3 +87,34 @@ def ik_cases(
             lambda t: sway_targets(robot, t),
         ),
     ]
+
+
+def recorded_walk_case(rec, label: str, acceleration_limit_rad_s2: float = 200.0) -> IkCase:  # noqa: ANN001
+    """The IK targets of a recording (a ``Recording``: its ``feet`` sole references and
+    ``com`` model COM, what the cycle asked of the IK), replayed one per recorded cycle."""
+    feet, com_topic = rec.messages.get("feet", []), rec.messages.get("com", [])
+    if len(feet) < 2 or len(com_topic) != len(feet):
+        raise ValueError(f"{label}: no walk to replay ({len(feet)} feet and {len(com_topic)} com messages)")
+    t = rec.column("feet", "t")
+    left, right, com = (
+        rec.column("feet", "left_ref"),
+        rec.column("feet", "right_ref"),
+        rec.column("com", "ref"),
+    )
+    tick_s = float(np.median(np.diff(t)))
+    cycles = [
+        IkTargets(left[k, :3], right[k, :3], com[k], float(left[k, 5]), float(right[k, 5]))
+        for k in range(len(t))
+    ]
+
+    def targets(t_s: float) -> IkTargets:
+        return cycles[min(int(round(t_s / tick_s)), len(cycles) - 1)]
+
+    return IkCase(
+        "walk",
+        f"the targets of a recorded walk ({label}, {len(t)} cycles at {1 / tick_s:.0f} Hz), "
+        f"ours with the loop's acceleration limit ({acceleration_limit_rad_s2:g} rad/s^2)",
+        targets,
+        tick_s,
+        acceleration_limit_rad_s2,
+    )
