@@ -121,9 +121,17 @@ class TimingStats:
         return Percentiles(float(p50), float(p99), float(values.max()))
 
     def summary(self) -> dict[str, dict[str, float]]:
-        """Percentiles (µs) of lateness, period (after the first cycle), each phase, total."""
+        """Percentiles (µs) of lateness, period (after the first cycle), each phase, total;
+        and the first cycle's total and compute (µs: 0 once the ring has wrapped)."""
         periods = self._window(self.period_us)
         out = {
+            # the first cycle, which pays whatever first-use cost is left (DESIGN §10: none)
+            "first_cycle_us": {
+                "total": float(self.total_us[0]) if 0 < self.count <= self.capacity else 0.0,
+                "compute": float(self.total_us[0] - self.can_us[0])
+                if 0 < self.count <= self.capacity
+                else 0.0,
+            },
             "lateness_us": self.percentiles(self._window(self.lateness_us)).as_dict(),
             "period_us": self.percentiles(periods[periods > 0]).as_dict(),
             "total_us": self.percentiles(self._window(self.total_us)).as_dict(),

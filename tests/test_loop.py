@@ -123,6 +123,11 @@ def test_timing_statistics_from_preallocated_buffers() -> None:
     assert summary["lateness_us"]["max"] == 149.0 and summary["lateness_us"]["p50"] >= 50.0
     assert summary["period_us"]["max"] == 4500.0  # the late start shows in the period
     assert summary["total_us"]["max"] == 150.149
+    assert summary["first_cycle_us"] == {"total": 0.0, "compute": 0.0}  # wrapped: no longer known
+    fresh = TimingStats(("read",), capacity=10)
+    fresh.add(start_ns=0, lateness_ns=0, phase_ns=np.array([900_000]), can_ns=300_000)
+    fresh.add(start_ns=4_000_000, lateness_ns=0, phase_ns=np.array([100_000]), can_ns=0)
+    assert fresh.summary()["first_cycle_us"] == {"total": 900.0, "compute": 600.0}
 
 
 def test_bench_loop_runs_the_daemon_against_the_in_process_robot(capsys) -> None:
@@ -145,3 +150,4 @@ def test_bench_loop_runs_the_daemon_against_the_in_process_robot(capsys) -> None
     # python-can's own share is reported beside the compute, and is part of read and write
     assert 0 < timing["python_can_us"]["p50"] < timing["read_us"]["p50"] + timing["write_us"]["p50"]
     assert timing["compute_us"]["p50"] < timing["total_us"]["p50"]
+    assert timing["first_cycle_us"]["compute"] > 0  # the first operating cycle, reported

@@ -206,7 +206,8 @@ def format_table(results: list[LoopBenchResult]) -> str:
     every phase (they cover the whole cycle)."""
     lines = [
         "rate  robot     SCHED_FIFO   cycles  overruns  cycle p50/p99/max (us)   compute excl. python-can "
-        "p50/p99 (us)  python-can p50 (us)  lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
+        "p50/p99 (us)  first cycle (us)  python-can p50 (us)  lateness p50/p99/max (us)  sim/cycle (us)  "
+        "phases p50 (us)"
     ]
     for r in results:
         total, late = r.timing["total_us"], r.timing["lateness_us"]
@@ -215,12 +216,14 @@ def format_table(results: list[LoopBenchResult]) -> str:
         phases = " ".join(
             f"{name[:-3]} {r.timing[name]['p50']:.0f}"
             for name in r.timing
-            if name not in ("lateness_us", "period_us", "total_us", "compute_us", "python_can_us")
+            if name
+            not in ("lateness_us", "period_us", "total_us", "compute_us", "python_can_us", "first_cycle_us")
         )
         lines.append(
             f"{r.rate_hz:5.0f} {r.robot:<9} {fifo:<10} {r.cycles:7d}  {r.overruns:8d}  "
             f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}     "
-            f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':21s}{can['p50']:6.0f}{'':15s}"
+            f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':7s}{r.timing['first_cycle_us']['compute']:10.0f}"
+            f"{'':10s}{can['p50']:6.0f}{'':15s}"
             f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      "
             f"{r.sim_us_per_cycle:8.0f}    {phases}"
         )
