@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from typing import Any
 
 from minihumanoid.controllers.gait import GaitCommand
@@ -59,8 +60,28 @@ class CommandLimits:
         )
 
 
+class RejectReason(StrEnum):
+    """Why a command changed nothing, as a category (the message says it in full)."""
+
+    UNKNOWN_COMMAND = "unknown_command"
+    TOO_LARGE = "too_large"
+    NOT_JSON = "not_json"
+    NOT_AN_OBJECT = "not_an_object"
+    UNKNOWN_FIELD = "unknown_field"
+    MISSING_FIELD = "missing_field"
+    NOT_A_NUMBER = "not_a_number"
+    OUT_OF_RANGE = "out_of_range"  # not finite, beyond float range, or outside the limits
+    BAD_MODE = "bad_mode"
+    TOO_FAST = "too_fast"  # over commands.max_rate_hz for its key
+    OVER_BUDGET = "over_budget"  # the cycle's command budget was spent: dropped unparsed
+
+
 class CommandRejected(ValueError):
-    """Why a command changed nothing."""
+    """Why a command changed nothing: the message, and its ``reason`` category."""
+
+    def __init__(self, message: str, reason: RejectReason) -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -81,20 +102,29 @@ class CommandUpdate:
     def stops(self) -> bool:
         return self.values.get("mode") == "stop"
 
+    @property
+    def safer(self) -> bool:
+        """A command that only makes the robot safer (stop, stand): never rate-limited."""
+        return self.values.get("mode") in ("stop", "stand")
+
 
 def _number(payload: dict[str, Any], name: str, limit: tuple[float, float], unit: str) -> float:
     value = payload[name]
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise CommandRejected(f"{name}: expected a number, got {_shown(value)}")
+        raise CommandRejected(f"{name}: expected a number, got {_shown(value)}", RejectReason.NOT_A_NUMBER)
     try:
         value = float(value)  # an integer of hundreds of digits is beyond float range
     except OverflowError:
-        raise CommandRejected(f"{name}: {_shown(value)} is beyond the range of a float") from None
+        raise CommandRejected(
+            f"{name}: {_shown(value)} is beyond the range of a float", RejectReason.OUT_OF_RANGE
+        ) from None
     if not math.isfinite(value):
-        raise CommandRejected(f"{name}: must be finite, got {value!r}")
+        raise CommandRejected(f"{name}: must be finite, got {value!r}", RejectReason.OUT_OF_RANGE)
     low, high = limit
     if not low <= value <= high:
-        raise CommandRejected(f"{name}: {value:g} {unit} is outside [{low:g}, {high:g}]")
+        raise CommandRejected(
+            f"{name}: {value:g} {unit} is outside [{low:g}, {high:g}]", RejectReason.OUT_OF_RANGE
+        )
     return value
 
 
@@ -109,22 +139,32 @@ def _shown(value: object, limit: int = 40) -> str:
 def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpdate:
     """Validate one command; raises CommandRejected with the reason."""
     if key not in COMMAND_KEYS:
-        raise CommandRejected(f"unknown command {_shown(key)} (commands: {', '.join(COMMAND_KEYS)})")
+        raise CommandRejected(
+            f"unknown command {_shown(key)} (commands: {', '.join(COMMAND_KEYS)})",
+            RejectReason.UNKNOWN_COMMAND,
+        )
     if len(payload) > MAX_PAYLOAD_BYTES:
         size = len(payload)
-        raise CommandRejected(f"{key}: payload of {size} bytes is over the {MAX_PAYLOAD_BYTES}-byte cap")
+        raise CommandRejected(
+            f"{key}: payload of {size} bytes is over the {MAX_PAYLOAD_BYTES}-byte cap", RejectReason.TOO_LARGE
+        )
     try:
         data = json.loads(payload, parse_constant=lambda name: float(name))  # NaN reaches the check
     except (ValueError, UnicodeDecodeError) as exc:
-        raise CommandRejected(f"{key}: payload is not JSON ({exc})") from None
+        raise CommandRejected(f"{key}: payload is not JSON ({exc})", RejectReason.NOT_JSON) from None
     except RecursionError:
-        raise CommandRejected(f"{key}: payload is nested too deeply") from None
+        raise CommandRejected(f"{key}: payload is nested too deeply", RejectReason.NOT_JSON) from None
     if not isinstance(data, dict):
-        raise CommandRejected(f"{key}: expected a JSON object, got {type(data).__name__}")
+        raise CommandRejected(
+            f"{key}: expected a JSON object, got {type(data).__name__}", RejectReason.NOT_AN_OBJECT
+        )
     allowed = {"velocity": ("vx", "vy", "yaw_rate"), "height": ("d_z",), "mode": ("mode",)}[key]
     unknown = sorted(set(data) - set(allowed))
     if unknown:
-        raise CommandRejected(f"{key}: unknown field {_shown(unknown[0])} (fields: {', '.join(allowed)})")
+        raise CommandRejected(
+            f"{key}: unknown field {_shown(unknown[0])} (fields: {', '.join(allowed)})",
+            RejectReason.UNKNOWN_FIELD,
+        )
     if key == "velocity":
         limit = {
             "vx": (-limits.vx_max_m_s, limits.vx_max_m_s),
@@ -137,12 +177,14 @@ def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpd
         }
         return CommandUpdate(key, values)
     if allowed[0] not in data:
-        raise CommandRejected(f"{key}: missing field {allowed[0]!r}")
+        raise CommandRejected(f"{key}: missing field {allowed[0]!r}", RejectReason.MISSING_FIELD)
     if key == "height":
         return CommandUpdate(key, {"d_z": _number(data, "d_z", limits.d_z_range_m, "m")})
     mode = data["mode"]
     if not isinstance(mode, str) or mode not in DAEMON_MODES:
-        raise CommandRejected(f"mode: {_shown(mode)} is not one of {', '.join(DAEMON_MODES)}")
+        raise CommandRejected(
+            f"mode: {_shown(mode)} is not one of {', '.join(DAEMON_MODES)}", RejectReason.BAD_MODE
+        )
     return CommandUpdate(key, {"mode": mode})
 
 
@@ -159,3 +201,47 @@ class RateLimiter:
             return False
         self._last[key] = now_s
         return True
+
+
+class RejectionTally:
+    """Rejected commands, logged at most ``burst`` a window of ``interval_s`` in full, the
+    rest summed up per reason in one line when the window ends: an operator's mistakes are
+    each seen, a flood of bad commands costs a few log lines a second, not one per command."""
+
+    def __init__(self, interval_s: float = 1.0, burst: int = 10) -> None:
+        self.interval_s = interval_s
+        self.burst = burst
+        self.counts: dict[RejectReason, int] = {}  # this window's, beyond the burst
+        self.total = 0  # every rejection, since the start
+        self.totals: dict[RejectReason, int] = {}  # per reason, since the start
+        self._window_start_s = -math.inf
+        self._in_window = 0
+        self._last_message = ""
+
+    def add(self, reason: RejectReason, message: str, now_s: float) -> bool:
+        """Count one rejection; True when it is to be logged in full now."""
+        self.total += 1
+        self.totals[reason] = self.totals.get(reason, 0) + 1
+        if not self.counts and now_s - self._window_start_s >= self.interval_s:
+            self._window_start_s, self._in_window = now_s, 0  # a new window
+        self._in_window += 1
+        if self._in_window <= self.burst:
+            return True
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        self._last_message = message
+        return False
+
+    def summary(self, now_s: float) -> str | None:
+        """Once a window with rejections not logged is over: their counts per reason."""
+        if not self.counts or now_s - self._window_start_s < self.interval_s:
+            return None
+        n = sum(self.counts.values())
+        ranked = sorted(self.counts.items(), key=lambda item: -item[1])
+        by_reason = ", ".join(f"{count} {reason}" for reason, count in ranked)
+        text = (
+            f"{n} more command(s) rejected in {now_s - self._window_start_s:.1f} s: {by_reason} "
+            f"(the last: {self._last_message})"
+        )
+        self.counts = {}
+        self._window_start_s, self._in_window = now_s, 0
+        return text

@@ -44,7 +44,14 @@ from minihumanoid.drivers.mit_protocol import DISABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
-from minihumanoid.runtime.commands import CommandLimits, CommandRejected, RateLimiter, parse_command
+from minihumanoid.runtime.commands import (
+    CommandLimits,
+    CommandRejected,
+    RateLimiter,
+    RejectionTally,
+    RejectReason,
+    parse_command,
+)
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
@@ -66,7 +73,7 @@ log = logging.getLogger("minihumanoid.daemon")
 DAEMON_PHASES = ("commands", *PHASES, "publish")
 GIL_SWITCH_INTERVAL_S = 2e-4
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
-COMMAND_CHANNEL_CAPACITY = 256  # commands between two cycles, at most (more wait in Zenoh)
+COMMAND_CHANNEL_CAPACITY = 64  # commands between two cycles, at most (more wait in Zenoh)
 TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 
 
@@ -133,6 +140,7 @@ class Daemon:
         self.loads = bus_loads(self.table, config.rate_hz, config.buses)
         self.limits = CommandLimits.from_config(config["commands"])
         self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
+        self.rejections = RejectionTally(1.0)
         self.stop_reason: str | None = None  # set by a signal or a stop command
         self.enabled = False
         self.cycle = 0
@@ -166,21 +174,44 @@ class Daemon:
             self.publisher.offer(TOPIC_OF[type(message)], self._encoder.encode(message), time.time_ns())
 
     def _drain_commands(self) -> None:
-        """Every command that arrived since the last cycle (never waits)."""
+        """The commands that arrived since the last cycle (never waits). At most
+        ``commands.max_per_cycle`` are parsed; the rest are dropped unparsed and counted —
+        but a ``mode`` command is always parsed, so a stop is honoured on the cycle it
+        arrives whatever floods the other keys. The channel holds COMMAND_CHANNEL_CAPACITY
+        (Zenoh holds back the rest), so a cycle's drain is bounded either way."""
         if self._subscriber is None:
             return
+        budget = self.config["commands"]["max_per_cycle"]
+        parsed = 0
         while (sample := self._subscriber.try_recv()) is not None:
-            self.apply_command(str(sample.key_expr).rsplit("/", 1)[-1], sample.payload.to_bytes())
+            key = str(sample.key_expr).rsplit("/", 1)[-1]
+            if parsed < budget or key == "mode":
+                parsed += 1
+                self.apply_command(key, sample.payload.to_bytes())
+            else:
+                self._rejected(
+                    RejectReason.OVER_BUDGET, f"{key}: over this cycle's budget of {budget} commands; dropped"
+                )
+        summary = self.rejections.summary(self.t_s())
+        if summary is not None:
+            self.event("warning", "command_rejected", summary)
+
+    def _rejected(self, reason: RejectReason, message: str) -> None:
+        """Counted always; logged and published at most once a second (then summed up)."""
+        if self.rejections.add(reason, message, self.t_s()):
+            self.event("warning", "command_rejected", message)
 
     def apply_command(self, key: str, payload: bytes) -> bool:
-        """Validate and apply one command; a rejected one is logged and published."""
+        """Validate and apply one command; a rejected one changes nothing and is counted,
+        logged and published (at most once a second, then summed up per reason)."""
         try:
             update = parse_command(key, payload, self.limits)
-            if not self.rate_limiter.allow(key, self.t_s()):
-                raise CommandRejected(f"{key}: faster than {self.limits.max_rate_hz:g} per second")
+            if not update.safer and not self.rate_limiter.allow(key, self.t_s()):
+                message = f"{key}: faster than {self.limits.max_rate_hz:g} per second"
+                raise CommandRejected(message, RejectReason.TOO_FAST)
         except CommandRejected as exc:
             shown = payload[:80].decode("utf-8", "replace")
-            self.event("warning", "command_rejected", f"{exc} (payload {shown!r}); nothing changed")
+            self._rejected(exc.reason, f"{exc} (payload {shown!r}); nothing changed")
             return False
         if update.stops:
             self.stop_reason = self.stop_reason or "stop command"

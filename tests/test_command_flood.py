@@ -1,0 +1,87 @@
+"""Commands under abuse, on real Zenoh sessions (loopback): the daemon's per-cycle drain is
+bounded, a stop is honoured on the cycle it arrives whatever floods the other keys, and
+rejections are logged a few a second with a summary, not one line per command."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import pytest
+
+from minihumanoid.runtime.bench.loop_bench import SCENARIO, bench_config
+from minihumanoid.runtime.commands import RejectionTally, RejectReason
+from minihumanoid.runtime.daemon import COMMAND_CHANNEL_CAPACITY, Daemon
+from minihumanoid.runtime.zenoh_link import command_key, open_session
+
+
+def test_rejections_are_logged_in_full_up_to_a_burst_then_summed_up_per_reason() -> None:
+    tally = RejectionTally(interval_s=1.0, burst=3)
+    logged = [tally.add(RejectReason.NOT_JSON, f"bad {k}", 10.0 + 0.01 * k) for k in range(5)]
+    assert logged == [True, True, True, False, False] and tally.total == 5
+    assert tally.add(RejectReason.OUT_OF_RANGE, "vx: 9 m/s is outside [-0.3, 0.3]", 10.2) is False
+    assert tally.summary(10.5) is None  # the window is not over
+    assert tally.summary(11.0) == (
+        "3 more command(s) rejected in 1.0 s: 2 not_json, 1 out_of_range "
+        "(the last: vx: 9 m/s is outside [-0.3, 0.3])"
+    )
+    assert tally.summary(12.5) is None  # nothing more to say
+    assert tally.add(RejectReason.NOT_JSON, "bad again", 12.6) is True  # a new window, a new burst
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    """The daemon with its Zenoh session and command subscriber open (virtual buses, no
+    memory locking), and a second session that connects to it as a local process would."""
+    path = tmp_path / "walk.toml"
+    path.write_text(SCENARIO.format(duration=1.0))
+    config = bench_config(250.0, False, path)
+    config["commands"]["source"] = "zenoh"
+    config["realtime"]["lock_memory"] = False
+    d = Daemon(config)
+    d.open()
+    sender = open_session((), config["telemetry"]["listen"])
+    time.sleep(0.5)  # the sessions meet
+    yield d, sender
+    sender.close()
+    d.close()
+
+
+def _put_until_queued(daemon: Daemon, sender, puts: list[tuple[str, bytes]]) -> None:  # noqa: ANN001
+    prefix, robot = daemon.config["telemetry"]["key_prefix"], daemon.config.robot_name
+    for key, payload in puts:
+        sender.put(command_key(prefix, robot, key), payload)
+    time.sleep(0.3)  # delivered into the daemon's channel
+
+
+def test_a_flood_is_drained_within_its_budget_and_a_stop_still_comes_through(daemon, caplog) -> None:
+    d, sender = daemon
+    budget = d.config["commands"]["max_per_cycle"]
+    flood = [("velocity", b'{"vx": 9e999}'), ("height", b"not json"), ("bogus", b"{}")] * 30
+    _put_until_queued(d, sender, [*flood[: COMMAND_CHANNEL_CAPACITY - 2], ("mode", b'{"mode": "stop"}')])
+    with caplog.at_level(logging.WARNING, logger="minihumanoid.daemon"):
+        d._drain_commands()
+    # the stop, last in the queue behind the flood, is honoured in this very cycle
+    assert d.stop_reason == "stop command"
+    # every queued command taken off the channel, at most the budget of them parsed
+    assert d.rejections.total == COMMAND_CHANNEL_CAPACITY - 2
+    totals = d.rejections.totals
+    assert totals[RejectReason.OVER_BUDGET] == COMMAND_CHANNEL_CAPACITY - 2 - budget
+    assert sum(totals.values()) - totals[RejectReason.OVER_BUDGET] == budget  # parsed: the budget
+    logged = [r.getMessage() for r in caplog.records if "command_rejected" in r.getMessage()]
+    assert len(logged) == d.rejections.burst  # a few lines, not sixty
+    assert d._subscriber.try_recv() is None
+    rest = COMMAND_CHANNEL_CAPACITY - 2 - d.rejections.burst  # the window's summary names them
+    assert d.rejections.summary(d.t_s() + 1.0).startswith(f"{rest} more command(s) rejected in 1.")
+
+
+def test_a_safer_command_is_never_rate_limited(daemon) -> None:
+    d, _ = daemon
+    limit = d.limits.max_rate_hz
+    assert d.apply_command("height", b'{"d_z": 0.27}')
+    assert not d.apply_command("height", b'{"d_z": 0.28}')  # faster than max_rate_hz: rejected
+    assert d.command.height_m == pytest.approx(0.27)  # and it changed nothing
+    assert d.apply_command("mode", b'{"mode": "walk"}')
+    assert d.apply_command("mode", b'{"mode": "stand"}')  # at once after: stand is safer
+    assert d.apply_command("mode", b'{"mode": "stop"}')
+    assert d.stop_reason == "stop command" and limit > 0
