@@ -24,24 +24,21 @@ from pathlib import Path
 from minihumanoid.runtime.cli import positive_float
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-SCENARIO = """# written by minihumanoid demo: fig8's command timeline, {duration:g} s
-name = "demo"
-duration_s = {duration}
-[[timeline]]
-t = 0.0
-vx = 0.1
-d_z = 0.26
-[[timeline]]
-t = 2.0
-d_z = 0.30
-[[timeline]]
-t = 13.0
-d_z = 0.26
-[[timeline]]
-t = {stand}
-vx = 0.0
-mode = "stand"
-"""
+# fig8's command timeline: (t, vx, d_z); the walk then stands 1.5 s before it ends
+FIG8_TIMELINE = ((0.0, 0.1, 0.26), (2.0, 0.1, 0.30), (13.0, 0.1, 0.26))
+
+
+def demo_scenario(duration_s: float) -> str:
+    """The demo's scenario file: fig8's command timeline cut to ``duration_s``, standing for
+    its last 1.5 s (a walk shorter than that only stands)."""
+    stand_s = max(duration_s - 1.5, 0.0)
+    lines = [f"# written by minihumanoid demo: fig8's command timeline, {duration_s:g} s"]
+    lines += ['name = "demo"', f"duration_s = {duration_s}"]
+    for t, vx, d_z in FIG8_TIMELINE:
+        if t < stand_s:
+            lines += ["[[timeline]]", f"t = {t}", f"vx = {vx}", f"d_z = {d_z}"]
+    lines += ["[[timeline]]", f"t = {stand_s}", "vx = 0.0", 'mode = "stand"']
+    return "\n".join(lines) + "\n"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -72,7 +69,7 @@ def playing_scenario(base: Path, scenario: Path, path: Path) -> Path:
 def demo_config(out: Path, base: Path, duration_s: float) -> Path:
     """``base`` with the demo's scenario as the command source."""
     scenario = out / "demo-scenario.toml"
-    scenario.write_text(SCENARIO.format(duration=duration_s, stand=max(duration_s - 1.5, 0.0)))
+    scenario.write_text(demo_scenario(duration_s))
     return playing_scenario(base, scenario, out / "demo.toml")
 
 
@@ -148,7 +145,12 @@ def run_processes(out: Path, base_config: Path, duration_s: float) -> int:
     if not files:
         sys.stderr.write("minihumanoid demo: error: nothing was recorded (see record.log)\n")
         return 1
-    figures = write_figures(files[-1], out)
+    try:
+        figures = write_figures(files[-1], out)
+    except ValueError as exc:  # the daemon never walked: say why, in one line
+        last = (out / "run.log").read_text().strip().splitlines()[-1:] or ["(empty)"]
+        sys.stderr.write(f"minihumanoid demo: error: {exc} (run.log ends: {last[0]})\n")
+        return 1
     print(f"recording: {files[-1].resolve()}")
     print("figures:")
     for figure in figures:

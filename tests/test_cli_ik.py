@@ -94,3 +94,13 @@ def test_bench_ik_json_has_every_case_and_library() -> None:
     # our feet hold at the limit, which is the point of the exercise
     assert report["cases"]["above_limit"]["minihumanoid"]["ticks_sole_error_over_1um"] == 0
     assert report["cases"]["above_limit"]["minihumanoid"]["worst_sole_error_m"] < 1e-6
+
+
+def test_bench_ik_replays_the_walk_of_a_given_recording(run_recorded) -> None:
+    _, _, path = run_recorded("fig7-sideward")
+    proc = run_main("bench", "ik", "--ticks", "100", "--repeat", "1", "--walk", str(path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert "fig7-sideward" in report["case_descriptions"]["walk"]
+    walk = report["cases"]["walk"]["minihumanoid"]
+    assert walk["ticks_sole_error_over_1um"] <= 2, walk  # sideward steps, the soles held

@@ -339,3 +339,27 @@ def test_udp_multicast_layout_checked_inside_the_private_namespace(tmp_path) -> 
     )
     assert bad.returncode == 2
     assert "buses.right_leg.port: 43113 is also the port of bus left_leg" in bad.stderr, bad.stderr
+
+
+def test_the_demo_walks_records_and_plots(tmp_path) -> None:
+    """``minihumanoid demo`` as a new user runs it (shorter): hil, record and run as three
+    processes in a private network namespace, the walk recorded, the figures drawn."""
+    out = tmp_path / "demo"
+    proc = subprocess.run(
+        [sys.executable, "-m", "minihumanoid.runtime.cli", "demo", "--duration", "5", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    run_line = next(line for line in proc.stdout.splitlines() if line.startswith("run: "))
+    assert run_line.startswith("run: scenario finished:"), proc.stdout  # no fault on the way
+    assert "no fall" in proc.stdout and "ended on a fault" not in proc.stdout, proc.stdout
+    recording = only_file(out / "recordings")
+    rec = read_recording(recording)
+    assert rec.column("com", "t")[-1] - rec.column("com", "t")[0] > 5.0  # the walk, recorded
+    figures = sorted(out.glob("*.png"))
+    assert figures and all(
+        f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f.stat().st_size > 10_000 for f in figures
+    )
