@@ -143,3 +143,31 @@ def test_bench_loop_against_the_whole_body_without_the_baseline(capsys) -> None:
     (run,) = report["runs"]
     assert run["robot"] == "pybullet" and run["reason"] == "scenario finished"
     assert run["sim_us_per_cycle"] > 0  # PyBullet stepped in every period
+
+
+def test_hil_alone_for_a_duration_reports_its_status(tmp_path) -> None:
+    """``hil --duration``: the simulated robot on its own virtual buses, nobody commanding it:
+    it stays on its gantry for the simulated seconds asked, then says so and exits 0."""
+    import re
+    import subprocess
+    import uuid
+
+    from tests.helpers import ROOT, cli
+
+    run = uuid.uuid4().hex[:8]
+    text = (ROOT / "configs" / "robot.toml").read_text()
+    text = text.replace('interface = "socketcan"', 'interface = "virtual"')
+    text = re.sub(r'channel = "(can\d)"', rf'channel = "hil-{run}-\1"', text)
+    text = text.replace("sched_fifo = true", "sched_fifo = false")
+    config = tmp_path / "virtual.toml"
+    config.write_text(text)
+    proc = subprocess.run(
+        [*cli(), "hil", "--config", str(config), "--duration", "1.0"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    status = next(line for line in proc.stdout.splitlines() if line.startswith("hil: "))
+    assert status.startswith("hil: 1.0 s simulated, never released, no fall"), status
