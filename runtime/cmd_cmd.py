@@ -1,12 +1,15 @@
-"""``minihumanoid cmd velocity|height|mode``: send one command to the daemon over Zenoh."""
+"""``minihumanoid cmd velocity|height|mode``: send one command to the daemon over Zenoh and
+report its answer (the daemon replies on ``telemetry/command_reply`` to a command whose put
+carries a request id as its attachment)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 
-from minihumanoid.runtime.cli import finite_float, robot_name
+from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.commands import DAEMON_MODES
 
 
@@ -17,6 +20,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name")
     p.add_argument("--prefix", type=robot_name, default="minihumanoid", help="key prefix")
+    p.add_argument(
+        "--timeout",
+        type=positive_float,
+        default=2.0,
+        metavar="S",
+        help="wait this long for the answer (default 2)",
+    )
     which = p.add_subparsers(dest="what", metavar="COMMAND", required=True)
     velocity = which.add_parser("velocity", help="walking velocity")
     velocity.add_argument("--vx", type=finite_float, default=0.0, help="m/s")
@@ -38,14 +48,56 @@ def payload_of(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from minihumanoid.runtime.zenoh_link import command_key, open_session
+    """Send one command and report the daemon's answer: 0 when it was accepted; 1, one
+    line, when no daemon of that robot is alive (nothing is sent), when it rejected the
+    command (with its reason) or did not answer within ``--timeout``."""
+    import uuid
 
-    session = open_session((), args.connect or ["tcp/127.0.0.1:7447"])
+    import msgspec
+    import zenoh
+
+    from minihumanoid.runtime.telemetry.types import CommandReply
+    from minihumanoid.runtime.zenoh_link import command_key, liveliness_key, open_session, telemetry_key
+
+    prog = "minihumanoid cmd"
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    session = open_session((), connect)
     try:
-        time.sleep(0.3)  # let the session reach the daemon before the put
+        # the reply subscription first: declared before the liveliness query on the same link,
+        # it is known to the daemon by the time the query is answered
+        replies = session.declare_subscriber(
+            telemetry_key(args.prefix, args.robot, "command_reply"), zenoh.handlers.FifoChannel(64)
+        )
+        alive_key = liveliness_key(args.prefix, args.robot)
+        alive = any(
+            reply.ok is not None for reply in session.liveliness().get(alive_key, timeout=args.timeout)
+        )
+        if not alive:
+            sys.stderr.write(
+                f"{prog}: error: no daemon alive for robot {args.robot!r} (no {alive_key} token via "
+                f"{', '.join(connect)}); nothing sent\n"
+            )
+            return 1
         key = command_key(args.prefix, args.robot, args.what)
-        session.put(key, json.dumps(payload_of(args)).encode())
-        print(f"{key} {json.dumps(payload_of(args))}")
+        payload = json.dumps(payload_of(args))
+        request = uuid.uuid4().hex
+        session.put(key, payload.encode(), attachment=request.encode())
+        decoder = msgspec.json.Decoder(CommandReply)
+        deadline = time.monotonic() + args.timeout
+        while time.monotonic() < deadline:
+            sample = replies.try_recv()
+            if sample is None:
+                time.sleep(0.01)  # a person's command: 10 ms of latency is nothing
+                continue
+            reply = decoder.decode(sample.payload.to_bytes())
+            if reply.request != request:
+                continue  # another cmd's answer
+            if reply.accepted:
+                print(f"{key} {payload}: accepted")
+                return 0
+            sys.stderr.write(f"{prog}: error: rejected by the daemon: {reply.reason}\n")
+            return 1
+        sys.stderr.write(f"{prog}: error: {key}: no answer from the daemon within {args.timeout:g} s\n")
+        return 1
     finally:
         session.close()
-    return 0

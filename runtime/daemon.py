@@ -57,7 +57,7 @@ from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
-from minihumanoid.runtime.telemetry.types import TOPICS, Event, Publisher, Timing
+from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Timing
 from minihumanoid.runtime.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
@@ -141,6 +141,7 @@ class Daemon:
         self.limits = CommandLimits.from_config(config["commands"])
         self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
         self.rejections = RejectionTally(1.0)
+        self._last_rejection = ""
         self.stop_reason: str | None = None  # set by a signal or a stop command
         self.enabled = False
         self.cycle = 0
@@ -182,22 +183,30 @@ class Daemon:
         if self._subscriber is None:
             return
         budget = self.config["commands"]["max_per_cycle"]
-        parsed = 0
+        parsed, replied = 0, False
         while (sample := self._subscriber.try_recv()) is not None:
             key = str(sample.key_expr).rsplit("/", 1)[-1]
+            request = sample.attachment
             if parsed < budget or key == "mode":
                 parsed += 1
-                self.apply_command(key, sample.payload.to_bytes())
+                accepted = self.apply_command(key, sample.payload.to_bytes())
+                reason = "" if accepted else self._last_rejection
             else:
-                self._rejected(
-                    RejectReason.OVER_BUDGET, f"{key}: over this cycle's budget of {budget} commands; dropped"
-                )
+                accepted, reason = False, f"{key}: over this cycle's budget of {budget} commands; dropped"
+                self._rejected(RejectReason.OVER_BUDGET, reason)
+            if request is not None:  # it asks for an answer (minihumanoid cmd does)
+                request_id = request.to_bytes()[:64].decode("utf-8", "replace")
+                self.publish(CommandReply(self.t_s(), key[:32], request_id, accepted, reason))
+                replied = True
+        if replied and self.publisher is not None:
+            self.publisher.flush()  # answered now, in the lifecycle too (rare: a person typing)
         summary = self.rejections.summary(self.t_s())
         if summary is not None:
             self.event("warning", "command_rejected", summary)
 
     def _rejected(self, reason: RejectReason, message: str) -> None:
         """Counted always; logged and published at most once a second (then summed up)."""
+        self._last_rejection = message
         if self.rejections.add(reason, message, self.t_s()):
             self.event("warning", "command_rejected", message)
 

@@ -80,6 +80,40 @@ def test_record_rotates_its_files(tmp_path, capsys, option: str, value: str, at_
         assert all(path.stat().st_size < 3 * 20_000 for path in files[:-1])
 
 
+class AnsweringPeer:
+    """What ``cmd`` talks to, on a real Zenoh session: a liveliness token and a command
+    subscriber that answers each command with a ``command_reply`` (accepted unless the
+    payload has ``reject``), as the daemon does."""
+
+    def __init__(self, prefix: str, robot: str) -> None:
+        import msgspec
+
+        from minihumanoid.runtime.telemetry.types import CommandReply
+        from minihumanoid.runtime.zenoh_link import liveliness_key, telemetry_key
+
+        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.session = open_session([self.endpoint])
+        self.received: list[tuple[str, dict]] = []
+        self.token = self.session.liveliness().declare_token(liveliness_key(prefix, robot))
+        reply_key = telemetry_key(prefix, robot, "command_reply")
+
+        def answer(sample) -> None:  # noqa: ANN001
+            payload = json.loads(sample.payload.to_bytes())
+            self.received.append((str(sample.key_expr), payload))
+            request = sample.attachment.to_bytes().decode()
+            reply = CommandReply(
+                0.0, str(sample.key_expr).rsplit("/", 1)[-1], request, "reject" not in payload, ""
+            )
+            self.session.put(reply_key, msgspec.json.encode(reply))
+
+        self.subscriber = self.session.declare_subscriber(f"{prefix}/{robot}/cmd/**", answer)
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+        self.token.undeclare()
+        self.session.close()
+
+
 @pytest.mark.parametrize(
     ("args", "key", "payload"),
     [
@@ -92,23 +126,32 @@ def test_record_rotates_its_files(tmp_path, capsys, option: str, value: str, at_
         (["height", "0.27"], "height", {"d_z": 0.27}),
     ],
 )
-def test_cmd_puts_the_command_on_the_robots_key(capsys, args: list[str], key: str, payload: dict) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    session = open_session([endpoint])
-    received = []
-    subscriber = session.declare_subscriber(
-        "bot-prefix/bot-7/cmd/**", lambda s: received.append((str(s.key_expr), s.payload.to_bytes()))
-    )
+def test_cmd_puts_the_command_on_the_robots_key_and_reports_its_answer(
+    capsys, args: list[str], key: str, payload: dict
+) -> None:
+    peer = AnsweringPeer("bot-prefix", "bot-7")
     try:
-        assert main(["cmd", "--connect", endpoint, "--robot", "bot-7", "--prefix", "bot-prefix", *args]) == 0
-        deadline = time.monotonic() + 5
-        while not received and time.monotonic() < deadline:
-            time.sleep(0.01)
+        code = main(["cmd", "--connect", peer.endpoint, "--robot", "bot-7", "--prefix", "bot-prefix", *args])
+    finally:
+        peer.close()
+    assert code == 0, capsys.readouterr().err
+    assert peer.received == [(f"bot-prefix/bot-7/cmd/{key}", payload)]
+    assert capsys.readouterr().out.strip() == f"bot-prefix/bot-7/cmd/{key} {json.dumps(payload)}: accepted"
+
+
+def test_cmd_with_no_daemon_alive_sends_nothing_and_says_so(capsys) -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    session = open_session([endpoint])  # someone listens, but no daemon of that robot
+    received = []
+    subscriber = session.declare_subscriber("minihumanoid/**", lambda s: received.append(s))
+    try:
+        code = main(["cmd", "--connect", endpoint, "--timeout", "0.5", "mode", "stop"])
     finally:
         subscriber.undeclare()
         session.close()
-    assert [(k, json.loads(p)) for k, p in received] == [(f"bot-prefix/bot-7/cmd/{key}", payload)]
-    assert capsys.readouterr().out.startswith(f"bot-prefix/bot-7/cmd/{key} ")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "no daemon alive for robot 'minihumanoid'" in err[0], err
+    assert received == []  # nothing was sent
 
 
 def test_sim_inject_is_a_fault_of_the_named_servo_exit_3(tmp_path, capsys) -> None:

@@ -202,6 +202,8 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             ["put", key + "mode", '{"mode": "run"}', ENDPOINT],
             ["start", "cmd", cli("cmd", "height", "0.27")],
             ["wait", "cmd", 10.0],
+            ["start", "cmd_bad", cli("cmd", "height", "0.9")],
+            ["wait", "cmd_bad", 10.0],
             ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive while running"],
             ["sleep", 1.5],
             ["signal", "killed", "SIGKILL"],
@@ -232,6 +234,16 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     ):
         assert any(reason in m for m in rejected), (reason, rejected)
     assert any("d_z 0.270 m" in m for m in events(rec, "command")), events(rec, "command")
+    # cmd tells the truth: 0 and "accepted" for the good one, 1 and the daemon's reason for the bad
+    good, bad = result["processes"]["cmd"], result["processes"]["cmd_bad"]
+    assert good["rc"] == 0 and good["stdout"].strip().endswith(": accepted"), good
+    assert bad["rc"] == 1, bad
+    assert bad["stderr"].strip() == (
+        "minihumanoid cmd: error: rejected by the daemon: d_z: 0.9 m is outside [0.15, 0.4] "
+        "(payload '{\"d_z\": 0.9}'); nothing changed"
+    ), bad["stderr"]
+    replies = rec.messages["command_reply"]
+    assert [(r.key, r.accepted) for r in replies] == [("height", True), ("height", False)]
     assert rec.messages["command"][-1].d_z == pytest.approx(0.27)  # the good one took effect
     lifecycle = events(rec, "lifecycle")
     stop = [i for i, m in enumerate(lifecycle) if m.startswith("stopping (SIGTERM)")]

@@ -124,6 +124,17 @@ class Sim(msgspec.Struct, frozen=True):
     right_sole: Vec | None = None
 
 
+class CommandReply(msgspec.Struct, frozen=True):
+    """The daemon's answer to a command that asked for one (``minihumanoid cmd``: a request
+    id in the put's attachment): accepted, or rejected with the reason."""
+
+    t: float
+    key: str  # velocity | height | mode | what was sent
+    request: str  # the request id the command carried
+    accepted: bool
+    reason: str  # why it was rejected ("" when accepted)
+
+
 class Publisher(msgspec.Struct, frozen=True):
     """The daemon's telemetry hand-off, running totals (every drop is counted here)."""
 
@@ -145,11 +156,12 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
     "can": CanBus,
     "sim": Sim,
     "publisher": Publisher,
+    "command_reply": CommandReply,
 }
 
 
 WHOLE_BODY_TOPICS = ("can", "sim")  # recorded only by whole-body (CAN) runs
-DAEMON_TOPICS = ("publisher",)  # published only by the daemon
+DAEMON_TOPICS = ("publisher", "command_reply")  # published only by the daemon
 
 
 def schema_of(topic: str) -> dict:
