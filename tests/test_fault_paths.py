@@ -60,10 +60,14 @@ def test_a_fall_in_the_lockstep_whole_body_stops_the_run_on_the_cycle_it_happens
 
 
 def run_daemon(
-    tmp_path, script: Callable[[Daemon, HardwareInTheLoop, SimulatedRobotClock], None], **loop: object
+    tmp_path,
+    script: Callable[[Daemon, HardwareInTheLoop, SimulatedRobotClock], None],
+    setup: Callable[[SimulatedRobotClock], None] | None = None,
+    **loop: object,
 ) -> tuple[DaemonResult, Daemon, HardwareInTheLoop]:
     """The daemon walking 3 s at 250 Hz on virtual buses against the emulated servos,
-    ``script(daemon, hil, clock)`` called before each of the clock's waits."""
+    ``script(daemon, hil, clock)`` called before each of the clock's waits; ``setup(clock)``
+    once, before the daemon starts (e.g. to give the clock a time of its own)."""
     path = tmp_path / "walk.toml"
     path.write_text(SCENARIO.format(duration=3.0))
     config = bench_config(250.0, False, path)
@@ -79,6 +83,8 @@ def run_daemon(
         with scheduling_restored():
             daemon = Daemon(config)
             daemon.clock = ScriptedClock(config.rate_hz, hil)
+            if setup is not None:
+                setup(daemon.clock)
             result = daemon.run(load_scenario(path))
     finally:
         hil.close()
@@ -119,21 +125,23 @@ def test_a_fall_seen_by_the_imu_is_a_fault_then_damping_and_disable(tmp_path) ->
 
 
 def test_consecutive_overruns_are_a_fault_then_damping_and_disable(tmp_path) -> None:
-    offset_ns = 0  # how far the fake clock runs ahead of the real one
+    """The loop's clock on a time of its own: a sleep takes no real time, each cycle costs
+    0.3 of a period until FAULT_AT_CYCLE and 1.5 periods from then on — so the overruns are
+    the test's alone, however slow or busy this machine is."""
+    virtual = {"t_ns": 0}
+
+    def sleep_s(seconds: float) -> None:
+        virtual["t_ns"] += round(seconds * 1e9)
+
+    def setup(clock: SimulatedRobotClock) -> None:
+        clock._now_ns, clock._sleep_s = (lambda: virtual["t_ns"]), sleep_s
+        clock.restart()
 
     def script(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
-        nonlocal offset_ns
-        if daemon.cycle >= FAULT_AT_CYCLE:  # from here on every cycle takes 1.5 periods
-            offset_ns += clock.period_ns * 3 // 2
+        late = daemon.cycle >= FAULT_AT_CYCLE
+        virtual["t_ns"] += clock.period_ns * 3 // 2 if late else clock.period_ns * 3 // 10
 
-    def now_ns() -> int:
-        return time.monotonic_ns() + offset_ns
-
-    def script_with_clock(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
-        clock._now_ns = now_ns  # the fake clock drives the deadlines
-        script(daemon, hil, clock)
-
-    result, daemon, hil = run_daemon(tmp_path, script_with_clock, overrun_fault_cycles=12)
+    result, daemon, hil = run_daemon(tmp_path, script, setup, overrun_fault_cycles=12)
     assert_safe_state(result, daemon, hil, FaultCode.OVERRUN, "12 consecutive overruns (limit 12)")
     # the 12th late cycle is the fault (it runs, then the check ends the walk)
     assert result.cycles == FAULT_AT_CYCLE + 11
