@@ -75,7 +75,7 @@ def test_record_rotates_its_files(tmp_path, capsys, option: str, value: str, at_
         assert is_finished(path)
         cycles.extend(int(c) for c in read_recording(path).column("timing", "cycle"))
     # one stream cut into files: increasing across them, nothing recorded twice
-    assert cycles == sorted(set(cycles)) and len(cycles) > 0.5 * publishing.sent
+    assert cycles == sorted(set(cycles)) and len(cycles) > 200  # (what came before it subscribed: not)
     if option == "--split-size":
         assert all(path.stat().st_size < 3 * 20_000 for path in files[:-1])
 

@@ -5,6 +5,7 @@ rejections are logged a few a second with a summary, not one line per command.""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import pytest
@@ -41,17 +42,28 @@ def daemon(tmp_path):
     d = Daemon(config)
     d.open()
     sender = open_session((), config["telemetry"]["listen"])
-    time.sleep(0.5)  # the sessions meet
+    time.sleep(1.0)  # the sessions meet: the command subscription known to the sender
     yield d, sender
     sender.close()
     d.close()
 
 
 def _put_until_queued(daemon: Daemon, sender, puts: list[tuple[str, bytes]]) -> None:  # noqa: ANN001
+    """The puts, then a marker on another key the daemon's session also subscribes to: Zenoh
+    delivers one link's puts in order, so once the marker is in, so is every command."""
     prefix, robot = daemon.config["telemetry"]["key_prefix"], daemon.config.robot_name
-    for key, payload in puts:
-        sender.put(command_key(prefix, robot, key), payload)
-    time.sleep(0.3)  # delivered into the daemon's channel
+    arrived = threading.Event()
+    probe = daemon.session.declare_subscriber("test-probe/done", lambda sample: arrived.set())
+    try:
+        for key, payload in puts:
+            sender.put(command_key(prefix, robot, key), payload)
+        deadline = time.monotonic() + 30.0
+        while not arrived.is_set() and time.monotonic() < deadline:
+            sender.put("test-probe/done", b"")  # again until the probe's subscription is known
+            arrived.wait(0.1)
+        assert arrived.is_set(), "the commands never arrived"
+    finally:
+        probe.undeclare()
 
 
 def test_a_flood_is_drained_within_its_budget_and_a_stop_still_comes_through(daemon, caplog) -> None:
