@@ -69,9 +69,13 @@ def run(args: argparse.Namespace) -> int:
             telemetry_key(args.prefix, args.robot, "command_reply"), zenoh.handlers.FifoChannel(64)
         )
         alive_key = liveliness_key(args.prefix, args.robot)
-        alive = any(
-            reply.ok is not None for reply in session.liveliness().get(alive_key, timeout=args.timeout)
-        )
+        asked_until = time.monotonic() + args.timeout
+        alive = False
+        while not alive and time.monotonic() < asked_until:  # asked again until the link is up
+            answers = session.liveliness().get(alive_key, timeout=0.25)
+            alive = any(answer.ok is not None for answer in answers)
+            if not alive:
+                time.sleep(0.05)
         if not alive:
             sys.stderr.write(
                 f"{prog}: error: no daemon alive for robot {args.robot!r} (no {alive_key} token via "
