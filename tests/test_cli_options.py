@@ -192,10 +192,9 @@ def test_hil_alone_for_a_duration_reports_its_status(tmp_path) -> None:
     """``hil --duration``: the simulated robot on its own virtual buses, nobody commanding it:
     it stays on its gantry for the simulated seconds asked, then says so and exits 0."""
     import re
-    import subprocess
     import uuid
 
-    from tests.helpers import ROOT, cli
+    from tests.helpers import ROOT, run_cli
 
     run = uuid.uuid4().hex[:8]
     text = (ROOT / "configs" / "robot.toml").read_text()
@@ -204,13 +203,7 @@ def test_hil_alone_for_a_duration_reports_its_status(tmp_path) -> None:
     text = text.replace("sched_fifo = true", "sched_fifo = false")
     config = tmp_path / "virtual.toml"
     config.write_text(text)
-    proc = subprocess.run(
-        [*cli(), "hil", "--config", str(config), "--duration", "1.0"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    proc = run_cli("hil", "--config", str(config), "--duration", "1.0", timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     status = next(line for line in proc.stdout.splitlines() if line.startswith("hil: "))
     assert status.startswith("hil: 1.0 s simulated, never released, no fall"), status

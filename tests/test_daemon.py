@@ -17,6 +17,7 @@ from mcap.reader import make_reader
 from minihumanoid.runtime.cmd_demo import playing_scenario
 from minihumanoid.runtime.netns import in_loopback_namespace, namespace_available
 from minihumanoid.runtime.telemetry.recording import read_recording
+from tests.helpers import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 DRIVER = Path(__file__).with_name("hil_driver.py")
@@ -357,13 +358,7 @@ def test_the_demo_walks_records_and_plots(tmp_path) -> None:
     """``minihumanoid demo`` as a new user runs it (shorter): hil, record and run as three
     processes in a private network namespace, the walk recorded, the figures drawn."""
     out = tmp_path / "demo"
-    proc = subprocess.run(
-        [sys.executable, "-m", "minihumanoid.runtime.cli", "demo", "--duration", "5", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        check=False,
-    )
+    proc = run_cli("demo", "--duration", "5", "--out", str(out), timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     run_line = next(line for line in proc.stdout.splitlines() if line.startswith("run: "))
     assert run_line.startswith("run: scenario finished:"), proc.stdout  # no fault on the way
