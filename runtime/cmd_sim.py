@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -13,6 +14,10 @@ from minihumanoid.sim.faults import InjectedFault, parse_fault
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
 EXIT_FAULT = 3  # the run stopped early on a fault (e.g. coupling none at the limit)
+
+
+# what ends a run early (at a cycle's edge), with its exit code
+STOP_SIGNALS = {signal.SIGTERM: ("terminated", 143), signal.SIGINT: ("interrupted", 130)}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -154,6 +159,10 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         sys.stderr.write(f"{prog}: error: --out {args.out}: {problem}\n")
         return 2
+    # SIGTERM and Ctrl-C end the run at the next cycle's edge: raised inside a write, they
+    # could leave a chunk half written in the middle of the file
+    signals: list[int] = []
+    previous = {n: signal.signal(n, lambda signum, frame: signals.append(signum)) for n in STOP_SIGNALS}
     try:
         summary = run_scenario(
             scenario,
@@ -164,11 +173,19 @@ def run(args: argparse.Namespace) -> int:
             compute_delay_s=args.compute_delay_ms * 1e-3,
             latency_compensation_s=None if args.compensation_ms is None else args.compensation_ms * 1e-3,
             controller_overrides=tuple(args.set),
+            should_stop=lambda: bool(signals),
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")
         return 2
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
     print_summary(summary)
+    if signals:
+        word, code = STOP_SIGNALS[signals[0]]
+        sys.stderr.write(f"{prog}: {word} at {summary.sim_s:.2f} s; the recording is finished\n")
+        return code
     return EXIT_FAULT if summary.fault else 0
 
 

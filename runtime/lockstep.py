@@ -79,14 +79,17 @@ def run_scenario(
     compute_delay_s: float = 0.0,
     latency_compensation_s: float | None = None,
     controller_overrides: Sequence[tuple[str, object]] = (),
+    should_stop: Callable[[], bool] | None = None,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
     walk's start); ``compute_delay_s``: the whole-body robot moves on this long between the
     controller's read and write, as in real time; ``latency_compensation_s`` how far ahead the
     model predicts the robot's COM (default: by the compute delay); ``controller_overrides``:
-    (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py). A whole-body
-    scenario whose rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
+    (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py); ``should_stop``,
+    asked before each cycle: True ends the run there, the recording finished as at its end
+    (a signal handled at a cycle's edge, never inside a write). A whole-body scenario whose
+    rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
     check_scenario_buses(scenario, robot)
@@ -135,6 +138,9 @@ def run_scenario(
             0,
         )
         for cycle in range(cycles):
+            if should_stop is not None and should_stop():  # at a cycle's edge: the file stays whole
+                cycle -= 1
+                break
             t = cycle * dt
             command = scenario.command_at(t).command()
             record = run_cycle(controller, sim, command, cycle)
@@ -156,7 +162,7 @@ def run_scenario(
             if progress is not None and (cycle % 50 == 0 or cycle == cycles - 1):
                 progress(t, scenario.duration_s, time.monotonic() - started)
         done = cycle + 1
-        end_t = cycle * dt
+        end_t = max(cycle, 0) * dt
         if plant is not None:
             stopped = plant.safe_stop()
             for message in plant.messages(end_t):
