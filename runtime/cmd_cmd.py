@@ -23,9 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--timeout",
         type=positive_float,
-        default=2.0,
+        default=5.0,
         metavar="S",
-        help="wait this long for the answer (default 2)",
+        help="wait this long for the daemon, then for its answer (default 5)",
     )
     which = p.add_subparsers(dest="what", metavar="COMMAND", required=True)
     velocity = which.add_parser("velocity", help="walking velocity")

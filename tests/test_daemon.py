@@ -201,10 +201,12 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             ["put", key + "velocity", '{"vx": 0.9}', ENDPOINT],
             ["put", key + "height", '{"d_z": "high"}', ENDPOINT],
             ["put", key + "mode", '{"mode": "run"}', ENDPOINT],
-            ["start", "cmd", cli("cmd", "height", "0.27")],
-            ["wait", "cmd", 10.0],
-            ["start", "cmd_bad", cli("cmd", "height", "0.9")],
-            ["wait", "cmd_bad", 10.0],
+            # (a generous --timeout: cmd runs at nice 0 beside two SCHED_FIFO processes and two
+            # recorders at nice -5 on two CPUs, so it may wait long for a CPU)
+            ["start", "cmd", cli("cmd", "--timeout", "15", "height", "0.27")],
+            ["wait", "cmd", 20.0],
+            ["start", "cmd_bad", cli("cmd", "--timeout", "15", "height", "0.9")],
+            ["wait", "cmd_bad", 20.0],
             ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive while running"],
             ["sleep", 1.5],
             ["signal", "killed", "SIGKILL"],
@@ -223,6 +225,14 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     assert run["rc"] == 0, why(run, hil)
     assert "18 servos disabled" in hil["stdout"] and "no fall" in hil["stdout"], hil["stdout"]
 
+    # cmd tells the truth: 0 and "accepted" for the good one, 1 and the daemon's reason for the bad
+    good, bad = result["processes"]["cmd"], result["processes"]["cmd_bad"]
+    assert good["rc"] == 0 and good["stdout"].strip().endswith(": accepted"), good
+    assert bad["rc"] == 1, bad
+    assert bad["stderr"].strip() == (
+        "minihumanoid cmd: error: rejected by the daemon: d_z: 0.9 m is outside [0.15, 0.4] "
+        "(payload '{\"d_z\": 0.9}'); nothing changed"
+    ), bad["stderr"]
     recorder = result["processes"]["rec"]
     assert recorder["rc"] == 0, recorder["stderr"][-2000:]
     rec = read_recording(only_file(rec_dir))
@@ -235,14 +245,6 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     ):
         assert any(reason in m for m in rejected), (reason, rejected)
     assert any("d_z 0.270 m" in m for m in events(rec, "command")), events(rec, "command")
-    # cmd tells the truth: 0 and "accepted" for the good one, 1 and the daemon's reason for the bad
-    good, bad = result["processes"]["cmd"], result["processes"]["cmd_bad"]
-    assert good["rc"] == 0 and good["stdout"].strip().endswith(": accepted"), good
-    assert bad["rc"] == 1, bad
-    assert bad["stderr"].strip() == (
-        "minihumanoid cmd: error: rejected by the daemon: d_z: 0.9 m is outside [0.15, 0.4] "
-        "(payload '{\"d_z\": 0.9}'); nothing changed"
-    ), bad["stderr"]
     replies = rec.messages["command_reply"]
     assert [(r.key, r.accepted) for r in replies] == [("height", True), ("height", False)]
     assert rec.messages["command"][-1].d_z == pytest.approx(0.27)  # the good one took effect
