@@ -141,6 +141,7 @@ class Daemon:
         self.limits = CommandLimits.from_config(config["commands"])
         self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
         self.rejections = RejectionTally(1.0)
+        self._command_budget = config["commands"]["max_per_cycle"]  # read once: the drain runs every cycle
         self._last_rejection = ""
         self.stop_reason: str | None = None  # set by a signal or a stop command
         self.enabled = False
@@ -182,7 +183,7 @@ class Daemon:
         (Zenoh holds back the rest), so a cycle's drain is bounded either way."""
         if self._subscriber is None:
             return
-        budget = self.config["commands"]["max_per_cycle"]
+        budget = self._command_budget
         parsed, replied = 0, False
         while (sample := self._subscriber.try_recv()) is not None:
             key = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -200,7 +201,7 @@ class Daemon:
                 replied = True
         if replied and self.publisher is not None:
             self.publisher.flush()  # answered now, in the lifecycle too (rare: a person typing)
-        summary = self.rejections.summary(self.t_s())
+        summary = self.rejections.summary(self.t_s()) if self.rejections.counts else None
         if summary is not None:
             self.event("warning", "command_rejected", summary)
 

@@ -24,6 +24,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# the replay, written out rather than imported from runtime/bench: the commit compared
+# against may predate the bench's walk case, and both trees must run the same code
 REPLAY = r"""
 import gc, json, sys, time
 import numpy as np
