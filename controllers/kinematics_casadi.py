@@ -55,7 +55,7 @@ def _axis_rotation(axis: np.ndarray, angle: ca.SX) -> ca.SX:
     return c * ca.DM.eye(3) + s * skew(a) + (1 - c) * (a @ a.T)
 
 
-def _joint_axis(joint: pin.JointModel) -> np.ndarray:
+def joint_axis(joint: pin.JointModel) -> np.ndarray:
     kind = joint.shortname()
     if kind in ("JointModelRX", "JointModelRY", "JointModelRZ"):
         return np.eye(3)["XYZ".index(kind[-1])]
@@ -136,7 +136,7 @@ def build_symbolic_kinematics(robot: RobotModel) -> SymbolicKinematics:
         joint = model.joints[joint_id]
         angle = q[joint.idx_q] + dv[joint.idx_v]
         p, r = _compose(poses[model.parents[joint_id]], placement)
-        poses.append((p, r @ _axis_rotation(_joint_axis(joint), angle)))
+        poses.append((p, r @ _axis_rotation(joint_axis(joint), angle)))
     return SymbolicKinematics(robot=robot, q=q, dv=dv, joint_poses=tuple(poses))
 
 

@@ -38,14 +38,14 @@ def safety_filter(
 MODEL_DIVERGENCE_LIMIT_M = 0.25
 
 
-def model_divergence(model_position_m: np.ndarray, actual_position_m: np.ndarray) -> str | None:
-    """A fault message when the COM-ZMP model has run away from the robot, else None."""
-    model = model_position_m.tolist()
-    if not all(map(math.isfinite, model)):
+def model_divergence(model_position_m: np.ndarray, gap_m: float) -> str | None:
+    """A fault message when the COM-ZMP model has run away from the robot, else None.
+    ``gap_m``: |ref p_G - p_G|, the model's distance from the robot's COM (the compiled
+    cycle computes it with the step)."""
+    if not all(map(math.isfinite, model_position_m.tolist())):
         return "COM-ZMP model state is not finite"
-    gap = math.dist(model, actual_position_m.tolist())
-    if gap > MODEL_DIVERGENCE_LIMIT_M:
-        return f"COM-ZMP model diverged: |ref p_G - p_G| = {gap:.3f} m > {MODEL_DIVERGENCE_LIMIT_M} m"
+    if gap_m > MODEL_DIVERGENCE_LIMIT_M:
+        return f"COM-ZMP model diverged: |ref p_G - p_G| = {gap_m:.3f} m > {MODEL_DIVERGENCE_LIMIT_M} m"
     return None
 
 

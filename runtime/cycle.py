@@ -11,21 +11,17 @@ inputs. The same cycle runs in lockstep with a simulator and, later, in the daem
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
-from minihumanoid.controllers.ankle_damping import (
-    AnkleDampingParams,
-    ankle_joint_indices,
-    damping_step,
-    desired_ankle_torques,
-    desired_sole_cops,
-)
-from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep, com_zmp_step
-from minihumanoid.controllers.estimator import Estimator, Measurement, SoleAnchor, StateEstimate
+from minihumanoid.controllers.ankle_damping import AnkleDampingParams, ankle_joint_indices
+from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep
+from minihumanoid.controllers.cycle_math import CycleMath
+from minihumanoid.controllers.estimator import Measurement, StateEstimate
 from minihumanoid.controllers.gait import (
     GaitCommand,
     GaitParams,
@@ -38,7 +34,7 @@ from minihumanoid.controllers.gait import (
 )
 from minihumanoid.controllers.ik.solver import IkResult
 from minihumanoid.controllers.robot_model import RobotModel
-from minihumanoid.controllers.safety import SafetyResult, model_divergence, safety_filter
+from minihumanoid.controllers.safety import SafetyResult, model_divergence
 from minihumanoid.controllers.support import support_polygon
 from minihumanoid.controllers.whole_body_ik import COM, WholeBodyIk, loop_ik_options
 from minihumanoid.drivers.faults import Fault, FaultCode
@@ -132,56 +128,69 @@ class Controller:
             config = replace(config, gait=replace(config.gait, planning_height_m=com_height_range_m(robot)))
         self.config = config  # resolved
         self.com_params = com_zmp_params(config, robot.mass_kg)
-        self.estimator = Estimator(robot, config.com_velocity_cutoff_hz)
-        # ankle damping's Jacobian workspace, when it is on
-        self.ankle_data = robot.pin_model.createData() if config.ankle_damping is not None else None
+        self.math = CycleMath(robot)  # the compiled estimate, model step, ankle damping, safety
+        set_constant_inputs(self.math, self.com_params, config)
         self.ankle_indices = ankle_joint_indices(robot)
         ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
         self.ik = WholeBodyIk(robot, ik_options, walking=True)
         self.ik.data.set_weight(COM, COM_AXIS_WEIGHTS)
         self.ik.data.set_configuration(q0)
-        first = self.estimator.estimate(
-            Measurement(q0, np.zeros(robot.n_joints), np.zeros(robot.n_joints)), None, 1.0
-        )
-        at_rest = first.com.position_m
+        at_rest = first_estimate(self.math, q0)
         gait = replace(
             initial_state(config.gait, float(at_rest[2])), com_m=at_rest.copy(), xi_m=at_rest[:2].copy()
         )
         self.state = ControllerState(
             gait=gait,
-            model=ComState(first.com.position_m.copy(), np.zeros(3)),
+            model=ComState(at_rest.copy(), np.zeros(3)),
             estimate=None,
             q_cmd=np.array(q0[7:]),
         )
 
 
-def sole_anchor(gait: GaitState) -> SoleAnchor:
-    """Where the plan has the soles and how much each carries (the estimator's anchor)."""
-    left, right = gait.left, gait.right
-    return SoleAnchor((left.x, left.y, left.yaw), (right.x, right.y, right.yaw), sole_load_weights(gait))
+def set_constant_inputs(math_: CycleMath, params: ComZmpParams, config: ControllerConfig) -> None:
+    """The compiled cycle's inputs a run does not change: gains, coupling, filters."""
+    u = math_.estimate_in
+    u["poles"][:] = params.pole_factors
+    u["w_z"][0] = params.vertical_bandwidth_rad_s
+    u["stiffness"][:] = params.vlf_stiffness
+    u["damping"][:] = params.vlf_damping
+    u["latency"][0] = config.latency_compensation_s
+    u["vlf"][0] = params.coupling == "vlf"
+    u["reset"][0] = params.coupling == "reset"
+    u["filter"][0] = config.com_velocity_cutoff_hz is not None
+    damping = config.ankle_damping or AnkleDampingParams()  # (unused when off: offsets not applied)
+    u["zmp_from_plan"][0] = damping.zmp_source == "plan"
+    u["ankle_gains"][:] = (
+        damping.damping_nm_s_rad,
+        damping.recovery_s,
+        damping.limit_rad,
+        damping.cop_margin,
+        damping.gain_scale_pitch,
+        damping.gain_scale_roll,
+    )
+    u["imu_xyzw"][:] = (0.0, 0.0, 0.0, 1.0)
+    u["dt"][0] = config.dt_s  # (the model step of the first estimate must be finite)
+    u["zeta"][0] = 1.0
+    u["polygon"][:] = 0.0
 
 
-def estimate_state(ctrl: Controller, measurement: Measurement, dt_s: float) -> StateEstimate:
-    anchor = sole_anchor(ctrl.state.gait) if measurement.imu_orientation_xyzw is not None else None
-    return ctrl.estimator.estimate(measurement, ctrl.state.estimate, dt_s, anchor)
+def first_estimate(math_: CycleMath, q: np.ndarray) -> np.ndarray:
+    """The robot's COM at ``q`` (base included), before any walk: the model's start."""
+    u = math_.estimate_in
+    u["q"][:] = q
+    u["use_imu"][0] = 0.0
+    u["has_prev"][0] = 0.0
+    math_.estimate_fn()
+    return math_.estimate_out["com"].copy()
 
 
 def plan_gait(ctrl: Controller, command: GaitCommand, dt_s: float) -> GaitReference:
     return gait_reference(ctrl.state.gait, command, ctrl.config.gait, dt_s)
 
 
-def predicted_com(ctrl: Controller, estimate: StateEstimate) -> ComState:
-    """The robot's COM when this cycle's command takes effect: p_G + tau dp_G (first order;
-    tau = ``latency_compensation_s``). It is what (7)-(9) and (14) see as the actual COM."""
-    tau = ctrl.config.latency_compensation_s
-    com = estimate.com
-    if tau == 0.0:
-        return com
-    return ComState(com.position_m + com.velocity_m_s * tau, com.velocity_m_s)
-
-
-def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReference, dt_s: float) -> ComZmpStep:
-    polygon = support_polygon(
+def support_region(ctrl: Controller, gait: GaitReference) -> np.ndarray:
+    """S of (5): the support sole's rectangle or both soles' hull (counter-clockwise)."""
+    return support_polygon(
         gait.support,
         gait.left_sole_m[:2],
         gait.left_yaw_rad,
@@ -189,12 +198,81 @@ def step_com_model(ctrl: Controller, estimate: StateEstimate, gait: GaitReferenc
         gait.right_yaw_rad,
         ctrl.robot.sole_size_m[:2],
     )
-    actual = predicted_com(ctrl, estimate)
-    return com_zmp_step(ctrl.com_params, ctrl.state.model, actual, gait.desired, polygon, dt_s)
+
+
+def estimate_and_model(
+    ctrl: Controller, measurement: Measurement, gait: GaitReference, dt_s: float
+) -> tuple[StateEstimate, ComZmpStep, float, np.ndarray]:
+    """The compiled call before the IK (controllers/cycle_math.py): the state estimate,
+    the COM-ZMP model's step (7)-(14) on the robot's COM predicted by the latency
+    compensation (p_G + tau dp_G), the model's distance from the robot's COM and the ankle
+    damping's next offsets. Inputs written in place, outputs read from one copy."""
+    state = ctrl.state
+    u = ctrl.math.estimate_in
+    u["q"][:] = measurement.q
+    with_imu = measurement.imu_orientation_xyzw is not None
+    u["use_imu"][0] = with_imu
+    weights = sole_load_weights(state.gait)
+    if with_imu:
+        left, right = state.gait.left, state.gait.right
+        u["imu_xyzw"][:] = measurement.imu_orientation_xyzw
+        u["anchor_left"][:] = (left.x, left.y, left.yaw)
+        u["anchor_right"][:] = (right.x, right.y, right.yaw)
+    u["weights"][:] = weights
+    previous = state.estimate
+    u["has_prev"][0] = previous is not None
+    if previous is not None:
+        u["prev_com"][:] = previous.com.position_m
+        u["prev_com_velocity"][:] = previous.com.velocity_m_s
+    cutoff = ctrl.config.com_velocity_cutoff_hz
+    if cutoff is not None:
+        u["alpha"][0] = 1.0 - math.exp(-2.0 * math.pi * cutoff * dt_s)
+    u["dt"][0] = dt_s
+    u["model_p"][:] = state.model.position_m
+    u["model_v"][:] = state.model.velocity_m_s
+    desired = gait.desired
+    u["desired_p"][:] = desired.position_m
+    u["desired_v"][:] = desired.velocity_m_s
+    u["desired_zmp"][:] = desired.zmp_m
+    u["zeta"][0] = desired.zeta_rad_s
+    polygon = u["polygon"]
+    vertices = support_region(ctrl, gait).ravel()
+    polygon[: vertices.size] = vertices
+    for k in range(vertices.size, polygon.size, 2):  # padded with the first vertex
+        polygon[k : k + 2] = vertices[:2]
+    u["ankle_soles"][:] = (
+        *gait.left_sole_m[:2],
+        gait.left_yaw_rad,
+        *gait.right_sole_m[:2],
+        gait.right_yaw_rad,
+    )
+    u["ankle_offsets"][:] = state.ankle_offsets
+    u["tau"][:] = measurement.tau_joints_nm
+    ctrl.math.estimate_fn()
+    y = ctrl.math.estimate_result()
+    estimate = StateEstimate(
+        q=y["q"],
+        dq_joints_rad_s=measurement.dq_joints_rad_s,
+        tau_joints_nm=measurement.tau_joints_nm,
+        com=ComState(y["com"], y["com_velocity"]),
+        left_sole=y["left_sole"],
+        right_sole=y["right_sole"],
+    )
+    step = ComZmpStep(
+        state=ComState(y["model_p"], y["model_v"]),
+        zmp_cmd_m=y["zmp_cmd"],
+        zmp_ref_m=y["zmp_ref"],
+        fz_cmd_n=float(y["fz_cmd"][0]),
+        fz_ref_n=float(y["fz_ref"][0]),
+        vlf_accel_m_s2=y["vlf_accel"],
+        acceleration_m_s2=y["acceleration"],
+    )
+    return estimate, step, float(y["gap"][0]), y["ankle_offsets"]
 
 
 def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:
-    """Soles (level 0) where the generator wants them, the COM (level 1) at ref p_G."""
+    """Soles (level 0) where the generator wants them, the COM (level 1) at ref p_G.
+    Returns the result and the IK's configuration (its own buffer: read, not kept)."""
     ik = ctrl.ik
     ik.set_walk_targets(
         gait.left_sole_m,
@@ -206,33 +284,33 @@ def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) ->
         ctrl.config.gait.swing_knee_bend_rad,
         com_target_m,
     )
-    result = ik.solve()
-    return result, ik.q.copy()
+    return ik.solve(), ik.q
 
 
-def ankle_damping(
-    ctrl: Controller, estimate: StateEstimate, gait: GaitReference, com: ComZmpStep, dt_s: float
-) -> np.ndarray:
-    """The new ankle offsets: the measured ankle torques toward those of the model's ZMP
-    and vertical force shared by the plan's load weights (controllers/ankle_damping.py)."""
-    params = ctrl.config.ankle_damping
-    weights = sole_load_weights(ctrl.state.gait)
-    cops = desired_sole_cops(
-        (gait.left_sole_m[:2], gait.right_sole_m[:2]),
-        (gait.left_yaw_rad, gait.right_yaw_rad),
-        weights,
-        com.zmp_ref_m if params.zmp_source == "model" else gait.desired.zmp_m,
-        ctrl.robot.sole_size_m[:2],
-        params.cop_margin,
+def command_targets(
+    ctrl: Controller, q_ik: np.ndarray, ankle_offsets: np.ndarray | None, dt_s: float
+) -> tuple[np.ndarray, SafetyResult]:
+    """The compiled call after the IK: the ankle offsets (None: none) added to the IK's
+    joints, then the safety filter. Returns the reference (nq, the IK's base) and the
+    filter's result."""
+    u = ctrl.math.command_in
+    u["q_ref"][:] = q_ik[7:]
+    if ankle_offsets is None:
+        u["ankle_offsets"][:] = 0.0
+    else:
+        u["ankle_offsets"][:] = ankle_offsets
+    u["q_prev"][:] = ctrl.state.q_cmd
+    u["dt"][0] = dt_s
+    ctrl.math.command_fn()
+    y = ctrl.math.command_out
+    q_ref = np.concatenate((q_ik[:7], y["q_ref"]))
+    return q_ref, SafetyResult(
+        y["q_cmd"].copy(), clamped=bool(y["clamped"][0]), rejected=bool(y["rejected"][0])
     )
-    forces = (weights[0] * com.fz_ref_n, weights[1] * com.fz_ref_n)
-    tau_des = desired_ankle_torques(ctrl.robot, ctrl.ankle_data, estimate.q, cops, forces, ctrl.ankle_indices)
-    tau_meas = np.asarray(estimate.tau_joints_nm)[ctrl.ankle_indices]
-    return damping_step(params, ctrl.state.ankle_offsets, tau_des, tau_meas, weights, dt_s)
 
 
 # run_cycle's steps, timed by ``marks``; "advance": the next state and the cycle's record
-PHASES = ("read", "estimate", "control", "ik", "write", "advance")
+PHASES = ("read", "plan", "estimate_model", "ik", "write", "advance")
 
 
 def run_cycle(
@@ -258,23 +336,23 @@ def run_cycle(
     measurement = io.read()  # CAN rx (servo replies, IMU)
     if marks is not None:
         marks[1] = clock()
-    estimate = estimate_state(ctrl, measurement, dt)
+    gait = plan_gait(ctrl, command, dt)  # the pattern generator: soles, d p_G, the ZMP
     if marks is not None:
         marks[2] = clock()
-    gait = plan_gait(ctrl, command, dt)
-    com = step_com_model(ctrl, estimate, gait, dt)  # (7)-(9), (10)(11), (13)(14), integrate
+    # compiled: the estimate, the model (7)-(9), (10)(11), (13)(14), the ankle damping
+    estimate, com, gap_m, new_offsets = estimate_and_model(ctrl, measurement, gait, dt)
     if marks is not None:
         marks[3] = clock()
-    diverged = model_divergence(com.state.position_m, estimate.com.position_m)
+    diverged = model_divergence(com.state.position_m, gap_m)
     fault = None if diverged is None else Fault(FaultCode.MODEL_DIVERGED, diverged)
     # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
     com_target = com.state.position_m if fault is None else estimate.com.position_m
-    ik_result, q_ref = solve_ik(ctrl, gait, com_target)
+    ik_result, q_ik = solve_ik(ctrl, gait, com_target)
     ankle_offsets = ctrl.state.ankle_offsets
-    if ctrl.config.ankle_damping is not None and fault is None:
-        ankle_offsets = ankle_damping(ctrl, estimate, gait, com, dt)
-        q_ref[7 + ctrl.ankle_indices] += ankle_offsets  # q_ref is solve_ik's own copy
-    safe = safety_filter(ctrl.robot, q_ref[7:], ctrl.state.q_cmd, dt)
+    damping = ctrl.config.ankle_damping is not None and fault is None
+    if damping:
+        ankle_offsets = new_offsets
+    q_ref, safe = command_targets(ctrl, q_ik, ankle_offsets if damping else None, dt)  # compiled
     base = q_ref[:7]
     if fault is not None:  # nothing new is sent on a fault: the last command holds
         safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)

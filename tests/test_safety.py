@@ -34,13 +34,14 @@ def test_safety_filter_limits_rates_and_rejects_nan(robot: RobotModel, nominal_q
 
 def test_model_divergence_fault() -> None:
     here = np.array([0.0, 0.0, 0.26])
-    assert model_divergence(here + 0.01, here) is None
-    assert model_divergence(here + [0.0, 0.0, MODEL_DIVERGENCE_LIMIT_M + 0.01], here) == (
+    assert model_divergence(here, 0.01) is None
+    assert model_divergence(here, MODEL_DIVERGENCE_LIMIT_M + 0.01) == (
         "COM-ZMP model diverged: |ref p_G - p_G| = 0.260 m > 0.25 m"
     )
     # exactly at the limit is not yet a divergence (0.25 is exact in binary)
-    assert model_divergence(np.array([0.0, 0.0, MODEL_DIVERGENCE_LIMIT_M]), np.zeros(3)) is None
-    assert model_divergence(np.array([np.nan, 0.0, 0.26]), here) == "COM-ZMP model state is not finite"
+    assert model_divergence(here, MODEL_DIVERGENCE_LIMIT_M) is None
+    assert model_divergence(np.array([np.nan, 0.0, 0.26]), 0.0) == "COM-ZMP model state is not finite"
+    assert model_divergence(np.array([0.0, np.inf, 0.26]), 0.0) == "COM-ZMP model state is not finite"
 
 
 class _RecordingRobot(KinematicRobot):

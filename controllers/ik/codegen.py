@@ -181,14 +181,14 @@ def _library_path(code: str, compiler: list[str], extra_sources: list[Path]) -> 
     return cache_dir() / f"ik_{digest.hexdigest()[:24]}.so"
 
 
-def _compile(code: str, target: Path, compiler: list[str], extra_sources: list[Path]) -> None:
+def _compile(code: str, target: Path, compiler: list[str], extra_sources: list[Path], label: str) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
         source = Path(tmp) / "mh_ik.c"
         source.write_text(code)
         partial = Path(tmp) / target.name
         started = time.monotonic()
-        log.info("compiling the IK functions to C (once; cached at %s)...", target)
+        log.info("compiling the %s functions to C (once; cached at %s)...", label, target)
         proc = subprocess.run(
             [*compiler, *CFLAGS, "-o", str(partial), str(source), *(str(s) for s in extra_sources), "-lm"],
             capture_output=True,
@@ -204,9 +204,12 @@ def _compile(code: str, target: Path, compiler: list[str], extra_sources: list[P
 FunctionFactory = Callable[[], FunctionBuffers]
 
 
-def load_library(functions: list[ca.Function], extra_sources: list[Path] = ()) -> ctypes.CDLL | None:
+def load_library(
+    functions: list[ca.Function], extra_sources: list[Path] = (), label: str = "IK"
+) -> ctypes.CDLL | None:
     """The compiled (cached) library of ``functions`` plus ``extra_sources``, or None —
-    with a ``CompilerFallbackWarning`` — when there is no working C compiler."""
+    with a ``CompilerFallbackWarning`` — when there is no working C compiler. ``label``
+    names the functions in the log and the warnings."""
     compiler = find_compiler()
     extra_sources = list(extra_sources)
     if compiler is None:
@@ -218,19 +221,19 @@ def load_library(functions: list[ca.Function], extra_sources: list[Path] = ()) -
             lib = _LOADED.get(target)
             if lib is None:
                 if not target.exists():
-                    _compile(code, target, compiler, extra_sources)
+                    _compile(code, target, compiler, extra_sources, label)
                 try:
                     lib = ctypes.CDLL(str(target))
                 except OSError as exc:  # a damaged cache entry: build it again, once
-                    log.warning("cached IK library %s does not load (%s); rebuilding it", target, exc)
-                    _compile(code, target, compiler, extra_sources)
+                    log.warning("cached %s library %s does not load (%s); rebuilding it", label, target, exc)
+                    _compile(code, target, compiler, extra_sources, label)
                     lib = ctypes.CDLL(str(target))
                 _LOADED[target] = lib
             for fn in functions:
                 CompiledFunction(fn, lib)  # fail here, not in the loop, if a symbol is missing
             return lib
         except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
-            reason = f"compiling the IK functions failed: {exc}"
+            reason = f"compiling the {label} functions failed: {exc}"
     warnings.warn(
         f"{reason}; falling back to CasADi's evaluator (slower: expect ~10x the solve time)",
         CompilerFallbackWarning,
