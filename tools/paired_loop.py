@@ -1,0 +1,99 @@
+"""A paired comparison of the control loop: this checkout against another commit, in one run.
+
+    .venv/bin/python tools/paired_loop.py REV [--runs N] [--seconds S]
+
+Checks REV out beside this tree (``git worktree``, under a temporary folder) and alternates,
+``--runs`` times, each tree's ``bench loop --rate 250 --fifo off --no-baseline`` (the daemon
+against the in-process servos on ``virtual`` buses) and its ``sim fig6`` (kinematic) and
+``sim fig10 --duration 4`` (whole body), each in a fresh interpreter with that tree's package
+first on ``sys.path``. Prints each run's compute (excluding python-can's own send/recv)
+p50 / p99, python-can's share, the phases, and the simulations' real-time factors, then the
+ratios of the medians: a speed-up measured in the same minutes on the same machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli(tree_path: Path, *args: str) -> str:
+    env = {**os.environ, "PYTHONPATH": str(tree_path)}
+    command = [sys.executable, "-m", "minihumanoid.runtime.cli", *args]
+    return subprocess.run(
+        command, env=env, capture_output=True, text=True, check=True, cwd=tree_path.parent
+    ).stdout
+
+
+def measure(tree_path: Path, seconds: float, out: Path) -> dict:
+    loop = json.loads(
+        cli(tree_path, *f"bench loop --rate 250 --seconds {seconds} --fifo off --no-baseline --json".split())
+    )
+    timing = loop["runs"][0]["timing_us"]
+    factors = {}
+    for scenario, extra in (("fig6", ()), ("fig10", ("--duration", "4"))):
+        text = cli(tree_path, "sim", scenario, *extra, "--out", str(out / f"{scenario}.mcap"))
+        factors[scenario] = float(re.search(r"\(([\d.]+)x real time", text).group(1))
+    phases = {k[:-3]: round(v["p50"]) for k, v in timing.items() if k.endswith("_us") and "p50" in v}
+    return {
+        "compute_p50": timing["compute_us"]["p50"],
+        "compute_p99": timing["compute_us"]["p99"],
+        "python_can_p50": timing["python_can_us"]["p50"],
+        "phases_p50": phases,
+        "fig6_x": factors["fig6"],
+        "fig10_x": factors["fig10"],
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("rev", help="the commit to compare this tree with")
+    parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--seconds", type=float, default=10.0)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="paired-loop-") as tmp:
+        tmp_path = Path(tmp)
+        other = tmp_path / "other"
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(other), args.rev], check=True
+        )
+        try:
+            trees = {}
+            for name, tree in (("this", ROOT), (args.rev, other)):
+                link = tmp_path / f"pkg-{len(trees)}"
+                link.mkdir()
+                (link / "minihumanoid").symlink_to(tree)
+                trees[name] = link
+            results: dict[str, list[dict]] = {name: [] for name in trees}
+            for run in range(args.runs):
+                order = list(trees) if run % 2 == 0 else list(reversed(trees))
+                for name in order:
+                    out = tmp_path / f"out-{name.replace('/', '_')}-{run}"
+                    out.mkdir()
+                    result = measure(trees[name], args.seconds, out)
+                    results[name].append(result)
+                    print(f"{name:>12} run {run}: {json.dumps(result)}", flush=True)
+            medians = {
+                name: {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "phases_p50"}
+                for name, runs in results.items()
+            }
+            this, that = medians["this"], medians[args.rev]
+            for key in this:
+                ratio = this[key] / that[key]
+                print(f"{key:>16}: this {this[key]:8.1f}  {args.rev} {that[key]:8.1f}  ratio {ratio:.2f}")
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
