@@ -54,20 +54,27 @@ def support_polygon(
     right_yaw_rad: float,
     sole_size_xy: tuple[float, float],
 ) -> np.ndarray:
-    """Counter-clockwise vertices of S for the given support phase (read-only: the double
-    support hull is computed once for where the soles are, not every cycle)."""
+    """Counter-clockwise vertices of S for the given support phase (read-only: computed
+    once for where the soles are, not every cycle; the same array while they stay)."""
+    size = (float(sole_size_xy[0]), float(sole_size_xy[1]))
     if support == SUPPORT_LEFT:
-        return sole_corners(left_xy, left_yaw_rad, sole_size_xy)
+        return _single_support(float(left_xy[0]), float(left_xy[1]), float(left_yaw_rad), size)
     if support == SUPPORT_RIGHT:
-        return sole_corners(right_xy, right_yaw_rad, sole_size_xy)
+        return _single_support(float(right_xy[0]), float(right_xy[1]), float(right_yaw_rad), size)
     if support == SUPPORT_DOUBLE:
         left_x, left_y = (float(v) for v in left_xy[:2])
         right_x, right_y = (float(v) for v in right_xy[:2])
-        size = (float(sole_size_xy[0]), float(sole_size_xy[1]))
         return _double_support_hull(
             left_x, left_y, float(left_yaw_rad), right_x, right_y, float(right_yaw_rad), size
         )
     raise ValueError(f"support must be 'left', 'right' or 'double', got {support!r}")
+
+
+@functools.lru_cache(maxsize=8)
+def _single_support(x: float, y: float, yaw_rad: float, size: tuple[float, float]) -> np.ndarray:
+    corners = sole_corners(np.array([x, y]), yaw_rad, size)
+    corners.setflags(write=False)
+    return corners
 
 
 @functools.lru_cache(maxsize=8)

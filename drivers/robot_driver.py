@@ -76,7 +76,10 @@ class RobotDriver:
         direction = np.array([a.direction for a in table.actuators], dtype=float)
         offset = np.array([a.offset_rad for a in table.actuators])
         self.direction, self.offset_rad = direction, offset
-        self._row_direction, self._row_offset = direction[self._order], offset[self._order]
+        self._row_offset = offset[self._order]
+        # the command rows' joint -> servo factor: the direction for q, dq and tau_ff, 1 for the gains
+        self._row_frame = np.ones((len(COMMAND_FIELDS), self.n_joints))
+        self._row_frame[[0, 1, 4]] = direction[self._order]
         self.kp = np.array([a.kp for a in table.actuators])
         self.kd = np.array([a.kd for a in table.actuators])
         self._commands = np.empty((len(COMMAND_FIELDS), self.n_joints))  # block order
@@ -95,17 +98,18 @@ class RobotDriver:
         finite before anything is sent on any bus."""
         rows = self._commands
         fields = (q_rad, dq_rad_s, kp, kd, tau_ff_nm)
+        n = self.n_joints
         for name, row, values in zip(COMMAND_FIELDS, rows, fields, strict=True):  # pragma: no mutate (strict)
+            if type(values) is np.ndarray and values.shape == (n,) and values.dtype == np.float64:
+                np.take(values, self._order, out=row)  # the loop's case: no conversion
+                continue
             try:  # one value per joint, or one for all
-                joint_values = np.broadcast_to(np.asarray(values, dtype=float), (self.n_joints,))
+                joint_values = np.broadcast_to(np.asarray(values, dtype=float), (n,))
             except ValueError:
                 shape = np.shape(values)
-                raise ValueError(
-                    f"{name} must have {self.n_joints} values, got shape {shape}; nothing sent"
-                ) from None
+                raise ValueError(f"{name} must have {n} values, got shape {shape}; nothing sent") from None
             np.take(joint_values, self._order, out=row)
-        for index in (0, 1, 4):  # q, dq, tau_ff: joint frame -> servo frame
-            rows[index] *= self._row_direction  # pragma: no mutate (/= by +-1 is the same)
+        rows *= self._row_frame  # q, dq, tau_ff: joint frame -> servo frame (gains as they are)
         rows[0] += self._row_offset
         if not np.isfinite(rows).all():
             field, row = (int(i) for i in np.argwhere(~np.isfinite(rows))[0])

@@ -129,6 +129,7 @@ class Controller:
         self.config = config  # resolved
         self.com_params = com_zmp_params(config, robot.mass_kg)
         self.math = CycleMath(robot)  # the compiled estimate, model step, ankle damping, safety
+        self.polygon_written: np.ndarray | None = None  # the support region in its input buffer
         set_constant_inputs(self.math, self.com_params, config)
         self.ankle_indices = ankle_joint_indices(robot)
         ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
@@ -235,17 +236,18 @@ def estimate_and_model(
     u["desired_v"][:] = desired.velocity_m_s
     u["desired_zmp"][:] = desired.zmp_m
     u["zeta"][0] = desired.zeta_rad_s
-    polygon = u["polygon"]
-    vertices = support_region(ctrl, gait).ravel()
-    polygon[: vertices.size] = vertices
-    for k in range(vertices.size, polygon.size, 2):  # padded with the first vertex
-        polygon[k : k + 2] = vertices[:2]
-    u["ankle_soles"][:] = (
-        *gait.left_sole_m[:2],
-        gait.left_yaw_rad,
-        *gait.right_sole_m[:2],
-        gait.right_yaw_rad,
-    )
+    vertices = support_region(ctrl, gait)
+    if vertices is not ctrl.polygon_written:  # the same (memoised) S as last cycle: in place
+        polygon, flat = u["polygon"], vertices.ravel()
+        polygon[: flat.size] = flat
+        for k in range(flat.size, polygon.size, 2):  # padded with the first vertex
+            polygon[k : k + 2] = flat[:2]
+        ctrl.polygon_written = vertices
+    soles = u["ankle_soles"]
+    soles[0:2] = gait.left_sole_m[:2]
+    soles[2] = gait.left_yaw_rad
+    soles[3:5] = gait.right_sole_m[:2]
+    soles[5] = gait.right_yaw_rad
     u["ankle_offsets"][:] = state.ankle_offsets
     u["tau"][:] = measurement.tau_joints_nm
     ctrl.math.estimate_fn()

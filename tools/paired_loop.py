@@ -6,7 +6,9 @@ Checks REV out beside this tree (``git worktree``, under a temporary folder) and
 ``--runs`` times, each tree's ``bench loop --rate 250 --fifo off --no-baseline`` (the daemon
 against the in-process servos on ``virtual`` buses) and its ``sim fig6`` (kinematic) and
 ``sim fig10 --duration 4`` (whole body), each in a fresh interpreter with that tree's package
-first on ``sys.path``. Prints each run's compute (excluding python-can's own send/recv)
+first on ``sys.path``. Also times the controller cycle alone (fig6's walk on the kinematic robot:
+no CAN, no telemetry) beside a fixed pure-Python workload. Prints each run's cycle p50 and
+its ratio to that workload, the loop's compute (excluding python-can's own send/recv)
 p50 / p99, python-can's share, the phases, and the simulations' real-time factors, then the
 ratios of the medians: a speed-up measured in the same minutes on the same machine.
 """
@@ -25,6 +27,44 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+# the controller cycle alone: fig6's controller and walk on the kinematic robot (no CAN, no
+# telemetry), each cycle timed, beside a fixed pure-Python workload timed in the same
+# process (the machine's speed of the moment); written out, both trees run the same code
+CYCLE = r"""
+import gc, json, statistics, sys, time
+from minihumanoid.controllers.robot_model import default_robot_model
+from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.runtime.cycle import Controller, run_cycle
+from minihumanoid.runtime.lockstep import controller_config
+from minihumanoid.sim.kinematic import KinematicRobot
+from minihumanoid.sim.scenarios import BUILTIN
+
+def reference_us():
+    started = time.perf_counter_ns()
+    total = 0
+    for i in range(20000):
+        total += i * i % 7
+    return (time.perf_counter_ns() - started) * 1e-3
+
+scenario = BUILTIN["fig6"]
+robot = default_robot_model()
+config = controller_config(scenario)
+q0 = stance_configuration(robot, scenario.timeline[0].d_z)
+ctrl = Controller(robot, config, q0)
+io = KinematicRobot(robot, q0, config.dt_s)
+reference = [reference_us()]
+gc.disable()
+times = []
+for cycle in range(2501):
+    command = scenario.command_at(cycle * config.dt_s).command()
+    started = time.perf_counter_ns()
+    run_cycle(ctrl, io, command, cycle)
+    times.append((time.perf_counter_ns() - started) * 1e-3)
+reference.append(reference_us())
+p50 = statistics.median(times)
+print(json.dumps({"cycle_p50": p50, "cycle_ratio": p50 / statistics.median(reference)}))
+"""
+
 
 def cli(tree_path: Path, *args: str) -> str:
     env = {**os.environ, "PYTHONPATH": str(tree_path)}
@@ -39,12 +79,24 @@ def measure(tree_path: Path, seconds: float, out: Path) -> dict:
         cli(tree_path, *f"bench loop --rate 250 --seconds {seconds} --fifo off --no-baseline --json".split())
     )
     timing = loop["runs"][0]["timing_us"]
+    env = {**os.environ, "PYTHONPATH": str(tree_path)}
+    cycle = json.loads(
+        subprocess.run(
+            [sys.executable, "-c", CYCLE],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=tree_path.parent,
+        ).stdout
+    )
     factors = {}
     for scenario, extra in (("fig6", ()), ("fig10", ("--duration", "4"))):
         text = cli(tree_path, "sim", scenario, *extra, "--out", str(out / f"{scenario}.mcap"))
         factors[scenario] = float(re.search(r"\(([\d.]+)x real time", text).group(1))
     phases = {k[:-3]: round(v["p50"]) for k, v in timing.items() if k.endswith("_us") and "p50" in v}
     return {
+        **cycle,
         "compute_p50": timing["compute_us"]["p50"],
         "compute_p99": timing["compute_us"]["p99"],
         "python_can_p50": timing["python_can_us"]["p50"],
