@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from minihumanoid.controllers.ankle_damping import ankle_joint_indices
+from minihumanoid.controllers.ankle_damping import AnkleDampingParams, ankle_joint_indices
 from minihumanoid.controllers.com_zmp import GRAVITY_M_S2
 from minihumanoid.controllers.ik.codegen import FunctionBuffers, function_factories, load_library
 from minihumanoid.controllers.kinematics_casadi import (
@@ -139,6 +139,18 @@ def command_inputs(robot: RobotModel) -> Layout:
 def command_outputs(robot: RobotModel) -> Layout:
     n = robot.n_joints
     return Layout([("q_ref", n), ("q_cmd", n), ("clamped", 1), ("rejected", 1)])
+
+
+def ankle_gain_inputs(params: AnkleDampingParams) -> tuple[float, ...]:
+    """The ``ankle_gains`` input of a damping law's parameters, in the layout's order."""
+    return (
+        params.damping_nm_s_rad,
+        params.recovery_s,
+        params.limit_rad,
+        params.cop_margin,
+        params.gain_scale_pitch,
+        params.gain_scale_roll,
+    )
 
 
 # ---- the expressions ------------------------------------------------------------------

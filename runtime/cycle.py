@@ -20,7 +20,7 @@ import numpy as np
 
 from minihumanoid.controllers.ankle_damping import AnkleDampingParams, ankle_joint_indices
 from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep
-from minihumanoid.controllers.cycle_math import CycleMath
+from minihumanoid.controllers.cycle_math import CycleMath, ankle_gain_inputs
 from minihumanoid.controllers.estimator import Measurement, StateEstimate
 from minihumanoid.controllers.gait import (
     GaitCommand,
@@ -161,14 +161,7 @@ def set_constant_inputs(math_: CycleMath, params: ComZmpParams, config: Controll
     u["filter"][0] = config.com_velocity_cutoff_hz is not None
     damping = config.ankle_damping or AnkleDampingParams()  # (unused when off: offsets not applied)
     u["zmp_from_plan"][0] = damping.zmp_source == "plan"
-    u["ankle_gains"][:] = (
-        damping.damping_nm_s_rad,
-        damping.recovery_s,
-        damping.limit_rad,
-        damping.cop_margin,
-        damping.gain_scale_pitch,
-        damping.gain_scale_roll,
-    )
+    u["ankle_gains"][:] = ankle_gain_inputs(damping)
     u["imu_xyzw"][:] = (0.0, 0.0, 0.0, 1.0)
     u["dt"][0] = config.dt_s  # (the model step of the first estimate must be finite)
     u["zeta"][0] = 1.0

@@ -24,6 +24,7 @@ from minihumanoid.controllers.com_zmp import ComDesired, ComState, ComZmpParams,
 from minihumanoid.controllers.cycle_math import (
     POLYGON_VERTICES,
     CycleMath,
+    ankle_gain_inputs,
     cycle_functions,
     rotation_to_quat_xyzw,
     rotation_to_rpy,
@@ -160,14 +161,7 @@ def _random_case(robot, math_, rng, trial):  # noqa: ANN001, ANN202
     u["vlf"][0], u["reset"][0] = params.coupling == "vlf", params.coupling == "reset"
     u["ankle_soles"][:] = (*left_xy, yaws[0], *right_xy, yaws[1])
     u["zmp_from_plan"][0] = ankle.zmp_source == "plan"
-    u["ankle_gains"][:] = (
-        ankle.damping_nm_s_rad,
-        ankle.recovery_s,
-        ankle.limit_rad,
-        ankle.cop_margin,
-        ankle.gain_scale_pitch,
-        ankle.gain_scale_roll,
-    )
+    u["ankle_gains"][:] = ankle_gain_inputs(ankle)
     offsets = rng.normal(0.0, 0.05, 4)
     u["ankle_offsets"][:], u["tau"][:] = offsets, tau
     step = com_zmp_step(params, model, reference.com, desired, polygon, DT_S)
