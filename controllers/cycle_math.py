@@ -256,9 +256,8 @@ def _base_frame_kinematics(robot: RobotModel) -> _BaseFrameKinematics:
     return _BaseFrameKinematics(q_joints, at(sk.com()), soles, tuple(axes))  # type: ignore[arg-type]
 
 
-def _estimate(robot: RobotModel, kin: _BaseFrameKinematics, u: dict[str, ca.SX]) -> dict[str, ca.SX]:
+def _estimate(kin: _BaseFrameKinematics, u: dict[str, ca.SX]) -> dict[str, ca.SX]:
     """The state estimate (controllers/estimator.py, in the same order of operations)."""
-    n_joints = robot.n_joints
     q_joints = u["q"][7:]
     subs = lambda expr: ca.substitute(expr, kin.q_joints, q_joints)  # noqa: E731
     com_b = subs(kin.com)
@@ -293,7 +292,6 @@ def _estimate(robot: RobotModel, kin: _BaseFrameKinematics, u: dict[str, ca.SX])
     poses = []
     for p_b, r_b in soles_b:
         poses.append(ca.vertcat(translation + rotation @ p_b, rotation_to_rpy(rotation @ r_b)))
-    del n_joints
     return {
         "q": ca.vertcat(q_base, q_joints),
         "com": com,
@@ -430,7 +428,7 @@ def cycle_functions(robot: RobotModel) -> tuple[ca.Function, ca.Function]:
     layout_in, layout_out = estimate_inputs(robot), estimate_outputs(robot)
     x = ca.SX.sym("x", layout_in.size)
     u = layout_in.split(x)
-    estimate = _estimate(robot, kin, u)
+    estimate = _estimate(kin, u)
     model = _model_step(robot, u, estimate["com"], estimate["com_velocity"])
     offsets = _ankle_damping(robot, kin, u, estimate, model["zmp_ref"], model["fz_ref"])
     parts = {name: estimate[name] for name in ("q", "com", "com_velocity", "left_sole", "right_sole")}
