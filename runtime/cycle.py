@@ -1,12 +1,15 @@
 """One control cycle — the data path of DESIGN §2, in order, from one place::
 
-    robot read  -> estimate_state -> pattern generator -> COM-ZMP model (7)-(14)
-                -> prioritized IK -> safety filter -> robot write -> telemetry
+    robot read -> pattern generator -> [state estimate -> COM-ZMP model (7)-(14)
+               -> ankle damping] -> prioritized IK -> [ankle offsets -> safety filter]
+               -> robot write -> telemetry
 
-``Controller`` holds the constant parts (robot model, parameters, the IK solver) and the
-explicit per-run state (generator state, model state, last estimate, last command);
+The bracketed steps are the two compiled calls of ``controllers/cycle_math.py`` (the
+gait's plan does not depend on the estimate, so it comes first). ``Controller`` holds
+the constant parts (robot model, parameters, the IK solver, the compiled functions) and
+the explicit per-run state (generator state, model state, last estimate, last command);
 ``run_cycle`` is the only place the steps are called, each a plain function of explicit
-inputs. The same cycle runs in lockstep with a simulator and, later, in the daemon.
+inputs. The same cycle runs in lockstep with a simulator and in the daemon.
 """
 
 from __future__ import annotations
