@@ -134,6 +134,8 @@ class HardwareInTheLoop:
         self._enabled_since_s: float | None = None
         self._faults = faults  # injected once released (times from the release)
         self._window_start_ns, self._window_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        # the end of the last step, wall and CPU: a stall says whether it was spent working
+        self._step_end_ns, self._step_end_cpu_ns = self._window_start_ns, self._window_cpu_ns
 
     def step(self, k: int) -> None:
         """One physics step with the servos in the loop (and the IMU every ``imu_every``)."""
@@ -215,8 +217,16 @@ class HardwareInTheLoop:
             self.status.late_steps += 1
             if lateness_ns >= STALL_S * 1e9:
                 self.status.stalls += 1
+                since_ns = time.monotonic_ns() - self._step_end_ns
+                cpu_ns = time.thread_time_ns() - self._step_end_cpu_ns
+                # its own CPU time since the last step tells a busy simulator from a stopped one
+                cause = "busy serving frames" if cpu_ns > since_ns // 2 else "descheduled or throttled"
                 log.warning(
-                    "the simulator was stopped %.1f ms (descheduled or throttled)", lateness_ns * 1e-6
+                    "the simulator was stopped %.1f ms (%s: %.1f ms of CPU in the %.1f ms since a step)",
+                    lateness_ns * 1e-6,
+                    cause,
+                    cpu_ns * 1e-6,
+                    since_ns * 1e-6,
                 )
         self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
         self.step(k)
@@ -226,6 +236,7 @@ class HardwareInTheLoop:
     def _keep_duty(self) -> None:
         """Idle out the rest of the window once this window's CPU budget is spent."""
         now_ns, cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        self._step_end_ns, self._step_end_cpu_ns = now_ns, cpu_ns
         window_ns = int(DUTY_WINDOW_S * 1e9)
         if now_ns - self._window_start_ns >= window_ns:
             self._window_start_ns, self._window_cpu_ns = now_ns, cpu_ns
@@ -233,6 +244,7 @@ class HardwareInTheLoop:
             time.sleep((self._window_start_ns + window_ns - now_ns) * 1e-9)
             self.status.duty_pauses += 1
             self._window_start_ns, self._window_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+            self._step_end_ns, self._step_end_cpu_ns = self._window_start_ns, self._window_cpu_ns
 
     def close(self) -> None:
         self.sim.close()
