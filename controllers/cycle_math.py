@@ -443,7 +443,7 @@ def cycle_functions(robot: RobotModel) -> tuple[ca.Function, ca.Function]:
 @functools.cache
 def _factories(robot: RobotModel) -> tuple:
     functions = list(cycle_functions(robot))
-    return tuple(function_factories(functions, load_library(functions, label="cycle math")))
+    return tuple(function_factories(functions, load_library(functions, label="cycle math", prefix="cycle")))
 
 
 class CycleMath:

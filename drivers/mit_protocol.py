@@ -132,6 +132,8 @@ def _special_torque_moves() -> np.ndarray:
 
 
 _TORQUE_MOVES = _special_torque_moves()
+_TORQUE_MOVES.setflags(write=False)
+TORQUE_MOVES = _TORQUE_MOVES  # the table, for the compiled encoder (drivers/servo_pass.c)
 _TORQUE_MOVES_LIST = [int(c) for c in _TORQUE_MOVES]
 _FIRST_SPECIAL_WORD = _SPECIAL_WORDS.min()
 

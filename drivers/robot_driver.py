@@ -15,10 +15,11 @@ from typing import Any
 import can
 import numpy as np
 
+from minihumanoid.drivers import servo_pass
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.faults import Fault
 from minihumanoid.drivers.imu_frame import ImuSample
-from minihumanoid.drivers.mit_protocol import encode_command_rows
+from minihumanoid.drivers.mit_protocol import FRAME_BYTES, TORQUE_MOVES, encode_command_rows
 from minihumanoid.drivers.servo_bus import STATE_DISABLED, STATE_ENABLED, BusPolicy, ServoArrays, ServoBus
 
 COMMAND_FIELDS = ("q", "dq", "kp", "kd", "tau_ff")  # the rows of a cycle's commands
@@ -46,8 +47,10 @@ class RobotDriver:
         buses: Mapping[str, can.BusABC],
         policy: BusPolicy | None = None,
         clock: Callable[[], float] = time.monotonic,
+        compiled: bool = True,
     ) -> None:
-        """``clock``: seconds, for the silence and stall rules (a lockstep passes its own)."""
+        """``clock``: seconds, for the silence and stall rules (a lockstep passes its own);
+        ``compiled``: the compiled per-cycle pass when there is one (False: numpy's)."""
         self.table = table
         self.clock = clock
         self.n_joints = len(table.actuators)
@@ -55,7 +58,7 @@ class RobotDriver:
         # every servo of every bus in one block, bus after bus: one numpy pass per cycle
         # encodes, decodes and checks them all; each bus works on its view of the block
         on_bus = {name: table.on_bus(name) for name in table.bus_names}
-        self.servos = ServoArrays([a for name in table.bus_names for a in on_bus[name]])
+        self.servos = ServoArrays([a for name in table.bus_names for a in on_bus[name]], compiled=compiled)
         self.buses: list[ServoBus] = []
         self._rows: list[slice] = []
         self._bus_of_servo: list[tuple[ServoBus, int]] = []
@@ -82,8 +85,42 @@ class RobotDriver:
         self._row_frame[[0, 1, 4]] = direction[self._order]
         self.kp = np.array([a.kp for a in table.actuators])
         self.kd = np.array([a.kd for a in table.actuators])
-        self._commands = np.empty((len(COMMAND_FIELDS), self.n_joints))  # block order
+        # a cycle's commands as the caller gives them (joint frame and order), then per servo
+        self.command_rows = np.zeros((len(COMMAND_FIELDS), self.n_joints))
+        self._commands = np.zeros((len(COMMAND_FIELDS), self.n_joints))  # servo frame, block order
+        self._frames = np.zeros((self.n_joints, FRAME_BYTES), dtype=np.uint8)
+        self._adjusted = np.zeros(self.n_joints, dtype=bool)
+        self._q, self._dq, self._tau = (np.zeros(self.n_joints) for _ in range(3))
         self._imu_bus = next((b for b in self.buses if b.imu_mount is not None), None)
+        self.compiled = self._compiled_pass() if self.servos.compiled is not None else None
+
+    def _compiled_pass(self) -> servo_pass.CommandPass:
+        ranges, s = self.servos.ranges._cmd, self.servos
+        tables = {
+            "joint_rows": self.command_rows,
+            "order": self._order.astype(np.int64),
+            "row_frame": self._row_frame,
+            "row_offset": self._row_offset,
+            "lo64": np.ascontiguousarray(ranges.lo64),
+            "hi64": np.ascontiguousarray(ranges.hi64),
+            "lo32": np.ascontiguousarray(ranges.lo32),
+            "span32": np.ascontiguousarray(ranges.span32),
+            "steps32": np.ascontiguousarray(ranges.steps32.ravel()),
+            "torque_moves": TORQUE_MOVES,
+            "rows": self._commands,
+            "frames": self._frames,
+            "adjusted": self._adjusted,
+            "row_of_joint": self._row_of_joint.astype(np.int64),
+            "offset_rad": self.offset_rad,
+            "direction": self.direction,
+            "position": s.position_rad,
+            "velocity": s.velocity_rad_s,
+            "torque": s.torque_nm,
+            "q": self._q,
+            "dq": self._dq,
+            "tau": self._tau,
+        }
+        return servo_pass.CommandPass(servo_pass.library(), self.n_joints, tables)
 
     # ---- per cycle --------------------------------------------------------------------
     def send_targets(
@@ -94,31 +131,43 @@ class RobotDriver:
         kd: np.ndarray,
         tau_ff_nm: np.ndarray,
     ) -> None:
-        """One command per joint (joint frame, robot joint order). Checks every value is
-        finite before anything is sent on any bus."""
-        rows = self._commands
-        fields = (q_rad, dq_rad_s, kp, kd, tau_ff_nm)
+        """One command per joint (joint frame, robot joint order; a scalar: one for all).
+        Checks every value is finite before anything is sent on any bus."""
         n = self.n_joints
-        for name, row, values in zip(COMMAND_FIELDS, rows, fields, strict=True):  # pragma: no mutate (strict)
-            if type(values) is np.ndarray and values.shape == (n,) and values.dtype == np.float64:
-                np.take(values, self._order, out=row)  # the loop's case: no conversion
-                continue
+        fields = (q_rad, dq_rad_s, kp, kd, tau_ff_nm)
+        for name, row, values in zip(
+            COMMAND_FIELDS, self.command_rows, fields, strict=True
+        ):  # pragma: no mutate (strict)
             try:  # one value per joint, or one for all
-                joint_values = np.broadcast_to(np.asarray(values, dtype=float), (n,))
-            except ValueError:
+                np.copyto(row, values, casting="unsafe")
+            except (ValueError, TypeError):
                 shape = np.shape(values)
                 raise ValueError(f"{name} must have {n} values, got shape {shape}; nothing sent") from None
-            np.take(joint_values, self._order, out=row)
-        rows *= self._row_frame  # q, dq, tau_ff: joint frame -> servo frame (gains as they are)
-        rows[0] += self._row_offset
-        if not np.isfinite(rows).all():
-            field, row = (int(i) for i in np.argwhere(~np.isfinite(rows))[0])
+        self.send_rows()
+
+    def send_rows(self) -> None:
+        """Send what ``command_rows`` holds (rows q, dq, kp, kd, tau_ff; joint frame and
+        order: a caller may fill it in place). ValueError naming the joint, and nothing sent,
+        if a value is not finite."""
+        rows = self._commands
+        if self.compiled is not None:
+            not_finite, n_adjusted = self.compiled.encode()
+            frames, adjusted = self._frames, self._adjusted
+        else:  # the numpy path (no compiler), the compiled pass's reference
+            np.take(self.command_rows, self._order, axis=1, out=rows)
+            rows *= self._row_frame  # q, dq, tau_ff: joint frame -> servo frame (gains as they are)
+            rows[0] += self._row_offset
+            finite = np.isfinite(rows)
+            not_finite = -1 if finite.all() else int(np.flatnonzero(~finite)[0])
+            if not_finite < 0:
+                frames, adjusted = encode_command_rows(rows, self.servos.ranges)
+                n_adjusted = int(np.count_nonzero(adjusted))
+        if not_finite >= 0:
+            field, row = divmod(not_finite, self.n_joints)
             joint = self.servos.actuators[row].joint
             raise ValueError(f"{COMMAND_FIELDS[field]}[{joint}] is not finite; nothing sent")
-        frames, adjusted = encode_command_rows(rows, self.servos.ranges)
-        any_adjusted = bool(adjusted.any())
         for bus, block in zip(self.buses, self._rows, strict=True):  # pragma: no mutate (strict)
-            bus.send_frames(frames[block], int(np.count_nonzero(adjusted[block])) if any_adjusted else 0)
+            bus.send_frames(frames[block], int(np.count_nonzero(adjusted[block])) if n_adjusted else 0)
 
     def send_special(self, frame: bytes) -> None:
         """A special frame (enable, disable, ...) to every servo on every bus."""
@@ -148,6 +197,9 @@ class RobotDriver:
     # ---- state ------------------------------------------------------------------------
     def joint_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Latest accepted (q, dq, tau) per joint, joint frame."""
+        if self.compiled is not None:
+            self.compiled.joint_state()
+            return self._q.copy(), self._dq.copy(), self._tau.copy()
         rows, s = self._row_of_joint, self.servos
         p, v, t = s.position_rad[rows], s.velocity_rad_s[rows], s.torque_nm[rows]
         return (p - self.offset_rad) * self.direction, v * self.direction, t * self.direction

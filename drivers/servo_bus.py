@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from minihumanoid.drivers import servo_pass
 from minihumanoid.drivers.actuators import Actuator, ImuMount
 from minihumanoid.drivers.echo_filter import drop_own_frames
 from minihumanoid.drivers.faults import Fault, FaultCode
@@ -125,8 +126,13 @@ class ServoArrays:
     checks of a cycle's replies. ``block`` gives a sub-block whose arrays are views."""
 
     def __init__(
-        self, actuators: Sequence[Actuator], parent: ServoArrays | None = None, start: int = 0
+        self,
+        actuators: Sequence[Actuator],
+        parent: ServoArrays | None = None,
+        start: int = 0,
+        compiled: bool = True,
     ) -> None:
+        """``compiled``: use the compiled pass when there is one (False: the numpy path)."""
         self.actuators = tuple(actuators)
         n = len(self.actuators)
         self.ranges = RangeArrays.from_ranges([a.ranges for a in self.actuators])
@@ -140,7 +146,13 @@ class ServoArrays:
             self.raw_bytes = parent.raw_bytes[FRAME_BYTES * start : FRAME_BYTES * (start + n)]
             for name in _SHARED:
                 setattr(self, name, getattr(parent, name)[rows])
-            return
+        else:
+            self._allocate(n)
+        lib = servo_pass.library() if compiled else None
+        # the compiled pass over these arrays (None: the numpy path, its reference)
+        self.compiled = None if lib is None else servo_pass.ServoPass(lib, self, _KNOWN_STATE, _ERROR_STATE)
+
+    def _allocate(self, n: int) -> None:
         # the replies' bytes as they arrive (a memoryview: a frame is stored by slice assignment)
         self.raw_bytes = memoryview(bytearray(FRAME_BYTES * n))
         self.raw = np.frombuffer(self.raw_bytes, dtype=np.uint8).reshape(n, FRAME_BYTES)
@@ -169,18 +181,25 @@ class ServoArrays:
         self.expect_enabled = np.zeros(n, dtype=bool)  # a disabled reply is then a fault
 
     def note_sent(self, now_s: float) -> None:
-        """A command (or special frame) went to every servo of this block at ``now_s``."""
+        """A command (or special frame) went to every servo of this block at ``now_s``: each
+        now awaits its reply."""
+        if self.compiled is not None:
+            self.compiled.sent(now_s)
+            return
         self.unanswered += 1
         np.copyto(self.unanswered_since_s, now_s, where=self.unanswered == 1)
+        self.awaiting[:] = True
 
     def block(self, start: int, actuators: Sequence[Actuator]) -> ServoArrays:
         """The servos ``start .. start + len(actuators)``, sharing this block's arrays."""
-        return ServoArrays(actuators, self, start)
+        return ServoArrays(actuators, self, start, compiled=self.compiled is not None)
 
     def decode_fresh(self) -> list[tuple[int, str]]:
         """Decode this cycle's replies into the latest state. Returns the replies not
         believed, (servo index, reason): an id nibble or state code that does not fit, a
         position outside the joint's range (one check per reason over all servos)."""
+        if self.compiled is not None:
+            return self.compiled.rejections() if self.compiled.decode() else []
         fresh = self.fresh
         if not fresh.any():
             return []
@@ -216,6 +235,10 @@ class ServoArrays:
         servo faults returned, (servo index, code, reason) — each servo latches once. ``buses``:
         the rows of each bus in this block (default: one bus); a bus whose every servo is
         silent is stalled, which is no servo's fault (``ServoBus.account`` judges it)."""
+        if self.compiled is not None:
+            if not self.compiled.account(now_s, policy):
+                return []
+            return self._new_faults(self.compiled.new_fault, now_s, buses)
         missed = self.awaiting
         self.missing += missed
         self.awaiting[:] = False
@@ -229,6 +252,14 @@ class ServoArrays:
         new = (silent | error | disabled) & ~self.faulted
         if not new.any():
             return []
+        return self._new_faults(new, now_s, buses)
+
+    def _new_faults(
+        self, new: np.ndarray, now_s: float, buses: Sequence[slice]
+    ) -> list[tuple[int, FaultCode, str]]:
+        """The faults of the servos in ``new`` (rare: Python), each latched."""
+        silent = self.silent
+        error = self.fresh & _ERROR_STATE[self.state & 0xF]
         for rows in buses or (slice(None),):
             if silent[rows].all():
                 new[rows] &= ~silent[rows]  # stalled: not a silence of each servo
@@ -358,7 +389,6 @@ class ServoBus:
 
     def _start_waiting(self) -> None:
         self.servos.note_sent(self.clock())
-        self.awaiting[:] = True
         self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
 
     def _send(self, message: can.Message) -> None:

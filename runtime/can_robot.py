@@ -58,7 +58,6 @@ class CanRobot:
         self.kd_scale = 1.0
         self.elapsed_s: float | None = None  # since the last write, when not one period (the daemon sets it)
         self.last_q_cmd: np.ndarray | None = None
-        self._zeros = np.zeros(robot.n_joints)
         self._q = robot.neutral_q()
 
     def read(self) -> Measurement:
@@ -76,14 +75,23 @@ class CanRobot:
 
     def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
         """Joint targets with their rate as velocity target (the base is the robot's own)."""
-        previous = self.last_q_cmd if self.last_q_cmd is not None else q_cmd_joints
-        dq_cmd = (q_cmd_joints - previous) / (self.elapsed_s or self.dt_s)
         driver = self.driver
-        driver.send_targets(
-            q_cmd_joints, dq_cmd, driver.kp * self.kp_scale, driver.kd * self.kd_scale, self._zeros
-        )
+        q, dq, kp, kd, tau_ff = driver.command_rows  # filled in place: nothing allocated
+        np.copyto(q, q_cmd_joints)
+        if self.last_q_cmd is None:
+            dq.fill(0.0)
+        else:
+            np.subtract(q, self.last_q_cmd, out=dq)
+            dq /= self.elapsed_s or self.dt_s
+        np.multiply(driver.kp, self.kp_scale, out=kp)
+        np.multiply(driver.kd, self.kd_scale, out=kd)
+        tau_ff.fill(0.0)
+        driver.send_rows()
         self.sent_kp_scale = self.kp_scale
-        self.last_q_cmd = np.array(q_cmd_joints)
+        if self.last_q_cmd is None:
+            self.last_q_cmd = q.copy()
+        else:
+            np.copyto(self.last_q_cmd, q)
 
     def hold(self, q_cmd_joints: np.ndarray) -> None:
         """Command a standing target with no velocity (lifecycle ramps)."""

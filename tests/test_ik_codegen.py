@@ -27,7 +27,7 @@ def test_compiled_once_then_loaded_from_the_cache(
     robot: RobotModel, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     monkeypatch.setenv("MINIHUMANOID_CACHE_DIR", str(tmp_path))
-    caplog.set_level("INFO", logger="minihumanoid.ik")
+    caplog.set_level("INFO", logger="minihumanoid.native")
     first = IkSolver(_small_problem(robot))
     assert first.compiled
     libraries = list(tmp_path.glob("ik_*.so"))

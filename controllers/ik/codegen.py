@@ -3,9 +3,9 @@
 A compiled function is called through ctypes with *preallocated* numpy buffers: the
 caller writes the inputs in place, calls, and reads the outputs in place (about 1-3 us
 a call here; going through ``casadi.external`` and converting CasADi matrices costs
-~20-80 us — DESIGN §6). The shared library is cached on disk under a hash of the
-generated code (so of the model, the tasks and the CasADi version), the extra C sources
-and the compiler flags, so it is built once per machine.
+~20-80 us — DESIGN §6). The shared library is built and cached by ``minihumanoid.native``
+under a hash of the generated code (so of the model, the tasks and the CasADi version),
+the extra C sources and the compiler, so it is built once per machine.
 
 Without a working C compiler (``$CC``, else ``cc``/``gcc`` on PATH) the same interface
 falls back to CasADi's own evaluator, with a ``CompilerFallbackWarning``.
@@ -15,15 +15,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import logging
-import os
-import platform
-import shlex
-import shutil
-import subprocess
-import tempfile
-import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -31,46 +22,11 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-log = logging.getLogger("minihumanoid.ik")
-CFLAGS = ("-O3", "-fPIC", "-shared", "-std=c99")
-_LOADED: dict[Path, ctypes.CDLL] = {}
+from minihumanoid import native
 
 
 class CompilerFallbackWarning(UserWarning):
     """No C compiler: the IK runs on CasADi's evaluator, several times slower."""
-
-
-def cache_dir() -> Path:
-    """Where compiled functions live: $MINIHUMANOID_CACHE_DIR, else ~/.cache/minihumanoid."""
-    env = os.environ.get("MINIHUMANOID_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "minihumanoid"
-
-
-def find_compiler() -> list[str] | None:
-    """The C compiler command to use, or None. ``$CC`` wins when set (even if it does not
-    exist); it may carry arguments, e.g. ``ccache gcc``."""
-    cc = os.environ.get("CC")
-    if cc:
-        words = shlex.split(cc)
-        found = shutil.which(words[0]) if words else None
-        return [found, *words[1:]] if found else None
-    found = shutil.which("cc") or shutil.which("gcc")
-    return [found] if found else None
-
-
-@functools.cache
-def _compiler_identity(compiler: tuple[str, ...]) -> str:
-    """What the cached library depends on besides the code: machine and compiler version."""
-    try:
-        version = subprocess.run([*compiler, "--version"], capture_output=True, text=True, timeout=30).stdout
-    except (OSError, subprocess.SubprocessError):
-        version = ""
-    return " ".join(
-        [platform.machine(), platform.system(), *compiler, version.splitlines()[0] if version else ""]
-    )
 
 
 class FunctionBuffers:
@@ -170,70 +126,23 @@ def _generate(functions: list[ca.Function]) -> str:
     return gen.dump()
 
 
-def _library_path(code: str, compiler: list[str], extra_sources: list[Path]) -> Path:
-    """Cache key: the generated code itself (so model, tasks and CasADi version), the
-    extra sources, the compiler (path, version, machine) and its flags."""
-    digest = hashlib.sha256()
-    identity = _compiler_identity(tuple(compiler))
-    for part in (code, identity, *CFLAGS, *(src.read_text() for src in extra_sources)):
-        digest.update(part.encode())
-        digest.update(b"\0")
-    return cache_dir() / f"ik_{digest.hexdigest()[:24]}.so"
-
-
-def _compile(code: str, target: Path, compiler: list[str], extra_sources: list[Path], label: str) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
-        source = Path(tmp) / "mh_ik.c"
-        source.write_text(code)
-        partial = Path(tmp) / target.name
-        started = time.monotonic()
-        log.info("compiling the %s functions to C (once; cached at %s)...", label, target)
-        proc = subprocess.run(
-            [*compiler, *CFLAGS, "-o", str(partial), str(source), *(str(s) for s in extra_sources), "-lm"],
-            capture_output=True,
-            text=True,
-            check=False,
-        )
-        if proc.returncode != 0:
-            raise RuntimeError(f"{' '.join(compiler)} failed: {proc.stderr.strip()[-2000:]}")
-        os.replace(partial, target)  # atomic: a concurrent loader sees all or nothing
-        log.info("compiled in %.1f s", time.monotonic() - started)
-
-
 FunctionFactory = Callable[[], FunctionBuffers]
 
 
 def load_library(
-    functions: list[ca.Function], extra_sources: list[Path] = (), label: str = "IK"
+    functions: list[ca.Function], extra_sources: list[Path] = (), label: str = "IK", prefix: str = "ik"
 ) -> ctypes.CDLL | None:
     """The compiled (cached) library of ``functions`` plus ``extra_sources``, or None —
     with a ``CompilerFallbackWarning`` — when there is no working C compiler. ``label``
-    names the functions in the log and the warnings."""
-    compiler = find_compiler()
-    extra_sources = list(extra_sources)
-    if compiler is None:
-        reason = f"no C compiler found (CC={os.environ.get('CC', '')!r}; cc and gcc not on PATH)"
-    else:
-        code = _generate(functions)
-        target = _library_path(code, compiler, extra_sources)
-        try:
-            lib = _LOADED.get(target)
-            if lib is None:
-                if not target.exists():
-                    _compile(code, target, compiler, extra_sources, label)
-                try:
-                    lib = ctypes.CDLL(str(target))
-                except OSError as exc:  # a damaged cache entry: build it again, once
-                    log.warning("cached %s library %s does not load (%s); rebuilding it", label, target, exc)
-                    _compile(code, target, compiler, extra_sources, label)
-                    lib = ctypes.CDLL(str(target))
-                _LOADED[target] = lib
-            for fn in functions:
-                CompiledFunction(fn, lib)  # fail here, not in the loop, if a symbol is missing
-            return lib
-        except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as exc:
-            reason = f"compiling the {label} functions failed: {exc}"
+    names the functions in the log and the warnings; ``prefix`` the cached file."""
+    sources = [("mh_ik.c", _generate(functions)), *((src.name, src.read_text()) for src in extra_sources)]
+    try:
+        lib = native.build(sources, prefix, f"{label} functions")
+        for fn in functions:
+            CompiledFunction(fn, lib)  # fail here, not in the loop, if a symbol is missing
+        return lib
+    except (native.NoCompiler, AttributeError) as exc:
+        reason = str(exc)
     warnings.warn(
         f"{reason}; falling back to CasADi's evaluator (slower: expect ~10x the solve time)",
         CompilerFallbackWarning,

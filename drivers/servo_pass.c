@@ -1,0 +1,186 @@
+/* The CAN drivers' per-cycle numbers in one pass each (drivers/servo_pass.py loads this).
+ *
+ * Python receives and sends the frames (python-can); everything per servo between them is
+ * here, over the same numpy arrays the numpy path uses (ServoArrays, RobotDriver):
+ *
+ *   mh_servo_decode   this cycle's replies decoded, checked and taken (decode_fresh)
+ *   mh_servo_account  the end of a cycle: missing replies, silence, new faults (account)
+ *   mh_servo_sent     a command went to every servo of a block (note_sent)
+ *   mh_encode         the robot's commands: joint -> servo frame, finite check, MIT frames
+ *   mh_joint_state    the latest replies in joint terms
+ *
+ * The quantisation is the firmware's single-precision maths, operation by operation, as
+ * in mit_protocol.py (built with -ffp-contract=off: no fused multiply-add). The numpy
+ * path is the fallback without a compiler and the reference the tests hold this against.
+ */
+#include <math.h>
+#include <stdint.h>
+
+/* a contiguous block of n servos: pointers into one ServoArrays' arrays */
+typedef struct {
+    int64_t n;
+    const int64_t *id_nibble;
+    const double *p_low, *p_high;              /* believable positions, servo frame */
+    const uint8_t *known_state, *error_state;  /* [16] over the 4-bit state code */
+    const float *reply_lo, *reply_span;        /* (3, n): p, v, t */
+    const float *reply_steps;                  /* [3] */
+    const uint8_t *raw;                        /* (n, 8) the replies' bytes */
+    uint8_t *awaiting, *fresh, *late_taken, *expect_enabled, *faulted, *silent, *ever_replied;
+    double *position_rad, *velocity_rad_s, *torque_nm, *temperature_c;
+    int64_t *state, *unanswered, *missing;
+    double *unanswered_since_s;
+    int8_t *rejected;   /* out: 0, or why a reply was not believed (1 id, 2 state, 3 range) */
+    uint8_t *new_fault; /* out: servos that fault this cycle */
+} mh_servo_block;
+
+static uint64_t word_of(const uint8_t *frame) {
+    uint64_t word = 0;
+    for (int k = 0; k < 8; ++k) word = (word << 8) | frame[k];
+    return word;
+}
+
+static double dequantise(uint64_t code, float lo, float span, float steps) {
+    float scaled = (float)code * span; /* each step rounded to float32, as the firmware */
+    scaled = scaled / steps;
+    scaled = scaled + lo;
+    return (double)scaled;
+}
+
+/* Returns how many fresh replies were not believed (their `rejected` says why; they are
+ * no longer fresh). The first failing check names it: the id nibble, then the state code,
+ * then the position. */
+int64_t mh_servo_decode(const mh_servo_block *b) {
+    const int64_t n = b->n;
+    int64_t bad = 0;
+    for (int64_t i = 0; i < n; ++i) {
+        b->rejected[i] = 0;
+        if (!b->fresh[i]) continue;
+        const uint64_t word = word_of(b->raw + 8 * i);
+        const int64_t d0 = (int64_t)(word >> 56);
+        const int64_t state = d0 >> 4;
+        const double p = dequantise((word >> 40) & 0xFFFF, b->reply_lo[i], b->reply_span[i], b->reply_steps[0]);
+        int8_t why = 0;
+        if ((d0 & 0xF) != b->id_nibble[i]) why = 1;
+        else if (!b->known_state[state & 0xF]) why = 2;
+        else if (p < b->p_low[i] || p > b->p_high[i]) why = 3;
+        if (why) {
+            b->rejected[i] = why;
+            b->fresh[i] = 0;
+            ++bad;
+            continue;
+        }
+        b->position_rad[i] = p;
+        b->velocity_rad_s[i] = dequantise((word >> 28) & 0xFFF, b->reply_lo[n + i], b->reply_span[n + i], b->reply_steps[1]);
+        b->torque_nm[i] = dequantise((word >> 16) & 0xFFF, b->reply_lo[2 * n + i], b->reply_span[2 * n + i], b->reply_steps[2]);
+        b->state[i] = state;
+        b->temperature_c[i] = (double)((word >> 8) & 0xFF);
+        b->ever_replied[i] = 1;
+    }
+    return bad;
+}
+
+/* Unanswered commands counted missing; a fresh answer to this cycle's command clears the
+ * servo's unanswered count; silence by the policy (N commands unanswered over at least T);
+ * a fresh reply with an error code, or disabled while enabled is expected. Returns how many
+ * servos fault now (`new_fault`; each latches once: `faulted` is the caller's to set). */
+int64_t mh_servo_account(const mh_servo_block *b, double now_s, int64_t silent_commands, double silent_s) {
+    int64_t count = 0;
+    for (int64_t i = 0; i < b->n; ++i) {
+        b->missing[i] += b->awaiting[i];
+        b->awaiting[i] = 0;
+        const int fresh = b->fresh[i];
+        if (fresh && !b->late_taken[i]) b->unanswered[i] = 0;
+        const int silent = b->unanswered[i] >= silent_commands && now_s - b->unanswered_since_s[i] >= silent_s;
+        b->silent[i] = (uint8_t)silent;
+        const int error = fresh && b->error_state[b->state[i] & 0xF];
+        const int disabled = fresh && b->state[i] == 0 && b->expect_enabled[i];
+        const int fault = (silent || error || disabled) && !b->faulted[i];
+        b->new_fault[i] = (uint8_t)fault;
+        count += fault;
+    }
+    return count;
+}
+
+/* A command (or special frame) went to every servo of the block at now_s. */
+void mh_servo_sent(const mh_servo_block *b, double now_s) {
+    for (int64_t i = 0; i < b->n; ++i) {
+        if (++b->unanswered[i] == 1) b->unanswered_since_s[i] = now_s;
+        b->awaiting[i] = 1;
+    }
+}
+
+/* the robot's commands, every bus at once (RobotDriver) */
+typedef struct {
+    int64_t n;
+    const double *joint_rows;             /* (5, n) q, dq, kp, kd, tau_ff; joint frame and order */
+    const int64_t *order;                 /* servo row k is joint order[k] */
+    const double *row_frame, *row_offset; /* (5, n) joint -> servo factor; (n) the q offset */
+    const double *lo64, *hi64;            /* (5, n) the servos' ranges */
+    const float *lo32, *span32, *steps32; /* (5, n), (5, n), [5] */
+    const uint64_t *torque_moves;         /* [4096] off the special frames */
+    double *rows;                         /* out (5, n) servo frame, servo order */
+    uint8_t *frames, *adjusted;           /* out (n, 8), (n) */
+    int64_t not_finite;                   /* out: first field * n + row not finite, or -1 */
+    int64_t n_adjusted;                   /* out */
+} mh_commands;
+
+static const int SHIFTS[5] = {48, 36, 24, 12, 0};
+#define ALL_ONES_BUT_TORQUE ((UINT64_C(1) << 52) - 1)
+
+/* Returns 0 and the frames, or -1 with nothing encoded when a value is not finite. */
+int64_t mh_encode(mh_commands *c) {
+    const int64_t n = c->n;
+    c->not_finite = -1;
+    c->n_adjusted = 0;
+    for (int64_t f = 0; f < 5; ++f) {
+        for (int64_t k = 0; k < n; ++k) {
+            double v = c->joint_rows[f * n + c->order[k]] * c->row_frame[f * n + k];
+            if (f == 0) v = v + c->row_offset[k];
+            c->rows[f * n + k] = v;
+            if (!isfinite(v) && c->not_finite < 0) c->not_finite = f * n + k;
+        }
+    }
+    if (c->not_finite >= 0) return -1;
+    for (int64_t k = 0; k < n; ++k) {
+        uint64_t word = 0;
+        for (int64_t f = 0; f < 5; ++f) {
+            const int64_t at = f * n + k;
+            const double v = c->rows[at];
+            const double clamped = v < c->lo64[at] ? c->lo64[at] : (v > c->hi64[at] ? c->hi64[at] : v);
+            float x = (float)clamped;
+            x = x - c->lo32[at];
+            x = x * c->steps32[f];
+            x = x / c->span32[at];
+            word |= (uint64_t)x << SHIFTS[f];
+        }
+        c->adjusted[k] = 0;
+        if ((word >> 12) == ALL_ONES_BUT_TORQUE) {
+            const uint64_t torque = word & 0xFFF, moved = c->torque_moves[torque];
+            if (moved != torque) {
+                word = (word & ~UINT64_C(0xFFF)) | moved;
+                c->adjusted[k] = 1;
+                ++c->n_adjusted;
+            }
+        }
+        for (int b = 0; b < 8; ++b) c->frames[8 * k + b] = (uint8_t)(word >> (56 - 8 * b));
+    }
+    return 0;
+}
+
+/* the latest replies in joint terms (joint order) */
+typedef struct {
+    int64_t n;
+    const int64_t *row_of_joint;
+    const double *offset_rad, *direction;        /* joint order */
+    const double *position, *velocity, *torque;  /* servo order, servo frame */
+    double *q, *dq, *tau;                        /* out, joint order */
+} mh_joints;
+
+void mh_joint_state(const mh_joints *j) {
+    for (int64_t i = 0; i < j->n; ++i) {
+        const int64_t r = j->row_of_joint[i];
+        j->q[i] = (j->position[r] - j->offset_rad[i]) * j->direction[i];
+        j->dq[i] = j->velocity[r] * j->direction[i];
+        j->tau[i] = j->torque[r] * j->direction[i];
+    }
+}

@@ -1,0 +1,197 @@
+"""The compiled per-cycle pass of the CAN drivers (``servo_pass.c``), over numpy's buffers.
+
+Between python-can's receive and send, a cycle's work per servo — decoding and checking
+the replies, the accounting, the joint state, the encoding of the commands — was ~60 small
+numpy calls (~300 us a cycle on a slow machine, DESIGN §10); here it is one C call each,
+through a ctypes struct of pointers into the same arrays, built once. ``library()`` is
+None without a working C compiler (a ``CanPassFallbackWarning`` says so once); the numpy
+path in ``servo_bus``/``robot_driver`` then runs, the same maths — and it is the reference
+the tests hold this pass against, frame by frame and cycle by cycle.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import logging
+import warnings
+from importlib import resources
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from minihumanoid import native
+
+if TYPE_CHECKING:
+    from minihumanoid.drivers.servo_bus import BusPolicy, ServoArrays
+
+log = logging.getLogger("minihumanoid.can")
+REJECT_REASONS = ("id_mismatch", "state", "range")  # mh_servo_decode's codes 1, 2, 3
+
+
+class CanPassFallbackWarning(UserWarning):
+    """No C compiler: the CAN drivers' per-cycle pass runs in numpy (slower, same result)."""
+
+
+_P = ctypes.c_void_p
+
+
+class _ServoBlock(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012 (ctypes' own declaration)
+        ("n", ctypes.c_int64),
+        *((name, _P) for name in ("id_nibble", "p_low", "p_high", "known_state", "error_state")),
+        *((name, _P) for name in ("reply_lo", "reply_span", "reply_steps", "raw")),
+        *((name, _P) for name in ("awaiting", "fresh", "late_taken", "expect_enabled", "faulted")),
+        *((name, _P) for name in ("silent", "ever_replied")),
+        *((name, _P) for name in ("position_rad", "velocity_rad_s", "torque_nm", "temperature_c")),
+        *((name, _P) for name in ("state", "unanswered", "missing", "unanswered_since_s")),
+        ("rejected", _P),
+        ("new_fault", _P),
+    ]
+
+
+class _Commands(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012
+        ("n", ctypes.c_int64),
+        *((name, _P) for name in ("joint_rows", "order", "row_frame", "row_offset", "lo64", "hi64")),
+        *((name, _P) for name in ("lo32", "span32", "steps32", "torque_moves", "rows", "frames", "adjusted")),
+        ("not_finite", ctypes.c_int64),
+        ("n_adjusted", ctypes.c_int64),
+    ]
+
+
+class _Joints(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012
+        ("n", ctypes.c_int64),
+        *((name, _P) for name in ("row_of_joint", "offset_rad", "direction", "position", "velocity")),
+        *((name, _P) for name in ("torque", "q", "dq", "tau")),
+    ]
+
+
+def c_source() -> str:
+    return (resources.files("minihumanoid.drivers") / "servo_pass.c").read_text()
+
+
+@functools.cache
+def library() -> ctypes.CDLL | None:
+    """The compiled pass (built once per machine, cached), or None without a compiler."""
+    try:
+        lib = native.build([("servo_pass.c", c_source())], "can", "CAN drivers' per-cycle pass")
+    except native.NoCompiler as exc:
+        warnings.warn(f"{exc}; the CAN pass runs in numpy (slower)", CanPassFallbackWarning, stacklevel=2)
+        return None
+    lib.mh_servo_decode.argtypes = [_P]
+    lib.mh_servo_decode.restype = ctypes.c_int64
+    lib.mh_servo_account.argtypes = [_P, ctypes.c_double, ctypes.c_int64, ctypes.c_double]
+    lib.mh_servo_account.restype = ctypes.c_int64
+    lib.mh_servo_sent.argtypes = [_P, ctypes.c_double]
+    lib.mh_servo_sent.restype = None
+    lib.mh_encode.argtypes = [_P]
+    lib.mh_encode.restype = ctypes.c_int64
+    lib.mh_joint_state.argtypes = [_P]
+    lib.mh_joint_state.restype = None
+    return lib
+
+
+def _pointer(array: np.ndarray, dtype: type, shape: tuple[int, ...]) -> int:
+    """The address of ``array``, checked to be what the C side reads: contiguous, its
+    dtype, its shape (a mismatch is a programming error, caught when the pass is built)."""
+    if array.dtype != dtype or array.shape != shape or not array.flags.c_contiguous:
+        wanted = f"a contiguous {np.dtype(dtype)} {shape}"
+        raise TypeError(f"CAN pass: need {wanted}, got {array.dtype} {array.shape}")
+    return array.ctypes.data
+
+
+class ServoPass:
+    """The compiled decode, accounting and ``note_sent`` of one ``ServoArrays`` block."""
+
+    def __init__(
+        self, lib: ctypes.CDLL, servos: ServoArrays, known_state: np.ndarray, error_state: np.ndarray
+    ) -> None:
+        n = len(servos.actuators)
+        self.rejected = np.zeros(n, dtype=np.int8)
+        self.new_fault = np.zeros(n, dtype=bool)
+        table = servos.ranges._reply
+        # the float32 tables as the C side reads them (kept alive here)
+        self._keep = (
+            np.ascontiguousarray(table.lo32),
+            np.ascontiguousarray(table.span32),
+            np.ascontiguousarray(table.steps32.ravel()),
+            np.ascontiguousarray(known_state, dtype=bool),
+            np.ascontiguousarray(error_state, dtype=bool),
+            np.ascontiguousarray(servos.id_nibble, dtype=np.int64),
+        )
+        lo, span, steps, known, error, nibble = self._keep
+        s = self._struct = _ServoBlock(n=n)
+        s.id_nibble = _pointer(nibble, np.int64, (n,))
+        s.p_low, s.p_high = (_pointer(getattr(servos, k), np.float64, (n,)) for k in ("p_low", "p_high"))
+        s.known_state, s.error_state = _pointer(known, np.bool_, (16,)), _pointer(error, np.bool_, (16,))
+        s.reply_lo, s.reply_span = _pointer(lo, np.float32, (3, n)), _pointer(span, np.float32, (3, n))
+        s.reply_steps = _pointer(steps, np.float32, (3,))
+        s.raw = _pointer(servos.raw, np.uint8, (n, 8))
+        flags = ("awaiting", "fresh", "late_taken", "expect_enabled", "faulted", "silent", "ever_replied")
+        for name in flags:
+            setattr(s, name, _pointer(getattr(servos, name), np.bool_, (n,)))
+        for name in ("position_rad", "velocity_rad_s", "torque_nm", "temperature_c", "unanswered_since_s"):
+            setattr(s, name, _pointer(getattr(servos, name), np.float64, (n,)))
+        for name in ("state", "unanswered", "missing"):
+            setattr(s, name, _pointer(getattr(servos, name), np.int64, (n,)))
+        s.rejected = _pointer(self.rejected, np.int8, (n,))
+        s.new_fault = _pointer(self.new_fault, np.bool_, (n,))
+        address = ctypes.addressof(s)
+        self.decode = functools.partial(lib.mh_servo_decode, address)
+        self._account = functools.partial(lib.mh_servo_account, address)
+        self.sent = functools.partial(lib.mh_servo_sent, address)
+
+    def account(self, now_s: float, policy: BusPolicy) -> int:
+        """How many servos fault this cycle (their ``new_fault`` set)."""
+        return self._account(now_s, policy.silent_fault_commands, policy.silent_fault_s)
+
+    def rejections(self) -> list[tuple[int, str]]:
+        """The replies ``decode`` did not believe, (index, reason), by reason then index."""
+        return [
+            (int(i), reason)
+            for code, reason in enumerate(REJECT_REASONS, start=1)
+            for i in np.flatnonzero(self.rejected == code)
+        ]
+
+
+class CommandPass:
+    """The compiled encode of the whole robot's commands and its joint state (RobotDriver)."""
+
+    def __init__(self, lib: ctypes.CDLL, n: int, tables: dict[str, np.ndarray]) -> None:
+        """``tables``: the arrays the C side reads and writes, by its field names."""
+        self._keep = tables
+        c = self._commands = _Commands(n=n)
+        shapes = {"order": (n,), "row_offset": (n,), "adjusted": (n,), "frames": (n, 8)}
+        shapes |= {"steps32": (5,), "torque_moves": (4096,)}
+        for name, dtype in (
+            ("joint_rows", np.float64),
+            ("order", np.int64),
+            ("row_frame", np.float64),
+            ("row_offset", np.float64),
+            ("lo64", np.float64),
+            ("hi64", np.float64),
+            ("lo32", np.float32),
+            ("span32", np.float32),
+            ("steps32", np.float32),
+            ("torque_moves", np.uint64),
+            ("rows", np.float64),
+            ("frames", np.uint8),
+            ("adjusted", np.bool_),
+        ):
+            setattr(c, name, _pointer(tables[name], dtype, shapes.get(name, (5, n))))
+        j = self._joints = _Joints(n=n)
+        for name, dtype in (
+            ("row_of_joint", np.int64),
+            *((k, np.float64) for k in ("offset_rad", "direction", "position", "velocity", "torque")),
+            *((k, np.float64) for k in ("q", "dq", "tau")),
+        ):
+            setattr(j, name, _pointer(tables[name], dtype, (n,)))
+        self._encode = functools.partial(lib.mh_encode, ctypes.addressof(c))
+        self.joint_state = functools.partial(lib.mh_joint_state, ctypes.addressof(j))
+
+    def encode(self) -> tuple[int, int]:
+        """(first non-finite index field * n + row, or -1; how many were adjusted)."""
+        self._encode()
+        return self._commands.not_finite, self._commands.n_adjusted

@@ -1,0 +1,220 @@
+"""The compiled CAN pass (``drivers/servo_pass.c``) is the numpy path it replaced.
+
+The numpy path (``ServoArrays`` and ``RobotDriver`` built with ``compiled=False``) is the
+fallback without a compiler and the reference: on random replies (valid, from another
+servo, with unknown states, out of range, random bytes) and random servo states, the
+decode, the checks and the accounting must leave every array and return every rejection
+and fault exactly as numpy does; on random commands (beyond range, on the special frames,
+not finite) the frames sent must be the same bytes; and a whole-body walk over CAN must
+record the same thing either way, bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import can
+import numpy as np
+import pytest
+
+from minihumanoid.controllers.robot_model import default_robot_model
+from minihumanoid.drivers import servo_pass
+from minihumanoid.drivers.faults import FaultCode
+from minihumanoid.drivers.mit_protocol import STATE_NAMES, encode_replies
+from minihumanoid.drivers.robot_driver import RobotDriver
+from minihumanoid.drivers.servo_bus import _SHARED, BusPolicy, ServoArrays
+from minihumanoid.runtime.can_robot import robot_actuator_table
+from minihumanoid.runtime.lockstep import run_scenario
+from minihumanoid.runtime.telemetry.recording import read_recording
+from minihumanoid.sim.scenarios import BUILTIN
+
+TABLE = robot_actuator_table(default_robot_model())
+ACTUATORS = [a for name in TABLE.bus_names for a in TABLE.on_bus(name)]
+N = len(ACTUATORS)
+
+
+def test_the_pass_is_compiled_here() -> None:
+    assert servo_pass.library() is not None, "gcc is on every machine this project supports"
+    assert ServoArrays(ACTUATORS).compiled is not None
+    assert ServoArrays(ACTUATORS, compiled=False).compiled is None
+
+
+def _random_state(rng: np.random.Generator, arrays: ServoArrays) -> dict[str, np.ndarray]:
+    """Random per-servo state and replies: what any cycle could leave behind."""
+    state = {
+        name: rng.random(N) < p
+        for name, p in (
+            ("awaiting", 0.3),
+            ("fresh", 0.8),
+            ("late_taken", 0.2),
+            ("late_pending", 0.1),
+            ("expect_enabled", 0.7),
+            ("faulted", 0.1),
+            ("ever_replied", 0.5),
+            ("silent", 0.1),
+        )
+    }
+    state |= {
+        "unanswered": rng.integers(0, 6, N),
+        "unanswered_since_s": rng.uniform(0.0, 1.0, N),
+        "missing": rng.integers(0, 9, N),
+        "position_rad": rng.normal(size=N),
+        "velocity_rad_s": rng.normal(size=N),
+        "torque_nm": rng.normal(size=N),
+        "temperature_c": rng.uniform(20, 60, N),
+        "state": rng.integers(-1, 16, N),
+    }
+    for name in ("late", "duplicated", "malformed"):
+        state[name] = rng.integers(0, 3, N)
+    codes = sorted(STATE_NAMES)
+    states = rng.choice(codes, N, p=[0.1 if c in (0, 1) else 0.8 / (len(codes) - 2) for c in codes])
+    states = np.where(rng.random(N) < 0.5, 1, states)  # mostly enabled
+    states = np.where(rng.random(N) < 0.05, rng.choice([2, 3, 4, 7, 15], N), states)  # unknown codes
+    nibble = np.where(rng.random(N) < 0.05, rng.integers(0, 16, N), arrays.id_nibble)
+    span = arrays.p_high - arrays.p_low
+    p = arrays.p_low + span * rng.uniform(-0.2, 1.2, N)  # some outside the believable range
+    replies = encode_replies(
+        nibble, states, p, rng.normal(size=N), rng.normal(size=N), rng.uniform(0, 90, N), 30, arrays.ranges
+    )
+    replies[rng.random(N) < 0.05] = rng.integers(0, 256, (1, 8), dtype=np.uint8)  # garbage
+    state["raw"] = replies
+    return state
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    compiled, reference = ServoArrays(ACTUATORS), ServoArrays(ACTUATORS, compiled=False)
+    buses = [slice(0, 4), slice(4, 11), slice(11, N)]
+    seen_rejections, seen_faults, stalled = set(), set(), 0
+    for trial in range(150):
+        state = _random_state(rng, compiled)
+        if trial % 10 == 0:  # a bus whose every servo is silent: a stall, no servo's fault
+            state["unanswered"][buses[1]] = 5
+            state["fresh"][buses[1]] = False
+            stalled += 1
+        for arrays in (compiled, reference):
+            for name, value in state.items():
+                np.copyto(getattr(arrays, name), value)
+        rejected = [arrays.decode_fresh() for arrays in (compiled, reference)]
+        assert rejected[0] == rejected[1]
+        seen_rejections |= {reason for _, reason in rejected[0]}
+        policy = BusPolicy(
+            silent_fault_commands=int(rng.integers(1, 5)), silent_fault_s=rng.choice([0.0, 0.3])
+        )
+        now_s = float(rng.uniform(0.5, 1.5))
+        faults = [arrays.account(now_s, policy, buses) for arrays in (compiled, reference)]
+        assert faults[0] == faults[1]
+        seen_faults |= {code for _, code, _ in faults[0]}
+        for name in _SHARED:
+            np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name), err_msg=name)
+        for arrays in (compiled, reference):
+            arrays.note_sent(now_s)
+        for name in _SHARED:
+            np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name), err_msg=name)
+    # every branch was taken
+    assert seen_rejections == {"id_mismatch", "state", "range"}
+    assert seen_faults == {FaultCode.SERVO_SILENT, FaultCode.SERVO_ERROR, FaultCode.SERVO_DISABLED}
+    assert stalled
+
+
+def test_a_bus_s_block_and_the_robot_wide_block_share_one_state() -> None:
+    robot = ServoArrays(ACTUATORS)
+    block = robot.block(4, ACTUATORS[4:11])
+    assert block.compiled is not None
+    block.note_sent(0.25)
+    assert robot.awaiting[4:11].all() and not robot.awaiting[:4].any() and not robot.awaiting[11:].any()
+    assert (robot.unanswered[4:11] == 1).all() and (robot.unanswered_since_s[4:11] == 0.25).all()
+
+
+def _drivers(tag: str) -> tuple[list[RobotDriver], list[list[tuple[bytes, int]]]]:
+    """A compiled and a numpy driver on their own virtual buses, each send recorded."""
+    drivers, sent = [], []
+    for compiled in (True, False):
+        buses = {
+            name: can.Bus(interface="virtual", channel=f"pass-{tag}-{compiled}-{name}")
+            for name in TABLE.bus_names
+        }
+        driver = RobotDriver(TABLE, buses, compiled=compiled)
+        log: list[tuple[bytes, int]] = []
+        for bus in driver.buses:
+            original = bus.send_frames
+            bus.send_frames = lambda frames, adjusted=0, _o=original, _log=log: (
+                _log.append((frames.tobytes(), adjusted)),
+                _o(frames, adjusted),
+            )
+        drivers.append(driver)
+        sent.append(log)
+    return drivers, sent
+
+
+def test_the_encoded_commands_are_numpy_s_byte_for_byte() -> None:
+    rng = np.random.default_rng(7)
+    drivers, sent = _drivers("encode")
+    limits = np.array([ACTUATORS[TABLE.joint_indices(b)[0]].ranges.t_max_nm for b in TABLE.bus_names])
+    adjusted = errors = 0
+    try:
+        for trial in range(400):
+            q = rng.normal(scale=1.5, size=N)  # some beyond the servos' range
+            dq = rng.normal(scale=20.0, size=N)
+            kp = rng.uniform(-5, 600, N)
+            kd = rng.uniform(-1, 30, N)
+            tau = rng.normal(scale=limits.max(), size=N)
+            if trial % 4 == 0:  # at the top of every range: the special frames' neighbourhood
+                q, dq, kp, kd = 1e3, 1e3, 1e4, 1e4
+                tau = np.array([a.ranges.t_max_nm for a in TABLE.actuators]) * rng.uniform(0.99, 1.01, N)
+            if trial % 7 == 0:
+                field = [q, dq, kp, kd, tau][trial % 5]
+                if np.ndim(field):
+                    field[rng.integers(N)] = rng.choice([np.nan, np.inf, -np.inf])
+            outcome = []
+            for driver, log in zip(drivers, sent, strict=True):
+                log.clear()
+                try:
+                    driver.send_targets(q, dq, kp, kd, tau)
+                    outcome.append(list(log))
+                except ValueError as exc:
+                    outcome.append(str(exc))
+                    assert not log  # nothing sent on any bus
+            assert outcome[0] == outcome[1]
+            errors += isinstance(outcome[0], str)
+            adjusted += sum(a for _, a in outcome[0]) if isinstance(outcome[0], list) else 0
+    finally:
+        for driver in drivers:
+            for bus in driver.buses:
+                bus.bus.shutdown()
+    assert errors and adjusted  # both rare branches taken
+
+
+def test_the_joint_state_is_numpy_s() -> None:
+    rng = np.random.default_rng(3)
+    drivers, _ = _drivers("joints")
+    try:
+        for _ in range(20):
+            values = rng.normal(size=(3, N))
+            for driver in drivers:
+                for name, row in zip(("position_rad", "velocity_rad_s", "torque_nm"), values, strict=True):
+                    getattr(driver.servos, name)[:] = row
+            states = [driver.joint_state() for driver in drivers]
+            for a, b in zip(*states, strict=True):
+                np.testing.assert_array_equal(a, b)
+            first = states[0][0]
+            drivers[0].joint_state()
+            assert first is not drivers[0].joint_state()[0]  # the caller's to keep
+    finally:
+        for driver in drivers:
+            for bus in driver.buses:
+                bus.bus.shutdown()
+
+
+def test_a_whole_body_walk_records_the_same_either_way(tmp_path, monkeypatch) -> None:
+    scenario = replace(BUILTIN["fig10"], duration_s=2.0)
+    compiled = run_scenario(scenario, tmp_path / "compiled.mcap")
+    with monkeypatch.context() as patch:
+        patch.setattr(servo_pass, "library", lambda: None)
+        reference = run_scenario(scenario, tmp_path / "numpy.mcap")
+    assert compiled.fault is None and reference.fault is None
+    recordings = [read_recording(tmp_path / f"{name}.mcap") for name in ("compiled", "numpy")]
+    for topic in ("joints", "com", "feet", "command", "can", "sim"):
+        assert recordings[0].raw[topic] == recordings[1].raw[topic], topic
+    assert len(recordings[0].raw["joints"]) == compiled.cycles == 501
