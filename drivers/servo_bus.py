@@ -190,6 +190,12 @@ class ServoArrays:
         np.copyto(self.unanswered_since_s, now_s, where=self.unanswered == 1)
         self.awaiting[:] = True
 
+    def all_silent(self) -> bool:
+        """Every servo of the block silent at the last accounting (a stall); False if empty."""
+        if self.compiled is not None:
+            return bool(self.compiled.all_silent())
+        return len(self.actuators) > 0 and bool(self.silent.all())
+
     def block(self, start: int, actuators: Sequence[Actuator]) -> ServoArrays:
         """The servos ``start .. start + len(actuators)``, sharing this block's arrays."""
         return ServoArrays(actuators, self, start, compiled=self.compiled is not None)
@@ -487,7 +493,7 @@ class ServoBus:
         """Every servo silent at once: a stall, started when the oldest unanswered command
         was sent; a fault once it lasts ``stall_fault_s``. Returns whether the bus is stalled."""
         servos = self.servos
-        if len(self.actuators) and servos.silent.all():
+        if servos.all_silent():
             if self.stall is None:
                 self.stall = Stall(self.name, float(servos.unanswered_since_s.min()))
             length_s = now_s - self.stall.started_s

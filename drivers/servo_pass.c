@@ -6,8 +6,10 @@
  *   mh_servo_decode   this cycle's replies decoded, checked and taken (decode_fresh)
  *   mh_servo_account  the end of a cycle: missing replies, silence, new faults (account)
  *   mh_servo_sent     a command went to every servo of a block (note_sent)
+ *   mh_servo_all_silent  every servo of a block silent: a stall
  *   mh_encode         the robot's commands: joint -> servo frame, finite check, MIT frames
  *   mh_joint_state    the latest replies in joint terms
+ *   mh_encode_replies, mh_decode_commands   the emulated servos' side of both
  *
  * The quantisation is the firmware's single-precision maths, operation by operation, as
  * in mit_protocol.py (built with -ffp-contract=off: no fused multiply-add). The numpy
@@ -101,6 +103,13 @@ int64_t mh_servo_account(const mh_servo_block *b, double now_s, int64_t silent_c
     return count;
 }
 
+/* Whether every servo of the block is silent (a stall); false for an empty block. */
+int64_t mh_servo_all_silent(const mh_servo_block *b) {
+    for (int64_t i = 0; i < b->n; ++i)
+        if (!b->silent[i]) return 0;
+    return b->n > 0;
+}
+
 /* A command (or special frame) went to every servo of the block at now_s. */
 void mh_servo_sent(const mh_servo_block *b, double now_s) {
     for (int64_t i = 0; i < b->n; ++i) {
@@ -182,5 +191,68 @@ void mh_joint_state(const mh_joints *j) {
         j->q[i] = (j->position[r] - j->offset_rad[i]) * j->direction[i];
         j->dq[i] = j->velocity[r] * j->direction[i];
         j->tau[i] = j->torque[r] * j->direction[i];
+    }
+}
+
+/* ---- the emulated servos' side (sim/servo_emulator.py): replies out, commands in ---- */
+
+/* n servos' replies, Damiao layout (encode_replies). Returns 0, or -1 with nothing
+ * written when a value is not finite or a state code is outside 0..15 (the caller then
+ * lets the numpy encoder name it). */
+typedef struct {
+    int64_t n;
+    const int64_t *nibble, *state;          /* (n) */
+    const double *values;                   /* (5, n): p, v, t, T_mos, T_rotor */
+    const double *lo64, *hi64;              /* (3, n) */
+    const float *lo32, *span32, *steps32;   /* (3, n), (3, n), [3] */
+    uint8_t *frames;                        /* out (n, 8) */
+} mh_replies;
+
+int64_t mh_encode_replies(const mh_replies *r) {
+    const int64_t n = r->n;
+    for (int64_t k = 0; k < 5 * n; ++k)
+        if (!isfinite(r->values[k])) return -1;
+    for (int64_t i = 0; i < n; ++i)
+        if (r->state[i] < 0 || r->state[i] > 0xF) return -1;
+    static const int shifts[3] = {40, 28, 16};
+    for (int64_t i = 0; i < n; ++i) {
+        uint64_t word = (uint64_t)((r->state[i] << 4) | (r->nibble[i] & 0xF)) << 56;
+        for (int f = 0; f < 3; ++f) {
+            const int64_t at = f * n + i;
+            const double v = r->values[at];
+            const double clamped = v < r->lo64[at] ? r->lo64[at] : (v > r->hi64[at] ? r->hi64[at] : v);
+            float x = (float)clamped;
+            x = x - r->lo32[at];
+            x = x * r->steps32[f];
+            x = x / r->span32[at];
+            word |= (uint64_t)x << shifts[f];
+        }
+        for (int f = 3; f < 5; ++f) { /* temperatures: rounded half to even, 0..255 degC */
+            double t = nearbyint(r->values[f * n + i]);
+            t = t < 0.0 ? 0.0 : (t > 255.0 ? 255.0 : t);
+            word |= (uint64_t)t << (f == 3 ? 8 : 0);
+        }
+        for (int b = 0; b < 8; ++b) r->frames[8 * i + b] = (uint8_t)(word >> (56 - 8 * b));
+    }
+    return 0;
+}
+
+/* What n servos make of command frames (decode_command_fields): (5, n) p, v, kp, kd, t. */
+typedef struct {
+    int64_t n;
+    const uint8_t *raw;                    /* (n, 8) */
+    const float *lo32, *span32, *steps32;  /* (5, n), (5, n), [5] */
+    double *values;                        /* out (5, n) */
+} mh_command_fields;
+
+void mh_decode_commands(const mh_command_fields *c) {
+    static const int shifts[5] = {48, 36, 24, 12, 0};
+    static const uint64_t masks[5] = {0xFFFF, 0xFFF, 0xFFF, 0xFFF, 0xFFF};
+    for (int64_t i = 0; i < c->n; ++i) {
+        const uint64_t word = word_of(c->raw + 8 * i);
+        for (int f = 0; f < 5; ++f) {
+            const int64_t at = f * c->n + i;
+            c->values[at] = dequantise((word >> shifts[f]) & masks[f], c->lo32[at], c->span32[at], c->steps32[f]);
+        }
     }
 }

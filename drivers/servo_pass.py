@@ -23,6 +23,7 @@ import numpy as np
 from minihumanoid import native
 
 if TYPE_CHECKING:
+    from minihumanoid.drivers.mit_protocol import RangeArrays
     from minihumanoid.drivers.servo_bus import BusPolicy, ServoArrays
 
 log = logging.getLogger("minihumanoid.can")
@@ -68,6 +69,21 @@ class _Joints(ctypes.Structure):
     ]
 
 
+class _Replies(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012
+        ("n", ctypes.c_int64),
+        *((name, _P) for name in ("nibble", "state", "values", "lo64", "hi64", "lo32", "span32", "steps32")),
+        ("frames", _P),
+    ]
+
+
+class _CommandFields(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012
+        ("n", ctypes.c_int64),
+        *((name, _P) for name in ("raw", "lo32", "span32", "steps32", "values")),
+    ]
+
+
 def c_source() -> str:
     return (resources.files("minihumanoid.drivers") / "servo_pass.c").read_text()
 
@@ -86,10 +102,16 @@ def library() -> ctypes.CDLL | None:
     lib.mh_servo_account.restype = ctypes.c_int64
     lib.mh_servo_sent.argtypes = [_P, ctypes.c_double]
     lib.mh_servo_sent.restype = None
+    lib.mh_servo_all_silent.argtypes = [_P]
+    lib.mh_servo_all_silent.restype = ctypes.c_int64
     lib.mh_encode.argtypes = [_P]
     lib.mh_encode.restype = ctypes.c_int64
     lib.mh_joint_state.argtypes = [_P]
     lib.mh_joint_state.restype = None
+    lib.mh_encode_replies.argtypes = [_P]
+    lib.mh_encode_replies.restype = ctypes.c_int64
+    lib.mh_decode_commands.argtypes = [_P]
+    lib.mh_decode_commands.restype = None
     return lib
 
 
@@ -142,6 +164,7 @@ class ServoPass:
         self.decode = functools.partial(lib.mh_servo_decode, address)
         self._account = functools.partial(lib.mh_servo_account, address)
         self.sent = functools.partial(lib.mh_servo_sent, address)
+        self.all_silent = functools.partial(lib.mh_servo_all_silent, address)
 
     def account(self, now_s: float, policy: BusPolicy) -> int:
         """How many servos fault this cycle (their ``new_fault`` set)."""
@@ -195,3 +218,42 @@ class CommandPass:
         """(first non-finite index field * n + row, or -1; how many were adjusted)."""
         self._encode()
         return self._commands.not_finite, self._commands.n_adjusted
+
+
+class EmulatorPass:
+    """The emulated servos' side, compiled: their replies encoded (``encode_replies``) and
+    the commands they received decoded (``decode_command_fields``), all n at once."""
+
+    def __init__(self, lib: ctypes.CDLL, ranges: RangeArrays) -> None:
+        n = ranges.n
+        self.nibble = np.zeros(n, dtype=np.int64)
+        self.state = np.zeros(n, dtype=np.int64)
+        self.reply_values = np.zeros((5, n))  # p, v, t, T_mos, T_rotor
+        self.reply_frames = np.zeros((n, 8), dtype=np.uint8)
+        self.command_frames = np.zeros((n, 8), dtype=np.uint8)
+        self.command_values = np.zeros((5, n))  # p, v, kp, kd, t
+        reply, command = ranges._reply, ranges._cmd
+        self._keep = [
+            np.ascontiguousarray(a)
+            for a in (reply.lo64, reply.hi64, reply.lo32, reply.span32, reply.steps32.ravel())
+        ] + [np.ascontiguousarray(a) for a in (command.lo32, command.span32, command.steps32.ravel())]
+        lo64, hi64, lo32, span32, steps32, c_lo32, c_span32, c_steps32 = self._keep
+        r = self._replies = _Replies(n=n)
+        r.nibble, r.state = _pointer(self.nibble, np.int64, (n,)), _pointer(self.state, np.int64, (n,))
+        r.values = _pointer(self.reply_values, np.float64, (5, n))
+        r.lo64, r.hi64 = _pointer(lo64, np.float64, (3, n)), _pointer(hi64, np.float64, (3, n))
+        r.lo32, r.span32 = _pointer(lo32, np.float32, (3, n)), _pointer(span32, np.float32, (3, n))
+        r.steps32 = _pointer(steps32, np.float32, (3,))
+        r.frames = _pointer(self.reply_frames, np.uint8, (n, 8))
+        c = self._commands = _CommandFields(n=n)
+        c.raw = _pointer(self.command_frames, np.uint8, (n, 8))
+        c.lo32, c.span32 = _pointer(c_lo32, np.float32, (5, n)), _pointer(c_span32, np.float32, (5, n))
+        c.steps32 = _pointer(c_steps32, np.float32, (5,))
+        c.values = _pointer(self.command_values, np.float64, (5, n))
+        self._encode = functools.partial(lib.mh_encode_replies, ctypes.addressof(r))
+        self.decode_commands = functools.partial(lib.mh_decode_commands, ctypes.addressof(c))
+
+    def encode_replies(self) -> bool:
+        """``reply_frames`` from ``nibble``, ``state`` and ``reply_values``; False, with
+        nothing written, when a value is not finite or a state is not a 4-bit code."""
+        return self._encode() == 0

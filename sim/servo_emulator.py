@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
+from minihumanoid.drivers import servo_pass
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.echo_filter import drop_own_frames
 from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT, ImuSample, encode_imu
@@ -93,7 +94,14 @@ class EmulatedRobot:
         self._servo_nibble = np.array([a.servo_id & 0xF for a in actuators])
         self._bus_of = [a.bus for a in actuators]
         self.ranges = RangeArrays.from_ranges([a.ranges for a in actuators])
-        self._command_rows = np.zeros((len(actuators), 8), dtype=np.uint8)
+        lib = servo_pass.library()
+        # the compiled encode and decode (None: numpy's, the same maths)
+        self._pass = servo_pass.EmulatorPass(lib, self.ranges) if lib is not None else None
+        if self._pass is not None:
+            self._pass.nibble[:] = self._servo_nibble
+        self._command_rows = (
+            self._pass.command_frames if self._pass else np.zeros((len(actuators), 8), dtype=np.uint8)
+        )
         self.direction = np.array([a.direction for a in actuators], dtype=float)
         self.offset_rad = np.array([a.offset_rad for a in actuators])
         self.torque_limit_nm = np.array([a.torque_limit_nm for a in actuators])
@@ -205,7 +213,11 @@ class EmulatedRobot:
                     self.last_command_s[joint] = now
                 answered.append(joint)
         if commanded:
-            values = np.array(decode_command_fields(self._command_rows, self.ranges))
+            if self._pass is not None:
+                self._pass.decode_commands()
+                values = self._pass.command_values
+            else:
+                values = np.array(decode_command_fields(self._command_rows, self.ranges))
             joints = np.array(commanded)  # (a servo commanded twice in one step takes the last)
             self._pending.append((now + self.emulation.command_latency_s, joints, values[:, joints]))
         if answered:
@@ -243,11 +255,20 @@ class EmulatedRobot:
     def _reply(self, joints: np.ndarray, theta: np.ndarray, omega: np.ndarray) -> None:
         # encoding every servo's reply is one numpy pass; only those addressed are sent
         state = np.where(self.forced_state >= 0, self.forced_state, self.state)
-        temperature = np.full(state.size, self.emulation.temperature_c)
-        frames = encode_replies(
-            self._servo_nibble, state, theta, omega, self.torque_nm, temperature, temperature, self.ranges
-        )
-        data = frames.tobytes()
+        temperature = self.emulation.temperature_c
+        fast = self._pass
+        if fast is not None:
+            np.copyto(fast.state, state)
+            for row, values in zip(fast.reply_values[:3], (theta, omega, self.torque_nm), strict=True):
+                np.copyto(row, values)
+            fast.reply_values[3:] = temperature
+        if fast is not None and fast.encode_replies():
+            data = fast.reply_frames.tobytes()
+        else:  # numpy's (no compiler), which also names a value it cannot encode
+            frames = encode_replies(
+                self._servo_nibble, state, theta, omega, self.torque_nm, temperature, temperature, self.ranges
+            )
+            data = frames.tobytes()
         for joint in joints.tolist():
             message = self._reply_messages[joint]  # python-can encodes it within send: reusable
             message.data = data[8 * joint : 8 * joint + 8]  # bytes: the virtual bus copies them cheaply

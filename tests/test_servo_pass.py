@@ -20,7 +20,7 @@ import pytest
 from minihumanoid.controllers.robot_model import default_robot_model
 from minihumanoid.drivers import servo_pass
 from minihumanoid.drivers.faults import FaultCode
-from minihumanoid.drivers.mit_protocol import STATE_NAMES, encode_replies
+from minihumanoid.drivers.mit_protocol import STATE_NAMES, decode_command_fields, encode_replies
 from minihumanoid.drivers.robot_driver import RobotDriver
 from minihumanoid.drivers.servo_bus import _SHARED, BusPolicy, ServoArrays
 from minihumanoid.runtime.can_robot import robot_actuator_table
@@ -86,13 +86,13 @@ def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
     rng = np.random.default_rng(seed)
     compiled, reference = ServoArrays(ACTUATORS), ServoArrays(ACTUATORS, compiled=False)
     buses = [slice(0, 4), slice(4, 11), slice(11, N)]
+    blocks = [[a.block(r.start, ACTUATORS[r]) for r in buses] for a in (compiled, reference)]
     seen_rejections, seen_faults, stalled = set(), set(), 0
     for trial in range(150):
         state = _random_state(rng, compiled)
         if trial % 10 == 0:  # a bus whose every servo is silent: a stall, no servo's fault
             state["unanswered"][buses[1]] = 5
             state["fresh"][buses[1]] = False
-            stalled += 1
         for arrays in (compiled, reference):
             for name, value in state.items():
                 np.copyto(getattr(arrays, name), value)
@@ -106,6 +106,9 @@ def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
         faults = [arrays.account(now_s, policy, buses) for arrays in (compiled, reference)]
         assert faults[0] == faults[1]
         seen_faults |= {code for _, code, _ in faults[0]}
+        stalls = [[block.all_silent() for block in row] for row in blocks]
+        assert stalls[0] == stalls[1]
+        stalled += stalls[0][1]
         for name in _SHARED:
             np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name), err_msg=name)
         for arrays in (compiled, reference):
@@ -218,3 +221,32 @@ def test_a_whole_body_walk_records_the_same_either_way(tmp_path, monkeypatch) ->
     for topic in ("joints", "com", "feet", "command", "can", "sim"):
         assert recordings[0].raw[topic] == recordings[1].raw[topic], topic
     assert len(recordings[0].raw["joints"]) == compiled.cycles == 501
+
+
+def test_the_emulated_servos_encode_and_decode_as_numpy_does() -> None:
+    rng = np.random.default_rng(11)
+    ranges = ServoArrays(ACTUATORS).ranges
+    fast = servo_pass.EmulatorPass(servo_pass.library(), ranges)
+    for trial in range(300):
+        nibble = rng.integers(0, 64, N)
+        state = rng.integers(0, 16, N)
+        scale = np.array([[r.p_max_rad, r.v_max_rad_s, r.t_max_nm] for r in (ranges[i] for i in range(N))]).T
+        values = np.vstack([rng.normal(scale=1.2 * scale), rng.normal(40, 200, (2, N))])  # beyond the ranges
+        if trial % 9 == 0:
+            values[rng.integers(5), rng.integers(N)] = rng.choice([np.nan, np.inf])
+        fast.nibble[:], fast.state[:], fast.reply_values[:] = nibble, state, values
+        if trial % 9 == 0:
+            assert not fast.encode_replies()
+            with pytest.raises(ValueError, match="not finite"):
+                encode_replies(nibble, state, *values, ranges)
+            continue
+        assert fast.encode_replies()
+        np.testing.assert_array_equal(fast.reply_frames, encode_replies(nibble, state, *values, ranges))
+        fast.command_frames[:] = rng.integers(0, 256, (N, 8), dtype=np.uint8)
+        fast.decode_commands()
+        np.testing.assert_array_equal(
+            fast.command_values, np.array(decode_command_fields(fast.command_frames, ranges))
+        )
+    fast.state[0] = 16  # not a 4-bit code: refused, as numpy refuses it
+    fast.reply_values[:] = 0.0
+    assert not fast.encode_replies()
