@@ -19,7 +19,7 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [safety]     fall_tilt_rad, silent_fault_commands, silent_fault_ms, stall_fault_ms,
                  imu_silent_fault_cycles, imu_silent_fault_ms
     [commands]   source, scenario, max_rate_hz, max_per_cycle, vx/vy/yaw_rate limits, d_z range
-    [telemetry]  listen, connect, key_prefix, queue_size
+    [telemetry]  listen, connect, key_prefix, queue_size, allow_insecure_network
 
 ``udp_multicast`` buses send to the network: they are refused unless the process is in a
 network namespace whose only interface is loopback (``minihumanoid demo`` makes one), or the
@@ -72,6 +72,26 @@ def _endpoint_rule(values: list[str]) -> str | None:
         if not re.fullmatch(r"(tcp|udp|tls|quic)/[^\s]+:\d{1,5}", value):
             return f"{value!r} is not a Zenoh endpoint like 'tcp/127.0.0.1:7447'"
     return None
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """The host of a Zenoh endpoint 'proto/host:port' (brackets of an IPv6 address off)."""
+    host = endpoint.split("/", 1)[1].rsplit(":", 1)[0]
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.split("%", 1)[0]).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve to any interface
+
+
+def _insecure_listeners(listen: list[str]) -> list[str]:
+    """The endpoints that accept connections from beyond this machine without TLS."""
+    return [e for e in listen if not e.startswith(("tls/", "quic/")) and not _is_loopback(_endpoint_host(e))]
 
 
 def _zero_or_at_least(low: float) -> Callable[[float], str | None]:
@@ -153,6 +173,8 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "connect": Field("list[str]", [], check=_endpoint_rule),
         "key_prefix": Field("str", "minihumanoid", check=_name_rule),
         "queue_size": Field("int", 4096, 16, 1_000_000),
+        # listening beyond loopback without TLS lets anyone on the network command the robot
+        "allow_insecure_network": Field("bool", False),
     },
 }
 
@@ -338,6 +360,13 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
         raise ConfigError(f"commands.d_z_range_m: lower {low} must be below upper {high}")
     if values["commands"]["source"] == "scenario" and not values["commands"]["scenario"]:
         raise ConfigError("commands.scenario: missing (commands.source is 'scenario')")
+    insecure = _insecure_listeners(values["telemetry"]["listen"])
+    if insecure and not values["telemetry"]["allow_insecure_network"]:
+        raise ConfigError(
+            f"telemetry.listen: {', '.join(insecure)} accepts commands from the network without TLS "
+            "(anyone who reaches it can walk the robot); listen on tcp/127.0.0.1, use tls/ endpoints, "
+            "or set telemetry.allow_insecure_network = true"
+        )
     ports: dict[int, str] = {}
     for name, settings in buses.items():
         if settings["interface"] == "udp_multicast":

@@ -32,9 +32,11 @@ def virtual_config(channel_prefix: str) -> str:
 def check_config(tmp_path: Path, text: str, capsys) -> tuple[int, str]:
     path = tmp_path / "c.toml"
     path.write_text(text)
-    with pytest.raises(SystemExit) as exc:
-        main(["check-config", str(path)])
-    return exc.value.code, capsys.readouterr().err
+    try:
+        code = main(["check-config", str(path)])
+    except SystemExit as exc:
+        code = exc.code
+    return code, capsys.readouterr().err
 
 
 def test_shipped_configs_validate() -> None:
@@ -99,6 +101,16 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ("fall_tilt_rad = 0.5", "fall_tilt_rad = nan", r"safety.fall_tilt_rad: nan is outside"),
     ("sched_fifo = true", "sched_fifo = 1", r"realtime.sched_fifo: expected true or false, got 1"),
     ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', r"telemetry.listen: 'localhost' is not"),
+    (
+        'listen = ["tcp/127.0.0.1:7447"]',
+        'listen = ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"]',
+        r"telemetry.listen: tcp/0.0.0.0:7448 accepts commands from the network without TLS",
+    ),
+    (
+        'listen = ["tcp/127.0.0.1:7447"]',
+        'listen = ["udp/[fe80::1]:7447"]',
+        r"telemetry.listen: udp/\[fe80::1\]:7447 accepts .*allow_insecure_network = true",
+    ),
     ('source = "zenoh"', 'source = "scenario"', r"commands.scenario: missing"),
     ("[buses.arms]", "[buses.spare]", r"buses.arms: missing; joints left_shoulder_pitch"),
     ('channel = "can2"', 'channel = "can2"\nbitrat = 1', r"buses.arms.bitrat: not a setting of .*socketcan"),
@@ -114,6 +126,28 @@ def test_bad_configs_exit_2_naming_the_key(tmp_path, capsys, old, new, message) 
     assert code == 2
     assert re.search(message, err), err
     assert err.count("\n") == 1  # one line
+
+
+@pytest.mark.parametrize(
+    "listen",
+    [
+        '["tcp/127.0.0.2:7447"]',
+        '["tcp/localhost:7447"]',
+        '["tcp/[::1]:7447"]',
+        '["tls/0.0.0.0:7447"]',
+        '["quic/192.0.2.1:7447"]',
+    ],
+)
+def test_loopback_and_tls_listeners_are_accepted(tmp_path, capsys, listen: str) -> None:
+    text = ROBOT_TOML.replace('listen = ["tcp/127.0.0.1:7447"]', f"listen = {listen}", 1)
+    assert check_config(tmp_path, text, capsys)[0] == 0
+
+
+def test_a_network_listener_needs_its_explicit_allowance(tmp_path, capsys) -> None:
+    text = ROBOT_TOML.replace('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["tcp/0.0.0.0:7447"]', 1)
+    assert check_config(tmp_path, text, capsys)[0] == 2
+    allowed = text.replace("[telemetry]", "[telemetry]\nallow_insecure_network = true", 1)
+    assert check_config(tmp_path, allowed, capsys)[0] == 0
 
 
 def test_an_extra_bus_is_refused(tmp_path, capsys) -> None:
