@@ -18,6 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint (default tcp/127.0.0.1:7447)"
     )
+    p.add_argument(
+        "--zenoh-config", metavar="FILE", help="a Zenoh configuration file under the session: TLS, mTLS"
+    )
     p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name")
     p.add_argument("--prefix", type=robot_name, default="minihumanoid", help="key prefix")
     p.add_argument(
@@ -57,11 +60,20 @@ def run(args: argparse.Namespace) -> int:
     import zenoh
 
     from minihumanoid.runtime.telemetry.types import CommandReply
-    from minihumanoid.runtime.zenoh_link import command_key, liveliness_key, open_session, telemetry_key
+    from minihumanoid.runtime.zenoh_link import (
+        command_key,
+        liveliness_key,
+        open_session,
+        telemetry_key,
+        zenoh_config_problem,
+    )
 
     prog = "minihumanoid cmd"
     connect = args.connect or ["tcp/127.0.0.1:7447"]
-    session = open_session((), connect)
+    if args.zenoh_config and (problem := zenoh_config_problem(args.zenoh_config)) is not None:
+        sys.stderr.write(f"{prog}: error: --zenoh-config {problem}\n")
+        return 2
+    session = open_session((), connect, args.zenoh_config)
     try:
         # the reply subscription first: declared before the liveliness query on the same link,
         # it is known to the daemon by the time the query is answered

@@ -26,6 +26,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--robot", type=robot_name, help="robot name (default: the config's, else minihumanoid)")
     p.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        help="a Zenoh configuration file under the session: TLS, mTLS (default: the config's)",
+    )
+    p.add_argument(
         "--split-size", type=positive_float, metavar="MB", help="start a new file after MB megabytes"
     )
     p.add_argument(
@@ -39,6 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.recorder import Recorder, RecorderOptions
     from minihumanoid.runtime.telemetry.salvage import salvage
+    from minihumanoid.runtime.zenoh_link import zenoh_config_problem
 
     if args.salvage:
         if not Path(args.salvage).is_file():
@@ -60,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
             config.text,
         )
         options.connect = tuple(telemetry["listen"])  # where the daemon listens
+        options.zenoh_config = telemetry["zenoh_config"]
         # every CPU, the loop's too, ahead of ordinary processes: the loop is SCHED_FIFO (an
         # ordinary process never delays it), and off its CPU the recorder shares what the
         # simulated robot leaves with everything else — starved there beside a CPU-bound
@@ -69,6 +76,11 @@ def run(args: argparse.Namespace) -> int:
         options.robot = args.robot
     if args.connect:
         options.connect = tuple(args.connect)
+    if args.zenoh_config:
+        options.zenoh_config = args.zenoh_config
+    if options.zenoh_config and (problem := zenoh_config_problem(options.zenoh_config)) is not None:
+        sys.stderr.write(f"minihumanoid record: error: --zenoh-config {problem}\n")
+        return 2
     options.split_size_bytes = None if args.split_size is None else int(args.split_size * 1e6)
     options.split_duration_s = args.split_duration
     stop = []

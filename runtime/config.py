@@ -19,7 +19,7 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [safety]     fall_tilt_rad, silent_fault_commands, silent_fault_ms, stall_fault_ms,
                  imu_silent_fault_cycles, imu_silent_fault_ms
     [commands]   source, scenario, max_rate_hz, max_per_cycle, vx/vy/yaw_rate limits, d_z range
-    [telemetry]  listen, connect, key_prefix, queue_size, allow_insecure_network
+    [telemetry]  listen, connect, key_prefix, queue_size, allow_insecure_network, zenoh_config
 
 ``udp_multicast`` buses send to the network: they are refused unless the process is in a
 network namespace whose only interface is loopback (``minihumanoid demo`` makes one), or the
@@ -92,6 +92,25 @@ def _is_loopback(host: str) -> bool:
 def _insecure_listeners(listen: list[str]) -> list[str]:
     """The endpoints that accept connections from beyond this machine without TLS."""
     return [e for e in listen if not e.startswith(("tls/", "quic/")) and not _is_loopback(_endpoint_host(e))]
+
+
+def _check_zenoh_config(telemetry: dict[str, Any]) -> None:
+    """The Zenoh file loads (Zenoh's own parser), and a tls/ endpoint has one to use."""
+    from minihumanoid.runtime.zenoh_link import ZenohConfigError, load_zenoh_config
+
+    path = telemetry["zenoh_config"]
+    if path:
+        try:
+            load_zenoh_config(path)
+        except ZenohConfigError as exc:
+            raise ConfigError(f"telemetry.zenoh_config: {exc}") from None
+    endpoints = [*telemetry["listen"], *telemetry["connect"]]
+    tls = [e for e in endpoints if e.startswith(("tls/", "quic/"))]
+    if tls and not path:
+        raise ConfigError(
+            f"telemetry.zenoh_config: missing; {tls[0]} needs the certificates a Zenoh configuration "
+            "file names (transport/link/tls, docs/daemon.md)"
+        )
 
 
 def _zero_or_at_least(low: float) -> Callable[[float], str | None]:
@@ -175,6 +194,8 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "queue_size": Field("int", 4096, 16, 1_000_000),
         # listening beyond loopback without TLS lets anyone on the network command the robot
         "allow_insecure_network": Field("bool", False),
+        # a Zenoh configuration file (Zenoh's JSON5) under every session: TLS, mTLS, access control
+        "zenoh_config": Field("str", ""),
     },
 }
 
@@ -360,6 +381,7 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
         raise ConfigError(f"commands.d_z_range_m: lower {low} must be below upper {high}")
     if values["commands"]["source"] == "scenario" and not values["commands"]["scenario"]:
         raise ConfigError("commands.scenario: missing (commands.source is 'scenario')")
+    _check_zenoh_config(values["telemetry"])
     insecure = _insecure_listeners(values["telemetry"]["listen"])
     if insecure and not values["telemetry"]["allow_insecure_network"]:
         raise ConfigError(

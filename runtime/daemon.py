@@ -264,7 +264,9 @@ class Daemon:
         # the affinity, so the GIL the loop waits for is never held by a thread another CPU's
         # real-time process keeps off its CPU; SCHED_FIFO last, for the loop thread alone
         pinned = apply_realtime(False, rt["priority"], rt["lock_memory"], rt["cpu_affinity"])
-        self.session = open_session(telemetry["listen"], telemetry["connect"])
+        self.session = open_session(
+            telemetry["listen"], telemetry["connect"], telemetry["zenoh_config"] or None
+        )
         self.publisher = TelemetryPublisher(self.session, prefix, name, list(TOPICS), telemetry["queue_size"])
         self._token = self.session.liveliness().declare_token(liveliness_key(prefix, name))
         if config["commands"]["source"] == "zenoh":

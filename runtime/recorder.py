@@ -53,6 +53,7 @@ class RecorderOptions:
     robot: str = "minihumanoid"
     key_prefix: str = "minihumanoid"
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    zenoh_config: str = ""  # a Zenoh configuration file under the session (TLS, mTLS)
     split_size_bytes: int | None = None
     split_duration_s: float | None = None
     config_text: str = ""
@@ -164,7 +165,7 @@ class Recorder:
         o = self.options
         o.out_dir.mkdir(parents=True, exist_ok=True)
         self.salvage_unfinished()
-        session = open_session((), o.connect)
+        session = open_session((), o.connect, o.zenoh_config or None)
         # samples wait in Zenoh's own channel, pulled by this thread: no Python callback on
         # Zenoh's threads (a callback that needs the GIL while this thread undeclares the
         # subscriber deadlocks: eclipse-zenoh/zenoh-python#434)

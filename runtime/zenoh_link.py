@@ -22,6 +22,7 @@ import struct
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -30,9 +31,37 @@ log = logging.getLogger(__name__)
 ATTACHMENT = struct.Struct("<qq")  # (sequence per topic, log time ns)
 
 
-def session_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
-    """A peer configuration with scouting off and only the given endpoints."""
-    config = zenoh.Config()
+class ZenohConfigError(ValueError):
+    """A Zenoh configuration file that cannot be read or that Zenoh refuses (one line)."""
+
+
+def load_zenoh_config(path: str | Path) -> zenoh.Config:
+    """A Zenoh configuration file (Zenoh's own JSON5 format), parsed by Zenoh."""
+    if not Path(path).is_file():
+        raise ZenohConfigError(f"{path}: no such file")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh raises its own ZError with a multi-line message
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ZenohConfigError(f"{path}: Zenoh refuses it: {first}") from None
+
+
+def zenoh_config_problem(path: str | Path) -> str | None:
+    """What is wrong with a Zenoh configuration file, one line, or None."""
+    try:
+        load_zenoh_config(path)
+    except ZenohConfigError as exc:
+        return str(exc)
+    return None
+
+
+def session_config(
+    listen: Sequence[str] = (), connect: Sequence[str] = (), zenoh_config: str | Path | None = None
+) -> zenoh.Config:
+    """A peer configuration with scouting off and only the given endpoints, on top of
+    ``zenoh_config`` (a Zenoh configuration file: its TLS, mTLS and access control hold;
+    its mode, scouting and endpoints are replaced by these)."""
+    config = load_zenoh_config(zenoh_config) if zenoh_config else zenoh.Config()
     config.insert_json5("mode", '"peer"')
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
@@ -48,8 +77,10 @@ def session_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> z
     return config
 
 
-def open_session(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Session:
-    return zenoh.open(session_config(listen, connect))
+def open_session(
+    listen: Sequence[str] = (), connect: Sequence[str] = (), zenoh_config: str | Path | None = None
+) -> zenoh.Session:
+    return zenoh.open(session_config(listen, connect, zenoh_config))
 
 
 def telemetry_key(prefix: str, robot: str, topic: str) -> str:

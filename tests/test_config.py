@@ -140,6 +140,9 @@ def test_bad_configs_exit_2_naming_the_key(tmp_path, capsys, old, new, message) 
 )
 def test_loopback_and_tls_listeners_are_accepted(tmp_path, capsys, listen: str) -> None:
     text = ROBOT_TOML.replace('listen = ["tcp/127.0.0.1:7447"]', f"listen = {listen}", 1)
+    if "tls/" in listen or "quic/" in listen:  # needs the file with its certificates
+        (tmp_path / "zenoh.json5").write_text("{}")
+        text = text.replace("[telemetry]", f'[telemetry]\nzenoh_config = "{tmp_path / "zenoh.json5"}"', 1)
     assert check_config(tmp_path, text, capsys)[0] == 0
 
 
