@@ -25,6 +25,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="RUN.mcap",
         help="the recording whose IK targets the walk case replays (default: fig6, recorded first)",
     )
+    p.add_argument(
+        "--placo-venv",
+        metavar="DIR",
+        help="where placo runs when it cannot beside our Pinocchio (made once; default <venv>/bench-placo)",
+    )
+    p.add_argument("--no-placo-venv", action="store_true", help="do not make or use an environment for placo")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(handler=run_ik)
     loop = bench_sub.add_parser(
@@ -69,7 +75,12 @@ def run_ik(args: argparse.Namespace) -> int:
                 f"minihumanoid bench ik: error: --walk {args.walk}: no walk in it (no feet topic)\n"
             )
             return 2
-    report = run_benchmark(args.ticks, args.repeat, progress=sys.stderr.isatty(), walk=walk)
+    from minihumanoid.runtime.bench.placo_venv import default_venv
+
+    placo_venv = None if args.no_placo_venv else Path(args.placo_venv) if args.placo_venv else default_venv()
+    report = run_benchmark(
+        args.ticks, args.repeat, progress=sys.stderr.isatty(), walk=walk, placo_venv=placo_venv
+    )
     print(json.dumps(report, indent=2) if args.json else format_table(report))
     return 0
 

@@ -85,8 +85,12 @@ def test_bench_ik_json_has_every_case_and_library() -> None:
     walk = report["cases"]["walk"]["minihumanoid"]
     assert walk["iterations"]["max"] >= walk["iterations"]["p99"] >= 1  # it does iterate
     assert walk["ticks_sole_error_over_1um"] <= 3 and walk["worst_sole_error_m"] < 1e-3, walk
+    # placo cannot load beside our Pinocchio: it ran in its own environment (made once)
+    assert "placo" not in report["skipped"] and "bench-placo" in report["versions"]["placo_environment"]
     for case, libraries in report["cases"].items():
-        assert {"minihumanoid", "pink"} <= set(libraries), (case, report["skipped"])
+        assert {"minihumanoid", "pink", "placo"} <= set(libraries), (case, report["skipped"])
+        # placo held its hard sole tasks (its errors measured here, with our Pinocchio)
+        assert libraries["placo"]["worst_sole_error_m"] < 1e-3, (case, libraries["placo"])
         for name, figures in libraries.items():
             for key in ("median_us", "p99_us", "worst_sole_error_m", "final_com_error_m"):
                 assert np.isfinite(figures[key]) and figures[key] >= 0.0, (case, name, key)
@@ -98,9 +102,11 @@ def test_bench_ik_json_has_every_case_and_library() -> None:
 
 def test_bench_ik_replays_the_walk_of_a_given_recording(run_recorded) -> None:
     _, _, path = run_recorded("fig7-sideward")
-    proc = run_main("bench", "ik", "--ticks", "100", "--repeat", "1", "--walk", str(path), "--json")
+    args = ("--ticks", "100", "--repeat", "1", "--walk", str(path), "--no-placo-venv", "--json")
+    proc = run_main("bench", "ik", *args)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout)
+    assert "placo" in report["skipped"]  # not beside us, and not in an environment of its own
     assert "fig7-sideward" in report["case_descriptions"]["walk"]
     walk = report["cases"]["walk"]["minihumanoid"]
     assert walk["ticks_sole_error_over_1um"] <= 2, walk  # sideward steps, the soles held

@@ -281,64 +281,52 @@ class PlacoAdapter(_TargetsAdapter):
         damping: float | None = None,
         velocity_limits: bool = True,
     ) -> None:
-        import placo
+        from minihumanoid.runtime.bench.placo_ik import PlacoIk
 
         self._robot = robot
-        self._placo_robot = placo.RobotWrapper(str(robot.urdf_path), placo.Flags.ignore_collisions)
-        if self._placo_robot.state.q.shape[0] != robot.nq:
-            raise ValueError(f"placo's model has nq = {self._placo_robot.state.q.shape[0]}, not {robot.nq}")
-        # placo's configuration has the same free-flyer layout (Pinocchio's); map the joints by name
-        self._q_index = np.arange(robot.nq)
-        for i, name in enumerate(robot.joint_names):
-            self._q_index[7 + i] = self._placo_robot.get_joint_offset(name)
-        self._placo_robot.update_kinematics()
-        solver = placo.KinematicsSolver(self._placo_robot)
-        self._solver = solver
-        eye = np.eye(4)
-        self._left = solver.add_frame_task(SOLE_FRAMES[0], eye)
-        self._left.configure(SOLE_FRAMES[0], "hard", 1.0, 1.0)
-        self._right = solver.add_frame_task(SOLE_FRAMES[1], eye)
-        self._right.configure(SOLE_FRAMES[1], "hard", 1.0, 1.0)
-        self._torso = solver.add_orientation_task(TORSO_FRAME, np.eye(3))
-        self._torso.configure("torso_orientation", "soft", TORSO_ORIENTATION_COST**2)
-        self._arms = solver.add_joints_task()
-        self._arms.set_joints(dict.fromkeys(arm_joint_names(), 0.0))
-        self._arms.configure("arm_posture", "soft", ARM_POSTURE_COST**2)
-        self._com = solver.add_com_task(np.zeros(3))
-        self._com.configure("com", "soft", COM_COST**2)
-        if damping is not None:
-            solver.add_regularization_task(float(damping))
-        solver.enable_joint_limits(True)
-        solver.enable_velocity_limits(velocity_limits)
+        settings = placo_settings(damping, velocity_limits)
+        self._ik = PlacoIk(str(robot.urdf_path), list(robot.joint_names), **settings)
         self.reset(robot.neutral_q())
 
     def reset(self, q0: np.ndarray) -> None:
         """Set the configuration to ``q0`` and the targets to hold it."""
         q0 = _check_q(self._robot, q0)
-        q = np.empty(self._robot.nq)
-        q[self._q_index] = q0
-        self._placo_robot.state.q = q
-        self._placo_robot.state.qd = np.zeros(self._robot.nv)
-        self._placo_robot.update_kinematics()
+        self._ik.set_configuration(q0)
         self._targets = _Targets(self._robot, q0)
         self._apply(self._targets)
 
     def _apply(self, targets: _Targets) -> None:
-        self._left.T_world_frame = _homogeneous(targets.left_sole)
-        self._right.T_world_frame = _homogeneous(targets.right_sole)
-        self._torso.R_world_frame = targets.torso_rotation
-        self._com.target_world = targets.com
-        self._arms.set_joints(targets.arm_posture)
+        self._ik.apply(
+            _homogeneous(targets.left_sole),
+            _homogeneous(targets.right_sole),
+            targets.torso_rotation,
+            targets.com,
+            targets.arm_posture,
+        )
 
     def tick(self, dt: float) -> None:
         """One solve and the integration of the configuration by ``dt``."""
-        self._solver.dt = dt
-        self._placo_robot.update_kinematics()
-        self._solver.solve(True)
+        self._ik.tick(dt)
 
     def configuration(self) -> np.ndarray:
         """The current configuration, in the Pinocchio layout."""
-        return np.array(self._placo_robot.state.q, dtype=float)[self._q_index]
+        return self._ik.configuration()
+
+
+def placo_settings(damping: float | None = None, velocity_limits: bool = True) -> dict[str, Any]:
+    """``PlacoIk``'s settings for the benchmark's tasks (placo weighs squared residuals)."""
+    return {
+        "frames": {"left_sole": SOLE_FRAMES[0], "right_sole": SOLE_FRAMES[1], "torso": TORSO_FRAME},
+        "weights": {"torso": TORSO_ORIENTATION_COST**2, "arms": ARM_POSTURE_COST**2, "com": COM_COST**2},
+        "arm_joints": list(arm_joint_names()),
+        "damping": damping,
+        "velocity_limits": velocity_limits,
+    }
+
+
+def hold_targets(robot: RobotModel, q: np.ndarray) -> _Targets:
+    """The targets that hold ``q`` (what ``reset`` sets)."""
+    return _Targets(robot, _check_q(robot, q))
 
 
 def mujoco_model_from_urdf(robot: RobotModel) -> Any:

@@ -7,6 +7,10 @@ with ``loop_ik_options``). Only
 ``tick()`` is timed; errors are measured afterwards with Pinocchio on each library's
 configuration, the same way for all. The garbage collector is off while timing, for all.
 
+placo, which cannot load beside our Pinocchio, runs in an environment of its own
+(``placo_venv``: made once under ``<sys.prefix>/bench-placo``) on the same URDF, start and
+targets; its errors are measured here like everyone's.
+
 The ``walk`` case replays the IK targets of a recorded walk (fig6 at the limit, recorded
 first, or ``--walk RUN.mcap``) at its 250 Hz, ours with the loop's acceleration limit: the
 benchmark then times what the loop asks of the IK.
@@ -92,40 +96,54 @@ def _adapters(robot: RobotModel) -> tuple[list, dict[str, str]]:
 
 def run_case(adapter, robot: RobotModel, case: IkCase, q0: np.ndarray, ticks: int) -> dict:  # noqa: ANN001
     """Run one case on one library; returns its figures."""
-    model = robot.pin_model
-    data = model.createData()
-    left_id, right_id = robot.frame_ids["left_sole"], robot.frame_ids["right_sole"]
     eye = np.eye(3)
     arms = {name: 0.0 for name in arm_joint_names()}
     adapter.reset(q0)
+    targets = [case.targets(k * case.tick_s) for k in range(ticks)]
     times_ns = np.empty(ticks)
-    sole_error = np.empty(ticks)
-    com_error = np.empty(ticks)
-    iterations = np.zeros(ticks, dtype=int)
-    tick_s = case.tick_s
+    configurations = np.empty((ticks, robot.nq))
+    iterations = np.zeros(ticks, dtype=int) if adapter.name == OURS else None
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        for k in range(ticks):
-            targets = case.targets(k * tick_s)
-            left = (targets.left_sole_m, _yaw_rotation(targets.left_yaw_rad))
-            right = (targets.right_sole_m, _yaw_rotation(targets.right_yaw_rad))
-            adapter.set_targets(left, right, targets.com_m, eye, arms)
+        for k, target in enumerate(targets):
+            left = (target.left_sole_m, yaw_rotation(target.left_yaw_rad))
+            right = (target.right_sole_m, yaw_rotation(target.right_yaw_rad))
+            adapter.set_targets(left, right, target.com_m, eye, arms)
             started = time.perf_counter_ns()
-            adapter.tick(tick_s)
+            adapter.tick(case.tick_s)
             times_ns[k] = time.perf_counter_ns() - started
-            if adapter.name == OURS:
+            if iterations is not None:
                 iterations[k] = adapter.last.iterations
-            q = adapter.configuration()
-            pin.framesForwardKinematics(model, data, q)
-            sole_error[k] = max(
-                np.linalg.norm(data.oMf[left_id].translation - targets.left_sole_m),
-                np.linalg.norm(data.oMf[right_id].translation - targets.right_sole_m),
-            )
-            com_error[k] = np.linalg.norm(pin.centerOfMass(model, data, q, False) - targets.com_m)
+            configurations[k] = adapter.configuration()
     finally:
         if gc_was_enabled:
             gc.enable()
+    return case_figures(robot, targets, times_ns, configurations, iterations)
+
+
+def case_figures(
+    robot: RobotModel,
+    targets: list,
+    times_ns: np.ndarray,
+    configurations: np.ndarray,
+    iterations: np.ndarray | None = None,
+) -> dict:
+    """A library's figures on a case from its tick times and configurations: the errors
+    measured with our Pinocchio, the same way for every library."""
+    model = robot.pin_model
+    data = model.createData()
+    left_id, right_id = robot.frame_ids["left_sole"], robot.frame_ids["right_sole"]
+    ticks = len(targets)
+    sole_error = np.empty(ticks)
+    com_error = np.empty(ticks)
+    for k, (target, q) in enumerate(zip(targets, configurations, strict=True)):
+        pin.framesForwardKinematics(model, data, q)
+        sole_error[k] = max(
+            np.linalg.norm(data.oMf[left_id].translation - target.left_sole_m),
+            np.linalg.norm(data.oMf[right_id].translation - target.right_sole_m),
+        )
+        com_error[k] = np.linalg.norm(pin.centerOfMass(model, data, q, False) - target.com_m)
     settled = (np.abs(com_error - com_error[-1]) < CONVERGED_M) & (sole_error < CONVERGED_M)
     unsettled = np.flatnonzero(~settled)
     if unsettled.size == 0:
@@ -144,7 +162,7 @@ def run_case(adapter, robot: RobotModel, case: IkCase, q0: np.ndarray, ticks: in
         "final_com_error_m": float(com_error[-1]),
         "ticks_sole_error_over_1um": int((sole_error > SOLE_EXACT_M).sum()),
     }
-    if adapter.name == OURS:  # iterations a tick: what bounds the time (a solve's budget)
+    if iterations is not None:  # iterations a tick: what bounds the time (a solve's budget)
         figures["iterations"] = {
             "mean": float(iterations.mean()),
             "p99": float(np.percentile(iterations, 99)),
@@ -153,7 +171,7 @@ def run_case(adapter, robot: RobotModel, case: IkCase, q0: np.ndarray, ticks: in
     return figures
 
 
-def _yaw_rotation(yaw_rad: float) -> np.ndarray:
+def yaw_rotation(yaw_rad: float) -> np.ndarray:
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -171,15 +189,33 @@ def recorded_walk(seconds: float, workdir: Path) -> Path:
     return path
 
 
-def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False, walk=None) -> dict:  # noqa: ANN001
+def run_benchmark(
+    ticks: int = 2000,
+    repeat: int = 3,
+    progress: bool = False,
+    walk=None,  # noqa: ANN001
+    placo_venv: Path | None = None,
+) -> dict:
     """Every case on every available library, ``repeat`` times; for each library and case
     the run with the lowest median is kept (shared machines are noisy: the fastest run is
     the least disturbed one, for every library alike). ``walk``: the recording whose
     targets the ``walk`` case replays (default: fig6 recorded first, as long as the ticks).
-    Returns what ``--json`` prints."""
+    ``placo_venv``: where placo runs when it cannot beside us (made if missing; None: not
+    at all). Returns what ``--json`` prints."""
     robot = default_robot_model()
     low_m, high_m = com_height_range_m(robot)
     adapters, skipped = _adapters(robot)
+    placo_python = None
+    versions = _versions([a.name for a in adapters])
+    if "placo" in skipped and placo_venv is not None:
+        from minihumanoid.runtime.bench import placo_venv as venv
+
+        try:
+            placo_python, versions["placo"] = venv.ensure_venv(placo_venv, progress)
+            reason = skipped.pop("placo")
+            versions["placo_environment"] = f"{placo_venv} (beside us: {reason})"
+        except venv.PlacoVenvError as exc:
+            skipped["placo"] += f"; in its own environment: {exc}"
     q0 = nominal_stance_q(WholeBodyIk(robot))
     cases = ik_cases(robot, high_m, low_m)
     if walk is None:  # a Recording
@@ -207,6 +243,15 @@ def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False, wa
                 sys.stderr.flush()
             runs = [run_case(adapter, robot, case, q0, ticks) for _ in range(repeat)]
             results[case.name][adapter.name] = min(runs, key=lambda r: r["median_us"])
+        if placo_python is not None:
+            from minihumanoid.runtime.bench import placo_venv as venv
+
+            if progress:
+                sys.stderr.write(f"\r  {case.name:<12} {'placo':<13}")
+                sys.stderr.flush()
+            targets, times_ns, configurations = venv.run_case(placo_python, robot, case, q0, ticks, repeat)
+            runs = [case_figures(robot, targets, t, q) for t, q in zip(times_ns, configurations, strict=True)]
+            results[case.name]["placo"] = min(runs, key=lambda r: r["median_us"])
         ours = results[case.name][OURS]["median_us"]
         for figures in results[case.name].values():
             figures["time_ratio_to_ours"] = figures["median_us"] / ours
@@ -221,7 +266,7 @@ def run_benchmark(ticks: int = 2000, repeat: int = 3, progress: bool = False, wa
         "case_descriptions": {c.name: c.description for c in cases},
         "com_height_range_m": [low_m, high_m],
         "skipped": skipped,
-        "versions": _versions([a.name for a in adapters]),
+        "versions": versions,
     }
 
 
