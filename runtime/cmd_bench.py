@@ -52,6 +52,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--robot", choices=("servos", "pybullet"), default="servos", help="the robot side (default servos)"
     )
     loop.add_argument(
+        "--flood",
+        action="store_true",
+        help="each run twice: quiet, then with another process flooding the command keys",
+    )
+    loop.add_argument(
         "--baseline",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -92,6 +97,7 @@ def run_loop(args: argparse.Namespace) -> int:
 
     from minihumanoid.runtime.bench.loop_bench import (
         format_baseline,
+        format_flood,
         format_table,
         run_loop_bench,
         run_machine_baseline,
@@ -111,12 +117,17 @@ def run_loop(args: argparse.Namespace) -> int:
                     baselines.append(run_machine_baseline(rate, args.seconds, fifo))
                 if sys.stderr.isatty():
                     sys.stderr.write(f"bench loop: {what}\n")
-                results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot))
+                for flood in (False, True) if args.flood else (False,):
+                    if flood and sys.stderr.isatty():
+                        sys.stderr.write(f"bench loop: {what}, a local process flooding the command keys\n")
+                    results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot, flood))
     if args.json:
         report = {"runs": [r.as_dict() for r in results], "machine": [b.as_dict() for b in baselines]}
         print(json.dumps(report, indent=2))
     else:
         print(format_table(results))
+        if args.flood:
+            print(format_flood(results))
         if baselines:
             print(format_baseline(baselines))
     return 0

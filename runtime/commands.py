@@ -73,7 +73,7 @@ class RejectReason(StrEnum):
     OUT_OF_RANGE = "out_of_range"  # not finite, beyond float range, or outside the limits
     BAD_MODE = "bad_mode"
     TOO_FAST = "too_fast"  # over commands.max_rate_hz for its key
-    OVER_BUDGET = "over_budget"  # the cycle's command budget was spent: dropped unparsed
+    SCENARIO_PLAYS = "scenario_plays"  # commands.source = scenario: only a stop is taken
 
 
 class CommandRejected(ValueError):
@@ -136,6 +136,17 @@ def _shown(value: object, limit: int = 40) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+# built once (json.loads with a keyword builds a decoder a call); NaN and Infinity become
+# floats so that the range check names them, rather than "not JSON"
+_JSON = json.JSONDecoder(parse_constant=float)
+
+
+def oversize_message(key: str, size: int) -> str:
+    """Why a payload of ``size`` bytes is refused unparsed."""
+    name = key if key in COMMAND_KEYS else _shown(key)
+    return f"{name}: payload of {size} bytes is over the {MAX_PAYLOAD_BYTES}-byte cap"
+
+
 def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpdate:
     """Validate one command; raises CommandRejected with the reason."""
     if key not in COMMAND_KEYS:
@@ -144,12 +155,14 @@ def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpd
             RejectReason.UNKNOWN_COMMAND,
         )
     if len(payload) > MAX_PAYLOAD_BYTES:
-        size = len(payload)
+        raise CommandRejected(oversize_message(key, len(payload)), RejectReason.TOO_LARGE)
+    if payload.count(b"{") > 1 or b"[" in payload:  # (C scans: no parse of a nested flood)
         raise CommandRejected(
-            f"{key}: payload of {size} bytes is over the {MAX_PAYLOAD_BYTES}-byte cap", RejectReason.TOO_LARGE
+            f"{key}: a command is one flat JSON object (nested or with a list: not parsed)",
+            RejectReason.NOT_AN_OBJECT,
         )
     try:
-        data = json.loads(payload, parse_constant=lambda name: float(name))  # NaN reaches the check
+        data = _JSON.decode(payload.decode("utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise CommandRejected(f"{key}: payload is not JSON ({exc})", RejectReason.NOT_JSON) from None
     except RecursionError:

@@ -18,7 +18,8 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [lifecycle]  answer_timeout_s, ramp_s, stand_up_s, d_z_m
     [safety]     fall_tilt_rad, silent_fault_commands, silent_fault_ms, stall_fault_ms,
                  imu_silent_fault_cycles, imu_silent_fault_ms
-    [commands]   source, scenario, max_rate_hz, max_per_cycle, vx/vy/yaw_rate limits, d_z range
+    [commands]   source, scenario, max_rate_hz, max_per_cycle, drain_budget_us, vx/vy/yaw_rate
+                 limits, d_z range
     [telemetry]  listen, connect, key_prefix, queue_size, allow_insecure_network, zenoh_config
 
 ``udp_multicast`` buses send to the network: they are refused unless the process is in a
@@ -181,7 +182,8 @@ SECTIONS: dict[str, dict[str, Field]] = {
         "source": Field("str", "zenoh", choices=("zenoh", "scenario")),
         "scenario": Field("str", ""),  # built-in name or TOML file, when source = scenario
         "max_rate_hz": Field("float", 50.0, 0.1, 10_000.0),  # per command key
-        "max_per_cycle": Field("int", 8, 1, 64),  # parsed a cycle (mode always); the rest dropped
+        "max_per_cycle": Field("int", 8, 1, 64),  # taken a cycle (mode always); the rest wait
+        "drain_budget_us": Field("float", 150.0, 10.0, 10_000.0),  # and within this long
         "vx_max_m_s": Field("float", 0.3, 0.0, 1.0),
         "vy_max_m_s": Field("float", 0.2, 0.0, 1.0),
         "yaw_rate_max_rad_s": Field("float", 1.0, 0.0, 5.0),

@@ -45,11 +45,13 @@ from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.commands import (
+    MAX_PAYLOAD_BYTES,
     CommandLimits,
     CommandRejected,
     RateLimiter,
     RejectionTally,
     RejectReason,
+    oversize_message,
     parse_command,
 )
 from minihumanoid.runtime.config import DaemonConfig
@@ -73,7 +75,8 @@ log = logging.getLogger("minihumanoid.daemon")
 DAEMON_PHASES = ("commands", *PHASES, "publish")
 GIL_SWITCH_INTERVAL_S = 2e-4
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
-COMMAND_CHANNEL_CAPACITY = 64  # commands between two cycles, at most (more wait in Zenoh)
+COMMAND_CHANNEL_CAPACITY = 64  # commands waiting for the loop, at most (more wait in Zenoh)
+MODE_CHANNEL_CAPACITY = 4  # mode commands waiting: every one taken each cycle
 TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 
 
@@ -140,8 +143,10 @@ class Daemon:
         self.loads = bus_loads(self.table, config.rate_hz, config.buses)
         self.limits = CommandLimits.from_config(config["commands"])
         self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
+        self._scenario_plays = config["commands"]["source"] == "scenario"  # only a stop is taken
         self.rejections = RejectionTally(1.0)
         self._command_budget = config["commands"]["max_per_cycle"]  # read once: the drain runs every cycle
+        self._drain_budget_ns = int(config["commands"]["drain_budget_us"] * 1e3)
         self._last_rejection = ""
         self.stop_reason: str | None = None  # set by a signal or a stop command
         self.enabled = False
@@ -158,7 +163,7 @@ class Daemon:
         self.session = None
         self.publisher: TelemetryPublisher | None = None
         self._token = None
-        self._subscriber = None
+        self._subscriber = self._mode_subscriber = None
         self.realtime_status = None
 
     # ---- plumbing -----------------------------------------------------------------------
@@ -176,34 +181,52 @@ class Daemon:
             self.publisher.offer(TOPIC_OF[type(message)], self._encoder.encode(message), time.time_ns())
 
     def _drain_commands(self) -> None:
-        """The commands that arrived since the last cycle (never waits). At most
-        ``commands.max_per_cycle`` are parsed; the rest are dropped unparsed and counted —
-        but a ``mode`` command is always parsed, so a stop is honoured on the cycle it
-        arrives whatever floods the other keys. The channel holds COMMAND_CHANNEL_CAPACITY
-        (Zenoh holds back the rest), so a cycle's drain is bounded either way."""
+        """The commands that arrived since the last cycle (never waits), bounded: every
+        ``mode`` command queued (its own channel, at most MODE_CHANNEL_CAPACITY: a stop is
+        honoured on the cycle it arrives whatever floods the other keys), then at most
+        ``commands.max_per_cycle`` of the others, within ``commands.drain_budget_us``. What
+        is left waits in Zenoh's channel for the next cycles (COMMAND_CHANNEL_CAPACITY;
+        beyond it Zenoh holds the sender back), so a flood costs the loop at most its budget."""
         if self._subscriber is None:
             return
-        budget = self._command_budget
-        parsed, replied = 0, False
-        while (sample := self._subscriber.try_recv()) is not None:
+        replied = False
+        for _ in range(MODE_CHANNEL_CAPACITY):
+            sample = self._mode_subscriber.try_recv()
+            if sample is None:
+                break
+            replied |= self._take(sample, "mode")
+        deadline_ns = time.perf_counter_ns() + self._drain_budget_ns
+        for _ in range(self._command_budget):
+            if time.perf_counter_ns() > deadline_ns:
+                break
+            sample = self._subscriber.try_recv()
+            if sample is None:
+                break
             key = str(sample.key_expr).rsplit("/", 1)[-1]
-            request = sample.attachment
-            if parsed < budget or key == "mode":
-                parsed += 1
-                accepted = self.apply_command(key, sample.payload.to_bytes())
-                reason = "" if accepted else self._last_rejection
-            else:
-                accepted, reason = False, f"{key}: over this cycle's budget of {budget} commands; dropped"
-                self._rejected(RejectReason.OVER_BUDGET, reason)
-            if request is not None:  # it asks for an answer (minihumanoid cmd does)
-                request_id = request.to_bytes()[:64].decode("utf-8", "replace")
-                self.publish(CommandReply(self.t_s(), key[:32], request_id, accepted, reason))
-                replied = True
+            if key != "mode":  # (mode commands are taken from their own channel, above)
+                replied |= self._take(sample, key)
         if replied and self.publisher is not None:
             self.publisher.flush()  # answered now, in the lifecycle too (rare: a person typing)
         summary = self.rejections.summary(self.t_s()) if self.rejections.counts else None
         if summary is not None:
             self.event("warning", "command_rejected", summary)
+
+    def _take(self, sample: zenoh.Sample, key: str) -> bool:
+        """Apply one received command and answer it when it asks; whether it was answered."""
+        payload = sample.payload
+        size = len(payload)
+        if size > MAX_PAYLOAD_BYTES:  # refused before its bytes are even copied out of Zenoh
+            accepted = False
+            self._rejected(RejectReason.TOO_LARGE, f"{oversize_message(key, size)}; nothing changed")
+        else:
+            accepted = self.apply_command(key, payload.to_bytes())
+        request = sample.attachment
+        if request is None:
+            return False
+        request_id = request.to_bytes()[:64].decode("utf-8", "replace")  # minihumanoid cmd asks
+        reason = "" if accepted else self._last_rejection
+        self.publish(CommandReply(self.t_s(), key[:32], request_id, accepted, reason))
+        return True
 
     def _rejected(self, reason: RejectReason, message: str) -> None:
         """Counted always; logged and published at most once a second (then summed up)."""
@@ -216,6 +239,9 @@ class Daemon:
         logged and published (at most once a second, then summed up per reason)."""
         try:
             update = parse_command(key, payload, self.limits)
+            if self._scenario_plays and not update.stops:
+                message = f"{key}: the daemon plays a scenario (commands.source); only mode stop is taken"
+                raise CommandRejected(message, RejectReason.SCENARIO_PLAYS)
             if not update.safer and not self.rate_limiter.allow(key, self.t_s()):
                 message = f"{key}: faster than {self.limits.max_rate_hz:g} per second"
                 raise CommandRejected(message, RejectReason.TOO_FAST)
@@ -269,12 +295,15 @@ class Daemon:
         )
         self.publisher = TelemetryPublisher(self.session, prefix, name, list(TOPICS), telemetry["queue_size"])
         self._token = self.session.liveliness().declare_token(liveliness_key(prefix, name))
-        if config["commands"]["source"] == "zenoh":
-            # commands wait in Zenoh's channel until the loop takes them: no Python callback on
-            # Zenoh's threads (one holding the GIL's turn at undeclare deadlocks: zenoh-python#434)
-            commands = command_key(prefix, name, "*")
-            channel = zenoh.handlers.FifoChannel(COMMAND_CHANNEL_CAPACITY)
-            self._subscriber = self.session.declare_subscriber(commands, channel)
+        # commands wait in Zenoh's channel until the loop takes them: no Python callback on
+        # Zenoh's threads (one holding the GIL's turn at undeclare deadlocks: zenoh-python#434).
+        # Playing a scenario the daemon still listens: a stop is honoured, the rest refused
+        commands = command_key(prefix, name, "*")
+        channel = zenoh.handlers.FifoChannel(COMMAND_CHANNEL_CAPACITY)
+        self._subscriber = self.session.declare_subscriber(commands, channel)
+        # mode on a channel of its own: a stop never waits behind a flood of the other keys
+        mode = zenoh.handlers.FifoChannel(MODE_CHANNEL_CAPACITY)
+        self._mode_subscriber = self.session.declare_subscriber(command_key(prefix, name, "mode"), mode)
         status = apply_realtime(rt["sched_fifo"], rt["priority"], False, ())
         status.memory_locked, status.cpus = pinned.memory_locked, pinned.cpus
         status.warnings[:0] = pinned.warnings
@@ -508,8 +537,10 @@ class Daemon:
         if self.publisher is not None:
             self.publisher.close()
             self.publisher = None
-        if self._subscriber is not None:
-            self._subscriber.undeclare()
+        for subscriber in (self._subscriber, self._mode_subscriber):
+            if subscriber is not None:
+                subscriber.undeclare()
+        self._subscriber = self._mode_subscriber = None
         if self._token is not None:
             self._token.undeclare()
         if self.session is not None:

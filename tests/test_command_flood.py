@@ -70,21 +70,38 @@ def test_a_flood_is_drained_within_its_budget_and_a_stop_still_comes_through(dae
     d, sender = daemon
     budget = d.config["commands"]["max_per_cycle"]
     flood = [("velocity", b'{"vx": 9e999}'), ("height", b"not json"), ("bogus", b"{}")] * 30
-    _put_until_queued(d, sender, [*flood[: COMMAND_CHANNEL_CAPACITY - 2], ("mode", b'{"mode": "stop"}')])
+    queued = COMMAND_CHANNEL_CAPACITY - 2
+    _put_until_queued(d, sender, [*flood[:queued], ("mode", b'{"mode": "stop"}')])
     with caplog.at_level(logging.WARNING, logger="minihumanoid.daemon"):
         d._drain_commands()
-    # the stop, last in the queue behind the flood, is honoured in this very cycle
-    assert d.stop_reason == "stop command"
-    # every queued command taken off the channel, at most the budget of them parsed
-    assert d.rejections.total == COMMAND_CHANNEL_CAPACITY - 2
+        # the stop, last behind the flood, is honoured in this very cycle (its own channel)
+        assert d.stop_reason == "stop command"
+        # of the others at most the budget taken this cycle; the rest wait, none is lost
+        assert 1 <= d.rejections.total <= budget
+        drains = 1
+        while d.rejections.total < queued and drains < 10 * queued:
+            taken = d.rejections.total
+            d._drain_commands()
+            drains += 1
+            assert 1 <= d.rejections.total - taken <= budget
+    assert d.rejections.total == queued and drains >= queued / budget
     totals = d.rejections.totals
-    assert totals[RejectReason.OVER_BUDGET] == COMMAND_CHANNEL_CAPACITY - 2 - budget
-    assert sum(totals.values()) - totals[RejectReason.OVER_BUDGET] == budget  # parsed: the budget
+    assert totals[RejectReason.OUT_OF_RANGE] == totals[RejectReason.NOT_JSON] == queued // 3 + 1
+    assert totals[RejectReason.UNKNOWN_COMMAND] == queued // 3
     logged = [r.getMessage() for r in caplog.records if "command_rejected" in r.getMessage()]
     assert len(logged) == d.rejections.burst  # a few lines, not sixty
     assert d._subscriber.try_recv() is None
-    rest = COMMAND_CHANNEL_CAPACITY - 2 - d.rejections.burst  # the window's summary names them
+    rest = queued - d.rejections.burst  # the window's summary names them
     assert d.rejections.summary(d.t_s() + 1.0).startswith(f"{rest} more command(s) rejected in 1.")
+
+
+def test_an_oversized_command_is_refused_before_it_is_copied(daemon) -> None:
+    d, sender = daemon
+    _put_until_queued(d, sender, [("velocity", b"x" * 1_000_000), ("height", b'{"d_z": 0.26}')])
+    d._drain_commands()
+    assert d.rejections.total == d.rejections.totals[RejectReason.TOO_LARGE] == 1
+    assert d._last_rejection.startswith("velocity: payload of 1000000 bytes is over the 4096-byte cap")
+    assert d.command.height_m == pytest.approx(0.26)  # the next command, taken as usual
 
 
 def test_a_safer_command_is_never_rate_limited(daemon) -> None:

@@ -15,7 +15,10 @@ at 1 kHz: the layout check refuses it).
 from __future__ import annotations
 
 import gc
+import json
 import socket
+import subprocess
+import sys
 import time
 import tomllib
 import uuid
@@ -93,9 +96,13 @@ class LoopBenchResult:
     timing: dict[str, dict[str, float]]
     sim_us_per_cycle: float
     reason: str
+    flooded: bool = False  # a local process flooded the command keys meanwhile
+    commands: dict[str, dict[str, int]] | None = None  # rejected by reason; the flood's puts by key
 
     def as_dict(self) -> dict:
         return {
+            "flooded": self.flooded,
+            "commands": self.commands,
             "rate_hz": self.rate_hz,
             "robot": self.robot,
             "sched_fifo": {"requested": self.fifo_requested, "applied": self.fifo_applied},
@@ -108,10 +115,11 @@ class LoopBenchResult:
 
 
 def run_loop_bench(
-    rate_hz: float, seconds: float, fifo: bool, workdir: Path, robot: str = "servos"
+    rate_hz: float, seconds: float, fifo: bool, workdir: Path, robot: str = "servos", flood: bool = False
 ) -> LoopBenchResult:
     """One run: the daemon walking ``seconds`` at ``rate_hz`` against the in-process robot
-    (``servos``: the emulated servos on a test stand; ``pybullet``: the whole body)."""
+    (``servos``: the emulated servos on a test stand; ``pybullet``: the whole body).
+    ``flood``: meanwhile another process floods the command keys (``bench/flood.py``)."""
     from minihumanoid.runtime.daemon import Daemon
     from minihumanoid.runtime.hil import HardwareInTheLoop
     from minihumanoid.sim.scenarios import load_scenario
@@ -120,6 +128,15 @@ def run_loop_bench(
     scenario_path.write_text(SCENARIO.format(duration=seconds))
     config = bench_config(rate_hz, fifo, scenario_path)
     hil = HardwareInTheLoop(config, servo_level=robot == "servos")
+    flooder = None
+    if flood:  # from before the daemon listens (it connects when it can) to after it stops
+        telemetry = config["telemetry"]
+        flooder = subprocess.Popen(
+            [sys.executable, "-m", "minihumanoid.runtime.bench.flood", telemetry["listen"][0],
+             telemetry["key_prefix"], config.robot_name, str(seconds + 120.0)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
     try:
         with scheduling_restored():  # the daemon leaves this thread SCHED_FIFO
             daemon = Daemon(config)
@@ -127,6 +144,10 @@ def run_loop_bench(
             result = daemon.run(load_scenario(scenario_path))
     finally:
         hil.close()
+        puts = _stop_flooder(flooder)
+    commands = {"rejected": {str(k): v for k, v in daemon.rejections.totals.items()}}
+    if puts is not None:
+        commands["flood_puts"] = puts
     return LoopBenchResult(
         rate_hz,
         robot,
@@ -137,7 +158,26 @@ def run_loop_bench(
         result.timing,
         clock.sim_ns * 1e-3 / max(clock._k // clock.steps_per_period, 1),
         result.reason,
+        flood,
+        commands,
     )
+
+
+def _stop_flooder(flooder: subprocess.Popen | None) -> dict[str, int] | None:
+    """End the flood; the puts it made, by key (None: no flood, or it printed nothing)."""
+    if flooder is None:
+        return None
+    flooder.terminate()
+    try:
+        out, _ = flooder.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        flooder.kill()
+        flooder.communicate()
+        return None
+    try:
+        return json.loads(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        return None
 
 
 @dataclass(frozen=True)
@@ -210,6 +250,10 @@ def format_table(results: list[LoopBenchResult]) -> str:
         "phases p50 (us)"
     ]
     for r in results:
+        if r.flooded and r.commands is not None:
+            puts = sum((r.commands.get("flood_puts") or {}).values())
+            rejected = sum(r.commands["rejected"].values())
+            lines.append(f"  (flooded: {puts} puts by another process, {rejected} rejected by the daemon)")
         total, late = r.timing["total_us"], r.timing["lateness_us"]
         compute, can = r.timing["compute_us"], r.timing["python_can_us"]
         fifo = "on" if r.fifo_applied else ("refused" if r.fifo_requested else "off")
@@ -219,12 +263,31 @@ def format_table(results: list[LoopBenchResult]) -> str:
             if name
             not in ("lateness_us", "period_us", "total_us", "compute_us", "python_can_us", "first_cycle_us")
         )
+        robot = f"{r.robot}+fl" if r.flooded else r.robot
         lines.append(
-            f"{r.rate_hz:5.0f} {r.robot:<9} {fifo:<10} {r.cycles:7d}  {r.overruns:8d}  "
+            f"{r.rate_hz:5.0f} {robot:<9} {fifo:<10} {r.cycles:7d}  {r.overruns:8d}  "
             f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}     "
             f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':7s}{r.timing['first_cycle_us']['compute']:10.0f}"
             f"{'':10s}{can['p50']:6.0f}{'':15s}"
             f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      "
             f"{r.sim_us_per_cycle:8.0f}    {phases}"
+        )
+    return "\n".join(lines)
+
+
+def format_flood(results: list[LoopBenchResult]) -> str:
+    """Each flooded run against the quiet run before it: the ratios of the compute p50/p99."""
+    lines = []
+    for quiet, flooded in zip(results[::2], results[1::2], strict=False):
+        if quiet.flooded or not flooded.flooded:
+            continue
+        q, f = quiet.timing["compute_us"], flooded.timing["compute_us"]
+        drain_q, drain_f = quiet.timing["commands_us"]["p99"], flooded.timing["commands_us"]["p99"]
+        lines.append(
+            f"flood at {flooded.rate_hz:g} Hz: compute excl. python-can "
+            f"p50 {q['p50']:.0f} -> {f['p50']:.0f} us ({f['p50'] / q['p50']:.2f}x), "
+            f"p99 {q['p99']:.0f} -> {f['p99']:.0f} us ({f['p99'] / q['p99']:.2f}x); "
+            f"commands phase p99 {drain_q:.0f} -> {drain_f:.0f} us; "
+            f"overruns {quiet.overruns} -> {flooded.overruns}"
         )
     return "\n".join(lines)
