@@ -114,3 +114,17 @@ def test_a_safer_command_is_never_rate_limited(daemon) -> None:
     assert d.apply_command("mode", b'{"mode": "stand"}')  # at once after: stand is safer
     assert d.apply_command("mode", b'{"mode": "stop"}')
     assert d.stop_reason == "stop command" and limit > 0
+
+
+def test_a_scenario_run_refuses_commands_but_takes_a_stop(tmp_path) -> None:
+    path = tmp_path / "walk.toml"
+    path.write_text(SCENARIO.format(duration=1.0))
+    d = Daemon(bench_config(250.0, False, path))  # commands.source = scenario
+    before = d.command
+    assert not d.apply_command("velocity", b'{"vx": 0.1}')
+    assert not d.apply_command("mode", b'{"mode": "walk"}')
+    assert d.command == before and d.stop_reason is None
+    assert d.rejections.totals[RejectReason.SCENARIO_PLAYS] == 2
+    assert "plays a scenario" in d._last_rejection
+    assert d.apply_command("mode", b'{"mode": "stop"}')
+    assert d.stop_reason == "stop command"
