@@ -156,7 +156,7 @@ def parse_command(key: str, payload: bytes, limits: CommandLimits) -> CommandUpd
         )
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise CommandRejected(oversize_message(key, len(payload)), RejectReason.TOO_LARGE)
-    if payload.count(b"{") > 1 or b"[" in payload:  # (C scans: no parse of a nested flood)
+    if payload.count(b"{") + payload.count(b"[") > 1:  # (C scans: no parse of a nested flood)
         raise CommandRejected(
             f"{key}: a command is one flat JSON object (nested or with a list: not parsed)",
             RejectReason.NOT_AN_OBJECT,
