@@ -91,6 +91,12 @@ class RobotDriver:
         self._frames = np.zeros((self.n_joints, FRAME_BYTES), dtype=np.uint8)
         self._adjusted = np.zeros(self.n_joints, dtype=bool)
         self._q, self._dq, self._tau = (np.zeros(self.n_joints) for _ in range(3))
+        # the last gate: no q target beyond a joint's limits (URDF) ever goes out
+        self.lower_rad = np.array([a.lower_rad for a in table.actuators])
+        self.upper_rad = np.array([a.upper_rad for a in table.actuators])
+        self._row_lower, self._row_upper = self.lower_rad[self._order], self.upper_rad[self._order]
+        self.clamped = 0  # q targets clamped to a limit, in all
+        self.last_clamped: tuple[str, float] | None = None  # the last clamped joint and its target
         self._imu_bus = next((b for b in self.buses if b.imu_mount is not None), None)
         self.compiled = self._compiled_pass() if self.servos.compiled is not None else None
 
@@ -98,6 +104,8 @@ class RobotDriver:
         ranges, s = self.servos.ranges._cmd, self.servos
         tables = {
             "joint_rows": self.command_rows,
+            "lower_rad": self.lower_rad,
+            "upper_rad": self.upper_rad,
             "order": self._order.astype(np.int64),
             "row_frame": self._row_frame,
             "row_offset": self._row_offset,
@@ -147,14 +155,22 @@ class RobotDriver:
 
     def send_rows(self) -> None:
         """Send what ``command_rows`` holds (rows q, dq, kp, kd, tau_ff; joint frame and
-        order: a caller may fill it in place). ValueError naming the joint, and nothing sent,
-        if a value is not finite."""
+        order: a caller may fill it in place). The last gate: a q target beyond its joint's
+        limits is clamped to the limit (counted in ``clamped``, the last in ``last_clamped``);
+        ValueError naming the joint, and nothing sent, if a value is not finite."""
         rows = self._commands
         if self.compiled is not None:
-            not_finite, n_adjusted = self.compiled.encode()
+            not_finite, n_adjusted, n_clamped, first = self.compiled.encode()
             frames, adjusted = self._frames, self._adjusted
         else:  # the numpy path (no compiler), the compiled pass's reference
+            q = self.command_rows[0]
+            beyond = np.isfinite(q) & ((q < self.lower_rad) | (q > self.upper_rad))  # (the rest: below)
+            n_clamped = int(np.count_nonzero(beyond))
+            first = int(np.flatnonzero(beyond)[0]) if n_clamped else -1
             np.take(self.command_rows, self._order, axis=1, out=rows)
+            if n_clamped:
+                within = np.minimum(np.maximum(rows[0], self._row_lower), self._row_upper)
+                np.copyto(rows[0], within, where=np.isfinite(rows[0]))
             rows *= self._row_frame  # q, dq, tau_ff: joint frame -> servo frame (gains as they are)
             rows[0] += self._row_offset
             finite = np.isfinite(rows)
@@ -166,6 +182,9 @@ class RobotDriver:
             field, row = divmod(not_finite, self.n_joints)
             joint = self.servos.actuators[row].joint
             raise ValueError(f"{COMMAND_FIELDS[field]}[{joint}] is not finite; nothing sent")
+        if n_clamped:  # rare: the safety filter keeps the walk within the limits
+            self.clamped += n_clamped
+            self.last_clamped = (self.table.actuators[first].joint, float(self.command_rows[0][first]))
         for bus, block in zip(self.buses, self._rows, strict=True):  # pragma: no mutate (strict)
             bus.send_frames(frames[block], int(np.count_nonzero(adjusted[block])) if n_adjusted else 0)
 

@@ -7,7 +7,7 @@
  *   mh_servo_account  the end of a cycle: missing replies, silence, new faults (account)
  *   mh_servo_sent     a command went to every servo of a block (note_sent)
  *   mh_servo_all_silent  every servo of a block silent: a stall
- *   mh_encode         the robot's commands: joint -> servo frame, finite check, MIT frames
+ *   mh_encode         the robot's commands: joint limits, joint -> servo frame, finite check, MIT frames
  *   mh_joint_state    the latest replies in joint terms
  *   mh_encode_replies, mh_decode_commands   the emulated servos' side of both
  *
@@ -122,6 +122,7 @@ void mh_servo_sent(const mh_servo_block *b, double now_s) {
 typedef struct {
     int64_t n;
     const double *joint_rows;             /* (5, n) q, dq, kp, kd, tau_ff; joint frame and order */
+    const double *lower_rad, *upper_rad;  /* (n) the joints' limits (URDF), joint order */
     const int64_t *order;                 /* servo row k is joint order[k] */
     const double *row_frame, *row_offset; /* (5, n) joint -> servo factor; (n) the q offset */
     const double *lo64, *hi64;            /* (5, n) the servos' ranges */
@@ -131,6 +132,8 @@ typedef struct {
     uint8_t *frames, *adjusted;           /* out (n, 8), (n) */
     int64_t not_finite;                   /* out: first field * n + row not finite, or -1 */
     int64_t n_adjusted;                   /* out */
+    int64_t n_clamped;                    /* out: q targets beyond a joint limit, clamped to it */
+    int64_t first_clamped;                /* out: the first such joint (joint order), or -1 */
 } mh_commands;
 
 static const int SHIFTS[5] = {48, 36, 24, 12, 0};
@@ -141,9 +144,19 @@ int64_t mh_encode(mh_commands *c) {
     const int64_t n = c->n;
     c->not_finite = -1;
     c->n_adjusted = 0;
+    c->n_clamped = 0;
+    c->first_clamped = -1;
     for (int64_t f = 0; f < 5; ++f) {
         for (int64_t k = 0; k < n; ++k) {
-            double v = c->joint_rows[f * n + c->order[k]] * c->row_frame[f * n + k];
+            const int64_t j = c->order[k];
+            double v = c->joint_rows[f * n + j];
+            /* the last gate; a value not finite is left as it is, and refused below */
+            if (f == 0 && isfinite(v) && (v < c->lower_rad[j] || v > c->upper_rad[j])) {
+                v = v < c->lower_rad[j] ? c->lower_rad[j] : c->upper_rad[j];
+                if (c->first_clamped < 0 || j < c->first_clamped) c->first_clamped = j;
+                ++c->n_clamped;
+            }
+            v = v * c->row_frame[f * n + k];
             if (f == 0) v = v + c->row_offset[k];
             c->rows[f * n + k] = v;
             if (!isfinite(v) && c->not_finite < 0) c->not_finite = f * n + k;

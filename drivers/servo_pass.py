@@ -54,10 +54,13 @@ class _ServoBlock(ctypes.Structure):
 class _Commands(ctypes.Structure):
     _fields_ = [  # noqa: RUF012
         ("n", ctypes.c_int64),
-        *((name, _P) for name in ("joint_rows", "order", "row_frame", "row_offset", "lo64", "hi64")),
-        *((name, _P) for name in ("lo32", "span32", "steps32", "torque_moves", "rows", "frames", "adjusted")),
-        ("not_finite", ctypes.c_int64),
-        ("n_adjusted", ctypes.c_int64),
+        *(
+            (name, _P)
+            for name in ("joint_rows", "lower_rad", "upper_rad", "order", "row_frame", "row_offset")
+        ),
+        *((name, _P) for name in ("lo64", "hi64", "lo32", "span32", "steps32", "torque_moves", "rows")),
+        *((name, _P) for name in ("frames", "adjusted")),
+        *((name, ctypes.c_int64) for name in ("not_finite", "n_adjusted", "n_clamped", "first_clamped")),
     ]
 
 
@@ -187,9 +190,12 @@ class CommandPass:
         self._keep = tables
         c = self._commands = _Commands(n=n)
         shapes = {"order": (n,), "row_offset": (n,), "adjusted": (n,), "frames": (n, 8)}
+        shapes |= {"lower_rad": (n,), "upper_rad": (n,)}
         shapes |= {"steps32": (5,), "torque_moves": (4096,)}
         for name, dtype in (
             ("joint_rows", np.float64),
+            ("lower_rad", np.float64),
+            ("upper_rad", np.float64),
             ("order", np.int64),
             ("row_frame", np.float64),
             ("row_offset", np.float64),
@@ -214,10 +220,12 @@ class CommandPass:
         self._encode = functools.partial(lib.mh_encode, ctypes.addressof(c))
         self.joint_state = functools.partial(lib.mh_joint_state, ctypes.addressof(j))
 
-    def encode(self) -> tuple[int, int]:
-        """(first non-finite index field * n + row, or -1; how many were adjusted)."""
+    def encode(self) -> tuple[int, int, int, int]:
+        """(first non-finite index field * n + row, or -1; how many were adjusted; how many
+        q targets were clamped to a joint limit; the first of them, joint order, or -1)."""
         self._encode()
-        return self._commands.not_finite, self._commands.n_adjusted
+        c = self._commands
+        return c.not_finite, c.n_adjusted, c.n_clamped, c.first_clamped
 
 
 class EmulatorPass:

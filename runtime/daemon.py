@@ -144,6 +144,7 @@ class Daemon:
         self.limits = CommandLimits.from_config(config["commands"])
         self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
         self._scenario_plays = config["commands"]["source"] == "scenario"  # only a stop is taken
+        self._clamps_reported, self._clamp_warned_s = 0, -math.inf  # the driver's last gate
         self.rejections = RejectionTally(1.0)
         self._command_budget = config["commands"]["max_per_cycle"]  # read once: the drain runs every cycle
         self._drain_budget_ns = int(config["commands"]["drain_budget_us"] * 1e3)
@@ -432,6 +433,8 @@ class Daemon:
             if record.fault is not None:
                 raise DaemonFault(record.fault)
             self._check_faults()
+            if self.driver.clamped != self._clamps_reported and t - self._clamp_warned_s >= warn_interval_s:
+                self._report_clamps(t)
             for stall in self.driver.stalls_over():  # rare: every servo of a bus silent at once
                 self.event(
                     "warning",
@@ -476,6 +479,19 @@ class Daemon:
                 last_warning_s, warned_overruns = t, self.clock.overruns
             if self.cycle % gc_every == 0 and self.clock.remaining_ns() > self.clock.period_ns // 2:
                 gc.collect(1)  # young generations only, in this cycle's slack
+
+    def _report_clamps(self, t: float) -> None:
+        """The q targets the driver's last gate clamped to a joint limit since the last report
+        (rare: the safety filter keeps the walk within the limits), at most once a warn interval."""
+        joint, target = self.driver.last_clamped or ("?", math.nan)
+        count = self.driver.clamped - self._clamps_reported
+        self.event(
+            "warning",
+            "command_clamped",
+            f"{count} joint target(s) beyond a URDF limit clamped to it before sending "
+            f"({self.driver.clamped} in all; the last: {joint} {target:.3f} rad)",
+        )
+        self._clamps_reported, self._clamp_warned_s = self.driver.clamped, t
 
     def safe_stop(self, reason: str) -> str:
         """Gains ramped out to damping, then DISABLE; says how many servos confirm."""

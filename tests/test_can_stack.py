@@ -348,7 +348,9 @@ def test_what_is_sent_is_each_joint_target_in_its_servos_frame(table):
     ends = {name: _pair(name) for name in mounted.bus_names}
     driver = RobotDriver(mounted, {name: pair[0] for name, pair in ends.items()})
     n = len(actuators)
-    q, dq, tau = np.linspace(-0.4, 0.4, n), np.linspace(1.0, -1.0, n), np.linspace(-0.5, 0.5, n)
+    lower, upper = (np.array([getattr(a, k) for a in actuators]) for k in ("lower_rad", "upper_rad"))
+    q = lower + (upper - lower) * np.linspace(0.1, 0.9, n)  # within every joint's limits
+    dq, tau = np.linspace(1.0, -1.0, n), np.linspace(-0.5, 0.5, n)
     kp, kd = np.linspace(5.0, 40.0, n), np.linspace(0.1, 1.0, n)
     driver.send_targets(q, dq, kp, kd, tau)
     for name, (_, servo_end) in ends.items():
@@ -372,6 +374,12 @@ def test_what_is_sent_is_each_joint_target_in_its_servos_frame(table):
 
 
 def test_a_command_moved_off_a_special_frame_is_counted_on_its_own_bus(table):
+    # a servo test stand: joints free over their servos' whole range (the robot's limits
+    # keep every target far from the special frames, at the top of the range)
+    wide = tuple(
+        replace(a, lower_rad=-a.ranges.p_max_rad, upper_rad=a.ranges.p_max_rad) for a in table.actuators
+    )
+    table = replace(table, actuators=wide)
     ends = {name: _pair(name) for name in table.bus_names}
     driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
     n = len(table.actuators)
@@ -391,3 +399,25 @@ def test_a_command_moved_off_a_special_frame_is_counted_on_its_own_bus(table):
     assert counts == {name: (2 if name == a.bus else 0) for name in counts}, counts
     frames = [m for m in iter(lambda: ends[a.bus][1].recv(0.0), None) if m.arbitration_id == a.servo_id]
     assert len(frames) == 2 and all(special_frame_name(bytes(f.data)) is None for f in frames)
+
+
+def test_a_target_beyond_a_joint_limit_never_goes_out(table):
+    """The last gate: whatever the caller sends (a lifecycle ramp, a bug), a q target
+    beyond its joint's URDF limits is clamped to the limit, counted and named."""
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    n = len(table.actuators)
+    j = next(i for i, a in enumerate(table.actuators) if a.joint == "left_knee")
+    a = table.actuators[j]
+    q = 0.5 * (driver.lower_rad + driver.upper_rad)
+    q[j] = 5.0  # far beyond the knee
+    driver.send_targets(q, 0.0, driver.kp, driver.kd, 0.0)
+    assert driver.clamped == 1 and driver.last_clamped == ("left_knee", 5.0)
+    (frame,) = [m for m in iter(lambda: ends[a.bus][1].recv(0.0), None) if m.arbitration_id == a.servo_id]
+    got = decode_command(bytes(frame.data), a.ranges)
+    step = 2 * a.ranges.p_max_rad / 65535
+    assert got.p_rad == pytest.approx(a.direction * a.upper_rad + a.offset_rad, abs=step)
+    q[j] = -np.inf  # not finite: refused, not clamped
+    with pytest.raises(ValueError, match=r"q\[left_knee\] is not finite; nothing sent"):
+        driver.send_targets(q, 0.0, driver.kp, driver.kd, 0.0)
+    assert driver.clamped == 1 and n == len(driver.lower_rad)

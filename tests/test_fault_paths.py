@@ -8,6 +8,7 @@ servo disabled, exit code 1."""
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 import signal
@@ -186,3 +187,39 @@ def test_a_signal_stops_a_simulation_with_its_exit_code(tmp_path, signal_name: s
     assert word in stderr and "Traceback" not in stderr
     rec = read_recording(out)  # finished properly: summary and index written
     assert len(rec.messages["com"]) > 100
+
+
+def test_a_target_beyond_a_joint_limit_is_clamped_and_reported(tmp_path, caplog) -> None:
+    """The driver's last gate: one cycle's knee target pushed to 5 rad (a bug upstream, say)
+    never reaches the servo beyond the knee's limit; the walk goes on and the event says it."""
+    held: list[float] = []  # the knee servo's position target, as the emulated servo holds it
+    pushed = []
+
+    def script(daemon: Daemon, hil: HardwareInTheLoop, clock: SimulatedRobotClock) -> None:
+        knee = daemon.robot.joint_index("left_knee")
+        if daemon.cycle == FAULT_AT_CYCLE and not pushed:
+            pushed.append(True)
+            write = daemon.io.write
+
+            def beyond(q_cmd: np.ndarray, base_q: np.ndarray) -> None:
+                q = q_cmd.copy()
+                q[knee] = 5.0
+                daemon.io.write = write  # this cycle only
+                write(q, base_q)
+
+            daemon.io.write = beyond
+        robot = hil.sim.robot
+        held.append(float(robot.direction[knee] * (robot.p_target[knee] - robot.offset_rad[knee])))
+
+    with caplog.at_level(logging.WARNING, logger="minihumanoid.daemon"):
+        result, daemon, hil = run_daemon(tmp_path, script)
+    assert result.exit_code == 0, result.reason
+    upper = daemon.driver.upper_rad[daemon.robot.joint_index("left_knee")]
+    step = 2 * daemon.table.actuators[daemon.robot.joint_index("left_knee")].ranges.p_max_rad / 65535
+    assert max(held) <= upper + step < 5.0
+    assert daemon.driver.clamped == 1
+    messages = [r.getMessage() for r in caplog.records if "command_clamped" in r.getMessage()]
+    assert messages == [
+        "command_clamped: 1 joint target(s) beyond a URDF limit clamped to it before sending "
+        "(1 in all; the last: left_knee 5.000 rad)"
+    ]

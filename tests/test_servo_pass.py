@@ -130,15 +130,15 @@ def test_a_bus_s_block_and_the_robot_wide_block_share_one_state() -> None:
     assert (robot.unanswered[4:11] == 1).all() and (robot.unanswered_since_s[4:11] == 0.25).all()
 
 
-def _drivers(tag: str) -> tuple[list[RobotDriver], list[list[tuple[bytes, int]]]]:
+def _drivers(tag: str, table=TABLE) -> tuple[list[RobotDriver], list[list[tuple[bytes, int]]]]:  # noqa: ANN001
     """A compiled and a numpy driver on their own virtual buses, each send recorded."""
     drivers, sent = [], []
     for compiled in (True, False):
         buses = {
             name: can.Bus(interface="virtual", channel=f"pass-{tag}-{compiled}-{name}")
-            for name in TABLE.bus_names
+            for name in table.bus_names
         }
-        driver = RobotDriver(TABLE, buses, compiled=compiled)
+        driver = RobotDriver(table, buses, compiled=compiled)
         log: list[tuple[bytes, int]] = []
         for bus in driver.buses:
             original = bus.send_frames
@@ -151,9 +151,19 @@ def _drivers(tag: str) -> tuple[list[RobotDriver], list[list[tuple[bytes, int]]]
     return drivers, sent
 
 
-def test_the_encoded_commands_are_numpy_s_byte_for_byte() -> None:
+# a servo test stand: joints free over their servos' whole range, where the special frames are
+STAND = replace(
+    TABLE,
+    actuators=tuple(
+        replace(a, lower_rad=-a.ranges.p_max_rad, upper_rad=a.ranges.p_max_rad) for a in TABLE.actuators
+    ),
+)
+
+
+@pytest.mark.parametrize("table", [TABLE, STAND], ids=["robot", "test-stand"])
+def test_the_encoded_commands_are_numpy_s_byte_for_byte(table) -> None:  # noqa: ANN001
     rng = np.random.default_rng(7)
-    drivers, sent = _drivers("encode")
+    drivers, sent = _drivers(f"encode-{table is STAND}", table)
     limits = np.array([ACTUATORS[TABLE.joint_indices(b)[0]].ranges.t_max_nm for b in TABLE.bus_names])
     adjusted = errors = 0
     try:
@@ -180,13 +190,21 @@ def test_the_encoded_commands_are_numpy_s_byte_for_byte() -> None:
                     outcome.append(str(exc))
                     assert not log  # nothing sent on any bus
             assert outcome[0] == outcome[1]
+            assert (
+                drivers[0].clamped == drivers[1].clamped
+                and drivers[0].last_clamped == drivers[1].last_clamped
+            )
             errors += isinstance(outcome[0], str)
             adjusted += sum(a for _, a in outcome[0]) if isinstance(outcome[0], list) else 0
     finally:
         for driver in drivers:
             for bus in driver.buses:
                 bus.bus.shutdown()
-    assert errors and adjusted  # both rare branches taken
+    assert errors  # refused
+    if table is STAND:
+        assert adjusted  # moved off the special frames, at the top of the servos' range
+    else:
+        assert drivers[0].clamped and not adjusted  # the joints' limits keep them far from those
 
 
 def test_the_joint_state_is_numpy_s() -> None:
