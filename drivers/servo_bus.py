@@ -54,6 +54,11 @@ from minihumanoid.drivers.mit_protocol import (
 STATE_DISABLED = 0
 STATE_ENABLED = 1
 RANGE_MARGIN_RAD = 0.2  # a reported angle this far outside the joint's range is not believed
+# frames taken off a bus in one receive (or one drain before a send), at most: a 1 Mbit/s bus
+# carries ~30 a 4 ms cycle, so this is a backlog of many cycles; the rest stays queued for the
+# next cycles, so a bus full of stale frames costs the loop a bounded time (and its replies,
+# behind them, go missing: the servos' silence says so)
+FRAMES_PER_RECEIVE = 256
 
 
 @dataclass(frozen=True)
@@ -94,6 +99,7 @@ class BusCounters:
     imu_samples: int = 0
     stalls: int = 0  # every servo silent at once, then answering again
     longest_stall_ms: float = 0.0
+    backlog_cut: int = 0  # receives that stopped at FRAMES_PER_RECEIVE, the rest left queued
 
 
 # the per-servo arrays a bus writes while it receives and the checks read (views in a block)
@@ -407,12 +413,14 @@ class ServoBus:
         self.can_ns += time.perf_counter_ns() - started
 
     def _drain_before_send(self) -> None:
-        """Whatever arrived since the last deadline: late replies, duplicates, the IMU."""
-        while True:
+        """Whatever arrived since the last deadline: late replies, duplicates, the IMU (at
+        most FRAMES_PER_RECEIVE)."""
+        for _ in range(FRAMES_PER_RECEIVE):
             message = self._recv(0.0)
             if message is None:
                 return
             self._classify(message, after_deadline=True)
+        self.counters.backlog_cut += 1
 
     # ---- receive --------------------------------------------------------------------
     def collect(self, deadline_s: float | None) -> None:
@@ -430,7 +438,7 @@ class ServoBus:
         np.copyto(self.late_taken, self.late_pending)
         self.late_pending[:] = False
         self._malformed_this_cycle = 0
-        while True:
+        for _ in range(FRAMES_PER_RECEIVE):
             timeout = 0.0 if deadline_s is None else max(deadline_s - time.monotonic(), 0.0)
             # the IMU streams at its own phase: its latest sample is taken, never waited for
             if self._waiting_for == 0:
@@ -439,6 +447,7 @@ class ServoBus:
             if message is None:
                 return
             self._classify(message, after_deadline=False)
+        self.counters.backlog_cut += 1
 
     def reject(self, rejected: list[tuple[int, str]]) -> None:
         """Count the replies the checks did not believe (index in this bus's block)."""

@@ -421,3 +421,23 @@ def test_a_target_beyond_a_joint_limit_never_goes_out(table):
     with pytest.raises(ValueError, match=r"q\[left_knee\] is not finite; nothing sent"):
         driver.send_targets(q, 0.0, driver.kp, driver.kd, 0.0)
     assert driver.clamped == 1 and n == len(driver.lower_rad)
+
+
+def test_a_backlog_of_stale_frames_costs_a_cycle_a_bounded_time(table):
+    """100 000 frames queued on a bus (a stuck peer, a replayed log): one cycle's receive
+    takes at most FRAMES_PER_RECEIVE of them and says so; the rest wait for later cycles."""
+    from minihumanoid.drivers.servo_bus import FRAMES_PER_RECEIVE
+
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    flood = can.Message(arbitration_id=0x6F0, is_extended_id=False, data=bytes(8))  # nobody's id
+    for _ in range(100_000):
+        ends["arms"][1].send(flood)
+    driver.send_targets(0.5 * (driver.lower_rad + driver.upper_rad), 0.0, driver.kp, driver.kd, 0.0)
+    arms = next(bus for bus in driver.buses if bus.name == "arms")
+    assert arms.counters.backlog_cut == 1  # the drain before the send stopped at its cap
+    assert arms.counters.malformed == FRAMES_PER_RECEIVE  # each taken frame counted
+    driver.collect(None)
+    assert arms.counters.backlog_cut == 2 and arms.counters.malformed == 2 * FRAMES_PER_RECEIVE
+    others = [bus for bus in driver.buses if bus.name != "arms"]
+    assert all(bus.counters.backlog_cut == 0 for bus in others)

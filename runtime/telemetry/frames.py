@@ -92,6 +92,7 @@ def can_bus_messages(buses: list, loads: dict, t: float) -> list[CanBus]:
                 tx_errors=c.tx_errors,
                 load=loads[bus.name].load,
                 faults=[str(fault) for fault in bus.faults],  # the messages (msgspec: plain str)
+                backlog_cut=c.backlog_cut,
             )
         )
     return out

@@ -107,6 +107,7 @@ class CanBus(msgspec.Struct, frozen=True):
     tx_errors: int
     load: float  # worst-case bus load of the layout at the control rate (fraction)
     faults: list[str]  # latched faults of this bus
+    backlog_cut: int = 0  # receives that stopped at their frame cap, a backlog left queued
 
 
 class Sim(msgspec.Struct, frozen=True):
