@@ -17,6 +17,7 @@ class FaultCode(StrEnum):
     SERVO_ERROR = "servo_error"  # the servo reports an error state code
     SERVO_DISABLED = "servo_disabled"  # a servo reports itself disabled while enabled
     IMU_SILENT = "imu_silent"  # no IMU sample for N cycles over T ms
+    IMU_SENSOR_ERROR = "imu_sensor_error"  # the IMU flags its own sample as bad
     BUS_STALL = "bus_stall"  # every servo of a bus silent at once for stall_fault_ms
     BUS_FLOOD = "bus_flood"  # malformed frames beyond the flood limit, cycles running
     MODEL_DIVERGED = "model_diverged"  # the COM-ZMP model ran away from the robot (or is not finite)

@@ -349,6 +349,7 @@ class ServoBus:
         self._malformed_this_cycle = 0
         self._flood_cycles = 0
         self._imu_faulted = False
+        self._imu_error_faulted = False
         self._stall_faulted = False
         self._flood_faulted = False
 
@@ -572,7 +573,12 @@ class ServoBus:
             except FrameError as error:
                 self._malformed(f"imu_{error.reason}")
                 return
-            if sample is not None:
+            if sample is not None and sample.sensor_error:  # not an attitude to walk or judge a fall by
+                if not self._imu_error_faulted:
+                    self._imu_error_faulted = True
+                    message = f"IMU (bus {self.name}) reports a sensor error (status 0x{sample.status:02X})"
+                    self.faults.append(Fault(FaultCode.IMU_SENSOR_ERROR, message))
+            elif sample is not None:
                 self.imu_sample = sample
                 self.counters.imu_samples += 1
                 self._got_imu = True

@@ -441,3 +441,26 @@ def test_a_backlog_of_stale_frames_costs_a_cycle_a_bounded_time(table):
     assert arms.counters.backlog_cut == 2 and arms.counters.malformed == 2 * FRAMES_PER_RECEIVE
     others = [bus for bus in driver.buses if bus.name != "arms"]
     assert all(bus.counters.backlog_cut == 0 for bus in others)
+
+
+def test_an_imu_sample_flagged_as_a_sensor_error_is_a_fault_not_an_attitude(table):
+    from minihumanoid.drivers.faults import FaultCode
+    from minihumanoid.drivers.imu_frame import STATUS_SENSOR_ERROR, ImuSample, encode_imu
+
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    mount = table.imu
+    upright = ImuSample(np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 9.81]), 1)
+    tilted = ImuSample(np.array([0.3, 0.0, 0.0, 0.954]), np.zeros(3), np.array([0.0, 0.0, 9.81]), 2)
+    tilted = ImuSample(
+        tilted.orientation_xyzw, tilted.angular_rate_rad_s, tilted.acceleration_m_s2, 2, STATUS_SENSOR_ERROR
+    )
+    for sample in (upright, tilted):
+        for arbitration_id, data in encode_imu(sample, mount.base_id):
+            ends[mount.bus][1].send(
+                can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=data)
+            )
+        driver.collect(None)
+    assert driver.imu is not None and driver.imu.sequence == 1  # the flagged sample never taken
+    faults = [f for f in driver.faults if f.code == FaultCode.IMU_SENSOR_ERROR]
+    assert [str(f) for f in faults] == [f"IMU (bus {mount.bus}) reports a sensor error (status 0x02)"]
