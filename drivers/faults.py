@@ -21,6 +21,7 @@ class FaultCode(StrEnum):
     BUS_STALL = "bus_stall"  # every servo of a bus silent at once for stall_fault_ms
     BUS_FLOOD = "bus_flood"  # malformed frames beyond the flood limit, cycles running
     MODEL_DIVERGED = "model_diverged"  # the COM-ZMP model ran away from the robot (or is not finite)
+    IK_NON_FINITE = "ik_non_finite"  # the IK's joint reference is not finite: the last command held
     FALL = "fall"  # the torso tilts beyond the limit (the IMU; ground truth in a simulation)
     OVERRUN = "overrun"  # consecutive overruns of the loop's period
     NON_FINITE_TARGET = "non_finite_target"  # a command that could not be sent: nothing was

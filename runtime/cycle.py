@@ -351,9 +351,16 @@ def run_cycle(
     if damping:
         ankle_offsets = new_offsets
     q_ref, safe = command_targets(ctrl, q_ik, ankle_offsets if damping else None, dt)  # compiled
+    if safe.rejected and fault is None:  # the filter held the last command; the walk ends here
+        joints = [ctrl.robot.joint_names[i] for i in np.flatnonzero(~np.isfinite(q_ref[7:]))]
+        shown = ", ".join(joints[:3]) + (f" and {len(joints) - 3} more" if len(joints) > 3 else "")
+        fault = Fault(
+            FaultCode.IK_NON_FINITE, f"the IK's joint reference is not finite ({shown or 'its base'})"
+        )
     base = q_ref[:7]
     if fault is not None:  # nothing new is sent on a fault: the last command holds
-        safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
+        if not safe.rejected:  # (a rejected reference: the filter already held it)
+            safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
         base = measurement.q[:7]
     if marks is not None:
         marks[4] = clock()

@@ -80,6 +80,9 @@ def test_a_nan_reference_never_reaches_the_robot(
     events = detector.events(record)
     assert record.safety.rejected
     assert np.isfinite(sim.sent[-1]).all() and np.array_equal(sim.sent[-1], before)  # held
+    # and the documented fault: the run stops there, safely
+    assert record.fault is not None and record.fault.code == FaultCode.IK_NON_FINITE
+    assert str(record.fault) == "the IK's joint reference is not finite (left_knee)"
     assert any(e.kind == "safety" and e.level == "error" for e in events)
 
 
