@@ -48,6 +48,16 @@ static double dequantise(uint64_t code, float lo, float span, float steps) {
     return (double)scaled;
 }
 
+/* float_to_uint of the firmware: clamped in double, then every step rounded to float32 */
+static uint64_t quantise(double v, double lo64, double hi64, float lo32, float steps32, float span32) {
+    const double clamped = v < lo64 ? lo64 : (v > hi64 ? hi64 : v);
+    float x = (float)clamped;
+    x = x - lo32;
+    x = x * steps32;
+    x = x / span32;
+    return (uint64_t)x;
+}
+
 /* Returns how many fresh replies were not believed (their `rejected` says why; they are
  * no longer fresh). The first failing check names it: the id nibble, then the state code,
  * then the position. */
@@ -167,13 +177,8 @@ int64_t mh_encode(mh_commands *c) {
         uint64_t word = 0;
         for (int64_t f = 0; f < 5; ++f) {
             const int64_t at = f * n + k;
-            const double v = c->rows[at];
-            const double clamped = v < c->lo64[at] ? c->lo64[at] : (v > c->hi64[at] ? c->hi64[at] : v);
-            float x = (float)clamped;
-            x = x - c->lo32[at];
-            x = x * c->steps32[f];
-            x = x / c->span32[at];
-            word |= (uint64_t)x << SHIFTS[f];
+            word |= quantise(c->rows[at], c->lo64[at], c->hi64[at], c->lo32[at], c->steps32[f], c->span32[at])
+                    << SHIFTS[f];
         }
         c->adjusted[k] = 0;
         if ((word >> 12) == ALL_ONES_BUT_TORQUE) {
@@ -232,13 +237,8 @@ int64_t mh_encode_replies(const mh_replies *r) {
         uint64_t word = (uint64_t)((r->state[i] << 4) | (r->nibble[i] & 0xF)) << 56;
         for (int f = 0; f < 3; ++f) {
             const int64_t at = f * n + i;
-            const double v = r->values[at];
-            const double clamped = v < r->lo64[at] ? r->lo64[at] : (v > r->hi64[at] ? r->hi64[at] : v);
-            float x = (float)clamped;
-            x = x - r->lo32[at];
-            x = x * r->steps32[f];
-            x = x / r->span32[at];
-            word |= (uint64_t)x << shifts[f];
+            word |= quantise(r->values[at], r->lo64[at], r->hi64[at], r->lo32[at], r->steps32[f], r->span32[at])
+                    << shifts[f];
         }
         for (int f = 3; f < 5; ++f) { /* temperatures: rounded half to even, 0..255 degC */
             double t = nearbyint(r->values[f * n + i]);
