@@ -146,9 +146,12 @@ class RobotDriver:
         for name, row, values in zip(
             COMMAND_FIELDS, self.command_rows, fields, strict=True
         ):  # pragma: no mutate (strict)
-            try:  # one value per joint, or one for all
-                np.copyto(row, values, casting="unsafe")
-            except (ValueError, TypeError):
+            try:  # one value per joint, or one for all; numbers only (no complex, no text)
+                np.copyto(row, values)
+            except TypeError:
+                kind = np.asarray(values).dtype
+                raise ValueError(f"{name} must be real numbers, got {kind}; nothing sent") from None
+            except ValueError:
                 shape = np.shape(values)
                 raise ValueError(f"{name} must have {n} values, got shape {shape}; nothing sent") from None
         self.send_rows()
