@@ -43,15 +43,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.recorder import Recorder, RecorderOptions
-    from minihumanoid.runtime.telemetry.salvage import salvage
+    from minihumanoid.runtime.telemetry.salvage import NotMcapError, salvage
     from minihumanoid.runtime.zenoh_link import zenoh_config_problem
 
     if args.salvage:
         if not Path(args.salvage).is_file():
             sys.stderr.write(f"minihumanoid record: error: --salvage {args.salvage}: no such file\n")
             return 2
-        result = salvage(args.salvage)
-        print(f"{result.path}: {result.messages} messages salvaged ({result.stopped_at})")
+        try:
+            result = salvage(args.salvage)
+        except (NotMcapError, OSError) as exc:
+            sys.stderr.write(f"minihumanoid record: error: --salvage {exc}\n")
+            return 2
+        skipped = f", {result.damaged_chunks} damaged chunk(s) skipped" if result.damaged_chunks else ""
+        print(
+            f"{result.path}: {result.messages} messages salvaged ({result.stopped_at}{skipped}); "
+            f"{args.salvage} kept as it was"
+        )
         return 0
     if not args.out:
         sys.stderr.write("minihumanoid record: error: --out DIR is required (or --salvage FILE)\n")

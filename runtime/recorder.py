@@ -29,7 +29,13 @@ import zenoh
 from minihumanoid import __version__
 from minihumanoid.controllers.robot_model import default_urdf_path
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
-from minihumanoid.runtime.telemetry.salvage import is_finished, salvage
+from minihumanoid.runtime.telemetry.salvage import (
+    RECOVERED_SUFFIX,
+    NotMcapError,
+    is_finished,
+    recovered_path,
+    salvage,
+)
 from minihumanoid.runtime.telemetry.types import TOPICS
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
 
@@ -78,12 +84,24 @@ class Recorder:
         """Salvage every unfinished ``*.mcap`` of the output directory; their paths."""
         done = []
         for path in sorted(self.options.out_dir.glob("*.mcap")):
-            if not is_finished(path):
-                result = salvage(path)
-                log.warning(
-                    "salvaged unfinished %s: %d messages (%s)", path.name, result.messages, result.stopped_at
-                )
-                done.append(str(path))
+            recovered = recovered_path(path)
+            if path.name.endswith(RECOVERED_SUFFIX) or is_finished(path):
+                continue
+            if recovered.exists() and is_finished(recovered):
+                continue  # salvaged at an earlier start; the original is kept as it was
+            try:
+                result = salvage(path, recovered)
+            except (NotMcapError, OSError) as exc:  # not ours to fix: left as it is
+                log.warning("not salvaged: %s", exc)
+                continue
+            log.warning(
+                "salvaged unfinished %s into %s: %d messages (%s); the original kept",
+                path.name,
+                recovered.name,
+                result.messages,
+                result.stopped_at,
+            )
+            done.append(str(recovered))
         return done
 
     def _open(self) -> None:

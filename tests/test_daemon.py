@@ -258,9 +258,12 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
 
     # the recorder killed with SIGKILL: salvaged, readable by an indexed reader, up to 1 s lost
     broken = only_file(killed_dir)
+    original = broken.read_bytes()
     done = subprocess.run(cli("record", "--salvage", str(broken)), capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    with broken.open("rb") as f:
+    assert broken.read_bytes() == original  # kept as it was; the salvage is a new file beside it
+    recovered = broken.with_name(broken.name.removesuffix(".mcap") + ".recovered.mcap")
+    with recovered.open("rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None  # indexed
         last_ns = max(message.log_time for _, _, message in reader.iter_messages())

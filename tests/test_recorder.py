@@ -12,13 +12,15 @@ import time
 from pathlib import Path
 
 import msgspec
+import pytest
 from mcap.reader import make_reader
 
 from minihumanoid.runtime.recorder import Recorder, RecorderOptions
+from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.salvage import is_finished, salvage
 from minihumanoid.runtime.telemetry.types import Publisher, Timing
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, telemetry_key
-from tests.helpers import mcap_js_check
+from tests.helpers import mcap_js_check, run_cli
 
 
 def key(topic: str) -> str:
@@ -91,11 +93,69 @@ for k in range(1, 100000):
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not is_finished(path)
+    original = path.read_bytes()
     result = salvage(path)
     assert result.messages == 2000 and result.last_log_time_ns == 2000 * 4_000_000
-    assert is_finished(path)
-    with path.open("rb") as f:
+    recovered = Path(result.path)
+    assert recovered == tmp_path / "killed.recovered.mcap" and is_finished(recovered)
+    assert path.read_bytes() == original  # the original, never touched
+    with recovered.open("rb") as f:
         reader = make_reader(f)
         assert reader.get_summary().statistics.message_count == 2000
-    report = mcap_js_check(path)  # Foxglove's indexed reader opens the salvaged file
+    report = mcap_js_check(recovered)  # Foxglove's indexed reader opens the salvaged file
     assert report["messages"] == 2000 and report["firstError"] is None
+
+
+def _recording(path: Path, messages: int, chunk_bytes: int = 4096) -> None:
+    rec = McapRecorder(path, "minihumanoid", chunk_size=chunk_bytes)
+    for k in range(1, messages + 1):
+        rec.write(Timing(t=k * 0.004, cycle=k, compute_us=1.0), k * 4_000_000)
+    rec.close()
+
+
+def _chunk_offsets(path: Path) -> list[int]:
+    with path.open("rb") as f:
+        return sorted(index.chunk_start_offset for index in make_reader(f).get_summary().chunk_indexes)
+
+
+@pytest.mark.parametrize("where", ["compressed data", "record length"])
+def test_one_damaged_chunk_loses_that_chunk_only_and_the_original_is_kept(tmp_path, where: str) -> None:
+    path = tmp_path / "run.mcap"
+    _recording(path, 6400)
+    chunks = _chunk_offsets(path)
+    assert len(chunks) >= 20, len(chunks)
+    data = bytearray(path.read_bytes())
+    # one flipped byte in the second chunk: in its zstd data, or in its record's length field
+    data[chunks[1] + (200 if where == "compressed data" else 5)] ^= 0x40
+    path.write_bytes(bytes(data))
+    result = salvage(path)
+    assert result.damaged_chunks == 1, result
+    per_chunk = 6400 / len(chunks)
+    assert 6400 - 2 * per_chunk <= result.messages < 6400  # the one chunk lost, the rest kept
+    assert path.read_bytes() == bytes(data)
+    with Path(result.path).open("rb") as f:
+        cycles = [msgspec.json.decode(m.data)["cycle"] for _, _, m in make_reader(f).iter_messages()]
+    assert cycles[-1] == 6400 and cycles == sorted(cycles)  # chunks after the damage are there
+
+
+def test_salvage_refuses_a_file_that_is_not_mcap_and_leaves_it(tmp_path) -> None:
+    path = tmp_path / "notes.mcap"
+    path.write_bytes(b"these are not the bytes of a recording\n" * 100)
+    proc = run_cli("record", "--salvage", str(path))
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "not an MCAP file" in proc.stderr
+    assert path.read_bytes() == b"these are not the bytes of a recording\n" * 100
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.mcap"]  # nothing written
+
+
+def test_a_recorder_salvages_beside_each_unfinished_file_once_and_keeps_them(tmp_path) -> None:
+    cut = tmp_path / "minihumanoid-cut.mcap"
+    _recording(cut, 3000)
+    cut.write_bytes(cut.read_bytes()[:-2000])  # the writer stopped mid-file
+    alien = tmp_path / "alien.mcap"
+    alien.write_bytes(b"not mcap")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    recorder = Recorder(RecorderOptions(out_dir=tmp_path))
+    assert recorder.salvage_unfinished() == [str(tmp_path / "minihumanoid-cut.recovered.mcap")]
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name in before} == before  # kept
+    assert is_finished(tmp_path / "minihumanoid-cut.recovered.mcap")
+    assert recorder.salvage_unfinished() == []  # once: the recovered file is there
