@@ -16,6 +16,8 @@ Samples wait in Zenoh's FIFO channel; the recorder's main thread pulls and write
 
 from __future__ import annotations
 
+import fcntl
+import itertools
 import json
 import logging
 import time
@@ -66,6 +68,19 @@ class RecorderOptions:
     urdf_path: str = field(default_factory=lambda: str(default_urdf_path()))
 
 
+def held_by_a_live_recorder(path: Path) -> bool:
+    """Whether another process's recorder holds ``path`` open (its ``flock``)."""
+    try:
+        with path.open("rb") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    return False
+
+
 class Recorder:
     """Subscribe, write, rotate, reconcile."""
 
@@ -89,6 +104,9 @@ class Recorder:
                 continue
             if recovered.exists() and is_finished(recovered):
                 continue  # salvaged at an earlier start; the original is kept as it was
+            if held_by_a_live_recorder(path):
+                log.info("%s is being written by another recorder: left to it", path.name)
+                continue
             try:
                 result = salvage(path, recovered)
             except (NotMcapError, OSError) as exc:  # not ours to fix: left as it is
@@ -106,8 +124,13 @@ class Recorder:
 
     def _open(self) -> None:
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
-        path = self.options.out_dir / f"{self.options.robot}-{stamp}-{len(self.files):03d}.mcap"
-        recorder = McapRecorder(path, self.options.robot)
+        for index in itertools.count(len(self.files)):  # another recorder's file of this second: the next
+            path = self.options.out_dir / f"{self.options.robot}-{stamp}-{index:03d}.mcap"
+            try:
+                recorder = McapRecorder(path, self.options.robot, exclusive=True)
+                break
+            except FileExistsError:
+                continue
         recorder.add_metadata(
             "config",
             {"toml": self.options.config_text, "robot": self.options.robot, "version": __version__},

@@ -159,3 +159,18 @@ def test_a_recorder_salvages_beside_each_unfinished_file_once_and_keeps_them(tmp
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name in before} == before  # kept
     assert is_finished(tmp_path / "minihumanoid-cut.recovered.mcap")
     assert recorder.salvage_unfinished() == []  # once: the recovered file is there
+
+
+def test_two_recorders_on_one_folder_keep_each_other_s_files_whole(tmp_path) -> None:
+    """Each holds its open file locked: the other never salvages it at its start, nor opens
+    a file of the same name in the same second; closed, both files are whole."""
+    first, second = (Recorder(RecorderOptions(out_dir=tmp_path)) for _ in range(2))
+    first._open()  # recording: its file is unfinished while it writes
+    assert not is_finished(first.files[0])
+    assert second.salvage_unfinished() == []  # a live recorder's file: left to it
+    second._open()
+    assert second.files[0] != first.files[0]  # its own name, even within the same second
+    for recorder in (first, second):
+        recorder._close()
+    assert all(is_finished(p) for p in (*first.files, *second.files))
+    assert not list(tmp_path.glob("*.recovered.mcap"))

@@ -8,6 +8,7 @@ attachments carry the URDF. zstd chunks of ``chunk_size`` bytes (default 128 KiB
 
 from __future__ import annotations
 
+import fcntl
 import json
 from pathlib import Path
 
@@ -23,10 +24,16 @@ DEFAULT_CHUNK_BYTES = 128 * 1024
 class McapRecorder:
     """An open MCAP file receiving telemetry structs; use as a context manager."""
 
-    def __init__(self, path: str | Path, robot: str, chunk_size: int = DEFAULT_CHUNK_BYTES) -> None:
+    def __init__(
+        self, path: str | Path, robot: str, chunk_size: int = DEFAULT_CHUNK_BYTES, exclusive: bool = False
+    ) -> None:
+        """``exclusive``: a new file only (FileExistsError otherwise), locked (``flock``) while
+        open, so no other recorder salvages or overwrites it (the recorder process's files)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self.path.open("wb")
+        self._file = self.path.open("xb" if exclusive else "wb")
+        if exclusive:
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # a new file: free
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"minihumanoid/{__version__}")
         self._encoder = msgspec.json.Encoder()
