@@ -83,14 +83,17 @@ def test_a_flood_is_drained_within_its_budget_and_a_stop_still_comes_through(dae
             taken = d.rejections.total
             d._drain_commands()
             drains += 1
-            assert 1 <= d.rejections.total - taken <= budget
+            assert d.rejections.total - taken <= budget  # (0: only the stop's copy, skipped)
     assert d.rejections.total == queued and drains >= queued / budget
     totals = d.rejections.totals
     assert totals[RejectReason.OUT_OF_RANGE] == totals[RejectReason.NOT_JSON] == queued // 3 + 1
     assert totals[RejectReason.UNKNOWN_COMMAND] == queued // 3
     logged = [r.getMessage() for r in caplog.records if "command_rejected" in r.getMessage()]
     assert len(logged) == d.rejections.burst  # a few lines, not sixty
-    assert d._subscriber.try_recv() is None
+    left = []  # what the general channel still holds: at most the stop's copy (cmd/* matches
+    while (sample := d._subscriber.try_recv()) is not None:  # mode too; taken from its own channel)
+        left.append(str(sample.key_expr).rsplit("/", 1)[-1])
+    assert set(left) <= {"mode"}, left
     rest = queued - d.rejections.burst  # the window's summary names them
     assert d.rejections.summary(d.t_s() + 1.0).startswith(f"{rest} more command(s) rejected in 1.")
 
