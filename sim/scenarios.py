@@ -28,6 +28,8 @@ Every field is validated; an error names the field (``timeline[1].d_z: ...``).
 
 from __future__ import annotations
 
+import bisect
+import functools
 import math
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
@@ -78,14 +80,14 @@ class Scenario:
     source: str = field(default="built-in", compare=False)
 
     def command_at(self, t_s: float) -> CommandPoint:
-        """The timeline point in force at time ``t_s``."""
-        current = self.timeline[0]
-        for point in self.timeline:
-            if point.t <= t_s + 1e-12:
-                current = point
-            else:
-                break
-        return current
+        """The timeline point in force at time ``t_s`` (a binary search: a long timeline
+        costs a cycle what a short one does)."""
+        k = bisect.bisect_right(self._times_s, t_s + 1e-12) - 1
+        return self.timeline[max(k, 0)]
+
+    @functools.cached_property
+    def _times_s(self) -> tuple[float, ...]:
+        return tuple(point.t for point in self.timeline)  # increasing (validated)
 
     def to_dict(self) -> dict:
         data = asdict(self)

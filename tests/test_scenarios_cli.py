@@ -281,3 +281,31 @@ def test_set_changes_a_controller_option_for_one_run_and_refuses_bad_ones(tmp_pa
         proc = run_main("sim", "fig6", "--out", str(tmp_path / "x.mcap"), "--set", bad)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], (bad, proc.stderr)
+
+
+def _in_force(timeline, t_s: float):  # noqa: ANN001, ANN202 (the linear scan it replaced: the reference)
+    current = timeline[0]
+    for point in timeline:
+        if point.t > t_s + 1e-12:
+            break
+        current = point
+    return current
+
+
+def test_the_point_in_force_is_found_by_bisection_on_a_long_timeline(tmp_path: Path) -> None:
+    import random
+    from dataclasses import replace
+
+    from minihumanoid.sim.scenarios import CommandPoint
+
+    timeline = tuple(CommandPoint(t=0.001 * k, vx=0.0001 * (k % 50), d_z=0.26) for k in range(100_000))
+    scenario = replace(BUILTIN["fig6"], timeline=timeline)
+    rng = random.Random(5)
+    times = [-1.0, 0.0, 0.0005, 0.001, 99.9995, 99.999, 1e9] + [rng.uniform(0, 100) for _ in range(2000)]
+    times += [point.t for point in timeline[::997]]  # exactly on a point: that point is in force
+    for t in times:
+        assert scenario.command_at(t) is _in_force(timeline, t), t
+    for name, builtin in BUILTIN.items():  # and the built-ins, at every cycle of their run
+        for k in range(0, int(builtin.duration_s * builtin.rate_hz) + 1, 7):
+            t = k / builtin.rate_hz
+            assert builtin.command_at(t) is _in_force(builtin.timeline, t), (name, t)
