@@ -132,7 +132,8 @@ def _pose(pose: Pose) -> Pose:
     return position, rotation
 
 
-def _homogeneous(pose: Pose) -> np.ndarray:
+def homogeneous(pose: Pose) -> np.ndarray:
+    """A (position, rotation) pose as a 4x4 transform."""
     transform = np.eye(4)
     transform[:3, :3] = pose[1]
     transform[:3, 3] = pose[0]
@@ -297,8 +298,8 @@ class PlacoAdapter(_TargetsAdapter):
 
     def _apply(self, targets: _Targets) -> None:
         self._ik.apply(
-            _homogeneous(targets.left_sole),
-            _homogeneous(targets.right_sole),
+            homogeneous(targets.left_sole),
+            homogeneous(targets.right_sole),
             targets.torso_rotation,
             targets.com,
             targets.arm_posture,
@@ -455,9 +456,9 @@ class MinkAdapter(_TargetsAdapter):
 
     def _apply(self, targets: _Targets) -> None:
         se3 = self._mink.SE3.from_matrix
-        self._left.set_target(se3(_homogeneous(targets.left_sole)))
-        self._right.set_target(se3(_homogeneous(targets.right_sole)))
-        self._torso.set_target(se3(_homogeneous((np.zeros(3), targets.torso_rotation))))
+        self._left.set_target(se3(homogeneous(targets.left_sole)))
+        self._right.set_target(se3(homogeneous(targets.right_sole)))
+        self._torso.set_target(se3(homogeneous((np.zeros(3), targets.torso_rotation))))
         self._com.set_target(targets.com)
         for name, i in self._arm_index.items():
             self._posture_q[self._joint_qpos[i]] = targets.arm_posture[name]

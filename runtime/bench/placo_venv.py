@@ -69,7 +69,7 @@ def run_case(
 ) -> tuple[list, np.ndarray, np.ndarray]:
     """``repeat`` runs of a case in the environment: (targets, tick times (repeat, ticks),
     configurations (repeat, ticks, nq))."""
-    from minihumanoid.runtime.bench.competitors import hold_targets, placo_settings
+    from minihumanoid.runtime.bench.competitors import hold_targets, homogeneous, placo_settings
     from minihumanoid.runtime.bench.ik_bench import yaw_rotation
 
     targets = [case.targets(k * case.tick_s) for k in range(ticks)]
@@ -77,17 +77,12 @@ def run_case(
     settings = placo_settings()
     arm_joints = settings["arm_joints"]
 
-    def transform(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-        t = np.eye(4)
-        t[:3, :3], t[:3, 3] = rotation, position
-        return t
-
     # row 0 holds the start configuration (what reset sets); then one row a tick, as run_case
-    left = [transform(*hold.left_sole)] + [
-        transform(t.left_sole_m, yaw_rotation(t.left_yaw_rad)) for t in targets
+    left = [homogeneous(hold.left_sole)] + [
+        homogeneous((t.left_sole_m, yaw_rotation(t.left_yaw_rad))) for t in targets
     ]
-    right = [transform(*hold.right_sole)] + [
-        transform(t.right_sole_m, yaw_rotation(t.right_yaw_rad)) for t in targets
+    right = [homogeneous(hold.right_sole)] + [
+        homogeneous((t.right_sole_m, yaw_rotation(t.right_yaw_rad))) for t in targets
     ]
     torso = [hold.torso_rotation] + [np.eye(3)] * ticks
     com = [hold.com] + [t.com_m for t in targets]
