@@ -166,3 +166,33 @@ def com_zmp_step(
 def pendulum_zeta(height_m: float) -> float:
     """zeta = sqrt(g / z) of the linear inverted pendulum at height z."""
     return math.sqrt(GRAVITY_M_S2 / max(height_m, 1e-3))
+
+
+# The model's loop per axis — the VLF spring-damper (13)(14), and vertically also the
+# feedback (9), k_z/m = w_z^2 and c_z/m = 2 w_z (horizontally the feedback (7)(8) acts on the
+# ZMP from the robot's COM, not on the model) — is integrated by semi-implicit Euler
+# (com_zmp_step), stable for K dt^2 + 2 C dt < 4 with K, C the axis' total stiffness and
+# damping; configurations and scenarios keep a factor 2 of margin.
+VLF_STABILITY_MARGIN = 2.0
+
+
+def vlf_instability(
+    stiffness: tuple[float, ...], damping: tuple[float, ...], bandwidth_rad_s: float, rate_hz: float
+) -> str | None:
+    """Why the model's loop would diverge under VLF gains K = ``stiffness``, C = ``damping``
+    (x, y, z; eq. (14)) with the vertical feedback's w_z at ``rate_hz`` — a message naming
+    the axis, ``K[i]`` or ``C[i]`` — or None when every axis is within the margin."""
+    dt = 1.0 / rate_hz
+    w = bandwidth_rad_s
+    for i, (k, c) in enumerate(zip(stiffness, damping, strict=True)):
+        total_k, total_c = (float(k) + w * w, float(c) + 2.0 * w) if i == 2 else (float(k), float(c))
+        index = total_k * dt * dt + 2.0 * total_c * dt
+        if index >= VLF_STABILITY_MARGIN:
+            culprit = "K" if total_k * dt * dt > 2.0 * total_c * dt else "C"
+            feedback = " (with the feedback)" if i == 2 else ""
+            return (
+                f"{culprit}[{i}]: VLF gains K = {k:g}, C = {c:g} are unstable at rate_hz = {rate_hz:g}: "
+                f"K dt^2 + 2 C dt{feedback} = {index:.3f} must be below {VLF_STABILITY_MARGIN:g}; "
+                "lower them or raise rate_hz"
+            )
+    return None

@@ -22,9 +22,11 @@ def open_recording(prog: str, path: Path):  # noqa: ANN201 (a Recording, or None
     from mcap.exceptions import McapError
 
     from minihumanoid.runtime.telemetry.recording import read_recording
+    from minihumanoid.schema import not_a_regular_file
 
-    if not path.is_file():
-        sys.stderr.write(f"{prog}: error: no such recording: {path}\n")
+    problem = not_a_regular_file(path, "recording")
+    if problem:
+        sys.stderr.write(f"{prog}: error: {problem}\n")
         return None
     try:
         recording = read_recording(path)

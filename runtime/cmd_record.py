@@ -45,10 +45,12 @@ def run(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.recorder import Recorder, RecorderOptions
     from minihumanoid.runtime.telemetry.salvage import NotMcapError, salvage
     from minihumanoid.runtime.zenoh_link import zenoh_config_problem
+    from minihumanoid.schema import not_a_regular_file
 
     if args.salvage:
-        if not Path(args.salvage).is_file():
-            sys.stderr.write(f"minihumanoid record: error: --salvage {args.salvage}: no such file\n")
+        problem = not_a_regular_file(args.salvage, "recording")
+        if problem:
+            sys.stderr.write(f"minihumanoid record: error: --salvage {problem}\n")
             return 2
         try:
             result = salvage(args.salvage)

@@ -5,8 +5,9 @@ KEY names a field of ``ControllerConfig`` (``pole_factors``, ``vertical_bandwidt
 or of its ankle damping (``ankle_damping.damping_nm_s_rad``, ...; ``ankle_damping=on``
 turns it on — with the whole-body settings' gains, or as it is when on already — and
 ``off`` turns it off). VALUE is JSON (``0.3``,
-``[0.3, 0.3]``, ``null``, ``true``) or a bare word. The type is checked against the
-field's default; the scenario's own options (rate, coupling, K, C) keep their flags.
+``[0.3, 0.3]``, ``null``, ``true``) or a bare word, decoded as the field's annotated type
+by the one validator (``minihumanoid.schema``); the scenario's own options (rate, coupling,
+K, C) keep their flags.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import types
+import typing
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -49,35 +52,29 @@ def parse_assignment(text: str) -> tuple[str, object]:
     return key.strip(), value
 
 
-def _coerce(key: str, default: object, value: object) -> object:
-    """``value`` as the kind of ``default`` (a None default takes a number or null)."""
-    if isinstance(default, bool) or isinstance(value, bool):
-        if isinstance(default, bool) and isinstance(value, bool):
-            return value
-        raise OverrideError(f"{key}: expected {type(default).__name__}, got {value!r}")
-    if isinstance(default, tuple):
-        if not isinstance(value, list) or len(value) != len(default):
-            raise OverrideError(f"{key}: expected a list of {len(default)} numbers, got {value!r}")
-        return tuple(
-            _coerce(f"{key}[{i}]", d, v) for i, (d, v) in enumerate(zip(default, value, strict=True))
-        )
-    if isinstance(default, int):
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        if not isinstance(value, int):
-            raise OverrideError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if default is None or isinstance(default, float):
-        if value is None and default is None:
-            return None
-        if not isinstance(value, int | float) or not math.isfinite(value):
-            raise OverrideError(f"{key}: expected a finite number, got {value!r}")
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise OverrideError(f"{key}: expected a word, got {value!r}")
-        return value
-    raise OverrideError(f"{key}: cannot be set from the command line")
+def _finite(value: object) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return all(_finite(v) for v in value) if isinstance(value, tuple | list) else True
+
+
+def _coerce(key: str, obj: object, field: str, value: object) -> object:
+    """``value`` decoded as the field's annotated type (minihumanoid.schema: the one
+    validator), every number finite."""
+    from minihumanoid.schema import SchemaError, convert
+
+    hint = typing.get_type_hints(type(obj))[field]
+    if dataclasses.is_dataclass(hint) or (
+        isinstance(hint, types.UnionType) and any(dataclasses.is_dataclass(t) for t in typing.get_args(hint))
+    ):
+        raise OverrideError(f"{key}: give one of its options, {key}.KEY=VALUE")
+    try:
+        out = convert(value, hint, key)
+    except SchemaError as exc:
+        raise OverrideError(str(exc)) from None
+    if not _finite(out):
+        raise OverrideError(f"{key}: expected finite numbers, got {value!r}")  # NaN, inf: never
+    return out
 
 
 def _replace(obj: object, path: str, field: str, value: object) -> object:
@@ -86,7 +83,7 @@ def _replace(obj: object, path: str, field: str, value: object) -> object:
         known = ", ".join(sorted(names - set(SCENARIO_FLAGS)))
         raise OverrideError(f"{path}{field}: no such option (known: {known})")
     try:  # the option's own checks (__post_init__)
-        return dataclasses.replace(obj, **{field: _coerce(path + field, getattr(obj, field), value)})
+        return dataclasses.replace(obj, **{field: _coerce(path + field, obj, field, value)})
     except OverrideError:
         raise
     except ValueError as exc:

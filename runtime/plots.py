@@ -52,15 +52,14 @@ def _title(rec: Recording) -> str:
     else:  # the daemon's, recorded by `minihumanoid record`: its configuration file
         import tomllib
 
-        from minihumanoid.runtime.config import SECTIONS
+        from minihumanoid.runtime.config import defaults
 
         config = tomllib.loads(rec.metadata.get("config", {}).get("toml", ""))
-        controller = {key: f.default for key, f in SECTIONS["controller"].items()} | config.get(
-            "controller", {}
-        )
+        default = defaults()
+        controller = default["controller"] | config.get("controller", {})
         name = f"daemon ({rec.metadata.get('config', {}).get('robot', 'minihumanoid')})"
         coupling, k, c = controller["coupling"], controller["K"], controller["C"]
-        rate = config.get("loop", {}).get("rate_hz", SECTIONS["loop"]["rate_hz"].default)
+        rate = config.get("loop", {}).get("rate_hz", default["loop"]["rate_hz"])
     return f"{name} — coupling {coupling}, K = diag {k[0]:g}, C = diag {c[0]:g}, {rate:g} Hz"
 
 

@@ -37,8 +37,11 @@ class ZenohConfigError(ValueError):
 
 def load_zenoh_config(path: str | Path) -> zenoh.Config:
     """A Zenoh configuration file (Zenoh's own JSON5 format), parsed by Zenoh."""
-    if not Path(path).is_file():
-        raise ZenohConfigError(f"{path}: no such file")
+    from minihumanoid.schema import not_a_regular_file
+
+    problem = not_a_regular_file(path, "Zenoh configuration file")
+    if problem:
+        raise ZenohConfigError(problem)
     try:
         return zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises its own ZError with a multi-line message

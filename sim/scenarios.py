@@ -23,30 +23,26 @@ the next (step changes, as in the paper's d_z schedule). A TOML scenario::
 ``mode`` (``walk`` or ``stand``), when a point does not give it, is ``walk`` if the point
 sets a non-zero velocity and otherwise carries over (``stand`` at the first point).
 
-Every field is validated; an error names the field (``timeline[1].d_z: ...``).
+Every field is validated against the typed schema (``ScenarioFile``; JSON Schema by
+``minihumanoid check-config --schema scenario``); an error names the field
+(``timeline[1].d_z: 0.9 is outside [0.15, 0.4]``).
 """
 
 from __future__ import annotations
 
 import bisect
 import functools
-import math
-import tomllib
+import typing
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Annotated, Literal
 
-from minihumanoid.controllers.com_zmp import COUPLING_MODES
-from minihumanoid.controllers.gait import MODES, GaitCommand
+import msgspec
+from msgspec import UNSET, Meta, UnsetType
 
-DYNAMICS = ("kinematic", "pybullet")
-_TOP_KEYS = {"name", "description", "duration_s", "dynamics", "coupling", "K", "C", "rate_hz", "timeline"}
-_POINT_KEYS = {"t", "vx", "vy", "yaw_rate", "d_z", "mode"}
-_LIMITS = {  # field: (low, high, unit)
-    "vx": (-0.3, 0.3, "m/s"),
-    "vy": (-0.2, 0.2, "m/s"),
-    "yaw_rate": (-1.0, 1.0, "rad/s"),
-    "d_z": (0.15, 0.40, "m"),  # around the reachable 0.23-0.29 m: beyond reach, within reason
-}
+from minihumanoid.controllers.com_zmp import COUPLING_MODES, vlf_instability
+from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 
 
 class ScenarioError(ValueError):
@@ -95,14 +91,20 @@ class Scenario:
         return data
 
     def with_overrides(self, **overrides: object) -> Scenario:
-        """A copy with command-line overrides (None values are ignored), validated."""
+        """A copy with command-line overrides (None values are ignored), validated as a
+        file would be."""
         changes = {k: v for k, v in overrides.items() if v is not None}
         for key in ("K", "C"):
             if key in changes:
-                changes[key] = tuple(float(x) for x in changes[key])  # type: ignore[union-attr]
-        scenario = replace(self, **changes)
-        _validate_settings(scenario.to_dict())
-        return scenario
+                changes[key] = list(changes[key])  # type: ignore[call-overload]
+        data = self.to_dict() | changes
+        data.pop("source")
+        data["K"], data["C"] = list(data["K"]), list(data["C"])
+        if isinstance(data["duration_s"], int | float):  # a shorter run: the points it reaches
+            data["timeline"] = [
+                p for i, p in enumerate(data["timeline"]) if not i or p["t"] <= data["duration_s"]
+            ]
+        return parse_scenario(data, self.name, self.source)
 
 
 def _point(
@@ -183,150 +185,110 @@ BUILTIN: dict[str, Scenario] = {
 }
 
 
-def _number(
-    where: str, value: object, low: float | None = None, high: float | None = None, unit: str = ""
-) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ScenarioError(f"{where}: must be a number, got {value!r}")
-    try:
-        x = float(value)
-    except OverflowError:  # an integer of hundreds of digits
-        digits = len(str(value))
-        raise ScenarioError(f"{where}: an integer of {digits} digits is beyond float range") from None
-    if not math.isfinite(x):
-        raise ScenarioError(f"{where}: must be finite, got {value!r}")
-    if (low is not None and x < low) or (high is not None and x > high):
-        span = f"[{low}, {high}]" + (f" {unit}" if unit else "")
-        raise ScenarioError(f"{where}: must be within {span}, got {value!r}")
-    return x
+VERTICAL_BANDWIDTH_RAD_S = 10.0  # w_z of the stability check, as ComZmpParams
+MAX_DURATION_S = 3600.0
+
+# -- the file's schema (minihumanoid.schema decodes into it; its errors name the field) --
+Time = Annotated[float, Meta(ge=0.0, le=MAX_DURATION_S, description="s from the start", extra={"unit": "s"})]
+Gain = Annotated[float, Meta(ge=0.0, le=1e5)]
+Gains = Annotated[list[Gain], Meta(min_length=3, max_length=3, description="diagonal")]
+Vx = Annotated[float, Meta(ge=-0.3, le=0.3, description="forward velocity, m/s", extra={"unit": "m/s"})]
+Vy = Annotated[float, Meta(ge=-0.2, le=0.2, description="leftward velocity, m/s", extra={"unit": "m/s"})]
+YawRate = Annotated[float, Meta(ge=-1.0, le=1.0, description="yaw rate, rad/s", extra={"unit": "rad/s"})]
+# around the reachable 0.23-0.29 m: beyond reach, within reason
+Height = Annotated[
+    float, Meta(ge=0.15, le=0.40, description="the commanded COM height d_z, m", extra={"unit": "m"})
+]
+Text = Annotated[str, Meta(max_length=1000)]
 
 
-# The model's vertical loop — the feedback (9), k_z/m = w_z^2 and c_z/m = 2 w_z, plus the
-# VLF spring-damper (13)(14) — is integrated by semi-implicit Euler, stable for
-# K dt^2 + 2 C dt < 4 with K, C the loop's total stiffness and damping; this keeps a
-# factor 2 of margin.
-VLF_STABILITY_MARGIN = 2.0
-VERTICAL_BANDWIDTH_RAD_S = 10.0  # w_z, as ComZmpParams
+class PointFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """One ``[[timeline]]`` point as written: a field not given carries over."""
+
+    t: Time
+    vx: Vx | UnsetType = UNSET
+    vy: Vy | UnsetType = UNSET
+    yaw_rate: YawRate | UnsetType = UNSET
+    d_z: Height | UnsetType = UNSET
+    mode: Literal["walk", "stand"] | UnsetType = UNSET
 
 
-def _validate_settings(data: dict) -> None:
-    _number("duration_s", data["duration_s"], 0.01, 3600.0, "s")
-    rate = _number("rate_hz", data["rate_hz"], 50.0, 2000.0, "Hz")
-    if data["dynamics"] not in DYNAMICS:
-        raise ScenarioError(f"dynamics: must be one of {', '.join(DYNAMICS)}, got {data['dynamics']!r}")
-    if data["coupling"] not in COUPLING_MODES:
-        raise ScenarioError(f"coupling: must be one of {', '.join(COUPLING_MODES)}, got {data['coupling']!r}")
-    for key in ("K", "C"):
-        values = data[key]
-        if not isinstance(values, list | tuple) or len(values) != 3:
-            raise ScenarioError(f"{key}: must be 3 numbers (diagonal), got {values!r}")
-        for i, v in enumerate(values):
-            _number(f"{key}[{i}]", v, 0.0, 1e5)
-    dt = 1.0 / rate
-    w = VERTICAL_BANDWIDTH_RAD_S
-    for i, (k, c) in enumerate(zip(data["K"], data["C"], strict=True)):
-        stiffness, damping = float(k) + w * w, float(c) + 2.0 * w
-        index = stiffness * dt * dt + 2.0 * damping * dt
-        if index >= VLF_STABILITY_MARGIN:
-            culprit = "K" if stiffness * dt * dt > 2.0 * damping * dt else "C"
-            raise ScenarioError(
-                f"{culprit}[{i}]: VLF gains K = {k:g}, C = {c:g} are unstable at rate_hz = {rate:g} "
-                f"(with the feedback, K dt^2 + 2 C dt = {index:.3f} must be below {VLF_STABILITY_MARGIN:g}); "
-                "lower them or raise rate_hz"
-            )
+class ScenarioFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A TOML scenario as written (the module docstring)."""
+
+    duration_s: Annotated[float, Meta(ge=0.01, le=MAX_DURATION_S, description="s", extra={"unit": "s"})]
+    timeline: Annotated[list[PointFile], Meta(min_length=1)]
+    name: Text | UnsetType = UNSET
+    description: Text = ""
+    dynamics: Literal["kinematic", "pybullet"] = "kinematic"
+    coupling: Literal["vlf", "reset", "none"] = "vlf"
+    K: Gains = msgspec.field(default_factory=lambda: [300.0] * 3)
+    C: Gains = msgspec.field(default_factory=lambda: [50.0] * 3)
+    rate_hz: Annotated[float, Meta(ge=50.0, le=2000.0, description="control rate", extra={"unit": "Hz"})] = (
+        250.0
+    )
+
+
+DYNAMICS = typing.get_args(typing.get_type_hints(ScenarioFile, include_extras=True)["dynamics"])
+assert set(typing.get_args(typing.get_type_hints(ScenarioFile)["coupling"])) == set(COUPLING_MODES)
+
+
+def _check_stability(K: list[float], C: list[float], rate: float) -> None:
+    problem = vlf_instability(tuple(K), tuple(C), VERTICAL_BANDWIDTH_RAD_S, rate)
+    if problem:
+        raise ScenarioError(problem)
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a TOML scenario; ``ScenarioError`` names the offending field."""
-    path = Path(path)
+    """Read and validate a TOML scenario; ``ScenarioError`` names the offending field (a
+    file that is not a regular UTF-8 file of sane size is refused without blocking)."""
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ScenarioError(f"{path}: is a directory, not a scenario file") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{path}: not a text (UTF-8) file") from None
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
-    return parse_scenario(raw, path.stem, str(path))
+        raw = parse_toml(read_document(path, "scenario file"), shown_path(path))
+    except DocumentError as exc:
+        raise ScenarioError(str(exc)) from None
+    return parse_scenario(raw, Path(path).stem, str(path))
 
 
-def parse_scenario(raw: dict, name: str = "scenario", source: str = "") -> Scenario:
+def parse_scenario(raw: object, name: str = "scenario", source: str = "") -> Scenario:
     """Validate a parsed TOML scenario (``name``: when it names none); whatever ``raw``
     holds, the only exception is ``ScenarioError``, naming the offending field."""
-    unknown = set(raw) - _TOP_KEYS
-    if unknown:
-        raise ScenarioError(f"unknown key {sorted(unknown)[0]!r} (known: {', '.join(sorted(_TOP_KEYS))})")
-    if "duration_s" not in raw:
-        raise ScenarioError("duration_s: missing")
-    timeline_raw = raw.get("timeline")
-    if not isinstance(timeline_raw, list) or not timeline_raw:
-        raise ScenarioError("timeline: needs at least one [[timeline]] point")
+    try:
+        file = convert(raw, ScenarioFile)
+    except SchemaError as exc:
+        raise ScenarioError(str(exc)) from None
     points: list[CommandPoint] = []
     previous = CommandPoint(0.0)
-    for i, item in enumerate(timeline_raw):
+    for i, item in enumerate(file.timeline):
         where = f"timeline[{i}]"
-        if not isinstance(item, dict):
-            raise ScenarioError(f"{where}: must be a table")
-        unknown = set(item) - _POINT_KEYS
-        if unknown:
+        if i == 0 and item.t != 0.0:
+            raise ScenarioError(f"{where}.t: the first point must be at t = 0, got {item.t!r}")
+        if points and item.t <= points[-1].t:
+            raise ScenarioError(f"{where}.t: times must increase, got {item.t} after {points[-1].t}")
+        if item.t > file.duration_s:
             raise ScenarioError(
-                f"{where}.{sorted(unknown)[0]}: unknown field (known: {', '.join(sorted(_POINT_KEYS))})"
+                f"{where}.t: {item.t} s is after the end of the scenario (duration_s = {file.duration_s})"
             )
-        if "t" not in item:
-            raise ScenarioError(f"{where}.t: missing")
-        t = _number(f"{where}.t", item["t"], 0.0, None, "s")
-        if i == 0 and t != 0.0:
-            raise ScenarioError(f"{where}.t: the first point must be at t = 0, got {item['t']!r}")
-        if points and t <= points[-1].t:
-            raise ScenarioError(f"{where}.t: times must increase, got {t} after {points[-1].t}")
-        values = {}
-        for key, (low, high, unit) in _LIMITS.items():
-            values[key] = (
-                _number(f"{where}.{key}", item[key], low, high, unit)
-                if key in item
-                else getattr(previous, key)
-            )
-        # mode, when not given: walk if this point (or, at t = 0, its defaults) asks for a
-        # velocity; otherwise carried over (the first point: stand)
-        asks_to_move = any(item.get(k, 0.0) != 0.0 for k in ("vx", "vy", "yaw_rate"))
+        given = {
+            k: getattr(item, k) for k in ("vx", "vy", "yaw_rate", "d_z") if getattr(item, k) is not UNSET
+        }
+        # mode, when not given: walk if this point asks for a velocity; otherwise carried
+        # over (the first point: stand)
+        asks_to_move = any(given.get(k, 0.0) != 0.0 for k in ("vx", "vy", "yaw_rate"))
         default_mode = "walk" if asks_to_move else (previous.mode if i else "stand")
-        mode = item.get("mode", default_mode)
-        if mode not in MODES:
-            raise ScenarioError(f"{where}.mode: must be 'walk' or 'stand', got {mode!r}")
-        previous = CommandPoint(t, mode=mode, **values)
+        mode = default_mode if item.mode is UNSET else item.mode
+        previous = replace(previous, t=item.t, mode=mode, **given)
         points.append(previous)
-    settings = {
-        "duration_s": raw["duration_s"],
-        "rate_hz": raw.get("rate_hz", 250.0),
-        "dynamics": raw.get("dynamics", "kinematic"),
-        "coupling": raw.get("coupling", "vlf"),
-        "K": raw.get("K", [300.0] * 3),
-        "C": raw.get("C", [50.0] * 3),
-    }
-    _validate_settings(settings)
-    duration = float(settings["duration_s"])
-    for i, point in enumerate(points):
-        if point.t > duration:
-            raise ScenarioError(
-                f"timeline[{i}].t: {point.t} s is after the end of the scenario (duration_s = {duration})"
-            )
-    for key in ("name", "description"):
-        if key in raw and not isinstance(raw[key], str):
-            raise ScenarioError(f"{key}: must be a string, got {raw[key]!r}")
+    _check_stability(file.K, file.C, file.rate_hz)
     return Scenario(
-        name=raw.get("name", name),
-        description=raw.get("description", ""),
-        duration_s=float(settings["duration_s"]),
+        name=name if file.name is UNSET else file.name,
+        description=file.description,
+        duration_s=file.duration_s,
         timeline=tuple(points),
-        dynamics=settings["dynamics"],
-        coupling=settings["coupling"],
-        K=tuple(float(x) for x in settings["K"]),
-        C=tuple(float(x) for x in settings["C"]),
-        rate_hz=float(settings["rate_hz"]),
+        dynamics=file.dynamics,
+        coupling=file.coupling,
+        K=tuple(file.K),
+        C=tuple(file.C),
+        rate_hz=file.rate_hz,
         source=source,
     )
 

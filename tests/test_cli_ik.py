@@ -63,7 +63,7 @@ def test_ik_human_readable_output() -> None:
         (["ik"], "--com"),
         (["ik", "--com", "0", "0", "0.25", "--stance-width", "-1"], "must be > 0"),
         (["ik", "--com", "a", "0", "0.25"], "not a number"),
-        (["bench", "ik", "--walk", "/nonexistent/run.mcap"], "no such recording"),
+        (["bench", "ik", "--walk", "/nonexistent/run.mcap"], "run.mcap: no such file"),
         (["bench", "ik", "--walk", "/proc/self/status"], "not a readable MCAP recording"),
     ],
 )

@@ -97,10 +97,18 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ("rate_hz = 250.0", "rate_hz = 5000.0", r"loop.rate_hz: 5000.0 is outside \[1, 2000\]"),
     ("rate_hz = 250.0", "rate_hz = 1000.0", r"loop.rate_hz: bus left_leg: 6 servos, .* exceeds the 80 %"),
     ("K = [300.0, 300.0, 300.0]", "K = [300.0, 300.0]", r"controller.K: expected 3 values, got 2"),
-    ('coupling = "vlf"', 'coupling = "loose"', r"controller.coupling: 'loose' is not one of vlf, reset"),
+    (
+        'coupling = "vlf"',
+        'coupling = "loose"',
+        r"controller.coupling: 'loose' is not one of none, reset, vlf",
+    ),
     ("fall_tilt_rad = 0.5", "fall_tilt_rad = nan", r"safety.fall_tilt_rad: nan is outside"),
     ("sched_fifo = true", "sched_fifo = 1", r"realtime.sched_fifo: expected true or false, got 1"),
-    ('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["localhost"]', r"telemetry.listen: 'localhost' is not"),
+    (
+        'listen = ["tcp/127.0.0.1:7447"]',
+        'listen = ["localhost"]',
+        r"telemetry.listen\[0\]: 'localhost' is not a Zenoh endpoint",
+    ),
     (
         'listen = ["tcp/127.0.0.1:7447"]',
         'listen = ["tcp/127.0.0.1:7447", "tcp/0.0.0.0:7448"]',
@@ -222,3 +230,145 @@ def test_commands_are_rate_limited_per_key() -> None:
     assert not limiter.allow("velocity", 0.05)  # 20 Hz: too fast
     assert limiter.allow("height", 0.05)  # another key has its own budget
     assert limiter.allow("velocity", 0.1)
+
+
+DESCRIPTION = ROOT / "controllers" / "description"
+
+
+def _plays(scenario: object) -> str:
+    """configs/robot.toml playing ``scenario``."""
+    text = ROBOT_TOML.replace('source = "zenoh"', 'source = "scenario"', 1)
+    return text.replace('scenario = ""', f'scenario = "{scenario}"', 1)
+
+
+def _preflight_cases(tmp_path: Path) -> list[tuple[str, str]]:
+    """Configurations whose every key is valid but which describe a robot ``run`` cannot
+    build: (the file's text, the error expected)."""
+    urdf = tmp_path / "renamed.urdf"
+    urdf.write_text(
+        (DESCRIPTION / "minihumanoid.urdf").read_text().replace('joint name="left_knee"', 'joint name="lk"')
+    )
+    imu = tmp_path / "imu.toml"
+    imu.write_text((DESCRIPTION / "actuators.toml").read_text().replace('link = "pelvis"', 'link = "hat"'))
+    broken_urdf = tmp_path / "broken.urdf"
+    broken_urdf.write_text("<robot name='x'><link name='a'>")
+    scenario = tmp_path / "walk.toml"
+    scenario.write_text("duration_s = 2.0\n[[timeline]]\nt = 0.0\nd_z = 0.9\n")
+    robot = 'urdf = ""'
+    stiff = "K = [300.0, 300.0, 20000.0]"  # unstable at 250 Hz with the w_z it implies
+    return [
+        (ROBOT_TOML.replace(robot, f'urdf = "{urdf}"', 1), r"robot.actuators: joints.left_knee: not a joint"),
+        (ROBOT_TOML.replace('actuators = ""', f'actuators = "{imu}"', 1), r"imu.link: 'hat' is not a link"),
+        (ROBOT_TOML.replace(robot, f'urdf = "{broken_urdf}"', 1), r"robot.urdf: .*broken.urdf"),
+        (ROBOT_TOML.replace(robot, 'urdf = "/dev/zero"', 1), r"robot.urdf: /dev/zero: is a character device"),
+        (ROBOT_TOML.replace('"can1"', '"can0"', 1), r"buses.right_leg.channel: 'can0' is also"),
+        (ROBOT_TOML.replace("K = [300.0, 300.0, 300.0]", stiff, 1), r"controller.[KC]\[2\]: VLF gains K = 2"),
+        (
+            _plays(tmp_path / "none.toml"),
+            r"commands.scenario: .*none.toml: no such file",
+        ),
+        (
+            _plays(scenario),
+            r"commands.scenario: timeline\[0\].d_z: 0.9 is outside \[0.15, 0.4\] m",
+        ),
+    ]  # fmt: skip
+
+
+def test_what_check_config_accepts_run_accepts_and_what_it_refuses_run_refuses(tmp_path: Path) -> None:
+    """check-config resolves everything run needs (the URDF, the actuator table against it,
+    the IMU link, one channel per bus, stable VLF gains, the scenario): each case is refused
+    by both with the same line, before anything is opened."""
+    import subprocess
+    import sys
+
+    for i, (text, message) in enumerate(_preflight_cases(tmp_path)):
+        path = tmp_path / f"case{i}.toml"
+        path.write_text(text)
+        lines = []
+        for args in (["check-config", str(path)], ["run", "--config", str(path)]):
+            proc = subprocess.run(
+                [sys.executable, "-m", "minihumanoid.runtime.cli", *args],
+                capture_output=True, text=True, timeout=120,
+            )  # fmt: skip
+            err = proc.stderr.strip().splitlines()
+            assert proc.returncode == 2 and len(err) == 1, (args, proc.returncode, proc.stderr[-600:])
+            assert re.search(message, err[0]), (args, err)
+            lines.append(err[0].split(": error: ", 1)[1])
+        assert lines[0] == lines[1], lines  # the same reason from both
+    ok = tmp_path / "plays.toml"
+    ok.write_text(_plays("fig6"))
+    proc = subprocess.run(
+        [sys.executable, "-m", "minihumanoid.runtime.cli", "check-config", str(ok)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0 and "scenario fig6 (10 s)" in proc.stdout, proc.stderr
+
+
+def test_files_that_are_not_configurations_are_refused_without_blocking(tmp_path: Path, capsys) -> None:
+    """A FIFO (no writer: opening it must not wait), /dev/zero (endless), a directory, a null
+    byte or an overlong path, nesting thousands deep, a huge file: exit 2, one short line."""
+    import os
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 5000 + "]" * 5000)
+    deep_tables = tmp_path / "deep_tables.toml"
+    deep_tables.write_text("a = " + "{b = " * 3000 + "1" + "}" * 3000)
+    huge = tmp_path / "huge.toml"
+    with huge.open("wb") as f:
+        f.truncate(80 * 1024 * 1024)  # sparse: costs no disk
+    cases = [
+        (str(fifo), "is a FIFO, not a configuration file"),
+        ("/dev/zero", "is a character device, not a configuration file"),
+        (str(tmp_path), "is a directory"),
+        (str(tmp_path / "a\x01b"), "no such file"),
+        ("x" * 5000, "(5000 characters)"),
+        (str(deep), "not valid TOML: values nested too deep"),
+        (str(deep_tables), "not valid TOML: values nested too deep"),
+        (str(huge), "more than a configuration file may hold"),
+    ]
+    for path, message in cases:
+        try:
+            code = main(["check-config", path])
+        except SystemExit as exc:
+            code = exc.code
+        err = capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1 and message in err, (path[:50], err[:300])
+        assert len(err) < 600, err[:300]  # the path shown by its ends
+    with pytest.raises(ConfigError, match="null byte"):
+        load_config("robot\x00.toml")
+
+
+def test_the_json_schema_agrees_with_the_validator(tmp_path: Path) -> None:
+    """check-config --schema: the shipped configurations and the built-in scenarios validate
+    against it (a real JSON Schema validator), and values the validator refuses it refuses."""
+    import contextlib
+    import io
+    import json
+    import tomllib
+
+    import jsonschema
+
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    schemas = {}
+    for kind in ("config", "scenario"):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert main(["check-config", "--schema", kind]) == 0
+        schemas[kind] = json.loads(out.getvalue())
+        jsonschema.Draft202012Validator.check_schema(schemas[kind])
+    config = jsonschema.Draft202012Validator(schemas["config"])
+    for name in ("robot.toml", "hil-vcan.toml", "hil-udp.toml"):
+        config.validate(tomllib.loads((ROOT / "configs" / name).read_text()))
+    scenario = jsonschema.Draft202012Validator(schemas["scenario"])
+    for builtin in BUILTIN.values():
+        data = builtin.to_dict()
+        data.pop("source")
+        scenario.validate(json.loads(json.dumps(data)))
+    for old, new, _ in BAD_CONFIGS[:8]:
+        data = tomllib.loads(ROBOT_TOML.replace(old, new, 1).replace("nan", "5.0"))
+        if new.startswith(("rate_hz = 1000.0", "listen")) or "nan" in new:
+            continue  # needs more than one value to judge (the bus budget, the network)
+        assert not config.is_valid(data), new

@@ -108,7 +108,7 @@ def test_unparsable_or_missing_files_and_arguments(tmp_path: Path) -> None:
         (["sim", "fig6"], "--out"),
         (["sim", "fig6", "--coupling", "magnet", "--out", "x.mcap"], "invalid choice"),
         (["sim", "fig6", "--rate", "0", "--out", "x.mcap"], "must be > 0"),
-        (["plot", str(tmp_path / "absent.mcap"), "--out", str(tmp_path)], "no such recording"),
+        (["plot", str(tmp_path / "absent.mcap"), "--out", str(tmp_path)], "absent.mcap: no such file"),
         (["sim", "fig6", "--compute-delay-ms", "2", "--out", "x.mcap"], "needs --dynamics pybullet"),
         (["sim", "fig8", "--compute-delay-ms", "4", "--out", "x.mcap"], "must be within [0, 4) (the period)"),
         (["sim", "fig8", "--compensation-ms", "-1", "--out", "x.mcap"], "--compensation-ms: must be within"),
@@ -154,7 +154,7 @@ def test_paths_and_files_that_cannot_work_exit_2_with_one_line(tmp_path: Path) -
         (["sim", str(tmp_path), "--out", "x.mcap"], "is a directory"),
         (["sim", str(binary), "--out", "x.mcap"], "not a text"),
         (["sim", "fig6", "--C", "1000", "1000", "1000", "--out", "x.mcap"], "C[0]"),
-        (["sim", "fig6", "--rate", "10", "--out", "x.mcap"], "rate_hz: must be within [50.0, 2000.0] Hz"),
+        (["sim", "fig6", "--rate", "10", "--out", "x.mcap"], "rate_hz: 10.0 is outside [50, 2000] Hz"),
         (["sim", "fig6", "--rate", "50", "--out", "x.mcap"], "unstable at rate_hz = 50"),
         (["plot", str(not_mcap), "--out", str(tmp_path / "figs")], "not a readable MCAP"),
         (["plot", str(not_mcap), "--out", str(a_file)], "not a directory"),
@@ -271,11 +271,13 @@ def test_set_changes_a_controller_option_for_one_run_and_refuses_bad_ones(tmp_pa
     for bad, message in [
         ("nope=1", "--set nope: no such option"),
         ("K=[1,1,1]", "--set K: set by the scenario; use --K"),
-        ("pole_factors=[0.3]", "--set pole_factors: expected a list of 2 numbers"),
+        ("pole_factors=[0.3]", "--set pole_factors: expected 2 values, got 1"),
         ("pole_factors=[0,1]", "--set pole_factors: mass, pole factors and vertical bandwidth must be > 0"),
         ("gait.double_support_s=-1", "--set gait.double_support_s: gait double_support_s must be > 0"),
         ("gait.preview_steps=2.5", "--set gait.preview_steps: expected an integer"),
-        ("ankle_damping.recovery_s=nan", "--set ankle_damping.recovery_s: expected a finite number"),
+        ("ankle_damping.recovery_s=nan", "--set ankle_damping.recovery_s: expected a number, got 'nan'"),
+        ("ankle_damping.recovery_s=NaN", "--set ankle_damping.recovery_s: expected finite numbers"),  # JSON's
+        ("gait.max_step_m=[0.1, Infinity]", "--set gait.max_step_m: expected finite numbers"),
         ("ankle_damping=maybe", "--set ankle_damping: expected on or off"),
     ]:
         proc = run_main("sim", "fig6", "--out", str(tmp_path / "x.mcap"), "--set", bad)
@@ -309,3 +311,24 @@ def test_the_point_in_force_is_found_by_bisection_on_a_long_timeline(tmp_path: P
         for k in range(0, int(builtin.duration_s * builtin.rate_hz) + 1, 7):
             t = k / builtin.rate_hz
             assert builtin.command_at(t) is _in_force(builtin.timeline, t), (name, t)
+
+
+def test_every_cli_that_reads_a_file_refuses_a_fifo_or_a_device_without_waiting(tmp_path: Path) -> None:
+    """A FIFO with no writer would block an open(); /dev/zero never ends: each command that
+    reads a file names it as what it is, one line, exit 2, at once."""
+    import os
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for target, kind in ((str(fifo), "is a FIFO"), ("/dev/zero", "is a character device")):
+        for args in (
+            ["sim", target, "--out", str(tmp_path / "x.mcap")],
+            ["plot", target, "--out", str(tmp_path / "figs")],
+            ["report", target],
+            ["record", "--salvage", target],
+            ["check-config", target],
+            ["cmd", "--zenoh-config", target, "mode", "stop"],
+        ):
+            proc = run_main(*args)
+            lines = proc.stderr.strip().splitlines()
+            assert proc.returncode == 2 and len(lines) == 1 and kind in lines[0], (args, proc.stderr[-300:])

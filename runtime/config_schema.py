@@ -1,0 +1,224 @@
+"""The daemon configuration's typed schema: one Struct per TOML section (DESIGN §10).
+
+The annotations are the rules: ranges by ``Meta(ge=…, le=…)`` (every bound finite, so NaN
+and infinities are refused), choices by ``Literal``, a description for editors (``minihumanoid
+check-config --schema`` prints the JSON Schema). ``runtime/config.py`` decodes through it
+with ``minihumanoid.schema.convert`` and adds what needs more than one file to check (the
+actuator table, the URDF, the buses' budget). No ``from __future__ import annotations``
+here: msgspec reads the annotations as objects.
+"""
+
+from typing import Annotated, Literal
+
+import can
+import msgspec
+from msgspec import Meta
+
+from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.runtime import whole_body_settings as whole_body
+
+_ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"
+
+Name = Annotated[
+    str,
+    Meta(pattern=r"^[A-Za-z0-9_-]{1,64}$", description="1-64 letters, digits, '_' or '-'",
+         extra={"means": "1-64 letters, digits, '_' or '-'"}),
+]  # fmt: skip
+Endpoint = Annotated[
+    str,
+    Meta(pattern=_ENDPOINT, description="a Zenoh endpoint, e.g. tcp/127.0.0.1:7447",
+         extra={"means": "a Zenoh endpoint like 'tcp/127.0.0.1:7447'"}),
+]  # fmt: skip
+Path = Annotated[str, Meta(max_length=4096, description="a file path ('' for the default)")]
+
+
+def Number(low: float, high: float, description: str = "") -> object:  # noqa: N802 - a type
+    """A float within [low, high]."""
+    return (
+        Annotated[float, Meta(ge=low, le=high, description=description)]
+        if description
+        else (Annotated[float, Meta(ge=low, le=high)])
+    )
+
+
+def Integer(low: int, high: int, description: str = "") -> object:  # noqa: N802 - a type
+    """An int within [low, high]."""
+    return (
+        Annotated[int, Meta(ge=low, le=high, description=description)]
+        if description
+        else (Annotated[int, Meta(ge=low, le=high)])
+    )
+
+
+def Numbers(low: float, high: float, count: int, description: str) -> object:  # noqa: N802
+    """``count`` floats, each within [low, high]."""
+    return Annotated[
+        list[Number(low, high)], Meta(min_length=count, max_length=count, description=description)
+    ]
+
+
+def listed(*values: object) -> object:
+    """A list default (each Struct gets its own copy)."""
+    return msgspec.field(default_factory=lambda: list(values))
+
+
+class Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A TOML table whose keys are all known."""
+
+
+class Robot(Section):
+    """[robot] the description: its name (Zenoh keys, MCAP topics), URDF and actuator table."""
+
+    name: Name = "minihumanoid"
+    urdf: Path = ""  # "": the packaged URDF
+    actuators: Path = ""  # "": the packaged actuator table
+
+
+class Loop(Section):
+    """[loop] the fixed-rate loop."""
+
+    rate_hz: Number(1.0, 2000.0, "control rate") = 250.0
+    reply_deadline_us: Number(50.0, 100_000.0, "replies collected until this long after the cycle starts") = (
+        1500.0
+    )
+    overrun_fault_cycles: Integer(1, 100_000, "this many consecutive overruns are a fault") = 25
+    warn_interval_s: Number(0.0, 3600.0, "overrun warnings at most this often") = 1.0
+    gc_every_cycles: Integer(1, 1_000_000, "a young-generation collection in the slack") = 250
+
+
+class Realtime(Section):
+    """[realtime] scheduling and memory of the loop (SCHED_FIFO needs CAP_SYS_NICE)."""
+
+    sched_fifo: bool = True
+    priority: Integer(1, 99) = 80
+    lock_memory: bool = True
+    cpu_affinity: list[Integer(0, 4095)] = []
+
+
+class Controller(Section):
+    """[controller] the COM-ZMP model and its virtual leader-follower coupling."""
+
+    coupling: Literal["vlf", "reset", "none"] = "vlf"
+    K: Numbers(0.0, 1e5, 3, "VLF stiffness, s^-2, eq. (14)") = listed(300.0, 300.0, 300.0)
+    C: Numbers(0.0, 1e4, 3, "VLF damping, s^-1") = listed(40.0, 40.0, 40.0)
+    pole_factors: Numbers(0.1, 10.0, 2, "horizontal poles at -q zeta, eqs. (7)(8)") = listed(
+        *whole_body.POLE_FACTORS
+    )
+    vertical_bandwidth_rad_s: Number(0.0, 100.0, "w_z of (9); 0: derived from K_z") = 0.0
+    com_velocity_cutoff_hz: Number(0.1, 1000.0) = whole_body.COM_VELOCITY_CUTOFF_HZ
+    latency_compensation_s: Number(0.0, 0.05) = 0.0025
+    ankle_damping_nm_s_rad: Number(0.0, 1e4, "D of the ankle damping; 0: off") = (
+        whole_body.ANKLE_DAMPING_NM_S_RAD
+    )
+    ankle_recovery_s: Number(0.01, 100.0, "T_recover of the ankle damping") = whole_body.ANKLE_RECOVERY_S
+
+    def __post_init__(self) -> None:
+        w = self.vertical_bandwidth_rad_s
+        if w != 0.0 and w < 0.1:
+            raise ValueError(f"vertical_bandwidth_rad_s: {w!r} must be 0 (derived) or at least 0.1")
+
+
+class Gait(Section):
+    """[gait] the pattern generator's timing."""
+
+    single_support_s: Number(0.05, 5.0) = GaitParams.single_support_s
+    double_support_s: Number(0.02, 5.0) = whole_body.DOUBLE_SUPPORT_S
+
+
+class Ik(Section):
+    """[ik] the robust prioritized IK."""
+
+    joint_acceleration_limit_rad_s2: Number(1.0, 1e5) = 200.0
+
+
+class Lifecycle(Section):
+    """[lifecycle] configure, enable, stand up, stop."""
+
+    answer_timeout_s: Number(0.01, 600.0, "configure: every servo answers within") = 5.0
+    ramp_s: Number(0.0, 10.0, "gains in (enable) and out (stop)") = 0.3
+    stand_up_s: Number(0.0, 30.0, "measured pose -> initial stance") = 2.0
+    d_z_m: Number(0.15, 0.40, "the initial stance's COM height") = 0.26
+
+
+class Safety(Section):
+    """[safety] the faults: fall, silent servos, stalls, a silent IMU."""
+
+    fall_tilt_rad: Number(0.05, 1.5) = 0.5
+    silent_fault_commands: Integer(1, 10_000, "a servo is silent after this many commands unanswered") = 5
+    silent_fault_ms: Number(0.0, 10_000.0, "... over at least this long") = 20.0
+    stall_fault_ms: Number(1.0, 10_000.0, "every servo of a bus silent this long: a stall fault") = 100.0
+    imu_silent_fault_cycles: Integer(1, 10_000) = 5
+    imu_silent_fault_ms: Number(0.0, 10_000.0) = 20.0
+
+
+class Commands(Section):
+    """[commands] where commands come from and their limits."""
+
+    source: Literal["zenoh", "scenario"] = "zenoh"
+    scenario: Path = ""  # built-in name or TOML file, when source = scenario
+    max_rate_hz: Number(0.1, 10_000.0, "per command key") = 50.0
+    max_per_cycle: Integer(1, 64, "taken a cycle (mode always); the rest wait") = 8
+    drain_budget_us: Number(10.0, 10_000.0, "the drain's time budget a cycle") = 150.0
+    vx_max_m_s: Number(0.0, 1.0) = 0.3
+    vy_max_m_s: Number(0.0, 1.0) = 0.2
+    yaw_rate_max_rad_s: Number(0.0, 5.0) = 1.0
+    d_z_range_m: Numbers(0.05, 1.0, 2, "the COM heights a command may ask") = listed(0.15, 0.40)
+
+    def __post_init__(self) -> None:
+        low, high = self.d_z_range_m
+        if low >= high:
+            raise ValueError(f"d_z_range_m: lower {low} must be below upper {high}")
+        if self.source == "scenario" and not self.scenario:
+            raise ValueError("scenario: missing (commands.source is 'scenario')")
+
+
+class Telemetry(Section):
+    """[telemetry] Zenoh: endpoints (loopback by default), keys, TLS."""
+
+    listen: list[Endpoint] = listed("tcp/127.0.0.1:7447")
+    connect: list[Endpoint] = []
+    key_prefix: Name = "minihumanoid"
+    queue_size: Integer(16, 1_000_000) = 4096
+    # listening beyond loopback without TLS lets anyone on the network command the robot
+    allow_insecure_network: bool = False
+    # a Zenoh configuration file (Zenoh's JSON5) under every session: TLS, mTLS, access control
+    zenoh_config: Path = ""
+
+
+class Bus(msgspec.Struct, kw_only=True):
+    """python-can settings with a known type; other keys go to ``can.Bus`` as they are
+    (checked against the interface's own parameters)."""
+
+    interface: Literal[tuple(sorted(can.VALID_INTERFACES))]
+    channel: Annotated[str, Meta(min_length=1, max_length=256)]
+    bitrate: Integer(10_000, 8_000_000) = 1_000_000
+    fd: bool = False
+    data_bitrate: Integer(10_000, 16_000_000) = 2_000_000
+    port: Integer(1, 65535) = 43113
+    allow_network: bool = False  # udp_multicast outside a loopback-only namespace
+
+
+class Sections(Section, kw_only=True):
+    """Every section but the buses (each bus is decoded on its own, so an error names it)."""
+
+    robot: Robot = msgspec.field(default_factory=Robot)
+    loop: Loop = msgspec.field(default_factory=Loop)
+    realtime: Realtime = msgspec.field(default_factory=Realtime)
+    controller: Controller = msgspec.field(default_factory=Controller)
+    gait: Gait = msgspec.field(default_factory=Gait)
+    ik: Ik = msgspec.field(default_factory=Ik)
+    lifecycle: Lifecycle = msgspec.field(default_factory=Lifecycle)
+    safety: Safety = msgspec.field(default_factory=Safety)
+    commands: Commands = msgspec.field(default_factory=Commands)
+    telemetry: Telemetry = msgspec.field(default_factory=Telemetry)
+
+
+class ConfigFile(Sections, kw_only=True):
+    """A minihumanoid daemon configuration (configs/robot.toml): the sections and one
+    ``[buses.NAME]`` table of python-can settings per bus of the actuator table."""
+
+    buses: Annotated[dict[str, Bus], Meta(min_length=1)]
+
+
+SECTION_NAMES: tuple[str, ...] = Sections.__struct_fields__
+BUS_KEYS: tuple[str, ...] = Bus.__struct_fields__
