@@ -43,7 +43,7 @@ from typing import Any, TypeVar
 import can
 import msgspec
 
-from minihumanoid.runtime.config_schema import BUS_KEYS, SECTION_NAMES, Bus, Sections
+from minihumanoid.runtime.config_schema import BUS_KEYS, SECTION_NAMES, UDP_MULTICAST_PORT, Bus, Sections
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 
 T = TypeVar("T")
@@ -226,7 +226,7 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
     ports: dict[int, str] = {}
     for name, settings in buses.items():
         if settings["interface"] == "udp_multicast":
-            port = settings.get("port", BUS_KEYS["port"].default)
+            port = settings.get("port", UDP_MULTICAST_PORT)
             if port in ports:
                 raise ConfigError(
                     f"buses.{name}.port: {port} is also the port of bus {ports[port]}; udp_multicast buses "

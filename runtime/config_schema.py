@@ -185,6 +185,9 @@ class Telemetry(Section):
     zenoh_config: Path = ""
 
 
+UDP_MULTICAST_PORT = 43113  # python-can's udp_multicast default
+
+
 class Bus(msgspec.Struct, kw_only=True):
     """python-can settings with a known type; other keys go to ``can.Bus`` as they are
     (checked against the interface's own parameters)."""
@@ -194,7 +197,7 @@ class Bus(msgspec.Struct, kw_only=True):
     bitrate: Integer(10_000, 8_000_000) = 1_000_000
     fd: bool = False
     data_bitrate: Integer(10_000, 16_000_000) = 2_000_000
-    port: Integer(1, 65535) = 43113
+    port: Integer(1, 65535) = UDP_MULTICAST_PORT
     allow_network: bool = False  # udp_multicast outside a loopback-only namespace
 
 

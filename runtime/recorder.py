@@ -6,10 +6,13 @@ telemetry over Zenoh, writing MCAP (DESIGN §11).
 * rotation by size (``--split-size MB``) and duration (``--split-duration S``);
 * metadata: the configuration file and versions; the URDF as an attachment;
 * unfinished files in the output directory are salvaged at start (``salvage.py``);
+* each message is decoded as its topic's schema (``telemetry/types.py``) before it is
+  written: a malformed or hostile one (not JSON, another shape, over 1 MiB, an unknown
+  topic under the robot's keys) is counted and skipped, never recorded and never fatal;
 * at close, a ``reconciliation`` metadata record: per topic the messages recorded and the
-  gaps in the publisher's sequence numbers (lost between publisher and recorder), and the
-  daemon's own counts (offered, published, dropped at its queue) from its last
-  ``publisher`` message.
+  gaps in the publisher's sequence numbers (lost between publisher and recorder), the
+  messages rejected by reason, and the daemon's own counts (offered, published, dropped
+  at its queue) from its last ``publisher`` message.
 
 Samples wait in Zenoh's FIFO channel; the recorder's main thread pulls and writes them.
 """
@@ -20,6 +23,7 @@ import fcntl
 import itertools
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -40,10 +44,13 @@ from minihumanoid.runtime.telemetry.salvage import (
 )
 from minihumanoid.runtime.telemetry.types import TOPICS
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
+from minihumanoid.schema import shown_path as shown
 
 log = logging.getLogger("minihumanoid.recorder")
 
 FLUSH_INTERVAL_S = 1.0
+MAX_MESSAGE_BYTES = 1 << 20  # the largest telemetry message is a few KiB
+REJECTION_LOG_INTERVAL_S = 1.0
 CHANNEL_CAPACITY = 1 << 16  # samples (~20 s of telemetry at 250 Hz) waiting for the writer
 IDLE_SLEEP_S = 1e-3
 
@@ -91,8 +98,13 @@ class Recorder:
         self._opened_at = 0.0
         self._tally: dict[str, TopicTally] = {}
         self._last_publisher: dict | None = None
-        self._decoder = msgspec.json.Decoder()
-        self._prefix_len = len(telemetry_key(options.key_prefix, options.robot, ""))
+        # each topic's own schema: a message is recorded only as what it claims to be
+        self._decoders = {topic: msgspec.json.Decoder(struct) for topic, struct in TOPICS.items()}
+        self._encoder = msgspec.json.Encoder()
+        self._topic_root = telemetry_key(options.key_prefix, options.robot, "")
+        self._prefix_len = len(self._topic_root)
+        self.rejected: dict[str, int] = {}  # "topic: reason" -> messages not recorded
+        self._rejection_logged = -math.inf
 
     # ---- files ------------------------------------------------------------------------
     def salvage_unfinished(self) -> list[str]:
@@ -160,6 +172,8 @@ class Recorder:
                 {k: {"recorded": t.recorded, "gaps": t.gaps} for k, t in self._tally.items()}
             ),
         }
+        if self.rejected:
+            out["rejected"] = json.dumps(self.rejected)
         if self._last_publisher is not None:
             for key in ("offered", "published", "dropped"):
                 out[f"daemon_{key}"] = str(self._last_publisher[key])
@@ -184,9 +198,33 @@ class Recorder:
             None if attachment is None else attachment.to_bytes(),
         )
 
+    def _reject(self, topic: str, reason: str) -> None:
+        """Count a message not recorded; one warning a second at most, with the counts."""
+        name = f"{topic}: {reason}"
+        self.rejected[name] = self.rejected.get(name, 0) + 1
+        now = time.monotonic()
+        if now - self._rejection_logged >= REJECTION_LOG_INTERVAL_S:
+            self._rejection_logged = now
+            log.warning("messages not recorded (malformed or hostile): %s", json.dumps(self.rejected))
+
     def write(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        """Record one sample: a telemetry topic's message that decodes as its schema, within
+        MAX_MESSAGE_BYTES; anything else is counted (``rejected``) and skipped, so nothing a
+        publisher sends stops the recorder or enters its file."""
         topic = key[self._prefix_len :]
-        if topic not in TOPICS or self._file is None:
+        if self._file is None:
+            return
+        if topic not in TOPICS:
+            if key.startswith(self._topic_root):
+                self._reject(shown(topic), "not a telemetry topic")
+            return
+        if len(payload) > MAX_MESSAGE_BYTES:
+            self._reject(topic, f"over {MAX_MESSAGE_BYTES} bytes")
+            return
+        try:
+            message = self._decoders[topic].decode(payload)
+        except (msgspec.DecodeError, RecursionError):  # not JSON, or not this topic's schema
+            self._reject(topic, "does not match its schema")
             return
         if attachment is not None and len(attachment) == ATTACHMENT.size:
             sequence, log_time_ns = ATTACHMENT.unpack(attachment)
@@ -197,9 +235,11 @@ class Recorder:
             tally.gaps += sequence - tally.last_sequence - 1
         tally.last_sequence = max(tally.last_sequence, sequence)
         tally.recorded += 1
-        self._file.write_encoded(topic, payload, log_time_ns, sequence)
+        # re-encoded from the decoded message: exactly the schema's fields (a publisher's
+        # extra keys are not carried into the file); the daemon's own bytes come out the same
+        self._file.write_encoded(topic, self._encoder.encode(message), log_time_ns, sequence)
         if topic == "publisher":
-            self._last_publisher = self._decoder.decode(payload)
+            self._last_publisher = msgspec.structs.asdict(message)
 
     def run(self, should_stop, duration_s: float | None = None) -> list[Path]:
         """Record until ``should_stop()`` (or ``duration_s``); returns the files written."""

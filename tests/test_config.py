@@ -372,3 +372,13 @@ def test_the_json_schema_agrees_with_the_validator(tmp_path: Path) -> None:
         if new.startswith(("rate_hz = 1000.0", "listen")) or "nan" in new:
             continue  # needs more than one value to judge (the bus budget, the network)
         assert not config.is_valid(data), new
+
+
+def test_udp_multicast_buses_take_the_default_port_into_the_distinct_port_rule(tmp_path, capsys) -> None:
+    """A udp_multicast bus without a port has python-can's default, 43113: a second bus on
+    it is refused (allow_network: checked here outside a private namespace)."""
+    text = (ROOT / "configs" / "hil-udp.toml").read_text()
+    text = text.replace('interface = "udp_multicast"', 'interface = "udp_multicast"\nallow_network = true')
+    assert check_config(tmp_path, text, capsys)[0] == 0
+    code, err = check_config(tmp_path, text.replace("port = 43114\n", "", 1), capsys)
+    assert code == 2 and "buses.right_leg.port: 43113 is also the port of bus left_leg" in err, err

@@ -174,3 +174,91 @@ def test_two_recorders_on_one_folder_keep_each_other_s_files_whole(tmp_path) -> 
         recorder._close()
     assert all(is_finished(p) for p in (*first.files, *second.files))
     assert not list(tmp_path.glob("*.recovered.mcap"))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+HOSTILE = [  # (topic, payload): each is counted and skipped, never recorded, never fatal
+    ("timing", b"not json at all"),
+    ("timing", b"[" * 100_000 + b"]" * 100_000),  # nested past any stack
+    ("timing", b'{"t": "soon", "cycle": 1, "compute_us": 1.0}'),  # a field of the wrong type
+    ("timing", b'{"t": 1e999, "cycle": 1, "compute_us": 1.0}'),  # beyond float range
+    ("timing", b'{"t": null, "cycle": 1, "compute_us": 1.0}'),  # a NaN, as JSON encodes it
+    ("timing", b'{"t": 1.0, "cycle": 1, "compute_us": 1.0, "pad": "' + b"x" * (2 << 20) + b'"}'),  # 2 MiB
+    ("publisher", b'{"t": 1.0}'),  # the reconciliation's source, missing its counts
+    ("evil", b'{"t": 1.0}'),  # not a telemetry topic
+    ("com", b"\xff\xfe\x00\x01"),
+]
+
+
+def test_malformed_or_hostile_telemetry_is_counted_and_skipped_and_the_file_stays_whole(tmp_path) -> None:
+    """Over a real Zenoh session: hostile messages between valid ones. The recorder keeps
+    running, records exactly the valid ones (as their schema: an extra key is not carried),
+    counts the rest by reason in the reconciliation, and finishes its file."""
+    import threading
+
+    from minihumanoid.runtime.zenoh_link import open_session
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    publisher_session = open_session([endpoint], ())
+    recorder = Recorder(RecorderOptions(out_dir=tmp_path, connect=(endpoint,)))
+    stop = threading.Event()
+    thread = threading.Thread(target=recorder.run, args=(stop.is_set,), daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30.0
+        while not recorder.files and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)  # the subscription reaches the publisher's session
+        extra = msgspec.json.encode({"t": 0.5, "cycle": 0, "compute_us": 1.0, "smuggled": [1, 2, 3]})
+        sent = 0
+        for _ in range(3):
+            for topic, payload in HOSTILE:
+                publisher_session.put(key(topic), payload)
+                valid_key, valid, attachment = timing(sent + 1)
+                publisher_session.put(valid_key, valid, attachment=attachment)
+                sent += 1
+        publisher_session.put(key("timing"), extra)
+        sent += 1
+        while time.monotonic() < deadline:
+            tally = recorder._tally.get("timing")
+            if (
+                tally is not None
+                and tally.recorded >= sent
+                and sum(recorder.rejected.values()) >= 3 * len(HOSTILE)
+            ):
+                break
+            time.sleep(0.05)
+        assert thread.is_alive()  # nothing it received stopped it
+    finally:
+        stop.set()
+        thread.join(timeout=30.0)
+        publisher_session.close()
+    assert not thread.is_alive()
+    (path,) = recorder.files
+    assert is_finished(path)
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        decoded = [
+            msgspec.json.Decoder(Timing).decode(message.data)
+            for _, channel, message in reader.iter_messages()
+            if channel.topic.endswith("/telemetry/timing")
+        ]
+        topics = {
+            channel.topic.rsplit("/", 1)[1] for _, channel, _ in make_reader(path.open("rb")).iter_messages()
+        }
+    assert len(decoded) == sent and topics == {"timing"}, (len(decoded), sent, recorder.rejected)
+    assert b"smuggled" not in path.read_bytes()  # re-encoded as its schema
+    rejected = json.loads(metadata(path)["reconciliation"]["rejected"])
+    assert rejected.get("timing: does not match its schema", 0) >= 5
+    assert rejected.get("timing: over 1048576 bytes", 0) >= 1
+    assert rejected.get("evil: not a telemetry topic", 0) >= 1
+    assert rejected.get("publisher: does not match its schema", 0) >= 1
+    assert rejected.get("com: does not match its schema", 0) >= 1
+    assert "daemon_offered" not in metadata(path)["reconciliation"]  # the bad publisher message: unused
