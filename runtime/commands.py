@@ -74,6 +74,7 @@ class RejectReason(StrEnum):
     BAD_MODE = "bad_mode"
     TOO_FAST = "too_fast"  # over commands.max_rate_hz for its key
     SCENARIO_PLAYS = "scenario_plays"  # commands.source = scenario: only a stop is taken
+    STOPPING = "stopping"  # after a stop: nothing but a stop is taken
 
 
 class CommandRejected(ValueError):

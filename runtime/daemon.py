@@ -108,6 +108,7 @@ class DaemonResult:
     overruns: int
     timing: dict[str, dict[str, float]]
     fault: Fault | None = None  # what ended the run, when a fault did (``.code``)
+    drain_overruns: int = 0  # cycles whose slack drain of commands ended past the deadline
 
 
 def controller_config_from(config: DaemonConfig) -> ControllerConfig:
@@ -130,6 +131,16 @@ def controller_config_from(config: DaemonConfig) -> ControllerConfig:
         else None,
         gait=GaitParams(single_support_s=gait["single_support_s"], double_support_s=gait["double_support_s"]),
     )
+
+
+def _may_be_safer(sample: zenoh.Sample) -> bool:
+    """Whether a mode command may ask to stop or stand (then it is parsed at once): its
+    payload names one, or is too large to look at (then refused at once, as it would be)."""
+    payload = sample.payload
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        return True
+    data = payload.to_bytes()
+    return b"stop" in data or b"stand" in data or b"\\u" in data  # (an escape may spell either)
 
 
 class Daemon:
@@ -159,6 +170,9 @@ class Daemon:
         # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
         self.stats = TimingStats(DAEMON_PHASES, capacity=int(min(config.rate_hz * 600, 150_000)))
         self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+        self._slack_ns = 0  # the last cycle's work in its slack (the commands drained there)
+        self.drain_overruns = 0
+        self._mode_taken: list[zenoh.Sample] = []  # received at a cycle's start, parsed in its slack
         self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
         self._buses: dict = {}
         self.session = None
@@ -183,20 +197,47 @@ class Daemon:
 
     def _drain_commands(self) -> None:
         """The commands that arrived since the last cycle (never waits), bounded: every
-        ``mode`` command queued (its own channel, at most MODE_CHANNEL_CAPACITY: a stop is
-        honoured on the cycle it arrives whatever floods the other keys), then at most
-        ``commands.max_per_cycle`` of the others, within ``commands.drain_budget_us``. What
-        is left waits in Zenoh's channel for the next cycles (COMMAND_CHANNEL_CAPACITY;
-        beyond it Zenoh holds the sender back), so a flood costs the loop at most its budget."""
-        if self._subscriber is None:
+        ``mode`` command queued, then the others (``_drain_others``). In the lifecycle's
+        phases; the walking loop takes the two apart (``_operate``)."""
+        self._drain_mode()
+        self._drain_others(time.perf_counter_ns() + self._drain_budget_ns)
+
+    def _drain_mode(self) -> None:
+        """Every ``mode`` command queued (its own channel, at most MODE_CHANNEL_CAPACITY), at a
+        cycle's start: a stop (or a stand) is honoured on the cycle it arrives whatever floods
+        the other keys. Only when one of them may be one (its bytes name it) are they parsed
+        here; otherwise (a walk, or a flood's garbage) they wait, in order, for the cycle's
+        slack (``_drain_others``), so a flood on ``mode`` costs the cycle its receive only."""
+        if self._mode_subscriber is None:
             return
-        replied = False
+        taken = self._mode_taken
         for _ in range(MODE_CHANNEL_CAPACITY):
             sample = self._mode_subscriber.try_recv()
             if sample is None:
                 break
+            taken.append(sample)
+        if taken and any(_may_be_safer(sample) for sample in taken):
+            self._take_mode()
+
+    def _take_mode(self) -> None:
+        replied = False
+        for sample in self._mode_taken:
             replied |= self._take(sample, "mode")
-        deadline_ns = time.perf_counter_ns() + self._drain_budget_ns
+        self._mode_taken.clear()
+        self._after_drain(replied)
+
+    def _drain_others(self, deadline_ns: int) -> None:
+        """At most ``commands.max_per_cycle`` of the other commands, until ``deadline_ns``
+        (perf_counter). What is left waits in Zenoh's channel for the next cycles
+        (COMMAND_CHANNEL_CAPACITY; beyond it Zenoh holds the sender back), so a flood costs
+        the loop at most its budget. The walking loop calls this in a cycle's slack, after
+        its work: a velocity or height command then acts from the next cycle, as it would
+        taken at that cycle's start."""
+        if self._mode_taken:
+            self._take_mode()  # the mode commands set aside at the cycle's start, first
+        if self._subscriber is None:
+            return
+        replied = False
         for _ in range(self._command_budget):
             if time.perf_counter_ns() > deadline_ns:
                 break
@@ -204,8 +245,11 @@ class Daemon:
             if sample is None:
                 break
             key = str(sample.key_expr).rsplit("/", 1)[-1]
-            if key != "mode":  # (mode commands are taken from their own channel, above)
+            if key != "mode":  # (mode commands are taken from their own channel)
                 replied |= self._take(sample, key)
+        self._after_drain(replied)
+
+    def _after_drain(self, replied: bool) -> None:
         if replied and self.publisher is not None:
             self.publisher.flush()  # answered now, in the lifecycle too (rare: a person typing)
         summary = self.rejections.summary(self.t_s()) if self.rejections.counts else None
@@ -243,6 +287,9 @@ class Daemon:
             if self._scenario_plays and not update.stops:
                 message = f"{key}: the daemon plays a scenario (commands.source); only mode stop is taken"
                 raise CommandRejected(message, RejectReason.SCENARIO_PLAYS)
+            if self.stop_reason and not update.stops:
+                message = f"{key}: the daemon is stopping ({self.stop_reason}); only mode stop is taken"
+                raise CommandRejected(message, RejectReason.STOPPING)
             if not update.safer and not self.rate_limiter.allow(key, self.t_s()):
                 message = f"{key}: faster than {self.limits.max_rate_hz:g} per second"
                 raise CommandRejected(message, RejectReason.TOO_FAST)
@@ -399,7 +446,7 @@ class Daemon:
         while True:
             lateness_ns = self.clock.wait()
             wake_ns = time.perf_counter_ns()
-            self._drain_commands()
+            self._drain_mode()
             t = self.t_s()
             if scenario is not None:
                 walk_t = t - walk_t0
@@ -465,7 +512,7 @@ class Daemon:
                 self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth))
                 pub.flush()  # the cycle's messages to the publisher thread, in one wake-up
             phase[-1] = time.perf_counter_ns() - publish_start
-            self.stats.add(int(marks[0]), lateness_ns, phase, can_ns)
+            self.stats.add(int(marks[0]), lateness_ns, phase, can_ns, self._slack_ns)
             last_start_ns = int(marks[0])
             self.cycle += 1
             if self.clock.overruns > warned_overruns and t - last_warning_s >= warn_interval_s:
@@ -479,6 +526,15 @@ class Daemon:
                 last_warning_s, warned_overruns = t, self.clock.overruns
             if self.cycle % gc_every == 0 and self.clock.remaining_ns() > self.clock.period_ns // 2:
                 gc.collect(1)  # young generations only, in this cycle's slack
+            # the commands other than mode, in the slack: within the budget and never into
+            # the last quarter of the period (the cycle's work is done; none of it waits)
+            slack_start_ns = time.perf_counter_ns()
+            left_ns = self.clock.remaining_ns() - self.clock.period_ns // 4
+            if left_ns > 0:
+                self._drain_others(slack_start_ns + min(self._drain_budget_ns, left_ns))
+            self._slack_ns = time.perf_counter_ns() - slack_start_ns
+            if left_ns > 0 and self.clock.remaining_ns() < 0:
+                self.drain_overruns += 1  # (a single command's parse outlasting the margin)
 
     def _report_clamps(self, t: float) -> None:
         """The q targets the driver's last gate clamped to a joint limit since the last report
@@ -544,7 +600,10 @@ class Daemon:
                 self.event("info", "lifecycle", f"{reason}: servos were not enabled")
             gc.enable()
             self.close()
-        return DaemonResult(code, reason, self.cycle, self.clock.overruns, self.stats.summary(), fault)
+        summary = self.stats.summary()
+        return DaemonResult(
+            code, reason, self.cycle, self.clock.overruns, summary, fault, self.drain_overruns
+        )
 
     def close(self) -> None:
         for bus in self._buses.values():

@@ -94,18 +94,23 @@ class TimingStats:
         self.phase_us = np.zeros((capacity, len(self.phases)))
         self.total_us = np.zeros(capacity)
         self.can_us = np.zeros(capacity)  # of the total, inside python-can's send and recv
+        self.slack_us = np.zeros(capacity)  # after the cycle's work, in its slack (not in total)
         self.count = 0
         self._last_start_ns: int | None = None
 
-    def add(self, start_ns: int, lateness_ns: int, phase_ns: np.ndarray, can_ns: int = 0) -> None:
-        """One cycle: its start (monotonic ns), wake-up lateness, per-phase durations and
-        the time of them spent inside python-can's send and recv."""
+    def add(
+        self, start_ns: int, lateness_ns: int, phase_ns: np.ndarray, can_ns: int = 0, slack_ns: int = 0
+    ) -> None:
+        """One cycle: its start (monotonic ns), wake-up lateness, per-phase durations, the
+        time of them spent inside python-can's send and recv, and the work done after the
+        cycle in its slack (the previous cycle's, as the loop measures it)."""
         i = self.count % self.capacity
         self.lateness_us[i] = lateness_ns * 1e-3
         self.period_us[i] = 0.0 if self._last_start_ns is None else (start_ns - self._last_start_ns) * 1e-3
         self.phase_us[i] = phase_ns * 1e-3
         self.total_us[i] = self.phase_us[i].sum()
         self.can_us[i] = can_ns * 1e-3
+        self.slack_us[i] = slack_ns * 1e-3
         self._last_start_ns = start_ns
         self.count += 1
 
@@ -136,6 +141,7 @@ class TimingStats:
             "period_us": self.percentiles(periods[periods > 0]).as_dict(),
             "total_us": self.percentiles(self._window(self.total_us)).as_dict(),
             "python_can_us": self.percentiles(self._window(self.can_us)).as_dict(),
+            "slack_us": self.percentiles(self._window(self.slack_us)).as_dict(),
             # the compute targets' measure: the whole cycle but python-can's own calls
             "compute_us": self.percentiles(self._window(self.total_us) - self._window(self.can_us)).as_dict(),
         }

@@ -131,3 +131,38 @@ def test_a_scenario_run_refuses_commands_but_takes_a_stop(tmp_path) -> None:
     assert "plays a scenario" in d._last_rejection
     assert d.apply_command("mode", b'{"mode": "stop"}')
     assert d.stop_reason == "stop command"
+
+
+def test_at_a_cycle_s_start_a_stop_is_taken_and_other_mode_commands_wait_in_order_for_its_slack(
+    daemon,
+) -> None:
+    """The walking loop parses a mode command at the cycle's start only when it may stop or
+    stand the robot; a walk (or a flood's garbage) waits, in order, for the slack's drain."""
+    d, sender = daemon
+    _put_until_queued(d, sender, [("mode", b'{"mode": "walk"}'), ("mode", b'{"mode": "dance"}')])
+    before = d.command
+    d._drain_mode()  # a cycle's start
+    assert d.command == before and d.rejections.total == 0 and len(d._mode_taken) == 2  # not parsed
+    d._drain_others(time.perf_counter_ns() + 10**9)  # its slack
+    assert d.command.mode == "walk" and d.rejections.totals[RejectReason.BAD_MODE] == 1
+    assert not d._mode_taken
+    _put_until_queued(d, sender, [("mode", b'{"mode": "walk"}'), ("mode", b'{"mode": "stop"}')])
+    d._drain_mode()  # the stop is honoured on this cycle, the walk before it taken in order
+    assert d.stop_reason == "stop command" and not d._mode_taken
+    _put_until_queued(d, sender, [("mode", b'{"mode": "\\u0073tand"}')])  # an escape spells stand
+    d._drain_mode()
+    assert not d._mode_taken  # parsed at once (and refused: the daemon is stopping)
+
+
+def test_once_stopping_only_a_stop_is_taken(daemon) -> None:
+    """After a stop (command, signal, the scenario's end) nothing can set the robot walking
+    again while it settles and disables."""
+    d, _ = daemon
+    assert d.apply_command("mode", b'{"mode": "walk"}')
+    assert d.apply_command("mode", b'{"mode": "stop"}')
+    before = d.command
+    assert not d.apply_command("mode", b'{"mode": "walk"}')
+    assert not d.apply_command("velocity", b'{"vx": 0.1}')
+    assert d.command == before and d.rejections.totals[RejectReason.STOPPING] == 2
+    assert "is stopping (stop command)" in d._last_rejection
+    assert d.apply_command("mode", b'{"mode": "stop"}')  # a stop again: taken

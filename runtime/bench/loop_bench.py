@@ -97,7 +97,7 @@ class LoopBenchResult:
     sim_us_per_cycle: float
     reason: str
     flooded: bool = False  # a local process flooded the command keys meanwhile
-    commands: dict[str, dict[str, int]] | None = None  # rejected by reason; the flood's puts by key
+    commands: dict | None = None  # rejected by reason, the drain's overruns; the flood's puts by key
 
     def as_dict(self) -> dict:
         return {
@@ -145,7 +145,10 @@ def run_loop_bench(
     finally:
         hil.close()
         puts = _stop_flooder(flooder)
-    commands = {"rejected": {str(k): v for k, v in daemon.rejections.totals.items()}}
+    commands = {
+        "rejected": {str(k): v for k, v in daemon.rejections.totals.items()},
+        "drain_overruns": result.drain_overruns,
+    }
     if puts is not None:
         commands["flood_puts"] = puts
     return LoopBenchResult(
@@ -283,11 +286,14 @@ def format_flood(results: list[LoopBenchResult]) -> str:
             continue
         q, f = quiet.timing["compute_us"], flooded.timing["compute_us"]
         drain_q, drain_f = quiet.timing["commands_us"]["p99"], flooded.timing["commands_us"]["p99"]
+        slack_q, slack_f = quiet.timing["slack_us"]["p99"], flooded.timing["slack_us"]["p99"]
         lines.append(
             f"flood at {flooded.rate_hz:g} Hz: compute excl. python-can "
             f"p50 {q['p50']:.0f} -> {f['p50']:.0f} us ({f['p50'] / q['p50']:.2f}x), "
             f"p99 {q['p99']:.0f} -> {f['p99']:.0f} us ({f['p99'] / q['p99']:.2f}x); "
-            f"commands phase p99 {drain_q:.0f} -> {drain_f:.0f} us; "
-            f"overruns {quiet.overruns} -> {flooded.overruns}"
+            f"commands phase (mode, at the cycle's start) p99 {drain_q:.0f} -> {drain_f:.0f} us; "
+            f"the other commands, in the slack, p99 {slack_q:.0f} -> {slack_f:.0f} us; "
+            f"overruns {quiet.overruns} -> {flooded.overruns} "
+            f"(of them past the deadline from the slack's drain: {flooded.commands['drain_overruns']})"
         )
     return "\n".join(lines)
