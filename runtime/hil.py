@@ -146,6 +146,8 @@ class HardwareInTheLoop:
             servos.send_imu()
         now = self.sim.physics.t_s
         self.status.sim_s = now
+        if k % self.imu_every:
+            return  # the robot's status below: once a control period is enough (each check is numpy)
         if self.status.released_at_s is None:
             held = bool(np.all(servos.state == STATE_ENABLED) and np.all(servos.kp >= self.full_kp))
             if not held:
@@ -163,7 +165,7 @@ class HardwareInTheLoop:
             self.status.watchdog_after_s = now - float(servos.last_command_s.max())
             log.warning("t=%.2f s: servo watchdog: every servo at zero gains", now)
         walking = self.status.released_at_s is not None and bool(np.any(servos.state == STATE_ENABLED))
-        if walking and self.status.fell_at_s is None and k % 50 == 0:  # (disabled, it sinks: no fall)
+        if walking and self.status.fell_at_s is None and k % (12 * self.imu_every) == 0:  # (disabled: sinks)
             _, orientation = self.sim.physics.base_pose()
             if tilt_rad(orientation) > self.fall_tilt_rad:
                 self.status.fell_at_s = now
