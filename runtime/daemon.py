@@ -527,9 +527,10 @@ class Daemon:
             if self.cycle % gc_every == 0 and self.clock.remaining_ns() > self.clock.period_ns // 2:
                 gc.collect(1)  # young generations only, in this cycle's slack
             # the commands other than mode, in the slack: within the budget and never into
-            # the last quarter of the period (the cycle's work is done; none of it waits)
+            # the period's second half (the cycle's work is done; none of it waits; one
+            # command's parse under a flood can take a millisecond: the margin is for it)
             slack_start_ns = time.perf_counter_ns()
-            left_ns = self.clock.remaining_ns() - self.clock.period_ns // 4
+            left_ns = self.clock.remaining_ns() - self.clock.period_ns // 2
             if left_ns > 0:
                 self._drain_others(slack_start_ns + min(self._drain_budget_ns, left_ns))
             self._slack_ns = time.perf_counter_ns() - slack_start_ns
