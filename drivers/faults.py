@@ -26,6 +26,7 @@ class FaultCode(StrEnum):
     OVERRUN = "overrun"  # consecutive overruns of the loop's period
     NON_FINITE_TARGET = "non_finite_target"  # a command that could not be sent: nothing was
     CONFIGURE_TIMEOUT = "configure_timeout"  # servos that never answered before enable
+    BUS_UNAVAILABLE = "bus_unavailable"  # a bus that would not open, or another process owns it
     STOPPED_BEFORE_ENABLE = "stopped_before_enable"  # a signal or stop command during configure
     INTERNAL_ERROR = "internal_error"  # an unexpected exception: a bug, still ended safely
 

@@ -88,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_record,
         cmd_report,
         cmd_run,
+        cmd_servo,
         cmd_sim,
     )
 
@@ -108,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_ik.add_parser(sub)
     cmd_bench.add_parser(sub)
     cmd_can.add_parser(sub)
+    cmd_servo.add_parser(sub)
     cmd_run.add_parser(sub)
     cmd_hil.add_parser(sub)
     cmd_record.add_parser(sub)

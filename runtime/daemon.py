@@ -39,9 +39,10 @@ from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
+from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
 from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.mit_protocol import DISABLE
-from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
+from minihumanoid.drivers.robot_driver import BusOpenError, RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.commands import (
@@ -175,6 +176,7 @@ class Daemon:
         self._mode_taken: list[zenoh.Sample] = []  # received at a cycle's start, parsed in its slack
         self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
         self._buses: dict = {}
+        self._bus_locks: list[BusLock] = []
         self.session = None
         self.publisher: TelemetryPublisher | None = None
         self._token = None
@@ -359,7 +361,19 @@ class Daemon:
         for warning in status.warnings:
             self.event("warning", "realtime", warning)
         self.event("info", "lifecycle", f"minihumanoid {__version__} daemon up: {status.describe()}")
-        self._buses = {bus: open_bus(bus, config.buses[bus]) for bus in self.table.bus_names}
+        # each bus locked while this daemon runs: a bring-up tool (minihumanoid servo) or a
+        # second daemon on it is refused, naming this one
+        for bus in self.table.bus_names:
+            lock = BusLock(bus, config.buses[bus]["interface"], config.buses[bus]["channel"])
+            try:
+                lock.acquire("a minihumanoid daemon")
+            except BusOwnedError as exc:
+                raise DaemonFault(Fault(FaultCode.BUS_UNAVAILABLE, str(exc))) from None
+            self._bus_locks.append(lock)
+        try:
+            self._buses = {bus: open_bus(bus, config.buses[bus]) for bus in self.table.bus_names}
+        except BusOpenError as exc:
+            raise DaemonFault(Fault(FaultCode.BUS_UNAVAILABLE, str(exc))) from None
         safety = config["safety"]
         policy = BusPolicy(
             silent_fault_commands=safety["silent_fault_commands"],
@@ -610,6 +624,9 @@ class Daemon:
         for bus in self._buses.values():
             bus.shutdown()
         self._buses = {}
+        for lock in self._bus_locks:
+            lock.release()
+        self._bus_locks = []
         if self.publisher is not None:
             self.publisher.close()
             self.publisher = None
