@@ -41,7 +41,7 @@ from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
 from minihumanoid.drivers.faults import Fault, FaultCode
-from minihumanoid.drivers.mit_protocol import DISABLE
+from minihumanoid.drivers.mit_protocol import DISABLE, STATE_NAMES
 from minihumanoid.drivers.robot_driver import BusOpenError, RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
@@ -60,7 +60,7 @@ from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
-from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Timing
+from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Servos, Timing
 from minihumanoid.runtime.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
@@ -75,6 +75,7 @@ log = logging.getLogger("minihumanoid.daemon")
 # command drain and the scenario), run_cycle's phases, "publish" (fault checks, telemetry)
 DAEMON_PHASES = ("commands", *PHASES, "publish")
 GIL_SWITCH_INTERVAL_S = 2e-4
+SERVOS_RATE_HZ = 10.0  # the servos topic: states and temperatures change slowly
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
 COMMAND_CHANNEL_CAPACITY = 64  # commands waiting for the loop, at most (more wait in Zenoh)
 MODE_CHANNEL_CAPACITY = 4  # mode commands waiting: every one taken each cycle
@@ -153,6 +154,9 @@ class Daemon:
         self.table = robot_actuator_table(self.robot, config["robot"]["actuators"] or None)
         self.dt_s = 1.0 / config.rate_hz
         self.loads = bus_loads(self.table, config.rate_hz, config.buses)
+        # the driver's servo order (bus by bus), and the servos topic's rate: 10 Hz
+        self._servo_joints = [a.joint for bus in self.table.bus_names for a in self.table.on_bus(bus)]
+        self._servos_every = max(1, int(round(config.rate_hz / SERVOS_RATE_HZ)))
         self.limits = CommandLimits.from_config(config["commands"])
         self.rate_limiter = RateLimiter(self.limits.max_rate_hz)
         self._scenario_plays = config["commands"]["source"] == "scenario"  # only a stop is taken
@@ -520,6 +524,8 @@ class Daemon:
                 self.publish(message)
             for message in can_bus_messages(self.driver.buses, self.loads, t):
                 self.publish(message)
+            if self.cycle % self._servos_every == 0:
+                self.publish(self._servos_message(t))
             pub = self.publisher
             if pub is not None:
                 c = pub.counters
@@ -550,6 +556,12 @@ class Daemon:
             self._slack_ns = time.perf_counter_ns() - slack_start_ns
             if left_ns > 0 and self.clock.remaining_ns() < 0:
                 self.drain_overruns += 1  # (a single command's parse outlasting the margin)
+
+    def _servos_message(self, t: float) -> Servos:
+        """The servos' states and temperatures (``servos`` topic), as their replies said."""
+        servos = self.driver.servos
+        states = [STATE_NAMES.get(int(code), "unknown") for code in servos.state.tolist()]
+        return Servos(t, self._servo_joints, states, servos.temperature_c.tolist())
 
     def _report_clamps(self, t: float) -> None:
         """The q targets the driver's last gate clamped to a joint limit since the last report

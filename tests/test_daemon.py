@@ -177,6 +177,13 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
     assert len(window) > 0.5 * (thawed - frozen) * 1e-9 * 250.0, len(window)
     assert np.diff(window).max() < 100e6, np.diff(window).max()  # never 0.1 s without a cycle
     assert rec.messages["publisher"][-1].dropped == 0
+    # the servos' own reports, 10 a second: every one enabled while it walked, at the
+    # emulated MOSFET temperature; disabled at the end
+    servos = rec.messages["servos"]
+    assert abs(len(servos) - cycles / 25) <= 2, (len(servos), cycles)
+    walking = servos[len(servos) // 2]
+    assert len(walking.name) == 18 and set(walking.name) == set(rec.messages["joints"][0].name)
+    assert walking.state == ["enabled"] * 18 and min(walking.t_mos_c) > 0
     # the daemon's recording reads as a run: `report` names what the daemon played
     done = subprocess.run(cli("report", str(only_file(rec_dir))), capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr

@@ -136,6 +136,17 @@ class CommandReply(msgspec.Struct, frozen=True):
     reason: str  # why it was rejected ("" when accepted)
 
 
+class Servos(msgspec.Struct, frozen=True):
+    """Each servo's own report, as its last reply said (the daemon, 10 times a second): the
+    state by name (enabled, disabled, or the error: over_voltage, ...) and the MOSFET
+    temperature, lists in ``name`` order (the buses' order)."""
+
+    t: float
+    name: list[str]  # the joints
+    state: list[str]  # "unknown": no reply yet
+    t_mos_c: list[float]
+
+
 class Publisher(msgspec.Struct, frozen=True):
     """The daemon's telemetry hand-off, running totals (every drop is counted here)."""
 
@@ -158,11 +169,12 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
     "sim": Sim,
     "publisher": Publisher,
     "command_reply": CommandReply,
+    "servos": Servos,
 }
 
 
 WHOLE_BODY_TOPICS = ("can", "sim")  # recorded only by whole-body (CAN) runs
-DAEMON_TOPICS = ("publisher", "command_reply")  # published only by the daemon
+DAEMON_TOPICS = ("publisher", "command_reply", "servos")  # published only by the daemon
 
 
 def schema_of(topic: str) -> dict:
