@@ -176,7 +176,6 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from minihumanoid.drivers import servo_tool
     from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
-    from minihumanoid.drivers.mit_protocol import CLEAR_ERROR, DISABLE, ENABLE, SET_ZERO
     from minihumanoid.drivers.robot_driver import BusOpenError, open_bus
 
     name, settings, on_bus = _bus_and_table(args)
@@ -202,17 +201,24 @@ def _run(args: argparse.Namespace) -> int:
         except BusOpenError as exc:
             raise Refused(str(exc)) from None
         try:
-            return _act(
-                args, bus, on_bus, target, timeout_s, servo_tool, (ENABLE, DISABLE, SET_ZERO, CLEAR_ERROR)
-            )
+            return _act(args, bus, on_bus, target, timeout_s)
         finally:
             bus.shutdown()
     finally:
         lock.release()
 
 
-def _act(args, bus, on_bus, target, timeout_s, servo_tool, frames) -> int:  # noqa: ANN001 (one dispatch)
-    enable, disable, set_zero, clear_error = frames
+def _act(
+    args: argparse.Namespace,
+    bus: Any,
+    on_bus: tuple[Actuator, ...],
+    target: Actuator | None,
+    timeout_s: float,
+) -> int:
+    """The action on the open, locked bus; the exit code."""
+    from minihumanoid.drivers import servo_tool
+    from minihumanoid.drivers.mit_protocol import CLEAR_ERROR, DISABLE, ENABLE, SET_ZERO
+
     by_id = {a.servo_id: a for a in on_bus}
     if args.action == "scan":
         found = servo_tool.scan(bus, args.ids, lambda i: by_id[i].ranges if i in by_id else None, timeout_s)
@@ -232,7 +238,7 @@ def _act(args, bus, on_bus, target, timeout_s, servo_tool, frames) -> int:  # no
         rows, silent = [], []
         for actuator in chosen:
             try:
-                rows.append(_row(servo_tool.special(bus, actuator, disable, timeout_s), actuator))
+                rows.append(_row(servo_tool.special(bus, actuator, DISABLE, timeout_s), actuator))
             except servo_tool.NoAnswer as exc:
                 silent.append(str(exc))
         _print(rows, args.json)
@@ -251,7 +257,7 @@ def _act(args, bus, on_bus, target, timeout_s, servo_tool, frames) -> int:  # no
                   "max_following_error_rad": round(worst, 4), "then": "disabled (limp)"}  # fmt: skip
         print(json.dumps(result) if args.json else " ".join(f"{k} {v}" for k, v in result.items()))
         return 0
-    frame = {"enable": enable, "disable": disable, "zero": set_zero, "clear": clear_error}[args.action]
+    frame = {"enable": ENABLE, "disable": DISABLE, "zero": SET_ZERO, "clear": CLEAR_ERROR}[args.action]
     try:
         answer = servo_tool.special(bus, target, frame, timeout_s)
     except servo_tool.NoAnswer as exc:
