@@ -12,7 +12,7 @@ import argparse
 import json
 import re
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 from minihumanoid.runtime.cli import finite_float, positive_float
@@ -42,21 +42,58 @@ def _can_id(text: str) -> int:
     return value
 
 
-def _frame(text: str) -> tuple[int, bytes]:
-    """argparse type: ``ID#HEX`` as cansend writes it (id in hex, data bytes in hex, '.' allowed)."""
+def parse_frame(text: str) -> tuple[int, bool, bytes]:
+    """``ID#HEX`` as cansend writes it -> (id, extended, data): 8 hex digits of id mean an
+    extended (29-bit) id, fewer a standard one; '.' between bytes allowed. ValueError says
+    what is wrong."""
     match = re.fullmatch(r"([0-9A-Fa-f]{1,8})#([0-9A-Fa-f.]*)", text)
     if match is None:
-        raise argparse.ArgumentTypeError(f"expected ID#HEX (e.g. 001#7FFF7FF0000007FF), got {text!r}")
+        raise ValueError(f"expected ID#HEX (e.g. 001#7FFF7FF0000007FF), got {text!r}")
+    extended = len(match.group(1)) == 8
     arbitration_id = int(match.group(1), 16)
-    if arbitration_id > MAX_STANDARD_ID:
-        raise argparse.ArgumentTypeError(f"id 0x{arbitration_id:X} is not an 11-bit id (max 0x7FF)")
+    if not extended and arbitration_id > MAX_STANDARD_ID:
+        raise ValueError(f"id 0x{arbitration_id:X} is not an 11-bit id (max 0x7FF; 8 digits: an extended id)")
+    if extended and arbitration_id > 0x1FFFFFFF:
+        raise ValueError(f"id 0x{arbitration_id:X} is not a 29-bit id")
     digits = match.group(2).replace(".", "")
     if len(digits) % 2:
-        raise argparse.ArgumentTypeError(f"odd number of hex digits in {match.group(2)!r}")
-    data = bytes.fromhex(digits)
-    if len(data) != 8:
-        raise argparse.ArgumentTypeError(f"{len(data)} data bytes, an MIT-mode frame has 8")
-    return arbitration_id, data
+        raise ValueError(f"odd number of hex digits in {match.group(2)!r}")
+    return arbitration_id, extended, bytes.fromhex(digits)
+
+
+def _frame(text: str) -> tuple[int, bool, bytes]:
+    """argparse type: ``ID#HEX`` (``parse_frame``)."""
+    try:
+        return parse_frame(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+# one frame of a candump log or of candump's output: "(1436509052.249713) can0 001#DATA",
+# "can0  001   [8]  7F FF ...", or a bare cansend frame
+_CANDUMP_LOG = re.compile(
+    r"\s*\((?P<t>[0-9.]+)\)\s+(?P<ch>\S+)\s+(?P<frame>[0-9A-Fa-f]{1,8}#[0-9A-Fa-f.]*)\s*\S*\s*"
+)
+_CANDUMP = re.compile(
+    r"\s*(?:\((?P<t>[0-9.]+)\)\s+)?(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})\s+\[(?P<n>\d)\]\s*(?P<data>(?:[0-9A-Fa-f]{2}\s*)*)"
+)
+
+
+def parse_line(line: str) -> tuple[float | None, str | None, tuple[int, bool, bytes]]:
+    """(timestamp, channel, frame) of one line as candump prints or logs it; ValueError."""
+    if match := _CANDUMP_LOG.fullmatch(line):
+        return float(match["t"]), match["ch"], parse_frame(match["frame"])
+    if match := _CANDUMP.fullmatch(line):
+        data = bytes.fromhex(match["data"].replace(" ", ""))
+        if len(data) != int(match["n"]):
+            raise ValueError(f"[{match['n']}] but {len(data)} data bytes")
+        extended = len(match["id"]) == 8
+        return (
+            (float(match["t"]) if match["t"] else None),
+            match["ch"],
+            (int(match["id"], 16), extended, data),
+        )
+    return None, None, parse_frame(line.strip())
 
 
 def _model(text: str) -> str:
@@ -141,7 +178,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Decode one frame given as ID#HEX (cansend syntax) and print it as one JSON object.",
         epilog=DECODE_EPILOG,
     )
-    dec.add_argument("frame", type=_frame, metavar="ID#HEX", help="the frame, e.g. 001#7FFF7FF0000007FF")
+    dec.add_argument(
+        "frame",
+        nargs="?",
+        metavar="ID#HEX | -",
+        help="the frame, e.g. 001#7FFF7FF0000007FF; '-': lines from stdin, as candump prints or logs them",
+    )
+    dec.add_argument(
+        "--log",
+        metavar="FILE",
+        help="a log python-can reads (candump -l .log, .asc, .blf, .csv, .trc, .mf4): a JSON line a frame",
+    )
     dec.add_argument(
         "--kind",
         choices=("auto", "command", "reply"),
@@ -203,41 +250,112 @@ def _error(message: str) -> int:
     return 2
 
 
-def run_decode(args: argparse.Namespace) -> int:
-    from minihumanoid.drivers.mit_protocol import FrameError, decode_command, decode_reply, special_frame_name
+def decode_frame(
+    arbitration_id: int, extended: bool, data: bytes, kind: str, ranges: ServoRanges, label: str
+) -> dict:
+    """What one frame means as a JSON-able dict; FrameError when it cannot be what ``kind``
+    says (an extended id or a length other than 8 is ``other``: not an MIT-mode frame)."""
+    from minihumanoid.drivers.mit_protocol import decode_command, decode_reply, special_frame_name
 
-    arbitration_id, data = args.frame
-    label, ranges = _ranges(args)
-    out: dict = {"id": arbitration_id, "id_hex": f"0x{arbitration_id:03X}", "data": data.hex().upper()}
+    width = 8 if extended else 3
+    out: dict = {"id": arbitration_id, "id_hex": f"0x{arbitration_id:0{width}X}", "data": data.hex().upper()}
+    if extended or len(data) != 8:
+        why = "an extended id" if extended else f"{len(data)} data bytes"
+        return out | {"kind": "other", "extended": extended, "why": f"not an MIT-mode frame: {why}"}
     special = special_frame_name(data)
-    kind = args.kind
     if kind == "auto":
         kind = "special" if special else "reply" if arbitration_id >= REPLY_ID_OFFSET else "command"
     elif kind == "command" and special:
         kind = "special"  # a servo acts on it as the special frame, whatever was meant
+    if kind == "special":
+        return out | {"kind": "special", "special": special}
+    if kind == "command":
+        cmd = decode_command(data, ranges)
+        out |= {"kind": "command", "model": label, "p_rad": cmd.p_rad, "v_rad_s": cmd.v_rad_s}
+        return out | {"kp": cmd.kp, "kd": cmd.kd, "t_ff_nm": cmd.t_ff_nm}
+    reply = decode_reply(data, ranges)
+    return out | {
+        "kind": "reply",
+        "model": label,
+        "servo_id_nibble": reply.servo_id,
+        "state": reply.state,
+        "state_name": reply.state_name,
+        "is_error": reply.is_error,
+        "p_rad": reply.p_rad,
+        "v_rad_s": reply.v_rad_s,
+        "t_nm": reply.t_nm,
+        "t_mos_c": reply.t_mos_c,
+        "t_rotor_c": reply.t_rotor_c,
+    }
+
+
+def _frames_of_log(path: str) -> Iterator[tuple[float | None, str | None, tuple[int, bool, bytes]]]:
+    import can
+
+    from minihumanoid.schema import not_a_regular_file
+
+    problem = not_a_regular_file(path, "CAN log")
+    if problem:
+        raise ValueError(problem)
     try:
-        if kind == "special":
-            out |= {"kind": "special", "special": special}
-        elif kind == "command":
-            cmd = decode_command(data, ranges)
-            out |= {"kind": "command", "model": label, "p_rad": cmd.p_rad, "v_rad_s": cmd.v_rad_s}
-            out |= {"kp": cmd.kp, "kd": cmd.kd, "t_ff_nm": cmd.t_ff_nm}
-        else:
-            reply = decode_reply(data, ranges)
-            out |= {
-                "kind": "reply",
-                "model": label,
-                "servo_id_nibble": reply.servo_id,
-                "state": reply.state,
-                "state_name": reply.state_name,
-                "is_error": reply.is_error,
-                "p_rad": reply.p_rad,
-                "v_rad_s": reply.v_rad_s,
-                "t_nm": reply.t_nm,
-                "t_mos_c": reply.t_mos_c,
-                "t_rotor_c": reply.t_rotor_c,
-            }
-    except FrameError as exc:
-        return _error(f"{args.frame[0]:03X}#{data.hex().upper()}: {exc}")
-    print(json.dumps(out))
+        reader = can.LogReader(path)
+    except (ValueError, OSError, ImportError) as exc:
+        raise ValueError(f"{path}: python-can cannot read it: {exc}") from None
+    for message in reader:
+        if message.is_error_frame or message.is_remote_frame:
+            continue
+        channel = None if message.channel is None else str(message.channel)
+        yield (
+            message.timestamp,
+            channel,
+            (message.arbitration_id, message.is_extended_id, bytes(message.data)),
+        )
+
+
+def _frames_of_stdin() -> Iterator[tuple[float | None, str | None, tuple[int, bool, bytes] | str]]:
+    for number, line in enumerate(sys.stdin, 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            yield parse_line(line.rstrip("\n"))
+        except ValueError as exc:
+            yield None, None, f"line {number}: {exc}"
+
+
+def run_decode(args: argparse.Namespace) -> int:
+    from minihumanoid.drivers.mit_protocol import FrameError
+
+    label, ranges = _ranges(args)
+    if (args.frame is None) == (args.log is None):
+        return _error("give one frame ID#HEX, '-' (stdin) or --log FILE")
+    if args.frame not in (None, "-"):
+        try:
+            arbitration_id, extended, data = parse_frame(args.frame)
+            if extended:
+                raise ValueError(f"{args.frame}: an extended id; an MIT-mode frame has an 11-bit one")
+            if len(data) != 8:
+                raise ValueError(f"{args.frame}: {len(data)} data bytes, an MIT-mode frame has 8")
+            print(json.dumps(decode_frame(arbitration_id, extended, data, args.kind, ranges, label)))
+        except (ValueError, FrameError) as exc:
+            return _error(str(exc))
+        return 0
+    frames = _frames_of_stdin() if args.frame == "-" else _frames_of_log(args.log)
+    count = bad = 0
+    try:
+        for t, channel, frame in frames:
+            count += 1
+            where = {"t": t, "channel": channel}
+            if isinstance(frame, str):  # a line that is not a frame: counted, said, skipped
+                bad += 1
+                print(json.dumps(where | {"kind": "error", "error": frame}))
+                continue
+            try:
+                print(json.dumps(where | decode_frame(*frame, args.kind, ranges, label)))
+            except FrameError as exc:
+                bad += 1
+                print(json.dumps(where | {"id_hex": f"0x{frame[0]:03X}", "data": frame[2].hex().upper(),
+                                          "kind": "error", "error": str(exc)}))  # fmt: skip
+    except ValueError as exc:
+        return _error(str(exc))
+    sys.stderr.write(f"minihumanoid can decode: {count} frames, {bad} not decoded\n")
     return 0

@@ -159,3 +159,103 @@ def test_bad_input_exits_2_with_one_line(args: list[str], message: str) -> None:
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("minihumanoid can ")
     assert message in lines[0]
+
+
+def _logged_frames() -> list:
+    """Frames as a bus carries them: a command, a reply, a special frame, an extended id,
+    a short frame, each as python-can's Message."""
+    import can
+
+    from minihumanoid.drivers.mit_protocol import ENABLE, ServoReply, encode_reply
+
+    ranges = servo_model("damiao-4310")
+    command, _ = encode_command(ServoCommand(0.5, -1.0, 20.0, 0.5, 0.25), ranges)
+    reply = encode_reply(ServoReply(1, 0x1, 0.25, 0.5, -0.75, 31, 33), ranges)
+    t0 = 1_700_000_000.0
+    return [
+        can.Message(timestamp=t0, arbitration_id=0x001, is_extended_id=False, data=command, channel="can0"),
+        can.Message(
+            timestamp=t0 + 0.001, arbitration_id=0x011, is_extended_id=False, data=reply, channel="can0"
+        ),
+        can.Message(
+            timestamp=t0 + 0.002, arbitration_id=0x002, is_extended_id=False, data=ENABLE, channel="can0"
+        ),
+        can.Message(
+            timestamp=t0 + 0.003, arbitration_id=0x1234567, is_extended_id=True, data=b"\x01", channel="can0"
+        ),
+        can.Message(
+            timestamp=t0 + 0.004, arbitration_id=0x003, is_extended_id=False, data=bytes(6), channel="can0"
+        ),
+    ]
+
+
+def _check_decoded(lines: list[dict], absolute_times: bool = True) -> None:
+    kinds = [line["kind"] for line in lines]
+    assert kinds == ["command", "reply", "special", "other", "other"], kinds
+    command, reply = lines[0], lines[1]
+    assert command["p_rad"] == pytest.approx(0.5, abs=1e-3) and command["kp"] == pytest.approx(20.0, abs=0.2)
+    assert reply["state_name"] == "enabled" and (reply["t_mos_c"], reply["t_rotor_c"]) == (31, 33)
+    assert reply["t_nm"] == pytest.approx(-0.75, abs=0.01)
+    assert lines[2]["special"] == "enable" and lines[3]["extended"] is True
+    times = [line["t"] for line in lines]
+    start = 1_700_000_000.0 if absolute_times else times[0]  # .asc: from the log's start
+    assert times == pytest.approx([start + 0.001 * k for k in range(5)], abs=1e-5)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".csv"])
+def test_decode_reads_the_logs_candump_and_python_can_write(tmp_path, suffix: str) -> None:
+    """Written by python-can's own writers (``.log`` is candump -l's format), read back by
+    ``can decode --log``: one JSON line per frame, what each frame means."""
+    import can
+
+    path = tmp_path / f"bus{suffix}"
+    with can.Logger(str(path)) as writer:
+        for message in _logged_frames():
+            writer.on_message_received(message)
+    proc = run_main("can", "decode", "--log", str(path))
+    assert proc.returncode == 0, proc.stderr
+    _check_decoded([json.loads(line) for line in proc.stdout.splitlines()], absolute_times=suffix != ".asc")
+    assert "5 frames, 0 not decoded" in proc.stderr
+
+
+def test_decode_reads_candump_lines_on_stdin_and_counts_what_is_not_a_frame() -> None:
+    import subprocess
+    import sys
+
+    frames = _logged_frames()
+    text = "\n".join(
+        [
+            f"({frames[0].timestamp:.6f}) can0 001#{frames[0].data.hex().upper()}",  # candump -l
+            f"  can0  011   [8]  {' '.join(f'{b:02X}' for b in frames[1].data)}",  # candump
+            f"002#{bytes(frames[2].data).hex()}",  # cansend
+            "01234567#01",  # 8 digits: an extended id
+            "003#000000000000",
+            "not a frame",
+        ]
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "minihumanoid.runtime.cli", "can", "decode", "-"],
+        input=text, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert lines[0]["t"] == pytest.approx(1_700_000_000.0) and lines[1]["t"] is None  # (candump: none)
+    for line in lines[1:5]:
+        line["t"] = lines[0]["t"] + 0.001 * lines.index(line)
+    _check_decoded(lines[:5])
+    assert lines[5]["kind"] == "error" and "line 6" in lines[5]["error"]
+    assert "6 frames, 1 not decoded" in proc.stderr
+
+
+def test_decode_refuses_a_log_it_cannot_read_in_one_line(tmp_path) -> None:
+    for path, message in (
+        (tmp_path / "absent.log", "no such file"),
+        (tmp_path, "is a directory"),
+        (tmp_path / "x.unknown", "python-can cannot read it"),
+    ):
+        if path.suffix == ".unknown":
+            path.write_text("x")
+        proc = run_main("can", "decode", "--log", str(path))
+        assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
+    proc = run_main("can", "decode")
+    assert proc.returncode == 2 and "give one frame" in proc.stderr
