@@ -185,7 +185,9 @@ class Telemetry(Section):
     zenoh_config: Path = ""
 
 
-UDP_MULTICAST_PORT = 43113  # python-can's udp_multicast default
+# python-can's udp_multicast default port; such a bus is refused outside a private
+# network namespace with only loopback (runtime/config.py), unless allow_network is set
+UDP_MULTICAST_PORT = 43113
 
 
 class Bus(msgspec.Struct, kw_only=True):

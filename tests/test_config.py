@@ -376,7 +376,9 @@ def test_the_json_schema_agrees_with_the_validator(tmp_path: Path) -> None:
 
 def test_udp_multicast_buses_take_the_default_port_into_the_distinct_port_rule(tmp_path, capsys) -> None:
     """A udp_multicast bus without a port has python-can's default, 43113: a second bus on
-    it is refused (allow_network: checked here outside a private namespace)."""
+    it is refused. Only validated here, no bus opened (allow_network lets the check pass
+    outside a private network namespace; the buses are opened only inside one, by unshare
+    in tests/test_daemon.py)."""
     text = (ROOT / "configs" / "hil-udp.toml").read_text()
     text = text.replace('interface = "udp_multicast"', 'interface = "udp_multicast"\nallow_network = true')
     assert check_config(tmp_path, text, capsys)[0] == 0
