@@ -11,6 +11,7 @@ the bus and takes none.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import re
@@ -18,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 LOCK_DIR_ENV = "MINIHUMANOID_LOCK_DIR"
+UDP_MULTICAST_PORT = 43113  # python-can's default port of a udp_multicast bus
 
 
 class BusOwnedError(RuntimeError):
@@ -35,40 +37,62 @@ def lock_dir() -> Path:
     return Path(tempfile.gettempdir())
 
 
-def lock_path(interface: str, channel: object) -> Path:
-    """The lock file of one bus (the channel made a file name)."""
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{interface}-{channel}")[:120]
+def lock_path(interface: str, channel: object, port: object = None) -> Path:
+    """The lock file of one bus (the channel, and a udp_multicast bus's port, made a name)."""
+    where = f"{interface}-{channel}" if port is None else f"{interface}-{channel}-{port}"
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", where)[:120]
     return lock_dir() / f"minihumanoid-bus-{name}.lock"
 
 
 class BusLock:
     """The lock of one bus, held from ``acquire`` to ``release`` (or the process's end)."""
 
-    def __init__(self, name: str, interface: str, channel: object) -> None:
+    def __init__(self, name: str, interface: str, channel: object, port: object = None) -> None:
         self.name, self.interface, self.channel = name, interface, channel
-        self.path = lock_path(interface, channel)
+        self.path = lock_path(interface, channel, port)
         self._fd: int | None = None
+
+    @classmethod
+    def of(cls, name: str, settings: dict) -> BusLock:
+        """The lock of a bus given by its python-can settings (a udp_multicast bus is its
+        group and its port: two groups on two ports are two buses)."""
+        port = settings.get("port", UDP_MULTICAST_PORT) if settings["interface"] == "udp_multicast" else None
+        return cls(name, settings["interface"], settings["channel"], port)
 
     def describe(self) -> str:
         return f"bus {self.name} ({self.interface} {self.channel})"
 
     def acquire(self, owner: str) -> None:
         """Take the lock for ``owner`` (e.g. "daemon"); ``BusOwnedError`` when held."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        except PermissionError:  # another user's lock file: flock works on a read-only one
+            try:
+                fd = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC)
+            except OSError as exc:
+                raise BusOwnedError(
+                    f"{self.describe()}: its lock {self.path} cannot be opened: {exc.strerror}"
+                ) from None
+        except OSError as exc:
+            raise BusOwnedError(
+                f"{self.describe()}: its lock {self.path} cannot be made: {exc.strerror}"
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "another process"
             os.close(fd)
             raise BusOwnedError(f"{self.describe()} is owned by {holder}") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{owner} (pid {os.getpid()})\n".encode(), 0)
+        with contextlib.suppress(OSError):  # (read-only: the holder is not written down)
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{owner} (pid {os.getpid()})\n".encode(), 0)
         self._fd = fd
 
     def release(self) -> None:
         if self._fd is not None:
-            os.ftruncate(self._fd, 0)
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, 0)
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None

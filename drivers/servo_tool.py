@@ -155,11 +155,16 @@ def move(
         raise ValueError(f"speed {speed_rad_s:g} rad/s: must be within (0, 2]")
     if not (0.0 < stiffness <= 1.0):
         raise ValueError(f"stiffness {stiffness:g}: must be within (0, 1] of the table's gains")
-    start = special(bus, actuator, ENABLE, timeout_s)
     try:
+        start = special(bus, actuator, ENABLE, timeout_s)  # (inside: a lost reply still ends limp)
         if start.reply is None:
             raise NoAnswer(f"{actuator.joint}: its reply does not decode ({start.data.hex()})")
         q0 = joint_angle_rad(actuator, start.reply.p_rad)
+        if not actuator.lower_rad <= q0 <= actuator.upper_rad:  # every command between q0 and the target
+            raise ValueError(
+                f"{actuator.joint}: it measures {q0:.3f} rad, outside its limits "
+                f"[{actuator.lower_rad:.3f}, {actuator.upper_rad:.3f}] rad (a wrong zero?); not moved"
+            )
         kp, kd = actuator.kp * stiffness, actuator.kd * max(stiffness, 0.5)
         period_s = 1.0 / MOVE_RATE_HZ
         ramp_s = abs(target_rad - q0) / speed_rad_s
@@ -185,4 +190,19 @@ def move(
             time.sleep(max(0.0, next_s - time.monotonic()))
         return measured, worst
     finally:
-        exchange(bus, actuator.servo_id, DISABLE, actuator.master_id, timeout_s)  # limp, whatever happened
+        release(bus, actuator, timeout_s)  # limp, whatever happened
+
+
+def release(
+    bus: can.BusABC, actuator: Actuator, timeout_s: float = DEFAULT_TIMEOUT_S, tries: int = 5
+) -> None:
+    """DISABLE until the servo confirms it (its reply says disabled), ``tries`` times at most;
+    NoAnswer when it never did (the servo may still be enabled: its watchdog remains)."""
+    for _ in range(tries):
+        try:
+            message = exchange(bus, actuator.servo_id, DISABLE, actuator.master_id, timeout_s)
+        except can.CanError:
+            continue
+        if message is not None and message.data[0] >> 4 == 0x0:
+            return
+    raise NoAnswer(f"{actuator.joint}: DISABLE not confirmed after {tries} tries; it may still be enabled")

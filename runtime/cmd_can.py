@@ -72,8 +72,9 @@ def _frame(text: str) -> tuple[int, bool, bytes]:
 # one frame of a candump log or of candump's output: "(1436509052.249713) can0 001#DATA",
 # "can0  001   [8]  7F FF ...", or a bare cansend frame
 _CANDUMP_LOG = re.compile(
-    r"\s*\((?P<t>[0-9.]+)\)\s+(?P<ch>\S+)\s+(?P<frame>[0-9A-Fa-f]{1,8}#[0-9A-Fa-f.]*)\s*\S*\s*"
+    r"\s*\((?P<t>[0-9.]+)\)\s+(?P<ch>\S+)\s+(?P<frame>[0-9A-Fa-f]{1,8}#[0-9A-Fa-f.]*)(?:\s+\S+)?\s*"
 )
+MAX_LINE_CHARS = 512  # a CAN FD frame in candump's syntax is ~170
 _CANDUMP = re.compile(
     r"\s*(?:\((?P<t>[0-9.]+)\)\s+)?(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})\s+\[(?P<n>\d)\]\s*(?P<data>(?:[0-9A-Fa-f]{2}\s*)*)"
 )
@@ -81,6 +82,8 @@ _CANDUMP = re.compile(
 
 def parse_line(line: str) -> tuple[float | None, str | None, tuple[int, bool, bytes]]:
     """(timestamp, channel, frame) of one line as candump prints or logs it; ValueError."""
+    if len(line) > MAX_LINE_CHARS:
+        raise ValueError(f"{len(line)} characters: longer than any frame's line")
     if match := _CANDUMP_LOG.fullmatch(line):
         return float(match["t"]), match["ch"], parse_frame(match["frame"])
     if match := _CANDUMP.fullmatch(line):
@@ -299,9 +302,16 @@ def _frames_of_log(path: str) -> Iterator[tuple[float | None, str | None, tuple[
         raise ValueError(problem)
     try:
         reader = can.LogReader(path)
-    except (ValueError, OSError, ImportError) as exc:
-        raise ValueError(f"{path}: python-can cannot read it: {exc}") from None
-    for message in reader:
+    except Exception as exc:  # noqa: BLE001 - each python-can reader fails in its own way
+        raise ValueError(f"{path}: python-can cannot read it: {_one_line(exc)}") from None
+    messages = iter(reader)
+    while True:
+        try:
+            message = next(messages)
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - a corrupt log (BLFParseError, struct.error, ...)
+            raise ValueError(f"{path}: python-can stopped reading it: {_one_line(exc)}") from None
         if message.is_error_frame or message.is_remote_frame:
             continue
         channel = None if message.channel is None else str(message.channel)
@@ -310,6 +320,10 @@ def _frames_of_log(path: str) -> Iterator[tuple[float | None, str | None, tuple[
             channel,
             (message.arbitration_id, message.is_extended_id, bytes(message.data)),
         )
+
+
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())[:160]}"
 
 
 def _frames_of_stdin() -> Iterator[tuple[float | None, str | None, tuple[int, bool, bytes] | str]]:

@@ -110,8 +110,12 @@ def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple
     else:
         raise Refused("the bus: give --config FILE --bus NAME, or --interface and --channel")
     try:
-        table = robot_actuator_table(load_robot_model(urdf), actuators)
-    except (ActuatorTableError, OSError, ValueError) as exc:
+        robot = load_robot_model(urdf)
+    except Exception as exc:  # noqa: BLE001 - Pinocchio's parser raises its own kinds
+        raise Refused(f"robot.urdf: {' '.join(str(exc).split())[:200]}") from None
+    try:
+        table = robot_actuator_table(robot, actuators)
+    except ActuatorTableError as exc:
         raise Refused(f"the actuator table: {exc}") from None
     name = args.bus or f"{settings['interface']}:{settings['channel']}"
     if args.bus and args.bus not in table.bus_names:
@@ -174,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import can
+
     from minihumanoid.drivers import servo_tool
     from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
     from minihumanoid.drivers.robot_driver import BusOpenError, open_bus
@@ -190,7 +196,7 @@ def _run(args: argparse.Namespace) -> int:
             servo_tool.check_target(target, args.target)
         except ValueError as exc:
             raise Refused(str(exc)) from None
-    lock = BusLock(name, settings["interface"], settings["channel"])
+    lock = BusLock.of(name, settings)
     try:
         lock.acquire("minihumanoid servo")
     except BusOwnedError as exc:
@@ -202,6 +208,9 @@ def _run(args: argparse.Namespace) -> int:
             raise Refused(str(exc)) from None
         try:
             return _act(args, bus, on_bus, target, timeout_s)
+        except can.CanError as exc:  # the bus refused a frame (bus-off, a full queue)
+            sys.stderr.write(f"minihumanoid servo: bus {name}: {' '.join(str(exc).split())[:200]}\n")
+            return EXIT_NO_ANSWER
         finally:
             bus.shutdown()
     finally:
@@ -251,7 +260,7 @@ def _act(
         except ValueError as exc:
             raise Refused(str(exc)) from None
         except servo_tool.NoAnswer as exc:
-            sys.stderr.write(f"minihumanoid servo: {exc}; left limp\n")
+            sys.stderr.write(f"minihumanoid servo: {exc}\n")  # (then DISABLE was sent until confirmed)
             return EXIT_NO_ANSWER
         result = {"joint": target.joint, "target_rad": args.target, "measured_rad": round(measured, 4),
                   "max_following_error_rad": round(worst, 4), "then": "disabled (limp)"}  # fmt: skip

@@ -43,7 +43,8 @@ from typing import Any, TypeVar
 import can
 import msgspec
 
-from minihumanoid.runtime.config_schema import BUS_KEYS, SECTION_NAMES, UDP_MULTICAST_PORT, Bus, Sections
+from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
+from minihumanoid.runtime.config_schema import BUS_KEYS, SECTION_NAMES, Bus, Sections
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 
 T = TypeVar("T")

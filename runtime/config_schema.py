@@ -15,6 +15,7 @@ import msgspec
 from msgspec import Meta
 
 from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
 from minihumanoid.runtime import whole_body_settings as whole_body
 
 _ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"
@@ -185,9 +186,8 @@ class Telemetry(Section):
     zenoh_config: Path = ""
 
 
-# python-can's udp_multicast default port; such a bus is refused outside a private
-# network namespace with only loopback (runtime/config.py), unless allow_network is set
-UDP_MULTICAST_PORT = 43113
+# a udp_multicast bus is refused outside a private network namespace with only loopback
+# (runtime/config.py), unless allow_network is set
 
 
 class Bus(msgspec.Struct, kw_only=True):

@@ -217,7 +217,9 @@ class Daemon:
         if self._mode_subscriber is None:
             return
         taken = self._mode_taken
-        for _ in range(MODE_CHANNEL_CAPACITY):
+        if len(taken) >= MODE_CHANNEL_CAPACITY:  # the slacks had no time for them: now, bounded
+            self._take_mode()
+        for _ in range(MODE_CHANNEL_CAPACITY - len(taken)):
             sample = self._mode_subscriber.try_recv()
             if sample is None:
                 break
@@ -232,20 +234,20 @@ class Daemon:
         self._mode_taken.clear()
         self._after_drain(replied)
 
-    def _drain_others(self, deadline_ns: int) -> None:
+    def _drain_others(self, deadline_ns: int, at_least: int = 0) -> None:
         """At most ``commands.max_per_cycle`` of the other commands, until ``deadline_ns``
         (perf_counter). What is left waits in Zenoh's channel for the next cycles
         (COMMAND_CHANNEL_CAPACITY; beyond it Zenoh holds the sender back), so a flood costs
-        the loop at most its budget. The walking loop calls this in a cycle's slack, after
-        its work: a velocity or height command then acts from the next cycle, as it would
-        taken at that cycle's start."""
+        the loop at most its budget; ``at_least`` are taken whatever the time. The walking
+        loop calls this in a cycle's slack, after its work: a velocity or height command
+        then acts from the next cycle, as it would taken at that cycle's start."""
         if self._mode_taken:
             self._take_mode()  # the mode commands set aside at the cycle's start, first
         if self._subscriber is None:
             return
         replied = False
-        for _ in range(self._command_budget):
-            if time.perf_counter_ns() > deadline_ns:
+        for k in range(self._command_budget):
+            if k >= at_least and time.perf_counter_ns() > deadline_ns:
                 break
             sample = self._subscriber.try_recv()
             if sample is None:
@@ -368,16 +370,17 @@ class Daemon:
         # each bus locked while this daemon runs: a bring-up tool (minihumanoid servo) or a
         # second daemon on it is refused, naming this one
         for bus in self.table.bus_names:
-            lock = BusLock(bus, config.buses[bus]["interface"], config.buses[bus]["channel"])
+            lock = BusLock.of(bus, config.buses[bus])
             try:
                 lock.acquire("a minihumanoid daemon")
             except BusOwnedError as exc:
                 raise DaemonFault(Fault(FaultCode.BUS_UNAVAILABLE, str(exc))) from None
             self._bus_locks.append(lock)
-        try:
-            self._buses = {bus: open_bus(bus, config.buses[bus]) for bus in self.table.bus_names}
-        except BusOpenError as exc:
-            raise DaemonFault(Fault(FaultCode.BUS_UNAVAILABLE, str(exc))) from None
+        for bus in self.table.bus_names:  # one at a time: those open are closed on a failure
+            try:
+                self._buses[bus] = open_bus(bus, config.buses[bus])
+            except BusOpenError as exc:
+                raise DaemonFault(Fault(FaultCode.BUS_UNAVAILABLE, str(exc))) from None
         safety = config["safety"]
         policy = BusPolicy(
             silent_fault_commands=safety["silent_fault_commands"],
@@ -553,8 +556,10 @@ class Daemon:
             left_ns = self.clock.remaining_ns() - self.clock.period_ns // 2
             if left_ns > 0:
                 self._drain_others(slack_start_ns + min(self._drain_budget_ns, left_ns))
+            elif left_ns > -self.clock.period_ns // 4:
+                self._drain_others(slack_start_ns, at_least=1)  # a long cycle: one, never none
             self._slack_ns = time.perf_counter_ns() - slack_start_ns
-            if left_ns > 0 and self.clock.remaining_ns() < 0:
+            if left_ns > -self.clock.period_ns // 4 and self.clock.remaining_ns() < 0:
                 self.drain_overruns += 1  # (a single command's parse outlasting the margin)
 
     def _servos_message(self, t: float) -> Servos:

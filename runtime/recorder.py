@@ -44,7 +44,6 @@ from minihumanoid.runtime.telemetry.salvage import (
 )
 from minihumanoid.runtime.telemetry.types import TOPICS
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
-from minihumanoid.schema import shown_path as shown
 
 log = logging.getLogger("minihumanoid.recorder")
 
@@ -215,8 +214,8 @@ class Recorder:
         if self._file is None:
             return
         if topic not in TOPICS:
-            if key.startswith(self._topic_root):
-                self._reject(shown(topic), "not a telemetry topic")
+            if key.startswith(self._topic_root):  # (one count for them all: names are the sender's)
+                self._reject("(unknown topics)", "not a telemetry topic")
             return
         if len(payload) > MAX_MESSAGE_BYTES:
             self._reject(topic, f"over {MAX_MESSAGE_BYTES} bytes")

@@ -231,6 +231,7 @@ def test_decode_reads_candump_lines_on_stdin_and_counts_what_is_not_a_frame() ->
             "01234567#01",  # 8 digits: an extended id
             "003#000000000000",
             "not a frame",
+            "(1.0) can0 001#" + "A" * 5000 + " x" * 10,  # refused at once, not backtracked over
         ]
     )
     proc = subprocess.run(
@@ -244,7 +245,8 @@ def test_decode_reads_candump_lines_on_stdin_and_counts_what_is_not_a_frame() ->
         line["t"] = lines[0]["t"] + 0.001 * lines.index(line)
     _check_decoded(lines[:5])
     assert lines[5]["kind"] == "error" and "line 6" in lines[5]["error"]
-    assert "6 frames, 1 not decoded" in proc.stderr
+    assert lines[6]["kind"] == "error" and "longer than any frame's line" in lines[6]["error"]
+    assert "7 frames, 2 not decoded" in proc.stderr
 
 
 def test_decode_refuses_a_log_it_cannot_read_in_one_line(tmp_path) -> None:
@@ -252,8 +254,9 @@ def test_decode_refuses_a_log_it_cannot_read_in_one_line(tmp_path) -> None:
         (tmp_path / "absent.log", "no such file"),
         (tmp_path, "is a directory"),
         (tmp_path / "x.unknown", "python-can cannot read it"),
+        (tmp_path / "garbage.blf", "python-can cannot read it"),  # (python-can raises struct.error)
     ):
-        if path.suffix == ".unknown":
+        if path.suffix in (".unknown", ".blf"):
             path.write_text("x")
         proc = run_main("can", "decode", "--log", str(path))
         assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr

@@ -149,6 +149,8 @@ def test_no_servo_on_the_bus_is_exit_1(tmp_path, monkeypatch) -> None:
     assert proc.returncode == 1 and "no servo answered on ids 1-4" in proc.stderr
     proc = servo(config, "--timeout-ms", "5", "info", "left_knee")
     assert proc.returncode == 1 and "left_knee (servo 0x" in proc.stderr
+    proc = servo(config, "--timeout-ms", "5", "move", "left_knee", "0.3")  # ENABLE unanswered: DISABLE tried
+    assert proc.returncode == 1 and "DISABLE not confirmed after 5 tries" in proc.stderr, proc.stderr
 
 
 def test_a_daemon_refuses_a_bus_another_process_holds(tmp_path, monkeypatch) -> None:

@@ -166,3 +166,14 @@ def test_once_stopping_only_a_stop_is_taken(daemon) -> None:
     assert d.command == before and d.rejections.totals[RejectReason.STOPPING] == 2
     assert "is stopping (stop command)" in d._last_rejection
     assert d.apply_command("mode", b'{"mode": "stop"}')  # a stop again: taken
+
+
+def test_a_cycle_without_slack_still_takes_one_command(daemon) -> None:
+    """However long the cycles run, the drain takes at least one command each: nothing waits
+    forever behind a cycle that leaves no slack."""
+    d, sender = daemon
+    _put_until_queued(d, sender, [("height", b'{"d_z": 0.27}'), ("height", b'{"d_z": 0.28}')])
+    d._drain_others(time.perf_counter_ns() - 10**9, at_least=1)  # a deadline long past
+    assert d.command.height_m == pytest.approx(0.27) and d.rejections.total == 0
+    d._drain_others(time.perf_counter_ns() - 10**9)  # without at_least: none
+    assert d.command.height_m == pytest.approx(0.27)

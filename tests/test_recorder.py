@@ -258,7 +258,7 @@ def test_malformed_or_hostile_telemetry_is_counted_and_skipped_and_the_file_stay
     rejected = json.loads(metadata(path)["reconciliation"]["rejected"])
     assert rejected.get("timing: does not match its schema", 0) >= 5
     assert rejected.get("timing: over 1048576 bytes", 0) >= 1
-    assert rejected.get("evil: not a telemetry topic", 0) >= 1
+    assert rejected.get("(unknown topics): not a telemetry topic", 0) >= 1
     assert rejected.get("publisher: does not match its schema", 0) >= 1
     assert rejected.get("com: does not match its schema", 0) >= 1
     assert "daemon_offered" not in metadata(path)["reconciliation"]  # the bad publisher message: unused
