@@ -19,7 +19,9 @@ import tempfile
 from pathlib import Path
 
 LOCK_DIR_ENV = "MINIHUMANOID_LOCK_DIR"
-UDP_MULTICAST_PORT = 43113  # python-can's default port of a udp_multicast bus
+# python-can's default port of a udp_multicast bus (opened only inside a private network
+# namespace with only loopback: runtime/config.py refuses it elsewhere)
+UDP_MULTICAST_PORT = 43113
 
 
 class BusOwnedError(RuntimeError):
