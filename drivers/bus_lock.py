@@ -19,8 +19,8 @@ import tempfile
 from pathlib import Path
 
 LOCK_DIR_ENV = "MINIHUMANOID_LOCK_DIR"
-# python-can's default port of a udp_multicast bus (opened only inside a private network
-# namespace with only loopback: runtime/config.py refuses it elsewhere)
+# python-can's default port of a udp_multicast bus (opened only inside a private
+# network namespace with only loopback: runtime/config.py refuses it elsewhere)
 UDP_MULTICAST_PORT = 43113
 
 
