@@ -59,6 +59,7 @@ from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime
+from minihumanoid.runtime.sd_notify import Notifier
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Servos, Timing
 from minihumanoid.runtime.whole_body_settings import coupled_vertical_bandwidth_rad_s
@@ -181,6 +182,7 @@ class Daemon:
         self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
         self._buses: dict = {}
         self._bus_locks: list[BusLock] = []
+        self._notify = Notifier.from_env()  # systemd's Type=notify (nothing outside systemd)
         self.session = None
         self.publisher: TelemetryPublisher | None = None
         self._token = None
@@ -317,8 +319,16 @@ class Daemon:
     def request_stop(self, signum: int, frame: FrameType | None = None) -> None:
         self.stop_reason = self.stop_reason or signal.Signals(signum).name
 
+    def _wait(self) -> int:
+        """One period of the fixed-rate clock (every phase's wait, the loop's too); the
+        service manager's watchdog fed from here (``WATCHDOG=1`` at half its interval):
+        a daemon that stops cycling is one systemd kills."""
+        lateness_ns = self.clock.wait()
+        self._notify.feed_watchdog()
+        return lateness_ns
+
     def _wait_period(self) -> None:
-        self.clock.wait()
+        self._wait()
         self._drain_commands()
 
     def _check_faults(self) -> None:
@@ -415,14 +425,15 @@ class Daemon:
                 message = f"configure: no answer within {timeout_s:g} s from {', '.join(silent)}"
                 raise DaemonFault(Fault(FaultCode.CONFIGURE_TIMEOUT, message))
             probe.send_special(DISABLE)
-            self.clock.wait()
+            self._wait()
             probe.collect(time.monotonic() + self.io.reply_deadline_s)
         self.driver.send_special(DISABLE)  # the loop's driver starts from fresh replies
-        self.clock.wait()
+        self._wait()
         self.io.read()
         n = self.driver.n_joints
         loads = ", ".join(f"{b} {load.load:.0%}" for b, load in self.loads.items())
         self.event("info", "lifecycle", f"configured: {n} of {n} servos answer; bus load {loads}")
+        self._notify.ready(f"configured: {n} servos answer; enabling")
 
     def enable(self) -> np.ndarray:
         """ENABLE, gains ramped in at the measured pose; returns that pose."""
@@ -461,11 +472,12 @@ class Daemon:
         last_wake_ns: int | None = None
         walk_t0 = self.t_s()
         self.event("info", "lifecycle", f"operating: commands from {self.config['commands']['source']}")
+        self._notify.status(f"walking: commands from {self.config['commands']['source']}")
         phase = self._phase_ns
         marks = self._marks
         self.driver.take_can_ns()  # the lifecycle's is not the loop's
         while True:
-            lateness_ns = self.clock.wait()
+            lateness_ns = self._wait()
             wake_ns = time.perf_counter_ns()
             self._drain_mode()
             t = self.t_s()
@@ -481,6 +493,7 @@ class Daemon:
                 if self.command.mode != "stand":
                     self.command = GaitCommand(height_m=self.command.height_m, mode="stand")
                 self.event("info", "lifecycle", f"stopping ({self.stop_reason}): standing, then disable")
+                self._notify.stopping(f"stopping ({self.stop_reason})")
             if stop_at_s is not None and t >= stop_at_s:
                 return
             # after a skipped deadline the cycle advances by the time that passed (up to 3 periods)
@@ -584,7 +597,7 @@ class Daemon:
     def safe_stop(self, reason: str) -> str:
         """Gains ramped out to damping, then DISABLE; says how many servos confirm."""
         ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
-        confirmed = damp_and_disable(self.io, ramp, self.clock.wait)
+        confirmed = damp_and_disable(self.io, ramp, self._wait)
         self.enabled = False
         return (
             f"{reason}: gains ramped out to damping over {ramp} cycles, servos disabled "
@@ -626,6 +639,7 @@ class Daemon:
             log.exception("unexpected error")
             self.event("error", "fault", reason, fault.code)
         finally:
+            self._notify.stopping(reason)  # (systemctl status shows why, a fault too)
             if self.enabled:
                 self.event("info", "lifecycle", self.safe_stop(reason))
             elif self._buses:
@@ -644,6 +658,7 @@ class Daemon:
         for lock in self._bus_locks:
             lock.release()
         self._bus_locks = []
+        self._notify.close()
         if self.publisher is not None:
             self.publisher.close()
             self.publisher = None
