@@ -8,6 +8,7 @@ Opening buses goes through ``can.Bus(**settings)`` with python-can's own setting
 
 from __future__ import annotations
 
+import errno
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -29,13 +30,30 @@ class BusOpenError(RuntimeError):
     """A bus python-can could not open; the message names the bus and its settings."""
 
 
+def _fix_for(settings: Mapping[str, Any], exc: BaseException) -> str:
+    """What to do about a bus that would not open, when the error says (SocketCAN's)."""
+    if settings.get("interface") != "socketcan":
+        return ""
+    channel = settings.get("channel")
+    bitrate = settings.get("bitrate", 1_000_000)
+    code = getattr(exc, "errno", None) or getattr(exc.__cause__, "errno", None)
+    if code == errno.EAFNOSUPPORT:
+        return "; the kernel has no SocketCAN: load it with `modprobe can_raw` (and your adapter's driver)"
+    if code == errno.ENODEV or "No such device" in str(exc):
+        return f"; no interface {channel}: is the adapter plugged in? (`ip link show {channel}`)"
+    if code == errno.ENETDOWN or "Network is down" in str(exc):
+        return f"; {channel} is down: `ip link set {channel} up type can bitrate {bitrate}`"
+    return ""
+
+
 def open_bus(name: str, settings: Mapping[str, Any]) -> can.BusABC:
-    """``can.Bus(**settings)`` with an error that names the bus."""
+    """``can.Bus(**settings)`` with an error that names the bus (and the fix, when known)."""
     try:
         return can.Bus(**dict(settings))
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         shown = ", ".join(f"{k}={v!r}" for k, v in settings.items())
-        raise BusOpenError(f"bus {name} ({shown}): {exc}") from exc
+        message = " ".join(str(exc).split())
+        raise BusOpenError(f"bus {name} ({shown}): {message}{_fix_for(settings, exc)}") from exc
 
 
 class RobotDriver:

@@ -176,3 +176,26 @@ def test_a_daemon_refuses_a_bus_another_process_holds(tmp_path, monkeypatch) -> 
     assert (
         f"bus right_leg (virtual {settings['channel']}) is owned by minihumanoid servo (pid" in result.fault
     )
+
+
+def test_a_bus_that_will_not_open_is_one_line_with_the_fix(tmp_path, monkeypatch) -> None:
+    """SocketCAN as this kernel has it or not: the daemon's fault and the tool's refusal say
+    what to do (load can_raw, or the interface is missing or down), never a traceback."""
+    from minihumanoid.drivers.faults import FaultCode
+    from minihumanoid.runtime.daemon import Daemon
+
+    monkeypatch.setenv(LOCK_DIR_ENV, str(tmp_path / "locks"))
+    channel = f"mhnone{uuid.uuid4().hex[:6]}"  # no such interface on any machine
+    fixes = ("modprobe can_raw", f"no interface {channel}", f"`ip link set {channel} up")
+    proc = run_main("servo", "--interface", "socketcan", "--channel", channel, "--bus", "left_leg", "scan")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert any(fix in proc.stderr for fix in fixes), proc.stderr
+    text = (ROOT / "configs" / "robot.toml").read_text().replace('"can0"', f'"{channel}"', 1)
+    text = text.replace("sched_fifo = true", "sched_fifo = false").replace(
+        "lock_memory = true", "lock_memory = false"
+    )
+    path = tmp_path / "robot.toml"
+    path.write_text(text.replace('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["tcp/127.0.0.1:0"]'))
+    result = Daemon(load_config(path)).run()
+    assert result.exit_code == 1 and result.fault.code == FaultCode.BUS_UNAVAILABLE
+    assert any(fix in result.fault for fix in fixes), result.fault

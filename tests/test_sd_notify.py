@@ -90,3 +90,34 @@ def test_the_daemon_is_ready_after_configure_feeds_the_watchdog_and_says_it_stop
     stopping = [m for m in got if m.startswith(b"STOPPING=1")]
     assert stopping and b"scenario finished" in stopping[-1]  # (the safe stop's waits still feed it)
     assert kinds.index(b"STOPPING=1") > kinds.index(b"READY=1")
+
+
+def test_log_lines_carry_their_priority_when_stderr_is_the_journal(tmp_path) -> None:
+    """systemd sets JOURNAL_STREAM to stderr's device:inode; then each log line starts with
+    its syslog priority, so `journalctl -p warning` filters. Elsewhere the lines are plain."""
+    import subprocess
+    import sys
+
+    err = tmp_path / "stderr.txt"
+    script = (
+        "import logging\n"
+        "from minihumanoid.runtime.cli import setup_logging\n"
+        "setup_logging()\n"
+        "log = logging.getLogger('minihumanoid.test')\n"
+        "log.warning('a warning'); log.error('an error'); log.info('news')\n"
+    )
+    for journal in (True, False):
+        with err.open("w") as stream:
+            info = os.fstat(stream.fileno())
+            env = dict(os.environ)
+            env.pop("JOURNAL_STREAM", None)
+            if journal:
+                env["JOURNAL_STREAM"] = f"{info.st_dev}:{info.st_ino}"
+            proc = subprocess.run([sys.executable, "-c", script], stderr=stream, env=env, timeout=60)
+        assert proc.returncode == 0
+        lines = err.read_text().splitlines()
+        if journal:
+            expected = ["<4>WARNING", "<3>ERROR", "<6>INFO"]
+            assert [line.split(" ", 1)[0] for line in lines] == expected, lines
+        else:
+            assert lines[0] == "WARNING minihumanoid.test: a warning", lines
