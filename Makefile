@@ -10,7 +10,8 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
 # the independent MCAP check of the test suite uses Foxglove's reader from the npm registry
-NPM_PACKAGES := @mcap/core@2 fzstd@0 ajv@8
+# (protobufjs decodes the 3D scene's messages from the schemas in the file)
+NPM_PACKAGES := @mcap/core@2 fzstd@0 ajv@8 protobufjs@7
 NPM_STAMP := $(VENV)/.npm-installed
 export MINIHUMANOID_CACHE_DIR ?= $(CURDIR)/$(VENV)/cache
 
@@ -24,7 +25,7 @@ $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test,bench]'
 	touch $@
 
-$(NPM_STAMP): | $(PY)
+$(NPM_STAMP): Makefile | $(PY)
 	@if command -v npm >/dev/null 2>&1 && npm install --silent --no-audit --no-fund --prefix $(VENV)/npm $(NPM_PACKAGES); \
 	then touch $@; else echo "npm unavailable or failed: the independent MCAP reader test will be skipped"; fi
 

@@ -156,6 +156,7 @@ class GaitReference:
     torso_yaw_rad: float
     walking: bool
     knee_bend: tuple[float, float]  # (left, right) in [0, 1]: how strongly a bent knee is asked
+    footstep: Pose2 | None = None  # where the swing sole of the step in progress lands (planned)
 
 
 def initial_state(params: GaitParams, height_m: float, center: Pose2 | None = None) -> GaitState:
@@ -446,6 +447,7 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
         torso_yaw_rad=0.5 * (left_yaw + right_yaw),
         walking=state.phase != STAND,
         knee_bend=_knee_bends(state, params),
+        footstep=state.swing_target if support != SUPPORT_DOUBLE else None,
     )
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from minihumanoid.controllers.com_zmp import COUPLING_MODES
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
+from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ
 from minihumanoid.sim.faults import InjectedFault, parse_fault
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
@@ -49,6 +50,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="how far ahead the model predicts the robot's COM (default: the compute delay)",
     )
     p.add_argument(
+        "--scene-rate",
+        type=scene_rate,
+        default=DEFAULT_SCENE_RATE_HZ,
+        metavar="HZ",
+        help=f"the recording's 3D scene for Foxglove (default {DEFAULT_SCENE_RATE_HZ:g} Hz; 0: none)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -58,6 +66,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "ankle_damping=on (runtime/controller_overrides.py); repeatable",
     )
     p.set_defaults(handler=run)
+
+
+def scene_rate(text: str) -> float:
+    """argparse type: a scene rate in [0, 1000] Hz."""
+    value = finite_float(text)
+    if not 0.0 <= value <= 1000.0:
+        raise argparse.ArgumentTypeError(f"must be within [0, 1000] Hz, got {text!r}")
+    return value
 
 
 def assignment(text: str) -> tuple[str, object]:
@@ -174,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
             latency_compensation_s=None if args.compensation_ms is None else args.compensation_ms * 1e-3,
             controller_overrides=tuple(args.set),
             should_stop=lambda: bool(signals),
+            scene_rate_hz=args.scene_rate,
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")

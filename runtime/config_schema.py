@@ -184,6 +184,8 @@ class Telemetry(Section):
     allow_insecure_network: bool = False
     # a Zenoh configuration file (Zenoh's JSON5) under every session: TLS, mTLS, access control
     zenoh_config: Path = ""
+    # the recorder's 3D scene for Foxglove (runtime/telemetry/scene.py); 0: none
+    scene_rate_hz: Number(0.0, 1000.0) = 50.0
 
 
 # a udp_multicast bus is refused outside a private network namespace with only loopback

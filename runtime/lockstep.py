@@ -20,7 +20,8 @@ from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
-from minihumanoid.runtime.telemetry.types import Event
+from minihumanoid.runtime.telemetry.scene import Scene
+from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ, Event
 from minihumanoid.runtime.whole_body_settings import whole_body_config
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
@@ -44,6 +45,17 @@ class RunSummary:
     def real_time_factor(self) -> float:
         """Simulated seconds per wall-clock second."""
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+# A simulation's log times: its controller time from this fixed epoch, 2000-01-01T00:00:00Z
+# (Foxglove then shows a date that is plainly not a real one, and never 1970); the
+# daemon's are the wall clock
+SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
+
+
+def sim_log_time_ns(t_s: float) -> int:
+    """The log time of a simulation's controller time ``t_s``."""
+    return SIM_EPOCH_NS + int(round(t_s * 1e9))
 
 
 def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -> ControllerConfig:
@@ -80,6 +92,7 @@ def run_scenario(
     latency_compensation_s: float | None = None,
     controller_overrides: Sequence[tuple[str, object]] = (),
     should_stop: Callable[[], bool] | None = None,
+    scene_rate_hz: float = DEFAULT_SCENE_RATE_HZ,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
@@ -88,7 +101,8 @@ def run_scenario(
     model predicts the robot's COM (default: by the compute delay); ``controller_overrides``:
     (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py); ``should_stop``,
     asked before each cycle: True ends the run there, the recording finished as at its end
-    (a signal handled at a cycle's edge, never inside a write). A whole-body scenario whose
+    (a signal handled at a cycle's edge, never inside a write); ``scene_rate_hz``: the
+    recording's 3D scene (runtime/telemetry/scene.py; 0: none). A whole-body scenario whose
     rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
@@ -114,7 +128,8 @@ def run_scenario(
     fault: Fault | None = None
     started = time.monotonic()
     setup_s = started - setup_started
-    with McapRecorder(out, robot_name) as recorder:
+    scene = Scene(robot, robot_name, scene_rate_hz) if scene_rate_hz > 0 else None
+    with McapRecorder(out, robot_name, scene=scene, start_ns=SIM_EPOCH_NS) as recorder:
         recorder.add_metadata(
             "scenario",
             {"name": scenario.name, "source": scenario.source, "json": json.dumps(scenario.to_dict())},
@@ -144,7 +159,7 @@ def run_scenario(
             t = cycle * dt
             command = scenario.command_at(t).command()
             record = run_cycle(controller, sim, command, cycle)
-            t_ns = int(round(t * 1e9))
+            t_ns = sim_log_time_ns(t)
             for message in detector.events(record):
                 recorder.write(message, t_ns)
             for message in cycle_messages(record, joint_names, scenario.coupling):
@@ -166,10 +181,10 @@ def run_scenario(
         if plant is not None:
             stopped = plant.safe_stop()
             for message in plant.messages(end_t):
-                recorder.write(message, int(round(end_t * 1e9)))
-            recorder.write(Event(end_t, "info", "lifecycle", stopped), int(round(end_t * 1e9)))
+                recorder.write(message, sim_log_time_ns(end_t))
+            recorder.write(Event(end_t, "info", "lifecycle", stopped), sim_log_time_ns(end_t))
             plant.close()
-        recorder.write(Event(end_t, "info", "end", f"{done} cycles"), int(round(end_t * 1e9)))
+        recorder.write(Event(end_t, "info", "end", f"{done} cycles"), sim_log_time_ns(end_t))
         messages = recorder.message_count
     wall = time.monotonic() - started
     return RunSummary(scenario.name, str(out), done, end_t, wall, messages, fault, setup_s)

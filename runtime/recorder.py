@@ -33,7 +33,7 @@ import msgspec
 import zenoh
 
 from minihumanoid import __version__
-from minihumanoid.controllers.robot_model import default_urdf_path
+from minihumanoid.controllers.robot_model import RobotModel, default_urdf_path, load_robot_model
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.salvage import (
     RECOVERED_SUFFIX,
@@ -42,7 +42,8 @@ from minihumanoid.runtime.telemetry.salvage import (
     recovered_path,
     salvage,
 )
-from minihumanoid.runtime.telemetry.types import TOPICS
+from minihumanoid.runtime.telemetry.scene import Scene
+from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ, TOPICS
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
 
 log = logging.getLogger("minihumanoid.recorder")
@@ -72,6 +73,7 @@ class RecorderOptions:
     split_duration_s: float | None = None
     config_text: str = ""
     urdf_path: str = field(default_factory=lambda: str(default_urdf_path()))
+    scene_rate_hz: float = DEFAULT_SCENE_RATE_HZ  # the 3D scene's rate; 0: none
 
 
 def held_by_a_live_recorder(path: Path) -> bool:
@@ -104,6 +106,17 @@ class Recorder:
         self._prefix_len = len(self._topic_root)
         self.rejected: dict[str, int] = {}  # "topic: reason" -> messages not recorded
         self._rejection_logged = -math.inf
+        self._robot = self._scene_robot(options.urdf_path) if options.scene_rate_hz > 0 else None
+
+    @staticmethod
+    def _scene_robot(urdf_path: str) -> RobotModel | None:
+        """The robot the 3D scene is drawn from; None (recording without the scene, said
+        once) when its URDF does not load as a robot of ours."""
+        try:
+            return load_robot_model(urdf_path)
+        except (OSError, ValueError, RuntimeError) as exc:
+            log.warning("recording without the 3D scene: %s", exc)
+            return None
 
     # ---- files ------------------------------------------------------------------------
     def salvage_unfinished(self) -> list[str]:
@@ -134,11 +147,15 @@ class Recorder:
         return done
 
     def _open(self) -> None:
+        o = self.options
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
         for index in itertools.count(len(self.files)):  # another recorder's file of this second: the next
             path = self.options.out_dir / f"{self.options.robot}-{stamp}-{index:03d}.mcap"
             try:
-                recorder = McapRecorder(path, self.options.robot, exclusive=True)
+                scene = None if self._robot is None else Scene(self._robot, o.robot, o.scene_rate_hz)
+                recorder = McapRecorder(
+                    path, self.options.robot, exclusive=True, scene=scene, start_ns=time.time_ns()
+                )
                 break
             except FileExistsError:
                 continue
@@ -173,6 +190,8 @@ class Recorder:
         }
         if self.rejected:
             out["rejected"] = json.dumps(self.rejected)
+        if self._file is not None and self._file.scene_rejected:  # recorded, not drawn in 3D
+            out["scene_rejected"] = json.dumps(self._file.scene_rejected)
         if self._last_publisher is not None:
             for key in ("offered", "published", "dropped"):
                 out[f"daemon_{key}"] = str(self._last_publisher[key])
@@ -236,7 +255,7 @@ class Recorder:
         tally.recorded += 1
         # re-encoded from the decoded message: exactly the schema's fields (a publisher's
         # extra keys are not carried into the file); the daemon's own bytes come out the same
-        self._file.write_encoded(topic, self._encoder.encode(message), log_time_ns, sequence)
+        self._file.write_encoded(topic, self._encoder.encode(message), log_time_ns, sequence, message)
         if topic == "publisher":
             self._last_publisher = msgspec.structs.asdict(message)
 

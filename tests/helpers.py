@@ -47,7 +47,7 @@ def run_main(*args: str) -> subprocess.CompletedProcess:
 
 
 ROOT = Path(__file__).resolve().parents[1]
-NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8")
+NPM_PACKAGES = ("@mcap/core@2", "fzstd@0", "ajv@8", "protobufjs@7")
 
 
 def mcap_js_check(path: Path):  # -> dict, or pytest.skip
@@ -60,9 +60,10 @@ def mcap_js_check(path: Path):  # -> dict, or pytest.skip
     if shutil.which("node") is None:
         pytest.skip("node is needed for the independent MCAP reader (@mcap/core)")
     folder = Path(os.environ.get("MINIHUMANOID_NODE_MODULES", ROOT / ".venv" / "npm" / "node_modules"))
-    if not ((folder / "@mcap" / "core").is_dir() and (folder / "ajv").is_dir()):
+    if not all((folder / name).is_dir() for name in ("@mcap/core", "fzstd", "ajv", "protobufjs")):
         pytest.skip(
-            f"@mcap/core, fzstd and ajv are not installed (make test installs {' '.join(NPM_PACKAGES)})"
+            f"@mcap/core, fzstd, ajv and protobufjs are not all installed "
+            f"(make test installs {' '.join(NPM_PACKAGES)})"
         )
     proc = subprocess.run(
         ["node", str(ROOT / "tests" / "js" / "mcap_check.cjs"), str(path), str(folder)],
@@ -73,3 +74,52 @@ def mcap_js_check(path: Path):  # -> dict, or pytest.skip
     )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
+
+
+def read_scene(path: Path, robot: str = "minihumanoid") -> dict[str, list]:
+    """Every 3D scene message of ``path`` (runtime/telemetry/scene.py), decoded by the
+    official protobuf decoder: name -> [(log time ns, message)], and the robot
+    description's text under ``robot_description``."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from minihumanoid.runtime.telemetry.scene import scene_topic
+
+    TOPIC = {name: scene_topic(robot, name) for name in ("tf", "joint_states", "markers", "log")}
+
+    out: dict[str, list] = {name: [] for name in TOPIC}
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        names = {topic: name for name, topic in TOPIC.items()}
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(TOPIC.values())):
+            out[names[channel.topic]].append((message.log_time, decoded))
+        f.seek(0)
+        for _schema, _channel, message in make_reader(f).iter_messages(topics=["/robot_description"]):
+            out.setdefault("robot_description", []).append(json.loads(message.data)["data"])
+    return out
+
+
+def world_poses(transforms):  # noqa: ANN001, ANN201
+    """Each child frame's pose in ``world`` (pinocchio SE3), composed down the parent ->
+    child chain of a ``foxglove.FrameTransforms``."""
+    import numpy as np
+    import pinocchio as pin
+
+    edges = {}
+    for tf in transforms:
+        rotation = pin.Quaternion(tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z).matrix()
+        translation = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
+        edges[tf.child_frame_id] = (tf.parent_frame_id, pin.SE3(rotation, translation))
+    poses = {"world": pin.SE3.Identity()}
+
+    def pose(frame: str):  # noqa: ANN202
+        if frame not in poses:
+            parent, placement = edges[frame]
+            poses[frame] = pose(parent) * placement
+        return poses[frame]
+
+    for child in edges:
+        pose(child)
+    return poses

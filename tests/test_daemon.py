@@ -4,20 +4,24 @@ namespace that only has loopback (skipped, with the reason, where one cannot be 
 
 from __future__ import annotations
 
+import bisect
 import json
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from mcap.reader import make_reader
 
+from minihumanoid.controllers.robot_model import default_robot_model
 from minihumanoid.runtime.cmd_demo import playing_scenario
 from minihumanoid.runtime.netns import in_loopback_namespace, namespace_available
 from minihumanoid.runtime.telemetry.recording import read_recording
-from tests.helpers import run_cli
+from tests.helpers import read_scene, run_cli, world_poses
 
 ROOT = Path(__file__).resolve().parents[1]
 DRIVER = Path(__file__).with_name("hil_driver.py")
@@ -184,6 +188,24 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
     walking = servos[len(servos) // 2]
     assert len(walking.name) == 18 and set(walking.name) == set(rec.messages["joints"][0].name)
     assert walking.state == ["enabled"] * 18 and min(walking.t_mos_c) > 0
+    # the 3D scene, derived in the recorder process: log times on the wall clock, each link
+    # where Pinocchio's kinematics puts the joints the daemon published, every event logged
+    scene = read_scene(only_file(rec_dir))
+    robot = default_robot_model()
+    assert scene["robot_description"] == [robot.urdf_text]
+    assert abs(scene["tf"][0][0] * 1e-9 - time.time()) < 300  # the wall clock, not 1970
+    assert abs(len(scene["tf"]) - cycles / 5) <= 0.05 * cycles / 5, (len(scene["tf"]), cycles)
+    joints_t = rec.log_times_ns["joints"]
+    data = robot.pin_model.createData()
+    for log_ns, message in scene["tf"][::25]:
+        drawn_from = bisect.bisect_right(joints_t, log_ns) - 1  # the cycle's joints, published before
+        joints = rec.messages["joints"][drawn_from]
+        pin.framesForwardKinematics(robot.pin_model, data, np.concatenate([joints.base, joints.q]))
+        poses = world_poses(message.transforms)
+        for name in ("left_sole", "right_sole", "head"):
+            expected = data.oMf[robot.pin_model.getFrameId(name)]
+            assert np.abs((poses[name].inverse() * expected).homogeneous - np.eye(4)).max() < 1e-9, name
+    assert [m.message for _, m in scene["log"]] == [e.message for e in rec.messages["events"]]
     # the daemon's recording reads as a run: `report` names what the daemon played
     done = subprocess.run(cli("report", str(only_file(rec_dir))), capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr

@@ -250,10 +250,11 @@ def test_malformed_or_hostile_telemetry_is_counted_and_skipped_and_the_file_stay
             for _, channel, message in reader.iter_messages()
             if channel.topic.endswith("/telemetry/timing")
         ]
-        topics = {
-            channel.topic.rsplit("/", 1)[1] for _, channel, _ in make_reader(path.open("rb")).iter_messages()
-        }
-    assert len(decoded) == sent and topics == {"timing"}, (len(decoded), sent, recorder.rejected)
+        topics = {channel.topic for _, channel, _ in make_reader(path.open("rb")).iter_messages()}
+    # what was published: the valid timing messages only; beside them, the recorder's own
+    # robot description (the scene: nothing else of it, no joints or feet were sent)
+    expected = {"/minihumanoid/minihumanoid/telemetry/timing", "/robot_description"}
+    assert len(decoded) == sent and topics == expected, (len(decoded), sent, recorder.rejected)
     assert b"smuggled" not in path.read_bytes()  # re-encoded as its schema
     rejected = json.loads(metadata(path)["reconciliation"]["rejected"])
     assert rejected.get("timing: does not match its schema", 0) >= 5

@@ -8,8 +8,16 @@ from pathlib import Path
 import msgspec
 
 from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.runtime.lockstep import SIM_EPOCH_NS
 from minihumanoid.runtime.telemetry.types import DAEMON_TOPICS, TOPICS, WHOLE_BODY_TOPICS, schema_of
 from tests.helpers import mcap_js_check
+
+SCENE_SCHEMAS = {
+    "tf": "foxglove.FrameTransforms",
+    "joint_states": "foxglove.JointStates",
+    "markers": "foxglove.SceneUpdate",
+    "log": "foxglove.Log",
+}
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,9 +27,9 @@ def test_channels_schemas_times_metadata_and_urdf(run_recorded, robot: RobotMode
     assert set(rec.channels) == set(TOPICS) - set(WHOLE_BODY_TOPICS) - set(DAEMON_TOPICS)  # a kinematic run
     for topic, channel in rec.channels.items():
         assert channel == f"/minihumanoid/minihumanoid/telemetry/{topic}"
-    # log time = controller time in ns, for every message
+    # log time = controller time in ns from the simulations' epoch (2000-01-01), for every message
     for topic in ("com", "joints", "feet", "ik", "timing", "command"):
-        times = [round(m.t * 1e9) for m in rec.messages[topic]]
+        times = [SIM_EPOCH_NS + round(m.t * 1e9) for m in rec.messages[topic]]
         assert rec.log_times_ns[topic] == times, topic
     assert len(rec.messages["com"]) == summary.cycles
     scenario = rec.scenario()
@@ -42,9 +50,10 @@ def test_every_topic_has_a_json_schema_that_matches_its_struct() -> None:
 
 
 def test_foxglove_indexed_reader_opens_the_recording(run_recorded) -> None:
-    rec, _, path = run_recorded("fig6")
+    rec, summary, path = run_recorded("fig6")
     report = mcap_js_check(path)
-    total = sum(len(v) for v in rec.messages.values())
+    total = summary.messages  # the telemetry and the 3D scene derived from it
+    assert total > sum(len(v) for v in rec.messages.values())
     assert report["messages"] == total and report["statisticsMessageCount"] == str(total)
     assert report["compression"] == ["zstd"] and report["chunks"] > 1
     assert report["firstError"] is None
@@ -52,6 +61,13 @@ def test_foxglove_indexed_reader_opens_the_recording(run_recorded) -> None:
         entry = report["channels"][channel]
         assert entry["messageEncoding"] == "json" and entry["schemaEncoding"] == "jsonschema"
         assert entry["count"] == len(rec.messages[topic]) and entry["invalid"] == 0
+    # the scene: Foxglove's schemas, each message decoded and verified by protobufjs
+    for name, schema in SCENE_SCHEMAS.items():
+        entry = report["channels"][f"/minihumanoid/minihumanoid/scene/{name}"]
+        assert (entry["messageEncoding"], entry["schemaEncoding"]) == ("protobuf", "protobuf")
+        assert entry["schemaName"] == schema and entry["count"] > 0 and entry["invalid"] == 0, entry
+    description = report["channels"]["/robot_description"]
+    assert description["count"] == 1 and description["invalid"] == 0
     assert set(report["metadata"]) == {"scenario", "config"}
     assert report["attachments"][0]["name"] == "minihumanoid.urdf"
 

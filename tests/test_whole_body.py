@@ -167,6 +167,24 @@ def test_fig8_walks_through_the_rise_to_the_height_limit(tmp_path):
     q, joint_t = rec.column("joints", "q"), rec.column("joints", "t")
     knees = q[joint_t > 3.0][:, [3, 9]]
     assert knees.min(axis=0).max() < 0.05  # each stance knee stretched at some point
+    # the 3D scene shows PyBullet's pelvis and COM beside the estimate's, at the scene's rate
+    from tests.helpers import read_scene
+
+    scene = read_scene(tmp_path / "fig8.mcap")
+    truth: dict[int, list] = {}  # log time -> samples (the safe stop's last one shares its time)
+    for log_ns, sample in zip(rec.log_times_ns["sim"], rec.messages["sim"], strict=True):
+        truth.setdefault(log_ns, []).append(sample)
+    shown = 0
+    for log_ns, message in scene["tf"]:
+        for tf in message.transforms:
+            if tf.child_frame_id == "true_pelvis":
+                sample = truth[log_ns].pop(0)
+                assert [tf.translation.x, tf.translation.y, tf.translation.z] == sample.base_pos
+                assert [tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w] == sample.base_quat_xyzw
+                shown += 1
+    assert abs(shown - n / 5) <= 2, (shown, n)
+    true_com = [e for _, u in scene["markers"] for e in u.entities if e.id == "true_com"]
+    assert len(true_com) == shown
 
 
 def test_fig10_walks_at_the_height_limit_with_knees_stretched(tmp_path):

@@ -26,6 +26,7 @@ def cycle_messages(
     daemon's carries period, lateness, overruns and phases)."""
     t = record.t_s
     est, com, gait, cmd = record.estimate, record.com, record.gait, record.command
+    step = gait.footstep
     return [
         Com(
             t=t,
@@ -50,6 +51,7 @@ def cycle_messages(
             q=_v(est.q[7:]),
             dq=_v(est.dq_joints_rad_s),
             tau=_v(est.tau_joints_nm),
+            base=_v(est.q[:7]),
         ),
         Feet(
             t=t,
@@ -58,6 +60,7 @@ def cycle_messages(
             left=_v(est.left_sole),
             right_ref=_sole_ref(gait.right_sole_m, gait.right_yaw_rad),
             right=_v(est.right_sole),
+            next_step=None if step is None else [step.x, step.y, step.yaw],
         ),
         Ik(
             t=t,

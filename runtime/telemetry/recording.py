@@ -44,8 +44,8 @@ def read_recording(path: str | Path) -> Recording:
     with Path(path).open("rb") as stream:
         reader = make_reader(stream)
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
-            topic = channel.topic.rsplit("/", 1)[-1]
-            if topic not in decoders:
+            kind, _, topic = channel.topic.rpartition("/")
+            if not kind.endswith("/telemetry") or topic not in decoders:  # (the 3D scene: scene.py)
                 continue
             rec.channels[topic] = channel.topic
             rec.messages.setdefault(topic, []).append(decoders[topic].decode(message.data))

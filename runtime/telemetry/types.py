@@ -42,6 +42,9 @@ class Joints(msgspec.Struct, frozen=True):
     q: Vec  # measured (rad)
     dq: Vec  # measured velocity (rad/s)
     tau: Vec  # measured torque (Nm); zeros in the kinematic simulation
+    # the estimated base pose [x, y, z, qx, qy, qz, qw] (m; the pelvis in the world); None in
+    # recordings made before it was recorded
+    base: Vec | None = None
 
 
 class Feet(msgspec.Struct, frozen=True):
@@ -53,6 +56,9 @@ class Feet(msgspec.Struct, frozen=True):
     left: Vec
     right_ref: Vec
     right: Vec
+    # [x, y, yaw] where the swing sole of the step in progress is planned to land (single
+    # support only; None otherwise and in recordings made before it was recorded)
+    next_step: Vec | None = None
 
 
 class Ik(msgspec.Struct, frozen=True):
@@ -172,6 +178,9 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
     "servos": Servos,
 }
 
+
+# the recordings' 3D scene (runtime/telemetry/scene.py): every 5th cycle at 250 Hz
+DEFAULT_SCENE_RATE_HZ = 50.0
 
 WHOLE_BODY_TOPICS = ("can", "sim")  # recorded only by whole-body (CAN) runs
 DAEMON_TOPICS = ("publisher", "command_reply", "servos")  # published only by the daemon

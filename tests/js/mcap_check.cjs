@@ -1,7 +1,8 @@
 // Independent check of a minihumanoid recording with Foxglove's own MCAP library:
 // @mcap/core's indexed reader (what Foxglove uses to open a local file), zstd chunks
 // decompressed with fzstd, and every message validated against its channel's JSON
-// Schema with ajv. Prints one JSON object on stdout.
+// Schema with ajv, or decoded and verified with protobufjs from the FileDescriptorSet its
+// protobuf schema carries (the 3D scene). Prints one JSON object on stdout.
 //
 //   node tests/js/mcap_check.cjs RUN.mcap NODE_MODULES_DIR
 "use strict";
@@ -13,6 +14,8 @@ async function main() {
   const { McapIndexedReader } = load("@mcap/core");
   const fzstd = load("fzstd");
   const Ajv = load("ajv").default;
+  const protobuf = load("protobufjs");
+  const descriptor = load("protobufjs/ext/descriptor");
 
   const handle = await fs.open(file, "r");
   const size = BigInt((await handle.stat()).size);
@@ -43,15 +46,34 @@ async function main() {
       firstLogTime: null,
       lastLogTime: null,
     };
-    validators[id] = ajv.compile(JSON.parse(new TextDecoder().decode(schema.data)));
+    if (schema.encoding === "protobuf") {
+      const root = protobuf.Root.fromDescriptor(descriptor.FileDescriptorSet.decode(schema.data));
+      const type = root.lookupType(schema.name);
+      validators[id] = (data) => {
+        let problem;
+        try {
+          problem = type.verify(type.decode(data));
+        } catch (error) {
+          problem = String(error);
+        }
+        validators[id].errors = problem;
+        return !problem;
+      };
+    } else {
+      const validate = ajv.compile(JSON.parse(new TextDecoder().decode(schema.data)));
+      validators[id] = (data) => {
+        const ok = validate(JSON.parse(new TextDecoder().decode(data)));
+        validators[id].errors = validate.errors;
+        return ok;
+      };
+    }
   }
   let total = 0;
   let firstError = null;
   for await (const message of reader.readMessages({ validateCrcs: true })) {
     const channel = reader.channelsById.get(message.channelId);
     const entry = channels[channel.topic];
-    const value = JSON.parse(new TextDecoder().decode(message.data));
-    if (!validators[message.channelId](value)) {
+    if (!validators[message.channelId](message.data)) {
       entry.invalid += 1;
       firstError ??= { topic: channel.topic, errors: validators[message.channelId].errors };
     }
