@@ -78,6 +78,7 @@ def positive_int(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from minihumanoid.runtime import (
         cmd_bench,
+        cmd_bridge,
         cmd_can,
         cmd_cmd,
         cmd_demo,
@@ -113,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmd_run.add_parser(sub)
     cmd_hil.add_parser(sub)
     cmd_record.add_parser(sub)
+    cmd_bridge.add_parser(sub)
     cmd_cmd.add_parser(sub)
     return parser
 

@@ -78,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
         options.connect = tuple(telemetry["listen"])  # where the daemon listens
         options.zenoh_config = telemetry["zenoh_config"]
         options.scene_rate_hz = telemetry["scene_rate_hz"]
+        if config["robot"]["urdf"]:  # the robot the config describes: attached, drawn in 3D
+            options.urdf_path = config["robot"]["urdf"]
         # every CPU, the loop's too, ahead of ordinary processes: the loop is SCHED_FIFO (an
         # ordinary process never delays it), and off its CPU the recorder shares what the
         # simulated robot leaves with everything else — starved there beside a CPU-bound

@@ -65,7 +65,8 @@ def _endpoint_host(endpoint: str) -> str:
     return host[1:-1] if host.startswith("[") and host.endswith("]") else host
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback_host(host: str) -> bool:
+    """Whether ``host`` (an address, or ``localhost``) is this machine's loopback only."""
     if host == "localhost":
         return True
     try:
@@ -76,7 +77,9 @@ def _is_loopback(host: str) -> bool:
 
 def _insecure_listeners(listen: list[str]) -> list[str]:
     """The endpoints that accept connections from beyond this machine without TLS."""
-    return [e for e in listen if not e.startswith(("tls/", "quic/")) and not _is_loopback(_endpoint_host(e))]
+    return [
+        e for e in listen if not e.startswith(("tls/", "quic/")) and not is_loopback_host(_endpoint_host(e))
+    ]
 
 
 def _check_zenoh_config(telemetry: dict[str, Any]) -> None:

@@ -43,13 +43,17 @@ from minihumanoid.runtime.telemetry.salvage import (
     salvage,
 )
 from minihumanoid.runtime.telemetry.scene import Scene
-from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ, TOPICS
+from minihumanoid.runtime.telemetry.types import (
+    DEFAULT_SCENE_RATE_HZ,
+    TOPICS,
+    TelemetryDecoder,
+    TelemetryRejected,
+)
 from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
 
 log = logging.getLogger("minihumanoid.recorder")
 
 FLUSH_INTERVAL_S = 1.0
-MAX_MESSAGE_BYTES = 1 << 20  # the largest telemetry message is a few KiB
 REJECTION_LOG_INTERVAL_S = 1.0
 CHANNEL_CAPACITY = 1 << 16  # samples (~20 s of telemetry at 250 Hz) waiting for the writer
 IDLE_SLEEP_S = 1e-3
@@ -100,7 +104,7 @@ class Recorder:
         self._tally: dict[str, TopicTally] = {}
         self._last_publisher: dict | None = None
         # each topic's own schema: a message is recorded only as what it claims to be
-        self._decoders = {topic: msgspec.json.Decoder(struct) for topic, struct in TOPICS.items()}
+        self._decoder = TelemetryDecoder()
         self._encoder = msgspec.json.Encoder()
         self._topic_root = telemetry_key(options.key_prefix, options.robot, "")
         self._prefix_len = len(self._topic_root)
@@ -236,13 +240,10 @@ class Recorder:
             if key.startswith(self._topic_root):  # (one count for them all: names are the sender's)
                 self._reject("(unknown topics)", "not a telemetry topic")
             return
-        if len(payload) > MAX_MESSAGE_BYTES:
-            self._reject(topic, f"over {MAX_MESSAGE_BYTES} bytes")
-            return
         try:
-            message = self._decoders[topic].decode(payload)
-        except (msgspec.DecodeError, RecursionError):  # not JSON, or not this topic's schema
-            self._reject(topic, "does not match its schema")
+            message = self._decoder.decode(topic, payload)
+        except TelemetryRejected as exc:
+            self._reject(topic, str(exc))
             return
         if attachment is not None and len(attachment) == ATTACHMENT.size:
             sequence, log_time_ns = ATTACHMENT.unpack(attachment)

@@ -186,6 +186,33 @@ WHOLE_BODY_TOPICS = ("can", "sim")  # recorded only by whole-body (CAN) runs
 DAEMON_TOPICS = ("publisher", "command_reply", "servos")  # published only by the daemon
 
 
+MAX_MESSAGE_BYTES = 1 << 20  # the largest telemetry message is a few KiB
+
+
+class TelemetryRejected(ValueError):
+    """A sample that is not a telemetry message of its topic (the reason is the message)."""
+
+
+class TelemetryDecoder:
+    """Each topic's own schema: a sample is taken only as what its key says it is (the
+    recorder and the bridge alike: what a publisher sends is checked before it is used)."""
+
+    def __init__(self) -> None:
+        self._decoders = {topic: msgspec.json.Decoder(struct) for topic, struct in TOPICS.items()}
+
+    def decode(self, topic: str, payload: bytes) -> msgspec.Struct:
+        """The struct of ``topic`` that ``payload`` holds; raises TelemetryRejected."""
+        decoder = self._decoders.get(topic)
+        if decoder is None:
+            raise TelemetryRejected("not a telemetry topic")
+        if len(payload) > MAX_MESSAGE_BYTES:
+            raise TelemetryRejected(f"over {MAX_MESSAGE_BYTES} bytes")
+        try:
+            return decoder.decode(payload)
+        except (msgspec.DecodeError, RecursionError):  # not JSON, or not this topic's schema
+            raise TelemetryRejected("does not match its schema") from None
+
+
 def schema_of(topic: str) -> dict:
     """JSON Schema of a topic's struct (inlined, as Foxglove expects)."""
     schema = msgspec.json.schema(TOPICS[topic])
