@@ -7,7 +7,7 @@ import signal
 import sys
 
 from minihumanoid.runtime.cli import positive_float, robot_name
-from minihumanoid.runtime.cmd_run import load_or_exit
+from minihumanoid.runtime.cmd_record import client_options
 
 PROG = "minihumanoid bridge"
 
@@ -50,7 +50,6 @@ def run(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.bridge import Bridge, BridgeOptions
     from minihumanoid.runtime.commands import CommandLimits
     from minihumanoid.runtime.config import is_loopback_host
-    from minihumanoid.runtime.zenoh_link import zenoh_config_problem
 
     if not args.allow_network and not is_loopback_host(args.host):
         sys.stderr.write(
@@ -59,24 +58,9 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     options = BridgeOptions(host=args.host, port=args.port)
-    if args.config:
-        config = load_or_exit(args.config, PROG)
-        telemetry = config["telemetry"]
-        options.robot, options.key_prefix = config.robot_name, telemetry["key_prefix"]
-        options.connect = tuple(telemetry["listen"])  # where the daemon listens
-        options.zenoh_config = telemetry["zenoh_config"]
-        options.scene_rate_hz = telemetry["scene_rate_hz"]
-        options.urdf_path = config["robot"]["urdf"]
+    config = client_options(options, args, PROG)
+    if config is not None:
         options.limits = CommandLimits.from_config(config["commands"])
-    if args.robot:
-        options.robot = args.robot
-    if args.connect:
-        options.connect = tuple(args.connect)
-    if args.zenoh_config:
-        options.zenoh_config = args.zenoh_config
-    if options.zenoh_config and (problem := zenoh_config_problem(options.zenoh_config)) is not None:
-        sys.stderr.write(f"{PROG}: error: --zenoh-config {problem}\n")
-        return 2
     bridge = Bridge(options)
     try:
         port = bridge.start()

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from minihumanoid.runtime.cli import positive_float, robot_name
 from minihumanoid.runtime.cmd_run import load_or_exit
+from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.realtime import raise_priority
 
 RECORDER_NICE = -5
@@ -41,10 +42,38 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
+def client_options(options: object, args: argparse.Namespace, prog: str) -> DaemonConfig | None:
+    """A telemetry client's settings (the recorder's, the bridge's: ``robot``, ``key_prefix``,
+    ``connect``, ``zenoh_config``, ``scene_rate_hz``, ``urdf_path``) from ``--config`` — where
+    the daemon listens, its robot — then the flags; the configuration, or None without one.
+    Exits 2 with one line on a configuration or Zenoh file that does not hold."""
+    from minihumanoid.runtime.zenoh_link import zenoh_config_problem
+
+    config = None
+    if args.config:
+        config = load_or_exit(args.config, prog)
+        telemetry = config["telemetry"]
+        options.robot, options.key_prefix = config.robot_name, telemetry["key_prefix"]
+        options.connect = tuple(telemetry["listen"])  # where the daemon listens
+        options.zenoh_config = telemetry["zenoh_config"]
+        options.scene_rate_hz = telemetry["scene_rate_hz"]
+        if config["robot"]["urdf"]:  # the robot the config describes: attached, drawn in 3D
+            options.urdf_path = config["robot"]["urdf"]
+    if args.robot:
+        options.robot = args.robot
+    if args.connect:
+        options.connect = tuple(args.connect)
+    if args.zenoh_config:
+        options.zenoh_config = args.zenoh_config
+    if options.zenoh_config and (problem := zenoh_config_problem(options.zenoh_config)) is not None:
+        sys.stderr.write(f"{prog}: error: --zenoh-config {problem}\n")
+        raise SystemExit(2)
+    return config
+
+
 def run(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.recorder import Recorder, RecorderOptions
     from minihumanoid.runtime.telemetry.salvage import NotMcapError, salvage
-    from minihumanoid.runtime.zenoh_link import zenoh_config_problem
     from minihumanoid.schema import not_a_regular_file
 
     if args.salvage:
@@ -67,33 +96,14 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write("minihumanoid record: error: --out DIR is required (or --salvage FILE)\n")
         return 2
     options = RecorderOptions(out_dir=Path(args.out))
-    if args.config:
-        config = load_or_exit(args.config, "minihumanoid record")
-        telemetry = config["telemetry"]
-        options.robot, options.key_prefix, options.config_text = (
-            config.robot_name,
-            telemetry["key_prefix"],
-            config.text,
-        )
-        options.connect = tuple(telemetry["listen"])  # where the daemon listens
-        options.zenoh_config = telemetry["zenoh_config"]
-        options.scene_rate_hz = telemetry["scene_rate_hz"]
-        if config["robot"]["urdf"]:  # the robot the config describes: attached, drawn in 3D
-            options.urdf_path = config["robot"]["urdf"]
+    config = client_options(options, args, "minihumanoid record")
+    if config is not None:
+        options.config_text = config.text
         # every CPU, the loop's too, ahead of ordinary processes: the loop is SCHED_FIFO (an
         # ordinary process never delays it), and off its CPU the recorder shares what the
         # simulated robot leaves with everything else — starved there beside a CPU-bound
         # process, it fell seconds behind and a SIGKILL then lost them
         raise_priority(RECORDER_NICE, "record")
-    if args.robot:
-        options.robot = args.robot
-    if args.connect:
-        options.connect = tuple(args.connect)
-    if args.zenoh_config:
-        options.zenoh_config = args.zenoh_config
-    if options.zenoh_config and (problem := zenoh_config_problem(options.zenoh_config)) is not None:
-        sys.stderr.write(f"minihumanoid record: error: --zenoh-config {problem}\n")
-        return 2
     options.split_size_bytes = None if args.split_size is None else int(args.split_size * 1e6)
     options.split_duration_s = args.split_duration
     stop = []
