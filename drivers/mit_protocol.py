@@ -8,6 +8,11 @@ Reply (servo -> host, Damiao layout, arbitration id = the servo's master id, 8 b
 
     state<<4|id[3:0]  p[15:8] p[7:0] v[11:4] v[3:0]|t[11:8] t[7:0] T_mos T_rotor
 
+Reply of the original mini-cheetah firmware and the servos that copy it (``ReplyLayout.MIT_6``,
+6 bytes; no state, no temperatures)::
+
+    id[7:0]  p[15:8] p[7:0] v[11:4] v[3:0]|t[11:8] t[7:0]
+
 Every number goes through the reference firmware's float <-> uint maths in single
 precision, operation by operation, so what the host sends is exactly what the servo
 decodes (and a float64 shortcut would be one code off on some values). The layouts, the
@@ -29,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from minihumanoid.drivers.frame_error import FrameError
-from minihumanoid.drivers.servo_models import ServoRanges
+from minihumanoid.drivers.servo_models import ReplyLayout, ServoRanges
 
 __all__ = [
     "CLEAR_ERROR",
@@ -48,6 +53,11 @@ __all__ = [
     "decode_command_fields",
     "decode_reply",
     "decode_reply_fields",
+    "decode_mit6_reply",
+    "encode_mit6_reply",
+    "mit6_from_damiao",
+    "read_reply",
+    "reply_bytes",
     "encode_command",
     "encode_command_rows",
     "encode_commands",
@@ -92,6 +102,8 @@ STATE_NAMES: dict[int, str] = {
     0xE: "overload",
 }
 ERROR_STATES: frozenset[int] = frozenset(code for code in STATE_NAMES if code not in (0x0, 0x1))
+STATE_UNREPORTED = -1  # a 6-byte MIT reply says nothing of the servo's state
+MIT6_REPLY_BYTES = 6
 
 # Command fields in frame order (p, v, kp, kd, t): bit widths and where each sits in the
 # frame read as one big-endian 64-bit word.
@@ -203,12 +215,15 @@ class ServoReply:
     p_rad: float
     v_rad_s: float
     t_nm: float
-    t_mos_c: int
-    t_rotor_c: int
+    t_mos_c: int | None  # None: a 6-byte MIT reply (no temperatures)
+    t_rotor_c: int | None
 
     @property
     def state_name(self) -> str:
-        """The vendor's name of the state code (``"enabled"``, ``"over_current"``, ...)."""
+        """The vendor's name of the state code (``"enabled"``, ``"over_current"``, ...);
+        ``"unreported"`` for a 6-byte MIT reply."""
+        if self.state == STATE_UNREPORTED:
+            return "unreported"
         return STATE_NAMES.get(self.state, f"unknown_0x{self.state:X}")
 
     @property
@@ -531,3 +546,57 @@ def decode_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None
         t_mos_c=data[6],
         t_rotor_c=data[7],
     )
+
+
+def reply_bytes(ranges: ServoRanges) -> int:
+    """The length of a reply of this model's layout."""
+    return MIT6_REPLY_BYTES if ranges.reply_layout == ReplyLayout.MIT_6 else FRAME_BYTES
+
+
+def mit6_from_damiao(frame: bytes, servo_id: int) -> bytes:
+    """The 6-byte MIT reply of the same values as a Damiao reply (``encode_replies``): the
+    full id in byte 0, bytes 1-5 as they are (the two layouts pack p, v and t identically),
+    no state, no temperatures (the emulator speaks either layout this way)."""
+    return bytes([servo_id & 0xFF]) + bytes(frame[1:MIT6_REPLY_BYTES])
+
+
+def encode_mit6_reply(servo_id: int, p_rad: float, v_rad_s: float, t_nm: float, ranges: ServoRanges) -> bytes:
+    """One 6-byte MIT reply, as the mini-cheetah firmware's pack_reply builds it."""
+    if not 0 <= servo_id <= 0xFF:
+        raise ValueError(f"servo_id must be 0..255 (one byte), got {servo_id!r}")
+    p = float_to_uint(p_rad, -ranges.p_max_rad, ranges.p_max_rad, 16)
+    v = float_to_uint(v_rad_s, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12)
+    t = float_to_uint(t_nm, -ranges.t_max_nm, ranges.t_max_nm, 12)
+    return bytes([servo_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF])
+
+
+def decode_mit6_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None = None) -> ServoReply:
+    """One 6-byte MIT reply, validated: FrameError ``"dlc"`` unless 6 bytes,
+    ``"id_mismatch"`` when byte 0 is not ``expected_servo_id`` (its low 8 bits). The state is
+    ``STATE_UNREPORTED`` and the temperatures None: the layout carries neither."""
+    data = bytes(data)
+    if len(data) != MIT6_REPLY_BYTES:
+        raise FrameError("dlc", f"6-byte MIT reply must be 6 bytes, got {len(data)}")
+    if expected_servo_id is not None and data[0] != expected_servo_id & 0xFF:
+        raise FrameError(
+            "id_mismatch", f"reply carries servo id 0x{data[0]:02X}, expected servo 0x{expected_servo_id:X}"
+        )
+    p = int.from_bytes(data[1:3], "big")  # pragma: no mutate (big is the default)
+    v = (data[3] << 4) | (data[4] >> 4)
+    t = ((data[4] & 0xF) << 8) | data[5]
+    return ServoReply(
+        servo_id=data[0] if expected_servo_id is None else expected_servo_id,
+        state=STATE_UNREPORTED,
+        p_rad=uint_to_float(p, -ranges.p_max_rad, ranges.p_max_rad, 16),
+        v_rad_s=uint_to_float(v, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12),
+        t_nm=uint_to_float(t, -ranges.t_max_nm, ranges.t_max_nm, 12),
+        t_mos_c=None,
+        t_rotor_c=None,
+    )
+
+
+def read_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None = None) -> ServoReply:
+    """A reply in the layout of its servo model (``ranges.reply_layout``)."""
+    if ranges.reply_layout == ReplyLayout.MIT_6:
+        return decode_mit6_reply(data, ranges, expected_servo_id)
+    return decode_reply(data, ranges, expected_servo_id)

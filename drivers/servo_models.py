@@ -1,4 +1,5 @@
-"""Actuator models: the ranges an MIT-mode servo maps its 16/12-bit fields onto.
+"""Actuator models: the ranges an MIT-mode servo maps its 16/12-bit fields onto, and the
+layout of its reply.
 
 The host and the servo must agree on these exactly (they are the ``P_MAX``, ``V_MAX``,
 ``T_MAX`` registers of a Damiao servo, the ``#define``s of a Mini Cheetah build), or every
@@ -10,6 +11,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import StrEnum
+
+
+class ReplyLayout(StrEnum):
+    """How a servo answers (docs/can.md). Both carry p (16 bits), v (12) and torque or
+    current (12) in bytes 1-5, as the reference firmware packs them."""
+
+    DAMIAO_8 = "damiao-8"  # 8 bytes: state<<4 | id nibble, p, v, t, T_mos, T_rotor
+    MIT_6 = "mit-6"  # 6 bytes, the original mini-cheetah firmware: the full id, p, v, t
 
 
 @dataclass(frozen=True)
@@ -21,6 +31,7 @@ class ServoRanges:
     t_max_nm: float  # torque over [-t_max, +t_max]
     kp_max: float = 500.0  # kp (Nm/rad) over [0, kp_max]
     kd_max: float = 5.0  # kd (Nm s/rad) over [0, kd_max]
+    reply_layout: ReplyLayout = ReplyLayout.DAMIAO_8
 
     def __post_init__(self) -> None:
         for name in ("p_max_rad", "v_max_rad_s", "t_max_nm", "kp_max", "kd_max"):
@@ -43,8 +54,10 @@ SERVO_MODELS: dict[str, ServoRanges] = {
     # Mini Cheetah motor controller (Ben Katz's firmware, the original MIT-mode protocol):
     # P +-12.5, V +-65, T +-18, KP 0..500, KD 0..5, the limits its host code #defines
     # (e.g. ShiWarai/RobotDogAlpha src/motor_controller/limits.hpp). Newer builds of
-    # bgkatz/motorcontrol keep them in flash (P_MAX, V_MAX, KP_MAX, KD_MAX registers).
-    "mini-cheetah": ServoRanges(12.5, 65.0, 18.0, 500.0, 5.0),
+    # bgkatz/motorcontrol keep them in flash (P_MAX, V_MAX, KP_MAX, KD_MAX registers). Its
+    # reply is the classic 6 bytes (pack_reply: the controller's id, p, v, current as torque;
+    # no state, no temperatures).
+    "mini-cheetah": ServoRanges(12.5, 65.0, 18.0, 500.0, 5.0, ReplyLayout.MIT_6),
     # CubeMars AK, pre-V3 MIT firmware: `MIT_Params` of neurobionics/TMotorCANControl
     # src/TMotorCANControl/mit_can.py (thresholds from the cubemars.com datasheets). V3
     # firmware changed some ranges (e.g. P +-12.56): check the servo's own settings.

@@ -22,12 +22,14 @@ from minihumanoid.drivers.mit_protocol import (
     DISABLE,
     ENABLE,
     FRAME_BYTES,
+    MIT6_REPLY_BYTES,
     STATE_NAMES,
+    STATE_UNREPORTED,
     FrameError,
     ServoCommand,
     ServoReply,
-    decode_reply,
     encode_command,
+    read_reply,
 )
 from minihumanoid.drivers.servo_models import ServoRanges
 
@@ -52,11 +54,20 @@ class Answer:
 
     @property
     def state_name(self) -> str:
+        if self.reply is not None:
+            return self.reply.state_name
+        if len(self.data) == MIT6_REPLY_BYTES:
+            return "unreported"  # the 6-byte MIT layout carries no state
         return STATE_NAMES.get(self.data[0] >> 4, f"0x{self.data[0] >> 4:X}")
 
 
 def _is_reply_of(message: can.Message, servo_id: int, master_id: int | None) -> bool:
-    if message.is_extended_id or message.dlc != FRAME_BYTES or message.is_error_frame:
+    if message.is_extended_id or message.is_error_frame:
+        return False
+    if message.dlc == MIT6_REPLY_BYTES:  # the 6-byte MIT layout: the full id in byte 0
+        elsewhere = master_id is not None and message.arbitration_id != master_id
+        return message.arbitration_id != servo_id and not elsewhere and message.data[0] == servo_id & 0xFF
+    if message.dlc != FRAME_BYTES:
         return False
     if message.arbitration_id == servo_id:
         return False  # a command, not a reply (another host, or an echo)
@@ -86,7 +97,7 @@ def _answer(message: can.Message, servo_id: int, ranges: ServoRanges | None) -> 
     reply = None
     if ranges is not None:
         try:
-            reply = decode_reply(data, ranges, servo_id)
+            reply = read_reply(data, ranges, servo_id)
         except FrameError:
             reply = None
     return Answer(servo_id, message.arbitration_id, data, reply)
@@ -180,7 +191,8 @@ def move(
             if message is None:
                 raise NoAnswer(f"{actuator.joint}: no reply during the move (at {commanded:.3f} rad)")
             answer = _answer(message, actuator.servo_id, actuator.ranges)
-            if answer.reply is None or answer.reply.state != 0x1:
+            # (a 6-byte MIT reply reports no state: that it answered is all it says)
+            if answer.reply is None or answer.reply.state not in (0x1, STATE_UNREPORTED):
                 raise NoAnswer(f"{actuator.joint}: the servo reports {answer.state_name} during the move")
             measured = joint_angle_rad(actuator, answer.reply.p_rad)
             worst = max(worst, abs(commanded - measured))
@@ -196,13 +208,16 @@ def move(
 def release(
     bus: can.BusABC, actuator: Actuator, timeout_s: float = DEFAULT_TIMEOUT_S, tries: int = 5
 ) -> None:
-    """DISABLE until the servo confirms it (its reply says disabled), ``tries`` times at most;
+    """DISABLE until the servo confirms it (its reply says disabled; a servo whose 6-byte
+    MIT reply reports no state: that it answered the DISABLE), ``tries`` times at most;
     NoAnswer when it never did (the servo may still be enabled: its watchdog remains)."""
     for _ in range(tries):
         try:
             message = exchange(bus, actuator.servo_id, DISABLE, actuator.master_id, timeout_s)
         except can.CanError:
             continue
-        if message is not None and message.data[0] >> 4 == 0x0:
+        if message is None:
+            continue
+        if len(message.data) == MIT6_REPLY_BYTES or message.data[0] >> 4 == 0x0:
             return
     raise NoAnswer(f"{actuator.joint}: DISABLE not confirmed after {tries} tries; it may still be enabled")

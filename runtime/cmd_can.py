@@ -142,6 +142,13 @@ def _add_ranges_options(p: argparse.ArgumentParser) -> None:
         metavar="MAX",
         help="explicit ranges P_MAX V_MAX T_MAX [KP_MAX KD_MAX] (rad, rad/s, Nm; kp/kd default 500, 5)",
     )
+    p.add_argument(
+        "--reply-layout",
+        choices=("damiao-8", "mit-6"),
+        default=None,
+        help="how replies are laid out (default: the model's; damiao-8 for --ranges): damiao-8 "
+        "(state, id nibble, p, v, t, temperatures) or mit-6 (the mini-cheetah's 6 bytes: id, p, v, t)",
+    )
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -203,13 +210,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _ranges(args: argparse.Namespace) -> tuple[str, ServoRanges]:
-    """(label, ranges) from --ranges or --model (default damiao-4310)."""
-    from minihumanoid.drivers.servo_models import DEFAULT_SERVO_MODEL, ServoRanges, servo_model
+    """(label, ranges) from --ranges or --model (default damiao-4310), in --reply-layout."""
+    import dataclasses
+
+    from minihumanoid.drivers.servo_models import DEFAULT_SERVO_MODEL, ReplyLayout, ServoRanges, servo_model
 
     if args.ranges is not None:
-        return "ranges", ServoRanges(*args.ranges)
-    name = args.model or DEFAULT_SERVO_MODEL
-    return name, servo_model(name)
+        label, ranges = "ranges", ServoRanges(*args.ranges)
+    else:
+        label = args.model or DEFAULT_SERVO_MODEL
+        ranges = servo_model(label)
+    if args.reply_layout is not None:
+        ranges = dataclasses.replace(ranges, reply_layout=ReplyLayout(args.reply_layout))
+    return label, ranges
 
 
 def run_encode(args: argparse.Namespace) -> int:
@@ -257,17 +270,25 @@ def decode_frame(
     arbitration_id: int, extended: bool, data: bytes, kind: str, ranges: ServoRanges, label: str
 ) -> dict:
     """What one frame means as a JSON-able dict; FrameError when it cannot be what ``kind``
-    says (an extended id or a length other than 8 is ``other``: not an MIT-mode frame)."""
-    from minihumanoid.drivers.mit_protocol import decode_command, decode_reply, special_frame_name
+    says (an extended id, or a length that is neither 8 nor the model's reply length, is
+    ``other``: not an MIT-mode frame). A 6-byte frame of a ``mit-6`` model is a reply."""
+    from minihumanoid.drivers.mit_protocol import (
+        FRAME_BYTES,
+        decode_command,
+        read_reply,
+        reply_bytes,
+        special_frame_name,
+    )
 
     width = 8 if extended else 3
     out: dict = {"id": arbitration_id, "id_hex": f"0x{arbitration_id:0{width}X}", "data": data.hex().upper()}
-    if extended or len(data) != 8:
+    if extended or len(data) not in (FRAME_BYTES, reply_bytes(ranges)):
         why = "an extended id" if extended else f"{len(data)} data bytes"
         return out | {"kind": "other", "extended": extended, "why": f"not an MIT-mode frame: {why}"}
-    special = special_frame_name(data)
+    special = special_frame_name(data) if len(data) == FRAME_BYTES else None
     if kind == "auto":
-        kind = "special" if special else "reply" if arbitration_id >= REPLY_ID_OFFSET else "command"
+        short = len(data) != FRAME_BYTES  # (commands are 8 bytes: a short one is a reply)
+        kind = "special" if special else "reply" if short or arbitration_id >= REPLY_ID_OFFSET else "command"
     elif kind == "command" and special:
         kind = "special"  # a servo acts on it as the special frame, whatever was meant
     if kind == "special":
@@ -276,10 +297,15 @@ def decode_frame(
         cmd = decode_command(data, ranges)
         out |= {"kind": "command", "model": label, "p_rad": cmd.p_rad, "v_rad_s": cmd.v_rad_s}
         return out | {"kp": cmd.kp, "kd": cmd.kd, "t_ff_nm": cmd.t_ff_nm}
-    reply = decode_reply(data, ranges)
+    reply = read_reply(data, ranges)
+    if reply.t_mos_c is None:  # the 6-byte layout: no state, no temperatures
+        out |= {"kind": "reply", "model": label, "layout": str(ranges.reply_layout)}
+        values = {"p_rad": reply.p_rad, "v_rad_s": reply.v_rad_s, "t_nm": reply.t_nm}
+        return out | {"servo_id": reply.servo_id, **values}
     return out | {
         "kind": "reply",
         "model": label,
+        "layout": str(ranges.reply_layout),
         "servo_id_nibble": reply.servo_id,
         "state": reply.state,
         "state_name": reply.state_name,
@@ -337,7 +363,7 @@ def _frames_of_stdin() -> Iterator[tuple[float | None, str | None, tuple[int, bo
 
 
 def run_decode(args: argparse.Namespace) -> int:
-    from minihumanoid.drivers.mit_protocol import FrameError
+    from minihumanoid.drivers.mit_protocol import FRAME_BYTES, FrameError, reply_bytes
 
     label, ranges = _ranges(args)
     if (args.frame is None) == (args.log is None):
@@ -347,8 +373,11 @@ def run_decode(args: argparse.Namespace) -> int:
             arbitration_id, extended, data = parse_frame(args.frame)
             if extended:
                 raise ValueError(f"{args.frame}: an extended id; an MIT-mode frame has an 11-bit one")
-            if len(data) != 8:
-                raise ValueError(f"{args.frame}: {len(data)} data bytes, an MIT-mode frame has 8")
+            lengths = sorted({FRAME_BYTES, reply_bytes(ranges)})
+            if len(data) not in lengths:
+                shown = " or ".join(map(str, lengths))
+                what = f"an MIT-mode frame of {label} has {shown}"
+                raise ValueError(f"{args.frame}: {len(data)} data bytes, {what}")
             print(json.dumps(decode_frame(arbitration_id, extended, data, args.kind, ranges, label)))
         except (ValueError, FrameError) as exc:
             return _error(str(exc))

@@ -304,6 +304,7 @@ def check_robot(config: DaemonConfig) -> None:
     from minihumanoid.controllers.com_zmp import vlf_instability
     from minihumanoid.controllers.robot_model import load_robot_model
     from minihumanoid.drivers.actuators import ActuatorTableError
+    from minihumanoid.drivers.servo_models import ReplyLayout
     from minihumanoid.runtime.can_robot import robot_actuator_table
     from minihumanoid.runtime.daemon import controller_config_from
 
@@ -319,6 +320,13 @@ def check_robot(config: DaemonConfig) -> None:
         raise ConfigError(f"robot.actuators: {exc}") from None
     if table.imu is not None and not robot.pin_model.existFrame(table.imu.link):
         raise ConfigError(f"robot.actuators: imu.link: {table.imu.link!r} is not a link of the URDF")
+    short = [a for a in table.actuators if a.ranges.reply_layout == ReplyLayout.MIT_6]
+    if short:  # its faults are read from the state and temperatures a 6-byte reply lacks
+        raise ConfigError(
+            f"robot.actuators: joints.{short[0].joint}.model: {short[0].model!r} replies in the 6-byte "
+            "MIT layout, which the daemon's driver does not read (no state, no temperatures for its "
+            "fault checks); can decode, servo and hil take it"
+        )
     seen: dict[tuple[str, str], str] = {}
     for name, settings in config.buses.items():
         if settings["interface"] == "udp_multicast":

@@ -39,7 +39,9 @@ from minihumanoid.drivers.mit_protocol import (
     RangeArrays,
     decode_command_fields,
     encode_replies,
+    mit6_from_damiao,
 )
+from minihumanoid.drivers.servo_models import ReplyLayout
 from minihumanoid.sim.faults import FAULT_KINDS, InjectedFault
 from minihumanoid.sim.pybullet_robot import PyBulletRobot
 
@@ -134,8 +136,11 @@ class EmulatedRobot:
         self._imu_sequence = 0
         self._previous_base_velocity: np.ndarray | None = None
         self._imu_bus = self.buses[table.imu.bus] if table.imu is not None else None
+        # a servo of a 6-byte MIT model answers in its layout (the same values: mit6_from_damiao)
+        self._short_reply = [a.ranges.reply_layout == ReplyLayout.MIT_6 for a in actuators]
         self._reply_messages = [
-            can.Message(arbitration_id=a.master_id, is_extended_id=False, dlc=8) for a in actuators
+            can.Message(arbitration_id=a.master_id, is_extended_id=False, dlc=6 if short else 8)
+            for a, short in zip(actuators, self._short_reply, strict=True)
         ]
         self._reply_buses = [self.buses[a.bus] for a in actuators]
         base_id = table.imu.base_id if table.imu is not None else 0
@@ -271,7 +276,10 @@ class EmulatedRobot:
             data = frames.tobytes()
         for joint in joints.tolist():
             message = self._reply_messages[joint]  # python-can encodes it within send: reusable
-            message.data = data[8 * joint : 8 * joint + 8]  # bytes: the virtual bus copies them cheaply
+            frame = data[8 * joint : 8 * joint + 8]  # bytes: the virtual bus copies them cheaply
+            if self._short_reply[joint]:
+                frame = mit6_from_damiao(frame, self.table.actuators[joint].servo_id)
+            message.data = frame
             self._reply_buses[joint].send(message)
 
     def _flood(self, bus: can.BusABC) -> None:

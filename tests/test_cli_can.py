@@ -262,3 +262,45 @@ def test_decode_refuses_a_log_it_cannot_read_in_one_line(tmp_path) -> None:
         assert proc.returncode == 2 and message in proc.stderr and proc.stderr.count("\n") == 1, proc.stderr
     proc = run_main("can", "decode")
     assert proc.returncode == 2 and "give one frame" in proc.stderr
+
+
+def test_decode_reads_the_six_byte_mit_reply_of_a_model_that_uses_it() -> None:
+    """The mini-cheetah's replies (6 bytes: the id, p, v, t) beside its 8-byte commands, as
+    candump shows a bus of them; the same frames as a Damiao model reads them: not replies."""
+    import subprocess
+    import sys
+
+    from minihumanoid.drivers.mit_protocol import ENABLE, encode_mit6_reply
+
+    ranges = servo_model("mini-cheetah")
+    command, _ = encode_command(ServoCommand(0.5, -1.0, 20.0, 0.5, 0.25), ranges)
+    reply = encode_mit6_reply(0x05, 0.25, 3.0, -4.5, ranges)
+    text = "\n".join(
+        [
+            f"  can0  005   [8]  {' '.join(f'{b:02X}' for b in command)}",
+            f"  can0  000   [6]  {' '.join(f'{b:02X}' for b in reply)}",  # master id 0, as the firmware sends
+            f"(1.5) can0 005#{ENABLE.hex().upper()}",
+        ]
+    )
+    out = {}
+    for model in ("mini-cheetah", "damiao-4310"):
+        proc = subprocess.run(
+            [sys.executable, "-m", "minihumanoid.runtime.cli", "can", "decode", "-", "--model", model],
+            input=text, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        out[model] = [json.loads(line) for line in proc.stdout.splitlines()]
+    cheetah = out["mini-cheetah"]
+    assert [line["kind"] for line in cheetah] == ["command", "reply", "special"]
+    got = cheetah[1]
+    assert (got["layout"], got["servo_id"]) == ("mit-6", 5) and "state" not in got and "t_mos_c" not in got
+    assert got["p_rad"] == pytest.approx(0.25, abs=4e-4) and got["v_rad_s"] == pytest.approx(3.0, abs=0.04)
+    assert got["t_nm"] == pytest.approx(-4.5, abs=0.01)
+    assert cheetah[0]["kp"] == pytest.approx(20.0, abs=0.2)
+    assert [line["kind"] for line in out["damiao-4310"]] == ["command", "other", "special"]
+    single = run_main("can", "decode", f"000#{reply.hex()}", "--model", "mini-cheetah")
+    assert single.returncode == 0 and json.loads(single.stdout)["servo_id"] == 5
+    refused = run_main("can", "decode", f"000#{reply.hex()}")
+    assert (
+        refused.returncode == 2 and "6 data bytes, an MIT-mode frame of damiao-4310 has 8" in refused.stderr
+    )

@@ -32,13 +32,28 @@ def _virtual_config(path: Path) -> Path:
     return path
 
 
-@pytest.fixture
-def robot(tmp_path, monkeypatch):
+def _mini_cheetah_config(path: Path) -> Path:
+    """The virtual configuration with every servo a mini-cheetah (6-byte MIT replies)."""
+    table = (ROOT / "controllers" / "description" / "actuators.toml").read_text()
+    assert 'model = "damiao-4310"' in table
+    (path.parent / "actuators.toml").write_text(
+        table.replace('model = "damiao-4310"', 'model = "mini-cheetah"')
+    )
+    config = _virtual_config(path)
+    config.write_text(
+        config.read_text().replace('actuators = ""', f'actuators = "{path.parent / "actuators.toml"}"')
+    )
+    return config
+
+
+@pytest.fixture(params=["damiao-4310"])
+def robot(request, tmp_path, monkeypatch):
     """The emulated robot answering on the configuration's virtual buses, in a thread."""
     from minihumanoid.runtime.hil import HardwareInTheLoop
 
     monkeypatch.setenv(LOCK_DIR_ENV, str(tmp_path / "locks"))
-    config_path = _virtual_config(tmp_path / "robot.toml")
+    make = _mini_cheetah_config if request.param == "mini-cheetah" else _virtual_config
+    config_path = make(tmp_path / "robot.toml")
     hil = HardwareInTheLoop(load_config(config_path))
     stop = threading.Event()
     thread = threading.Thread(target=hil.run, kwargs={"should_stop": stop.is_set}, daemon=True)
@@ -199,3 +214,34 @@ def test_a_bus_that_will_not_open_is_one_line_with_the_fix(tmp_path, monkeypatch
     result = Daemon(load_config(path)).run()
     assert result.exit_code == 1 and result.fault.code == FaultCode.BUS_UNAVAILABLE
     assert any(fix in result.fault for fix in fixes), result.fault
+
+
+@pytest.mark.parametrize("robot", ["mini-cheetah"], indirect=True)
+def test_servos_of_the_six_byte_mit_layout_are_found_read_and_moved(robot) -> None:
+    """The emulated servos answer in the mini-cheetah's 6 bytes (the full id, p, v, t): the
+    tool finds them, reads their position, moves one, releases it; no state or temperature
+    is invented; and the daemon refuses the table, naming why."""
+    config, hil = robot
+    table = hil.table.on_bus("left_leg")
+    assert {a.model for a in table} == {"mini-cheetah"}
+    proc = servo(config, "scan", "--ids", "1-0x3F")
+    assert proc.returncode == 0, proc.stderr
+    found = rows(proc)
+    assert [(r["servo_id"], r["master_id"]) for r in found] == [(a.servo_id, a.master_id) for a in table]
+    assert all(r["state"] == "unreported" and len(r["frame"]) == 12 for r in found)  # 6 bytes
+    info = {r["joint"]: r for r in rows(servo(config, "info"))}
+    q, _ = hil.sim.physics.joint_state()
+    for actuator in table:
+        row = info[actuator.joint]
+        assert row["joint_position_rad"] == pytest.approx(q[hil.table.actuators.index(actuator)], abs=2e-3)
+        assert row["t_mos_c"] is None and row["state"] == "unreported"
+    knee = next(i for i, a in enumerate(hil.table.actuators) if a.joint == "left_knee")
+    target = float(q[knee]) + 0.2
+    proc = servo(config, "move", "left_knee", f"{target:.4f}", "--speed", "0.5")
+    assert proc.returncode == 0, proc.stderr
+    assert rows(proc)[0]["measured_rad"] == pytest.approx(target, abs=0.05)
+    assert hil.sim.robot.state[knee] == 0  # limp after the move
+    refused = run_main("check-config", str(config))
+    assert refused.returncode == 2, refused.stdout
+    assert "6-byte MIT layout, which the daemon's driver does not read" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1

@@ -33,6 +33,25 @@ float uint_to_float(int x_int, float x_min, float x_max, int bits) {
     float offset = x_min;
     return ((float)x_int) * span / ((float)((1 << bits) - 1)) + offset;
 }
+/* the mini-cheetah controller's 6-byte reply (its CAN_com pack_reply), and the host's unpack */
+void pack_reply(unsigned char *msg, int id, float p, float v, float t,
+                float p_max, float v_max, float t_max) {
+    int p_int = float_to_uint(p, -p_max, p_max, 16);
+    int v_int = float_to_uint(v, -v_max, v_max, 12);
+    int t_int = float_to_uint(t, -t_max, t_max, 12);
+    msg[0] = id;
+    msg[1] = p_int >> 8;
+    msg[2] = p_int & 0xFF;
+    msg[3] = v_int >> 4;
+    msg[4] = ((v_int & 0xF) << 4) + (t_int >> 8);
+    msg[5] = t_int & 0xFF;
+}
+void unpack_reply(const unsigned char *msg, float p_max, float v_max, float t_max, int *id, float *pvt) {
+    *id = msg[0];
+    pvt[0] = uint_to_float((msg[1] << 8) | msg[2], -p_max, p_max, 16);
+    pvt[1] = uint_to_float((msg[3] << 4) | (msg[4] >> 4), -v_max, v_max, 12);
+    pvt[2] = uint_to_float(((msg[4] & 0xF) << 8) | msg[5], -t_max, t_max, 12);
+}
 """
 
 
@@ -54,6 +73,13 @@ def firmware(tmp_path_factory: pytest.TempPathFactory) -> ctypes.CDLL:
     lib.float_to_uint.restype = ctypes.c_int
     lib.uint_to_float.argtypes = (ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.c_int)
     lib.uint_to_float.restype = ctypes.c_float
+    lib.pack_reply.argtypes = (ctypes.c_char_p, ctypes.c_int, *(ctypes.c_float,) * 6)
+    lib.unpack_reply.argtypes = (
+        ctypes.c_char_p,
+        *(ctypes.c_float,) * 3,
+        ctypes.POINTER(ctypes.c_int),
+        ctypes.POINTER(ctypes.c_float),
+    )
     return lib
 
 
@@ -125,3 +151,36 @@ def test_every_code_decodes_as_the_firmware_computes_it(firmware: ctypes.CDLL, m
         rows = np.array(list(first.values()))
         want = np.array([firmware.uint_to_float(int(field_codes[i]), lo, hi, bits) for i in rows])
         np.testing.assert_array_equal(np.float32(decoded[k][rows]), want.astype(np.float32), err_msg=field)
+
+
+def test_the_six_byte_reply_is_the_mini_cheetah_firmwares_pack_reply(firmware: ctypes.CDLL) -> None:
+    """The emulator's and the CLI's 6-byte MIT reply against the firmware's own packing and
+    the host's unpacking (C), over and beyond every range."""
+    from minihumanoid.drivers.mit_protocol import (
+        ServoReply,
+        decode_mit6_reply,
+        encode_mit6_reply,
+        encode_reply,
+        mit6_from_damiao,
+    )
+
+    r = servo_model("mini-cheetah")
+    assert str(r.reply_layout) == "mit-6"
+    rng = np.random.default_rng(11)
+    maxima = (r.p_max_rad, r.v_max_rad_s, r.t_max_nm)
+    for _ in range(3000):
+        servo_id = int(rng.integers(0, 256))
+        p, v, t = (float(rng.uniform(-1.1 * m, 1.1 * m)) for m in maxima)
+        want = ctypes.create_string_buffer(6)
+        firmware.pack_reply(want, servo_id, p, v, t, *maxima)
+        frame = encode_mit6_reply(servo_id, p, v, t, r)
+        assert frame == want.raw, (servo_id, p, v, t)
+        # the emulator's route: the Damiao reply of the same values, in the 6-byte layout
+        damiao = encode_reply(ServoReply(servo_id & 0xF, 1, p, v, t, 30, 30), r)
+        assert mit6_from_damiao(damiao, servo_id) == frame
+        got_id, pvt = ctypes.c_int(), (ctypes.c_float * 3)()
+        firmware.unpack_reply(frame, *maxima, ctypes.byref(got_id), pvt)
+        reply = decode_mit6_reply(frame, r, expected_servo_id=servo_id)
+        assert reply.servo_id == got_id.value == servo_id
+        assert [np.float32(x) for x in (reply.p_rad, reply.v_rad_s, reply.t_nm)] == list(pvt)
+        assert reply.state_name == "unreported" and reply.t_mos_c is None and not reply.is_error

@@ -614,3 +614,23 @@ def test_a_bus_of_no_servos_encodes_no_frames() -> None:
 def test_the_reply_id_is_the_low_nibble_of_any_integer() -> None:
     frames = encode_replies([0x13, -1, 0x20], 1, 0.0, 0.0, 0.0, 30, 30, RangeArrays.from_ranges([DM4310] * 3))
     assert [f[0] & 0xF for f in frames] == [0x3, 0xF, 0x0]
+
+
+def test_a_six_byte_reply_is_refused_when_it_is_not_one() -> None:
+    from minihumanoid.drivers.mit_protocol import decode_mit6_reply, encode_mit6_reply, read_reply
+
+    r = servo_model("mini-cheetah")
+    frame = encode_mit6_reply(0x21, 0.5, -1.0, 2.0, r)
+    assert len(frame) == 6 and frame[0] == 0x21
+    assert read_reply(frame, r, 0x21).p_rad == pytest.approx(0.5, abs=4e-4)
+    with pytest.raises(FrameError, match="must be 6 bytes") as dlc:
+        decode_mit6_reply(frame + b"\x00\x00", r)
+    assert dlc.value.reason == "dlc"
+    with pytest.raises(FrameError, match="expected servo 0x22") as other:
+        decode_mit6_reply(frame, r, expected_servo_id=0x22)
+    assert other.value.reason == "id_mismatch"
+    with pytest.raises(FrameError) as damiao:  # a Damiao model reads 8 bytes, not 6
+        read_reply(frame, DM4310)
+    assert damiao.value.reason == "dlc"
+    with pytest.raises(ValueError, match="0..255"):
+        encode_mit6_reply(0x100, 0.0, 0.0, 0.0, r)
