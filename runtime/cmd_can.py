@@ -208,6 +208,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     _add_ranges_options(dec)
     dec.set_defaults(handler=run_decode)
 
+    db = can_sub.add_parser(
+        "dbc",
+        help="write a DBC of the command and reply frames, for monitoring tools",
+        description="A DBC (built with cantools) of each servo's command frame (its id) and reply "
+        "(its master id), scaled by its model's ranges: every servo of a configuration's actuator "
+        "table (--config), or servos of one model (--model or --ranges, with --id).",
+    )
+    db.add_argument("--config", metavar="FILE", help="the servos of this configuration's actuator table")
+    db.add_argument("--bus", metavar="NAME", help="with --config: the bus (its table's only one by default)")
+    db.add_argument(
+        "--id", type=_can_id, action="append", metavar="N", help="a servo id (repeatable; default 1)"
+    )
+    db.add_argument(
+        "--master-id-offset",
+        type=_can_id,
+        default=REPLY_ID_OFFSET,
+        metavar="N",
+        help=f"with --id: each reply on servo id + N (default 0x{REPLY_ID_OFFSET:X})",
+    )
+    db.add_argument("--out", metavar="FILE.dbc", help="write it here (default: stdout)")
+    _add_ranges_options(db)
+    db.set_defaults(handler=run_dbc)
+
 
 def _ranges(args: argparse.Namespace) -> tuple[str, ServoRanges]:
     """(label, ranges) from --ranges or --model (default damiao-4310), in --reply-layout."""
@@ -401,4 +424,58 @@ def run_decode(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return _error(str(exc))
     sys.stderr.write(f"minihumanoid can decode: {count} frames, {bad} not decoded\n")
+    return 0
+
+
+def run_dbc(args: argparse.Namespace) -> int:
+    from minihumanoid.drivers.dbc import DbcServo, build_database
+
+    prog = "minihumanoid can dbc"
+    if args.config:
+        if args.id or args.model or args.ranges is not None or args.reply_layout:
+            sys.stderr.write(
+                f"{prog}: error: --config takes the servos from its table: no --id, --model, --ranges\n"
+            )
+            return 2
+        from minihumanoid.controllers.robot_model import load_robot_model
+        from minihumanoid.drivers.actuators import ActuatorTableError
+        from minihumanoid.runtime.can_robot import robot_actuator_table
+        from minihumanoid.runtime.cmd_run import load_or_exit
+
+        config = load_or_exit(args.config, prog)
+        try:
+            robot = load_robot_model(config["robot"]["urdf"] or None)
+            table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
+        except (ActuatorTableError, OSError, ValueError) as exc:
+            sys.stderr.write(f"{prog}: error: {args.config}: {' '.join(str(exc).split())[:300]}\n")
+            return 2
+        buses = table.bus_names
+        if args.bus is None and len(buses) > 1 or args.bus is not None and args.bus not in buses:
+            shown = ", ".join(buses)
+            sys.stderr.write(f"{prog}: error: --bus: one DBC describes one bus; the table's: {shown}\n")
+            return 2
+        on_bus = [a for a in table.actuators if a.bus == (args.bus or buses[0])]
+        servos = [DbcServo(a.joint, a.servo_id, a.master_id, a.model, a.ranges) for a in on_bus]
+    else:
+        label, ranges = _ranges(args)
+        ids = args.id or [1]
+        if max(ids) + args.master_id_offset > MAX_STANDARD_ID:
+            sys.stderr.write(f"{prog}: error: --id 0x{max(ids):X} + --master-id-offset is beyond 0x7FF\n")
+            return 2
+        servos = [DbcServo(f"servo_{i:X}", i, i + args.master_id_offset, label, ranges) for i in ids]
+    try:
+        text = build_database(servos).as_dbc_string()
+    except ValueError as exc:
+        sys.stderr.write(f"{prog}: error: {exc}\n")
+        return 2
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    try:
+        with open(args.out, "w") as f:  # noqa: PTH123 - a path as the user gave it
+            f.write(text)
+    except OSError as exc:
+        sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")
+        return 2
+    sys.stderr.write(f"{prog}: {len(servos)} servos, {2 * len(servos)} messages: {args.out}\n")
     return 0

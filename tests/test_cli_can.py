@@ -304,3 +304,65 @@ def test_decode_reads_the_six_byte_mit_reply_of_a_model_that_uses_it() -> None:
     assert (
         refused.returncode == 2 and "6 data bytes, an MIT-mode frame of damiao-4310 has 8" in refused.stderr
     )
+
+
+def test_the_dbc_decodes_what_the_host_sends_and_says_where_it_differs(tmp_path) -> None:
+    """`can dbc`: cantools reads the file back and decodes our frames as our decoder does; a
+    frame cantools encodes is at most one code off ours (it rounds, the firmware truncates:
+    the DBC says so)."""
+    from pathlib import Path
+
+    import cantools
+    import numpy as np
+
+    from minihumanoid.drivers.mit_protocol import ServoReply, decode_command, encode_mit6_reply, encode_reply
+
+    config = str(Path(__file__).resolve().parents[1] / "configs" / "robot.toml")
+
+    out = tmp_path / "left_leg.dbc"
+    proc = run_main("can", "dbc", "--config", config, "--bus", "left_leg", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    db = cantools.database.load_file(str(out))
+    assert len(db.messages) == 12
+    ranges = servo_model("damiao-4310")
+    command = db.get_message_by_name("left_knee_cmd")
+    reply = db.get_message_by_name("left_knee_reply")
+    assert "truncates" in command.comment and (command.frame_id, reply.frame_id) == (0x4, 0x14)
+    rng = np.random.default_rng(3)
+    span = {"p_rad": 25.0, "v_rad_s": 60.0, "kp": 500.0, "kd": 5.0, "t_ff_nm": 20.0}
+    for _ in range(300):
+        cmd = ServoCommand(*(float(x) for x in rng.uniform([-12, -30, 0, 0, -10], [12, 30, 500, 5, 10])))
+        frame, adjusted = encode_command(cmd, ranges)
+        if adjusted:
+            continue
+        ours = decode_command(frame, ranges)
+        theirs = db.decode_message(command.frame_id, frame)
+        for name, value in theirs.items():
+            assert value == pytest.approx(getattr(ours, name), abs=1e-6 * span[name]), name
+        # cantools' own encoding of the same targets: the nearest code, ours the one below
+        again = db.decode_message(command.frame_id, command.encode({k: getattr(cmd, k) for k in span}))
+        for name, value in again.items():
+            assert abs(value - getattr(ours, name)) <= span[name] / 4095 * 1.001, name
+    data = encode_reply(ServoReply(4, 0xA, 0.5, -2.0, 3.0, 41, 55), ranges)
+    decoded = db.decode_message(reply.frame_id, data)
+    assert decoded["state"] == "over_current" and (decoded["t_mos_c"], decoded["t_rotor_c"]) == (41, 55)
+    assert decoded["p_rad"] == pytest.approx(0.5, abs=4e-4) and decoded["servo_id_nibble"] == 4
+    # one model's servos by id, in its own reply layout
+    proc = run_main(
+        "can", "dbc", "--model", "mini-cheetah", "--id", "1", "--id", "2", "--master-id-offset", "0x20"
+    )
+    assert proc.returncode == 0, proc.stderr
+    cheetah = cantools.database.load_string(proc.stdout, database_format="dbc")
+    short = cheetah.get_message_by_frame_id(0x21)
+    assert short.length == 6
+    values = cheetah.decode_message(0x21, encode_mit6_reply(1, -1.0, 10.0, -5.0, servo_model("mini-cheetah")))
+    assert values["servo_id"] == 1 and values["v_rad_s"] == pytest.approx(10.0, abs=0.04)
+    for args, message in (
+        (["--config", config], "one DBC describes one bus"),
+        (["--config", config, "--bus", "left_leg", "--id", "3"], "no --id"),
+        (["--id", "0x7F0"], "beyond 0x7FF"),
+        (["--id", "1", "--out", str(tmp_path / "absent" / "x.dbc")], "--out"),
+    ):
+        proc = run_main("can", "dbc", *args)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and message in proc.stderr and len(lines) == 1, (args, proc.stderr)
