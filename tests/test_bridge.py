@@ -12,7 +12,6 @@ import json
 import math
 import re
 import signal
-import socket
 import struct
 import subprocess
 import threading
@@ -21,6 +20,7 @@ import time
 import msgspec
 import pytest
 
+from minihumanoid.runtime.bench.loop_bench import _free_port
 from minihumanoid.runtime.telemetry.types import TOPICS
 from tests.helpers import cli, run_cli
 
@@ -28,12 +28,6 @@ websockets = pytest.importorskip("websockets")
 
 ROBOT = "minihumanoid"
 SUBPROTOCOL = "foxglove.sdk.v1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def play(rec, endpoint: str, stop: threading.Event, velocities: list) -> None:  # noqa: ANN001
@@ -140,7 +134,7 @@ def test_the_bridge_serves_the_robot_live_and_forwards_only_valid_teleop(run_rec
     from mcap_protobuf.decoder import DecoderFactory
 
     rec, _, _ = run_recorded("fig6")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     stop, velocities = threading.Event(), []
     player = threading.Thread(target=play, args=(rec, endpoint, stop, velocities), daemon=True)
     player.start()
