@@ -10,6 +10,7 @@ takes its own fallback.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -19,9 +20,10 @@ import platform
 import shlex
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 log = logging.getLogger("minihumanoid.native")
@@ -122,3 +124,26 @@ def build(sources: Sequence[tuple[str, str]], prefix: str, label: str) -> ctypes
         raise NoCompiler(f"compiling the {label} failed: {exc}") from exc
     _LOADED[target] = lib
     return lib
+
+
+@contextlib.contextmanager
+def silenced(fd: int) -> Iterator[None]:
+    """File descriptor ``fd`` (1: stdout, 2: stderr) to /dev/null for a native library's
+    own prints (PyBullet's banner and importer, urdfdom's parse errors: what matters comes
+    back as a value or an exception); left as it is where it cannot be duplicated."""
+    if fd in (1, 2):  # what Python has buffered goes out first, not into /dev/null
+        (sys.stdout if fd == 1 else sys.stderr).flush()
+    try:
+        saved = os.dup(fd)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        with contextlib.suppress(OSError, AttributeError):  # C stdio's buffer, printed while silenced
+            ctypes.CDLL(None).fflush(None)
+        os.dup2(saved, fd)
+        os.close(saved)

@@ -11,6 +11,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plot", help="draw the paper's Fig. 6-style figures from a recording")
     p.add_argument("recording", metavar="RUN.mcap")
     p.add_argument("--out", required=True, metavar="DIR", help="directory for the PNGs")
+    p.add_argument(
+        "--snapshots",
+        metavar="T1,T2,...",
+        help="also a filmstrip of the robot at these times (s), drawn by PyBullet: snapshots.png",
+    )
     p.set_defaults(handler=run)
 
 
@@ -47,11 +52,27 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         sys.stderr.write(f"{prog}: error: --out {out}: exists and is not a directory\n")
         return 2
+    times = None
+    if args.snapshots is not None:
+        from minihumanoid.runtime.snapshots import parse_times
+
+        try:
+            times = parse_times(args.snapshots)
+        except ValueError as exc:
+            sys.stderr.write(f"{prog}: error: {exc}\n")
+            return 2
     recording = open_recording(prog, path)
     if recording is None:
         return 2
     try:
+        if times is not None:  # every time in the recording, before anything is drawn
+            from minihumanoid.runtime.snapshots import pose_at, render
+
+            for t in times:
+                pose_at(recording, t)
         written = draw_figures(recording, out)
+        if times is not None:
+            written.append(render(recording, times, out / "snapshots.png"))
     except (ValueError, KeyError, IndexError) as exc:
         sys.stderr.write(f"{prog}: error: {path}: {exc}\n")
         return 2

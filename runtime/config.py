@@ -30,12 +30,8 @@ bus sets ``allow_network = true``.
 
 from __future__ import annotations
 
-import contextlib
 import ipaddress
 import math
-import os
-import sys
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -43,6 +39,7 @@ from typing import Any, TypeVar
 import can
 import msgspec
 
+from minihumanoid import native
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
 from minihumanoid.runtime.config_schema import BUS_KEYS, SECTION_NAMES, Bus, Sections
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
@@ -281,20 +278,6 @@ def check_layout(config: DaemonConfig) -> None:
         raise ConfigError(f"loop.rate_hz: {exc}") from None
 
 
-@contextlib.contextmanager
-def _native_stderr_quiet() -> Iterator[None]:
-    """fd 2 to /dev/null for a native library's own prints (its error comes as an exception)."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 2)
-        yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-
-
 def check_robot(config: DaemonConfig) -> None:
     """What ``run`` builds before it opens a bus, built here too, so that what
     ``check-config`` calls ok ``run`` accepts: the URDF loads and names every joint of the
@@ -310,7 +293,7 @@ def check_robot(config: DaemonConfig) -> None:
 
     urdf = config["robot"]["urdf"]
     try:  # (check_layout has read the file)
-        with _native_stderr_quiet():  # urdfdom prints its parse errors itself, on fd 2
+        with native.silenced(2):  # urdfdom prints its parse errors itself, on fd 2
             robot = load_robot_model(urdf or None)
     except Exception as exc:  # noqa: BLE001 - Pinocchio's parser raises its own kinds
         raise ConfigError(f"robot.urdf: {shown_path(urdf)}: {' '.join(str(exc).split())[:200]}") from None

@@ -14,12 +14,13 @@ make an explicit PD law at 1 kHz unstable (measured: elbows oscillating at ~8 ra
 from __future__ import annotations
 
 import contextlib
-import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet as pb
+
+from minihumanoid import native
 
 SOLE_LINKS = ("left_foot", "right_foot")
 SOLE_FRAMES = ("left_sole", "right_sole")  # the URDF's sole frames (centre of the sole's face)
@@ -31,23 +32,6 @@ class PhysicsParams:
     sole_friction: float = 0.8  # Coulomb coefficient sole-ground (the ground's is 1)
     solver_iterations: int = 50
     gravity_m_s2: float = 9.81
-
-
-@contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """PyBullet's URDF importer prints every merged link to C stdout: keep it off ours."""
-    try:
-        saved = os.dup(1)
-    except OSError:
-        yield
-        return
-    with open(os.devnull, "wb") as devnull:
-        os.dup2(devnull.fileno(), 1)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
 
 
 class PyBulletRobot:
@@ -71,7 +55,7 @@ class PyBulletRobot:
             0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c), physicsClientId=c
         )
         pb.changeDynamics(self.plane, -1, lateralFriction=1.0, physicsClientId=c)
-        with _quiet_stdout():
+        with native.silenced(1):  # PyBullet's URDF importer prints every merged link to C stdout
             self.body = pb.loadURDF(
                 urdf_path,
                 flags=pb.URDF_USE_INERTIA_FROM_FILE,
