@@ -104,7 +104,7 @@ def load_robot_model(urdf_path: str | Path | None = None) -> RobotModel:
     pin.framesForwardKinematics(model, data, q0)
     left = data.oMf[frame_ids["left_sole"]].translation
     right = data.oMf[frame_ids["right_sole"]].translation
-    sole_size = _sole_box_size(text)
+    sole_size = sole_box_size(text)
     return RobotModel(
         urdf_path=path,
         urdf_text=text,
@@ -128,7 +128,7 @@ def default_robot_model() -> RobotModel:
     return load_robot_model()
 
 
-def _sole_box_size(urdf_text: str) -> tuple[float, float, float]:
+def sole_box_size(urdf_text: str) -> tuple[float, float, float]:
     """Size of the collision box of the left foot (the sole)."""
     import xml.etree.ElementTree as ET
 

@@ -104,11 +104,8 @@ def contains(polygon: np.ndarray, point: np.ndarray, tolerance: float = 1e-9) ->
     return True
 
 
-def nearest_point(polygon: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Eq. (10): the point of the convex polygon nearest to ``point`` (itself if inside)."""
-    px, py = float(point[0]), float(point[1])
-    if contains(polygon, point):
-        return np.array([px, py])
+def _nearest_on_boundary(polygon: np.ndarray, px: float, py: float) -> tuple[float, float, float]:
+    """The point of the polygon's boundary nearest to (px, py), and its squared distance."""
     vertices = polygon.tolist()
     best, best_d2 = (px, py), math.inf
     for (ax, ay), (bx, by) in zip(vertices, vertices[1:] + vertices[:1], strict=True):
@@ -119,4 +116,21 @@ def nearest_point(polygon: np.ndarray, point: np.ndarray) -> np.ndarray:
         d2 = (px - cx) * (px - cx) + (py - cy) * (py - cy)
         if d2 < best_d2:
             best, best_d2 = (cx, cy), d2
-    return np.array(best)
+    return best[0], best[1], best_d2
+
+
+def nearest_point(polygon: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Eq. (10): the point of the convex polygon nearest to ``point`` (itself if inside)."""
+    px, py = float(point[0]), float(point[1])
+    if contains(polygon, point):
+        return np.array([px, py])
+    cx, cy, _ = _nearest_on_boundary(polygon, px, py)
+    return np.array([cx, cy])
+
+
+def edge_margin(polygon: np.ndarray, point: np.ndarray) -> float:
+    """How far ``point`` is inside the convex polygon, to its nearest edge (m; negative
+    outside): the margin a centre of pressure keeps from tipping over that edge."""
+    px, py = float(point[0]), float(point[1])
+    distance = math.sqrt(_nearest_on_boundary(polygon, px, py)[2])
+    return distance if contains(polygon, point) else -distance

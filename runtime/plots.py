@@ -1,7 +1,8 @@
 """Figures from a recording, in the style of the paper's Fig. 6 and 7.
 
 ``fig6.png``: (a) x and (b) y of the desired, reference (model) and actual (robot) COM
-with the reference ZMP and both soles over time, (c) the COM height desired / reference
+with the reference ZMP and both soles over time (whole-body runs: also PyBullet's COM and
+the centre of pressure of its contact forces), (c) the COM height desired / reference
 / actual with the reachable limits, (d) both knee angles. Also each panel on its own,
 the sagittal path (COM height over forward position) and the ground path (COM and
 footprints in the xy plane).
@@ -26,6 +27,9 @@ STYLE = {
     "zmp": {"color": "tab:green", "linewidth": 0.9, "label": "reference ZMP"},
     "left": {"color": "tab:purple", "linewidth": 0.9, "linestyle": ":", "label": "left sole"},
     "right": {"color": "tab:orange", "linewidth": 0.9, "linestyle": ":", "label": "right sole"},
+    # whole-body runs: PyBullet's own (the ground truth beside the estimate and the command)
+    "true_com": {"color": "k", "linewidth": 0.9, "linestyle": "-.", "label": "true $p_G$ (PyBullet)"},
+    "cop": {"color": "tab:olive", "linewidth": 0.7, "alpha": 0.8, "label": "true COP (contact forces)"},
 }
 
 
@@ -42,7 +46,19 @@ def _series(rec: Recording) -> dict[str, np.ndarray]:
         "right": rec.column("feet", "right"),
         "left_knee": q[:, names.index("left_knee")],
         "right_knee": q[:, names.index("right_knee")],
-    }
+    } | _ground_truth(rec)
+
+
+def _ground_truth(rec: Recording) -> dict[str, np.ndarray]:
+    """PyBullet's COM and centre of pressure per cycle (whole-body runs; the ``sim``
+    samples after the walk's are the safe stop's); empty otherwise."""
+    n, sim = len(rec.messages["com"]), rec.messages.get("sim", [])
+    if len(sim) < n:
+        return {}
+    out = {"true_com": rec.column("sim", "com")[:n]}
+    if sim[0].cop is not None or any(m.cop is not None for m in sim[:n]):
+        out["cop"] = np.array([m.cop if m.cop is not None else (np.nan, np.nan) for m in sim[:n]])
+    return out
 
 
 def _title(rec: Recording) -> str:
@@ -68,9 +84,13 @@ def _panel_axis(ax: plt.Axes, s: dict[str, np.ndarray], axis: int, label: str) -
     ax.plot(t, s["left"][:, axis], **STYLE["left"])
     ax.plot(t, s["right"][:, axis], **STYLE["right"])
     ax.plot(t, s["zmp"][:, axis], **STYLE["zmp"])
+    if "cop" in s:
+        ax.plot(t, s["cop"][:, axis], **STYLE["cop"])
     ax.plot(t, s["desired"][:, axis], **STYLE["desired"])
     ax.plot(t, s["ref"][:, axis], **STYLE["ref"])
     ax.plot(t, s["actual"][:, axis], **STYLE["actual"])
+    if "true_com" in s:
+        ax.plot(t, s["true_com"][:, axis], **STYLE["true_com"])
     ax.set_ylabel(label)
 
 
@@ -85,6 +105,8 @@ def _panel_height(ax: plt.Axes, s: dict[str, np.ndarray], limits: tuple[float, f
     ax.plot(t, s["desired"][:, 2], **STYLE["desired"])
     ax.plot(t, s["ref"][:, 2], **STYLE["ref"])
     ax.plot(t, s["actual"][:, 2], **STYLE["actual"])
+    if "true_com" in s:
+        ax.plot(t, s["true_com"][:, 2], **STYLE["true_com"])
     ax.set_ylabel("COM height z (m)")
 
 

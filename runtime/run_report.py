@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.controllers.robot_model import default_robot_model, sole_box_size
 from minihumanoid.controllers.safety import tilt_rad
+from minihumanoid.controllers.support import edge_margin, support_polygon
 from minihumanoid.runtime.telemetry.recording import Recording
 
 ACCELERATION_LIMIT_RAD_S2 = 200.0  # ControllerConfig's default
@@ -87,6 +89,8 @@ def _whole_body(rec: Recording, t: np.ndarray, support: np.ndarray) -> tuple[dic
     }
     if sim[0].left_sole is None:  # recorded before the true soles were
         return figures, com
+    if sim[0].cop is not None:  # where the ground really pushed, against the soles it pushed on
+        figures |= _centre_of_pressure(rec, sim)
     soles_true = np.stack([rec.column("sim", f"{side}_sole")[:n] for side in ("left", "right")])
     soles_estimated = np.stack([rec.column("feet", side) for side in ("left", "right")])
     centre_true, centre_estimated = soles_true[:, :, :3].mean(axis=0), soles_estimated[:, :, :3].mean(axis=0)
@@ -97,6 +101,38 @@ def _whole_body(rec: Recording, t: np.ndarray, support: np.ndarray) -> tuple[dic
     figures["sole_slip_end_m"] = [float(x) for x in slip]
     figures["sole_yaw_slip_end_rad"] = [float(x) for x in np.angle(np.exp(1j * yaw_slip))]  # within +-pi
     return figures, com
+
+
+def _centre_of_pressure(rec: Recording, sim: list) -> dict:
+    """The robot's centre of pressure (PyBullet's contact forces) each cycle on the ground:
+    its margin to the edge of the true support polygon (the soles in contact, where they
+    really are), and its distance from the ZMP the controller commanded (after (10))."""
+    urdf = rec.attachments.get("minihumanoid.urdf")  # the robot that walked
+    size = (sole_box_size(urdf.decode()) if urdf else default_robot_model().sole_size_m)[:2]
+    zmp = rec.column("com", "zmp_ref")
+    margins, gaps = [], []
+    for i, sample in enumerate(sim):
+        if sample.cop is None:
+            continue
+        left, right = sample.left_sole, sample.right_sole
+        support = {(True, True): "double", (True, False): "left", (False, True): "right"}.get(
+            tuple(sample.contact)
+        )
+        if support is None:
+            continue
+        polygon = support_polygon(support, np.array(left[:2]), left[3], np.array(right[:2]), right[3], size)
+        margins.append(edge_margin(polygon, np.array(sample.cop)))
+        gaps.append(float(np.hypot(*(np.array(sample.cop) - zmp[i, :2]))))
+    if not margins:
+        return {}
+    margins_m = np.array(margins)
+    return {
+        "cop_edge_margin_min_m": float(margins_m.min()),
+        "cop_edge_margin_median_m": float(np.median(margins_m)),
+        "cop_near_edge_fraction": float((margins_m < 0.005).mean()),  # within 5 mm of tipping
+        "cop_zmp_distance_median_m": float(np.median(gaps)),
+        "cop_zmp_distance_p95_m": float(np.percentile(gaps, 95)),
+    }
 
 
 def run_report(rec: Recording) -> dict:
@@ -190,6 +226,14 @@ def format_report(report: dict) -> str:
             lines.append(
                 f"  soles slipped     by the end {slip_l * 1000:.1f} / {slip_r * 1000:.1f} mm "
                 f"(left / right), yaw {yaw_l:+.3f} / {yaw_r:+.3f} rad"
+            )
+        if "cop_edge_margin_min_m" in body:
+            lines.append(
+                f"  centre of press.  to the support edge min {body['cop_edge_margin_min_m'] * 1000:.1f} mm, "
+                f"median {body['cop_edge_margin_median_m'] * 1000:.1f} mm "
+                f"({body['cop_near_edge_fraction'] * 100:.0f} % of cycles within 5 mm); from the "
+                f"commanded ZMP median {body['cop_zmp_distance_median_m'] * 1000:.1f} mm, "
+                f"p95 {body['cop_zmp_distance_p95_m'] * 1000:.1f} mm"
             )
         if body["estimate_error_flat_max_m"] is not None:
             soles_frame = body["estimate_error_flat_soles_frame_max_m"]

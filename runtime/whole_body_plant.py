@@ -119,16 +119,19 @@ class WholeBodyPlant:
         """The ``can`` (per bus) and ``sim`` topics of this cycle."""
         out: list[msgspec.Struct] = list(can_bus_messages(self.driver.buses, self.loads, t_s))
         truth = self.sim.ground_truth()
+        cop = truth.sole_contacts.cop_xy
         out.append(
             Sim(
                 t=t_s,
                 base_pos=truth.base_pos_m.tolist(),
                 base_quat_xyzw=truth.base_quat_xyzw.tolist(),
                 com=truth.com_m.tolist(),
-                contact=[n > 0 for n in truth.sole_contacts],
-                contact_points=list(truth.sole_contacts),
+                contact=[n > 0 for n in truth.sole_contacts.points],
+                contact_points=list(truth.sole_contacts.points),
                 left_sole=truth.sole_poses[0].tolist(),
                 right_sole=truth.sole_poses[1].tolist(),
+                sole_force_n=truth.sole_contacts.force_n.tolist(),
+                cop=None if cop is None else cop.tolist(),
             )
         )
         return out

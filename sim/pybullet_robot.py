@@ -34,6 +34,24 @@ class PhysicsParams:
     gravity_m_s2: float = 9.81
 
 
+@dataclass(frozen=True)
+class SoleContacts:
+    """The (left, right) soles on the ground, as PyBullet's contact points say."""
+
+    points: tuple[int, int]  # contact points (4: flat)
+    force_n: np.ndarray  # (2,) normal force (N)
+    cop_m: np.ndarray  # (2, 2) each sole's centre of pressure [x, y] on the ground; NaN off it
+
+    @property
+    def cop_xy(self) -> np.ndarray | None:
+        """The robot's centre of pressure, both soles together; None in the air."""
+        total = float(self.force_n.sum())
+        if total <= 0.0:
+            return None
+        on = self.force_n > 0.0
+        return self.force_n[on] @ self.cop_m[on] / total
+
+
 class PyBulletRobot:
     """One robot on a plane in its own PyBullet client."""
 
@@ -144,13 +162,21 @@ class PyBulletRobot:
         positions += [s[0] for s in pb.getLinkStates(self.body, list(range(n)), physicsClientId=c)]
         return self._masses @ np.array(positions) / self.mass_kg
 
-    def sole_contacts(self) -> tuple[int, int]:
-        """Number of contact points of the (left, right) sole with the ground."""
+    def sole_contacts(self) -> SoleContacts:
+        """Each sole's contact with the ground, from PyBullet's contact points: how many,
+        the normal force and where it acts (the centre of pressure)."""
         c = self.client
-        return tuple(  # type: ignore[return-value]
-            len(pb.getContactPoints(self.body, self.plane, link, -1, physicsClientId=c))
-            for link in self.sole_link_ids
-        )
+        points, forces, cops = [], [], []
+        for link in self.sole_link_ids:
+            contact = pb.getContactPoints(self.body, self.plane, link, -1, physicsClientId=c)
+            # (positionOnB: the point on the ground; normalForce, N)
+            f = np.array([p[9] for p in contact])
+            where = np.array([p[6][:2] for p in contact]).reshape(-1, 2)
+            total = float(f.sum())
+            points.append(len(contact))
+            forces.append(total)
+            cops.append(f @ where / total if total > 0.0 else np.full(2, np.nan))
+        return SoleContacts(tuple(points), np.array(forces), np.array(cops))
 
     def sole_poses(self) -> np.ndarray:
         """[x, y, z, yaw] of the (left, right) sole frames in the world: where the soles

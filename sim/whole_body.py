@@ -19,7 +19,7 @@ import numpy as np
 from minihumanoid.drivers.actuators import ActuatorTable
 from minihumanoid.drivers.robot_driver import open_bus
 from minihumanoid.sim.joint_physics import JointInertiaPhysics
-from minihumanoid.sim.pybullet_robot import PhysicsParams, PyBulletRobot
+from minihumanoid.sim.pybullet_robot import PhysicsParams, PyBulletRobot, SoleContacts
 from minihumanoid.sim.servo_emulator import EmulatedRobot, ServoEmulation
 
 
@@ -38,7 +38,7 @@ class GroundTruth:
     base_pos_m: np.ndarray
     base_quat_xyzw: np.ndarray
     com_m: np.ndarray
-    sole_contacts: tuple[int, int]  # contact points of the (left, right) sole
+    sole_contacts: SoleContacts  # the (left, right) soles' contact points, forces, pressure centres
     sole_poses: np.ndarray  # (left, right) x [x, y, z, yaw] of the sole frames
 
 

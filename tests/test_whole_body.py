@@ -185,6 +185,18 @@ def test_fig8_walks_through_the_rise_to_the_height_limit(tmp_path):
     assert abs(shown - n / 5) <= 2, (shown, n)
     true_com = [e for _, u in scene["markers"] for e in u.entities if e.id == "true_com"]
     assert len(true_com) == shown
+    # contact truth: the soles carry the robot's weight (at rest, the first cycle: m g), the
+    # centre of pressure sits under the COM at rest and never leaves the true soles
+    first = rec.messages["sim"][0]
+    weight_n = 9.81 * float(rec.metadata["config"]["mass_kg"])
+    assert sum(first.sole_force_n) == pytest.approx(weight_n, rel=0.05), first.sole_force_n
+    assert np.hypot(*(np.array(first.cop) - np.array(first.com[:2]))) < 0.01
+    from minihumanoid.runtime.run_report import run_report
+
+    body = run_report(rec)["whole_body"]
+    assert body["cop_edge_margin_min_m"] > -0.002, body  # on the soles (their edge, within 2 mm)
+    assert 0.005 < body["cop_edge_margin_median_m"] < 0.05, body
+    assert body["cop_zmp_distance_median_m"] < 0.03, body  # the ground pushes near where it was asked
 
 
 def test_fig10_walks_at_the_height_limit_with_knees_stretched(tmp_path):

@@ -129,6 +129,11 @@ class Sim(msgspec.Struct, frozen=True):
     # recordings made before they were recorded)
     left_sole: Vec | None = None
     right_sole: Vec | None = None
+    # the (left, right) soles' normal force (N) and the robot's centre of pressure [x, y]
+    # (m; None in the air), from PyBullet's contact points: where the ground really pushes,
+    # beside the ZMP the controller commanded (None in recordings made before)
+    sole_force_n: Vec | None = None
+    cop: Vec | None = None
 
 
 class CommandReply(msgspec.Struct, frozen=True):
