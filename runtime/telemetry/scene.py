@@ -23,7 +23,9 @@ cycle at 250 Hz; a 3D view needs no more, and the file stays small); the log ent
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
@@ -123,21 +125,6 @@ def urdf_joints(urdf_text: str) -> tuple[str, list[UrdfJoint]]:
     return roots[0], joints
 
 
-def _quaternion_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products a[i] b[i] of (N, 4) arrays in (x, y, z, w) order."""
-    ax, ay, az, aw = a.T
-    bx, by, bz, bw = b.T
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=1,
-    )
-
-
 def _timestamp(t_ns: int) -> fm.Timestamp:
     return fm.Timestamp(sec=t_ns // 1_000_000_000, nsec=t_ns % 1_000_000_000)
 
@@ -164,14 +151,10 @@ def _loop(points: np.ndarray, color: fm.Color, z: float = 0.0) -> fm.LinePrimiti
     )
 
 
-def _transform(stamp: fm.Timestamp, parent: str, child: str, xyz, xyzw) -> fm.FrameTransform:  # noqa: ANN001
-    return fm.FrameTransform(
-        timestamp=stamp,
-        parent_frame_id=parent,
-        child_frame_id=child,
-        translation=fm.Vector3(x=xyz[0], y=xyz[1], z=xyz[2]),
-        rotation=fm.Quaternion(x=xyzw[0], y=xyzw[1], z=xyzw[2], w=xyzw[3]),
-    )
+@functools.lru_cache(maxsize=64)
+def _sole_loop(x: float, y: float, yaw: float, size: tuple[float, float], kind: str) -> fm.LinePrimitive:
+    """A sole's outline (kept while the sole stays where it is: a planted sole, a planned step)."""
+    return _loop(sole_corners(np.array([x, y]), yaw, size), _REF if kind == "reference" else _STEP)
 
 
 class Scene:
@@ -194,13 +177,20 @@ class Scene:
         for j in joints:
             parent = data.oMf[model.getFrameId(j.parent, pin.BODY)]
             origins.append(parent.actInv(data.oMf[model.getFrameId(j.child, pin.BODY)]))
-        self._links = [(j.parent, j.child) for j in joints]
-        self._origin_xyz = [[float(v) for v in o.translation] for o in origins]
-        self._origin_quat = np.array([pin.Quaternion(o.rotation).coeffs() for o in origins])  # x y z w
-        self._axis = np.array([j.axis if j.kind != "fixed" else (0.0, 0.0, 0.0) for j in joints])
         names = {name: i for i, name in enumerate(robot.joint_names)}
-        self._moves = np.array([j.kind != "fixed" for j in joints])
-        self._angle_index = np.array([names[j.name] if j.kind != "fixed" else 0 for j in joints])
+        # per joint: its links, its (constant) translation as the SDK's object, built once,
+        # and its rotation: the object itself for a fixed joint, else what turns it —
+        # (index of its angle, axis, origin quaternion x y z w) in Python floats, as the
+        # product of a few dozen numbers is cheaper so than through numpy
+        self._urdf_joints = []
+        for j, o in zip(joints, origins, strict=True):
+            t = [float(v) for v in o.translation]
+            origin = tuple(float(v) for v in pin.Quaternion(o.rotation).coeffs())
+            if j.kind == "fixed":
+                turn = fm.Quaternion(x=origin[0], y=origin[1], z=origin[2], w=origin[3])
+            else:
+                turn = (names[j.name], j.axis, origin)
+            self._urdf_joints.append((j.parent, j.child, fm.Vector3(x=t[0], y=t[1], z=t[2]), turn))
         self._neutral_base = [float(v) for v in robot.neutral_q()[:7]]
         self._sole_xy = (float(robot.sole_size_m[0]), float(robot.sole_size_m[1]))
         self._topics = {name: scene_topic(robot_name, name) for name in _SCENE_SCHEMAS}
@@ -280,14 +270,40 @@ class Scene:
 
     def transforms(self, joints: Joints, stamp: fm.Timestamp) -> fm.FrameTransforms:
         """world -> pelvis (the estimate) and parent -> child of every URDF joint, at the
-        recorded joint angles (equal to Pinocchio's forward kinematics: tests/test_scene.py)."""
-        half = 0.5 * np.where(self._moves, np.asarray(joints.q)[self._angle_index], 0.0)
-        turn = np.concatenate([self._axis * np.sin(half)[:, None], np.cos(half)[:, None]], axis=1)
-        quats = _quaternion_product(self._origin_quat, turn).tolist()
+        recorded joint angles (equal to Pinocchio's forward kinematics: tests/test_scene.py):
+        the joint's origin turned by its angle about its axis (a Hamilton product)."""
         x, y, z, qx, qy, qz, qw = joints.base if joints.base is not None else self._neutral_base
-        out = [_transform(stamp, WORLD_FRAME, self.root_link, (x, y, z), (qx, qy, qz, qw))]
-        for (parent, child), xyz, quat in zip(self._links, self._origin_xyz, quats, strict=True):
-            out.append(_transform(stamp, parent, child, xyz, quat))
+        out = [
+            fm.FrameTransform(
+                timestamp=stamp,
+                parent_frame_id=WORLD_FRAME,
+                child_frame_id=self.root_link,
+                translation=fm.Vector3(x=x, y=y, z=z),
+                rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw),
+            )
+        ]
+        angles = joints.q
+        for parent, child, translation, turn in self._urdf_joints:
+            if not isinstance(turn, fm.Quaternion):
+                index, (ux, uy, uz), (ax, ay, az, aw) = turn
+                half = 0.5 * angles[index]
+                s, c = math.sin(half), math.cos(half)
+                bx, by, bz = ux * s, uy * s, uz * s
+                turn = fm.Quaternion(
+                    x=aw * bx + ax * c + ay * bz - az * by,
+                    y=aw * by - ax * bz + ay * c + az * bx,
+                    z=aw * bz + ax * by - ay * bx + az * c,
+                    w=aw * c - ax * bx - ay * by - az * bz,
+                )
+            out.append(
+                fm.FrameTransform(
+                    timestamp=stamp,
+                    parent_frame_id=parent,
+                    child_frame_id=child,
+                    translation=translation,
+                    rotation=turn,
+                )
+            )
         return fm.FrameTransforms(transforms=out)
 
     @staticmethod
@@ -335,9 +351,10 @@ class Scene:
             feet.support, np.array(left[:2]), left[5], np.array(right[:2]), right[5], self._sole_xy
         )
         entity("support_polygon", lines=[_loop(polygon, _SUPPORT, z=0.001)])
-        soles = [_loop(sole_corners(np.array(s[:2]), s[5], self._sole_xy), _REF) for s in (left, right)]
+        size = self._sole_xy
+        soles = [_sole_loop(s[0], s[1], s[5], size, "reference") for s in (left, right)]
         entity("sole_references", lines=soles)
         step = feet.next_step
-        planned = [] if step is None else [sole_corners(np.array(step[:2]), step[2], self._sole_xy)]
-        entity("planned_footstep", lines=[_loop(corners, _STEP) for corners in planned])
+        planned = [] if step is None else [_sole_loop(step[0], step[1], step[2], size, "planned")]
+        entity("planned_footstep", lines=planned)
         return fm.SceneUpdate(entities=entities)
