@@ -50,6 +50,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="how far ahead the model predicts the robot's COM (default: the compute delay)",
     )
     p.add_argument(
+        "--can-log",
+        metavar="FILE.log",
+        help="pybullet only: every CAN frame to this log (candump -l format for .log; also .asc, "
+        ".blf, .csv, .trc), on the simulation's clock, for canplayer or python -m can.player",
+    )
+    p.add_argument(
         "--scene-rate",
         type=scene_rate,
         default=DEFAULT_SCENE_RATE_HZ,
@@ -144,6 +150,19 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{prog}: error: --inject needs --dynamics pybullet (faults live in CAN robot)\n")
         return 2
     period_ms = 1e3 / scenario.rate_hz
+    if args.can_log is not None:
+        from minihumanoid.sim.can_tap import CAN_LOG_SUFFIXES
+
+        if scenario.dynamics != "pybullet":
+            sys.stderr.write(
+                f"{prog}: error: --can-log needs --dynamics pybullet (the kinematic run has no CAN)\n"
+            )
+            return 2
+        if Path(args.can_log).suffix.lower() not in CAN_LOG_SUFFIXES:
+            sys.stderr.write(
+                f"{prog}: error: --can-log {args.can_log}: a CAN log is {', '.join(CAN_LOG_SUFFIXES)}\n"
+            )
+            return 2
     if args.compute_delay_ms and scenario.dynamics != "pybullet":
         sys.stderr.write(f"{prog}: error: --compute-delay-ms needs --dynamics pybullet\n")
         return 2
@@ -191,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
             controller_overrides=tuple(args.set),
             should_stop=lambda: bool(signals),
             scene_rate_hz=args.scene_rate,
+            can_log=args.can_log,
         )
     except OSError as exc:  # e.g. the disk filled up while recording
         sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")

@@ -21,7 +21,7 @@ from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
-from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ, Event
+from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ, SIM_EPOCH_NS, Event
 from minihumanoid.runtime.whole_body_settings import whole_body_config
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
@@ -45,12 +45,6 @@ class RunSummary:
     def real_time_factor(self) -> float:
         """Simulated seconds per wall-clock second."""
         return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
-
-
-# A simulation's log times: its controller time from this fixed epoch, 2000-01-01T00:00:00Z
-# (Foxglove then shows a date that is plainly not a real one, and never 1970); the
-# daemon's are the wall clock
-SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
 
 
 def sim_log_time_ns(t_s: float) -> int:
@@ -93,6 +87,7 @@ def run_scenario(
     controller_overrides: Sequence[tuple[str, object]] = (),
     should_stop: Callable[[], bool] | None = None,
     scene_rate_hz: float = DEFAULT_SCENE_RATE_HZ,
+    can_log: str | None = None,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
@@ -102,7 +97,8 @@ def run_scenario(
     (key, value) pairs of ``sim --set`` (runtime/controller_overrides.py); ``should_stop``,
     asked before each cycle: True ends the run there, the recording finished as at its end
     (a signal handled at a cycle's edge, never inside a write); ``scene_rate_hz``: the
-    recording's 3D scene (runtime/telemetry/scene.py; 0: none). A whole-body scenario whose
+    recording's 3D scene (runtime/telemetry/scene.py; 0: none); ``can_log``: whole body,
+    every CAN frame to this log (sim/can_tap.py). A whole-body scenario whose
     rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
@@ -117,7 +113,7 @@ def run_scenario(
     if scenario.dynamics == "pybullet":
         from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
 
-        options = PlantOptions(compute_delay_s=compute_delay_s)
+        options = PlantOptions(compute_delay_s=compute_delay_s, can_log=can_log)
         plant = WholeBodyPlant(robot, q0, scenario.rate_hz, faults, options)
         sim = plant.cycle_io
     else:

@@ -22,7 +22,8 @@ from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.telemetry.frames import can_bus_messages
-from minihumanoid.runtime.telemetry.types import Sim
+from minihumanoid.runtime.telemetry.types import SIM_EPOCH_NS, Sim
+from minihumanoid.sim.can_tap import CanTap
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.whole_body import WholeBodySim, virtual_bus_settings
 
@@ -37,6 +38,7 @@ class PlantOptions:
     # the robot moves on this long between the controller's read and its write, as it does
     # while a real-time loop computes (0: the plant waits for the controller)
     compute_delay_s: float = 0.0
+    can_log: str | None = None  # every frame of the buses to this log (sim/can_tap.py)
 
 
 class DelayedRead:
@@ -71,6 +73,9 @@ class WholeBodyPlant:
         settings = virtual_bus_settings(table)
         self.loads = bus_loads(table, rate_hz, settings)  # within budget: run_scenario checked
         self.sim = WholeBodySim(str(robot.urdf_path), table, q0, settings)
+        self.tap = None  # listening before the first frame, the enable's
+        if self.options.can_log is not None:
+            self.tap = CanTap(self.options.can_log, settings, SIM_EPOCH_NS * 1e-9)
         self._host_buses = {name: open_bus(name, settings[name]) for name in table.bus_names}
         # silence and stalls judged on the simulation's clock (the lockstep outruns the wall's)
         self.driver = RobotDriver(table, self._host_buses, clock=lambda: self.sim.physics.t_s)
@@ -103,6 +108,8 @@ class WholeBodyPlant:
         """The robot's side of one period (of its rest, after a delayed read)."""
         delayed = getattr(self, "_delayed", False)
         self.sim.advance(self.dt_s - self.options.compute_delay_s if delayed else self.dt_s)
+        if self.tap is not None:
+            self.tap.drain(self.sim.physics.t_s)
 
     def fault(self) -> Fault | None:
         """The first fault of the buses, or a fall (ground truth), else None."""
@@ -146,6 +153,8 @@ class WholeBodyPlant:
         )
 
     def close(self) -> None:
+        if self.tap is not None:
+            self.tap.close(self.sim.physics.t_s)
         for bus in self._host_buses.values():
             bus.shutdown()
         self.sim.close()

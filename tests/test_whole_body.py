@@ -278,3 +278,42 @@ def test_fig8_with_a_real_time_loop_delay_walks_on_with_latency_compensation(tmp
     com = rec.column("sim", "com")[: len(rec.column("com", "t"))]
     assert com[-1, 0] - com[0, 0] > 0.45  # 0.1 m/s
     assert com[-250:, 2].mean() > 0.28  # still at the limit
+
+
+def test_every_can_frame_goes_to_a_log_python_can_and_canplayer_replay(stand_scenario, tmp_path):
+    """``sim --can-log``: the buses' every frame, both directions, in candump -l format on
+    the simulation's clock; python-can reads it back (as can.player does), each bus's frames
+    are what its counters say went over it, and `can decode --log` reads every servo frame."""
+    import json
+
+    import can
+
+    from minihumanoid.runtime.telemetry.types import SIM_EPOCH_NS
+    from tests.helpers import run_main
+
+    log = tmp_path / "bus.log"
+    summary = run_scenario(stand_scenario(1.0), tmp_path / "stand.mcap", can_log=str(log))
+    assert summary.fault is None
+    frames = list(can.LogReader(str(log)))
+    rec = read_recording(tmp_path / "stand.mcap")
+    last = {}
+    for message in rec.messages["can"]:
+        last[message.bus] = message
+    by_bus = {name: [f for f in frames if f.channel == name] for name in last}
+    for name, counters in last.items():
+        heard = len(by_bus[name])
+        assert counters.sent + counters.received <= heard <= counters.sent + counters.received + 40, (
+            name,
+            heard,
+        )
+    stamps = np.array([f.timestamp for f in frames]) - SIM_EPOCH_NS * 1e-9
+    assert (np.diff(stamps) >= 0).all() and stamps[0] > 0.0 and stamps[-1] > 1.0  # the robot's clock
+    assert len(frames) == sum(len(v) for v in by_bus.values())  # every frame named by its bus
+    proc = run_main("can", "decode", "--log", str(log))
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(lines) == len(frames)
+    kinds = {line["kind"] for line in lines}
+    assert {"command", "reply", "special"} <= kinds
+    imu_ids = {f"0x{0x60 + i:03X}" for i in range(3)}
+    assert {line["id_hex"] for line in lines if line["kind"] == "error"} <= imu_ids  # (it knows no IMU)

@@ -184,6 +184,11 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
 }
 
 
+# A simulation's log times: its controller time from this fixed epoch, 2000-01-01T00:00:00Z
+# (Foxglove then shows a date that is plainly not a real one, and never 1970); the
+# daemon's are the wall clock
+SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
+
 # the recordings' 3D scene (runtime/telemetry/scene.py): every 5th cycle at 250 Hz
 DEFAULT_SCENE_RATE_HZ = 50.0
 
