@@ -17,6 +17,7 @@ from msgspec import Meta
 from minihumanoid.controllers.gait import GaitParams
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
 from minihumanoid.runtime import whole_body_settings as whole_body
+from minihumanoid.runtime.telemetry.types import RECORDER_SCENE_RATE_HZ
 
 _ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"
 
@@ -185,7 +186,7 @@ class Telemetry(Section):
     # a Zenoh configuration file (Zenoh's JSON5) under every session: TLS, mTLS, access control
     zenoh_config: Path = ""
     # the recorder's 3D scene for Foxglove (runtime/telemetry/scene.py); 0: none
-    scene_rate_hz: Number(0.0, 1000.0) = 50.0
+    scene_rate_hz: Number(0.0, 1000.0) = RECORDER_SCENE_RATE_HZ
 
 
 # a udp_multicast bus is refused outside a private network namespace with only loopback

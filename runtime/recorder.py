@@ -44,7 +44,7 @@ from minihumanoid.runtime.telemetry.salvage import (
 )
 from minihumanoid.runtime.telemetry.scene import Scene
 from minihumanoid.runtime.telemetry.types import (
-    DEFAULT_SCENE_RATE_HZ,
+    RECORDER_SCENE_RATE_HZ,
     TOPICS,
     TelemetryDecoder,
     TelemetryRejected,
@@ -77,7 +77,7 @@ class RecorderOptions:
     split_duration_s: float | None = None
     config_text: str = ""
     urdf_path: str = field(default_factory=lambda: str(default_urdf_path()))
-    scene_rate_hz: float = DEFAULT_SCENE_RATE_HZ  # the 3D scene's rate; 0: none
+    scene_rate_hz: float = RECORDER_SCENE_RATE_HZ  # the 3D scene's rate; 0: none
 
 
 def held_by_a_live_recorder(path: Path) -> bool:

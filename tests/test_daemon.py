@@ -194,10 +194,11 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
     robot = default_robot_model()
     assert scene["robot_description"] == [robot.urdf_text]
     assert abs(scene["tf"][0][0] * 1e-9 - time.time()) < 300  # the wall clock, not 1970
-    assert abs(len(scene["tf"]) - cycles / 5) <= 0.05 * cycles / 5, (len(scene["tf"]), cycles)
+    per_scene = 250 / 10  # the recorder's scene: 10 Hz of the 250 Hz loop
+    assert abs(len(scene["tf"]) - cycles / per_scene) <= 0.05 * cycles / per_scene, (len(scene["tf"]), cycles)
     joints_t = rec.log_times_ns["joints"]
     data = robot.pin_model.createData()
-    for log_ns, message in scene["tf"][::25]:
+    for log_ns, message in scene["tf"][::5]:
         drawn_from = bisect.bisect_right(joints_t, log_ns) - 1  # the cycle's joints, published before
         joints = rec.messages["joints"][drawn_from]
         pin.framesForwardKinematics(robot.pin_model, data, np.concatenate([joints.base, joints.q]))

@@ -189,8 +189,12 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
 # daemon's are the wall clock
 SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
 
-# the recordings' 3D scene (runtime/telemetry/scene.py): every 5th cycle at 250 Hz
+# the recordings' 3D scene (runtime/telemetry/scene.py): every 5th cycle at 250 Hz in a
+# simulation; 10 Hz in the recorder process, which shares the robot's computer with the
+# loop (at 50 Hz its ~5 % of a core more was enough, beside a CPU-bound process on 2
+# cores, to starve the daemon's helper threads: docs/telemetry.md)
 DEFAULT_SCENE_RATE_HZ = 50.0
+RECORDER_SCENE_RATE_HZ = 10.0
 
 WHOLE_BODY_TOPICS = ("can", "sim")  # recorded only by whole-body (CAN) runs
 DAEMON_TOPICS = ("publisher", "command_reply", "servos")  # published only by the daemon
