@@ -105,7 +105,7 @@ class BridgeOptions:
 
 @dataclass
 class BridgeCounters:
-    forwarded: int = 0  # telemetry samples served to the clients
+    forwarded: int = 0  # telemetry samples served to the clients (to a channel one subscribed to)
     rejected: dict[str, int] = field(default_factory=dict)  # "topic: reason" -> samples not served
     teleop_sent: int = 0  # velocity commands put on Zenoh (deadman zeros included)
     teleop_rejected: int = 0
@@ -200,11 +200,13 @@ class Bridge:
             log_time_ns = ATTACHMENT.unpack(attachment)[1]
         else:
             log_time_ns = time.time_ns()
-        # re-encoded from the decoded message: exactly the schema's fields, as recorded
-        self._channels[topic].log(self._encoder.encode(message), log_time=log_time_ns)
-        self.counters.forwarded += 1
-        if self._scene is None:
-            return
+        channel = self._channels[topic]
+        if channel.has_sinks():  # (a channel nobody subscribed to costs no encode)
+            # re-encoded from the decoded message: exactly the schema's fields, as recorded
+            channel.log(self._encoder.encode(message), log_time=log_time_ns)
+            self.counters.forwarded += 1
+        if self._scene is None or not any(c.has_sinks() for c in self._scene_channels.values()):
+            return  # nobody watches the 3D view: it is not drawn
         try:
             derived = self._scene.observe(message, log_time_ns)
         except SceneError:
