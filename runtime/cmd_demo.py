@@ -155,7 +155,10 @@ def run_processes(out: Path, base_config: Path, duration_s: float) -> int:
     print("figures:")
     for figure in figures:
         print(f"  {figure.resolve()}")
-    print(f"open {files[-1].resolve()} in Foxglove (File > Open local file) to browse every topic")
+    print(
+        f"open {files[-1].resolve()} in Foxglove (File > Open local file) to browse every topic, "
+        "with the robot in 3D: import the layout docs/foxglove-layout.json"
+    )
     if procs["run"].returncode != 0:
         # the daemon did its job (fault detected, damped, disabled, recorded): say what the
         # robot did rather than fail the demo
