@@ -205,6 +205,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="auto",
         help="how to read the frame (default auto, see below)",
     )
+    dec.add_argument(
+        "--config",
+        metavar="FILE",
+        help="read each id as the configuration's actuator table says: its joint and model, or the IMU",
+    )
+    dec.add_argument(
+        "--bus", metavar="NAME", help="with --config: the bus of frames whose channel is not known"
+    )
     _add_ranges_options(dec)
     dec.set_defaults(handler=run_decode)
 
@@ -388,20 +396,40 @@ def _frames_of_stdin() -> Iterator[tuple[float | None, str | None, tuple[int, bo
 def run_decode(args: argparse.Namespace) -> int:
     from minihumanoid.drivers.mit_protocol import FRAME_BYTES, FrameError, reply_bytes
 
-    label, ranges = _ranges(args)
     if (args.frame is None) == (args.log is None):
         return _error("give one frame ID#HEX, '-' (stdin) or --log FILE")
+    if args.config:
+        if args.model or args.ranges is not None or args.reply_layout:
+            return _error(
+                "--config reads each id's model from its table: no --model, --ranges, --reply-layout"
+            )
+        config, table = _table_or_exit(args.config, "minihumanoid can decode")
+        if args.bus is not None and args.bus not in table.bus_names:
+            return _error(f"--bus {args.bus!r}: the table's buses are {', '.join(table.bus_names)}")
+        table_decoder = TableDecoder(config, table, args.bus)
+
+        def decode(channel: str | None, arbitration_id: int, extended: bool, data: bytes) -> dict:
+            return table_decoder.decode(channel, arbitration_id, extended, data, args.kind)
+    else:
+        if args.bus is not None:
+            return _error("--bus names a bus of --config's table")
+        label, ranges = _ranges(args)
+
+        def decode(channel: str | None, arbitration_id: int, extended: bool, data: bytes) -> dict:
+            return decode_frame(arbitration_id, extended, data, args.kind, ranges, label)
+
     if args.frame not in (None, "-"):
         try:
             arbitration_id, extended, data = parse_frame(args.frame)
             if extended:
                 raise ValueError(f"{args.frame}: an extended id; an MIT-mode frame has an 11-bit one")
-            lengths = sorted({FRAME_BYTES, reply_bytes(ranges)})
-            if len(data) not in lengths:
-                shown = " or ".join(map(str, lengths))
-                what = f"an MIT-mode frame of {label} has {shown}"
-                raise ValueError(f"{args.frame}: {len(data)} data bytes, {what}")
-            print(json.dumps(decode_frame(arbitration_id, extended, data, args.kind, ranges, label)))
+            if not args.config:
+                lengths = sorted({FRAME_BYTES, reply_bytes(ranges)})
+                if len(data) not in lengths:
+                    shown = " or ".join(map(str, lengths))
+                    what = f"an MIT-mode frame of {label} has {shown}"
+                    raise ValueError(f"{args.frame}: {len(data)} data bytes, {what}")
+            print(json.dumps(decode(None, arbitration_id, extended, data)))
         except (ValueError, FrameError) as exc:
             return _error(str(exc))
         return 0
@@ -416,7 +444,7 @@ def run_decode(args: argparse.Namespace) -> int:
                 print(json.dumps(where | {"kind": "error", "error": frame}))
                 continue
             try:
-                print(json.dumps(where | decode_frame(*frame, args.kind, ranges, label)))
+                print(json.dumps(where | decode(channel, *frame)))
             except FrameError as exc:
                 bad += 1
                 print(json.dumps(where | {"id_hex": f"0x{frame[0]:03X}", "data": frame[2].hex().upper(),
@@ -425,6 +453,63 @@ def run_decode(args: argparse.Namespace) -> int:
         return _error(str(exc))
     sys.stderr.write(f"minihumanoid can decode: {count} frames, {bad} not decoded\n")
     return 0
+
+
+def _table_or_exit(path: str, prog: str):  # noqa: ANN202 - (DaemonConfig, ActuatorTable)
+    """A configuration's actuator table, resolved against its robot; exit 2, one line."""
+    from minihumanoid.controllers.robot_model import load_robot_model
+    from minihumanoid.drivers.actuators import ActuatorTableError
+    from minihumanoid.runtime.can_robot import robot_actuator_table
+    from minihumanoid.runtime.cmd_run import load_or_exit
+
+    config = load_or_exit(path, prog)
+    try:
+        robot = load_robot_model(config["robot"]["urdf"] or None)
+        return config, robot_actuator_table(robot, config["robot"]["actuators"] or None)
+    except (ActuatorTableError, OSError, ValueError) as exc:
+        sys.stderr.write(f"{prog}: error: {path}: {' '.join(str(exc).split())[:300]}\n")
+        raise SystemExit(2) from None
+
+
+class TableDecoder:
+    """Frames read with a configuration's actuator table: each id is a servo's (its joint
+    and model) or the IMU's, on the bus the frame came from — the log's channel, a bus's
+    name or its configured channel, else ``bus`` (ids repeat from bus to bus)."""
+
+    IMU_FRAMES = ("orientation", "angular_rate", "acceleration")
+
+    def __init__(self, config, table, bus: str | None) -> None:  # noqa: ANN001
+        self.bus = bus
+        self.bus_of_channel = {name: name for name in table.bus_names}
+        for name, settings in config.buses.items():
+            self.bus_of_channel.setdefault(str(settings["channel"]), name)
+        self.ids: dict[tuple[str, int], tuple[str, object]] = {}
+        for a in table.actuators:
+            self.ids[(a.bus, a.servo_id)] = ("command", a)
+            self.ids[(a.bus, a.master_id)] = ("reply", a)
+        if table.imu is not None:
+            for i, name in enumerate(self.IMU_FRAMES):
+                self.ids[(table.imu.bus, table.imu.base_id + i)] = ("imu", name)
+
+    def decode(
+        self, channel: str | None, arbitration_id: int, extended: bool, data: bytes, kind: str
+    ) -> dict:
+        bus = self.bus or self.bus_of_channel.get(channel or "")
+        found = [(b, what) for (b, i), what in self.ids.items() if i == arbitration_id and b == (bus or b)]
+        out = {"id": arbitration_id, "id_hex": f"0x{arbitration_id:03X}", "data": data.hex().upper()}
+        if len(found) != 1 or extended:
+            if not found or extended:
+                why = "on no bus of the table"
+            else:
+                buses = ", ".join(sorted(b for b, _ in found))
+                why = f"a frame of {buses}: give --bus (or a log with channels)"
+            return out | {"kind": "other", "extended": extended, "why": f"id 0x{arbitration_id:X} is {why}"}
+        bus, (role, owner) = found[0]
+        if role == "imu":
+            return out | {"kind": "imu", "frame": owner, "bus": bus}
+        read_as = role if kind == "auto" else kind
+        decoded = decode_frame(arbitration_id, extended, data, read_as, owner.ranges, owner.model)
+        return decoded | {"joint": owner.joint, "bus": bus}
 
 
 def run_dbc(args: argparse.Namespace) -> int:
@@ -437,18 +522,7 @@ def run_dbc(args: argparse.Namespace) -> int:
                 f"{prog}: error: --config takes the servos from its table: no --id, --model, --ranges\n"
             )
             return 2
-        from minihumanoid.controllers.robot_model import load_robot_model
-        from minihumanoid.drivers.actuators import ActuatorTableError
-        from minihumanoid.runtime.can_robot import robot_actuator_table
-        from minihumanoid.runtime.cmd_run import load_or_exit
-
-        config = load_or_exit(args.config, prog)
-        try:
-            robot = load_robot_model(config["robot"]["urdf"] or None)
-            table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
-        except (ActuatorTableError, OSError, ValueError) as exc:
-            sys.stderr.write(f"{prog}: error: {args.config}: {' '.join(str(exc).split())[:300]}\n")
-            return 2
+        _, table = _table_or_exit(args.config, prog)
         buses = table.bus_names
         if args.bus is None and len(buses) > 1 or args.bus is not None and args.bus not in buses:
             shown = ", ".join(buses)

@@ -366,3 +366,29 @@ def test_the_dbc_decodes_what_the_host_sends_and_says_where_it_differs(tmp_path)
         proc = run_main("can", "dbc", *args)
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode == 2 and message in proc.stderr and len(lines) == 1, (args, proc.stderr)
+
+
+def test_decode_with_the_table_names_each_frame_and_asks_for_the_bus_when_ids_repeat() -> None:
+    from pathlib import Path
+
+    from minihumanoid.drivers.mit_protocol import ServoReply, encode_reply
+
+    config = str(Path(__file__).resolve().parents[1] / "configs" / "robot.toml")
+    reply = encode_reply(ServoReply(4, 0x1, 0.5, 0.0, 0.0, 30, 30), servo_model("damiao-4310")).hex()
+    ambiguous = run_main("can", "decode", f"014#{reply}", "--config", config)
+    assert ambiguous.returncode == 0
+    line = json.loads(ambiguous.stdout)
+    assert line["kind"] == "other" and "left_leg" in line["why"] and "--bus" in line["why"]
+    named = json.loads(
+        run_main("can", "decode", f"014#{reply}", "--config", config, "--bus", "left_leg").stdout
+    )
+    assert (named["joint"], named["bus"], named["kind"]) == ("left_knee", "left_leg", "reply")
+    assert named["p_rad"] == pytest.approx(0.5, abs=4e-4)
+    for args, message in (
+        (["--bus", "tail"], "the table's buses are"),
+        (["--model", "mini-cheetah"], "no --model"),
+    ):
+        proc = run_main("can", "decode", f"014#{reply}", "--config", config, *args)
+        assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    proc = run_main("can", "decode", f"014#{reply}", "--bus", "left_leg")
+    assert proc.returncode == 2 and "--bus names a bus of --config's table" in proc.stderr

@@ -317,3 +317,18 @@ def test_every_can_frame_goes_to_a_log_python_can_and_canplayer_replay(stand_sce
     assert {"command", "reply", "special"} <= kinds
     imu_ids = {f"0x{0x60 + i:03X}" for i in range(3)}
     assert {line["id_hex"] for line in lines if line["kind"] == "error"} <= imu_ids  # (it knows no IMU)
+    # with the configuration's table every frame is named: its bus (the log's channel), the
+    # servo's joint and model, or the IMU's frame
+    from pathlib import Path
+
+    config = str(Path(__file__).resolve().parents[1] / "configs" / "robot.toml")
+    proc = run_main("can", "decode", "--log", str(log), "--config", config)
+    assert proc.returncode == 0 and "0 not decoded" in proc.stderr, proc.stderr
+    named = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert {line["kind"] for line in named} == {"command", "reply", "special", "imu"}
+    assert all(line["bus"] == line["channel"] for line in named)
+    knee = [line for line in named if line.get("joint") == "left_knee" and line["kind"] == "reply"]
+    states = [line["state_name"] for line in knee]
+    assert "enabled" in states and states[-1] == "disabled"  # walked on, left disabled by the safe stop
+    imu = {line["frame"] for line in named if line["kind"] == "imu"}
+    assert imu == {"orientation", "angular_rate", "acceleration"}
