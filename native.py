@@ -31,6 +31,7 @@ log = logging.getLogger("minihumanoid.native")
 # the servos' firmware (and every double expression) rounds the same on x86 and ARM
 CFLAGS = ("-O3", "-fPIC", "-shared", "-std=c99", "-ffp-contract=off")
 _LOADED: dict[Path, ctypes.CDLL] = {}
+LAYOUT_HEADER = "mh_layout.h"  # beside this module
 
 
 class NoCompiler(RuntimeError):
@@ -88,8 +89,9 @@ def _compile(sources: Sequence[tuple[str, str]], target: Path, compiler: list[st
         partial = Path(tmp) / target.name
         started = time.monotonic()
         log.info("compiling the %s to C (once; cached at %s)...", label, target)
+        units = [str(f) for f in files if f.suffix == ".c"]  # headers are included, not compiled
         proc = subprocess.run(
-            [*compiler, *CFLAGS, "-o", str(partial), *(str(f) for f in files), "-lm"],
+            [*compiler, *CFLAGS, f"-I{tmp}", "-o", str(partial), *units, "-lm"],
             capture_output=True,
             text=True,
             check=False,
@@ -100,8 +102,15 @@ def _compile(sources: Sequence[tuple[str, str]], target: Path, compiler: list[st
         log.info("compiled in %.1f s", time.monotonic() - started)
 
 
+def layout_header() -> tuple[str, str]:
+    """``mh_layout.h`` as a (file name, text) source: the macros with which a C file
+    reports its structs' layouts to ``check_layout``."""
+    return LAYOUT_HEADER, (Path(__file__).with_name(LAYOUT_HEADER)).read_text()
+
+
 def build(sources: Sequence[tuple[str, str]], prefix: str, label: str) -> ctypes.CDLL:
-    """The loaded library of ``sources`` ((file name, C text) pairs), compiled on first use
+    """The loaded library of ``sources`` ((file name, C text) pairs; ``.h`` ones are
+    headers the others include), compiled on first use
     and cached as ``<cache_dir>/<prefix>_<hash>.so``. ``label`` names it in the log and the
     errors. Raises ``NoCompiler`` when there is no working compiler or the build fails."""
     compiler = find_compiler()
@@ -124,6 +133,45 @@ def build(sources: Sequence[tuple[str, str]], prefix: str, label: str) -> ctypes
         raise NoCompiler(f"compiling the {label} failed: {exc}") from exc
     _LOADED[target] = lib
     return lib
+
+
+class LayoutMismatch(RuntimeError):
+    """A C struct and its ctypes mirror disagree (a field moved, added or retyped on one
+    side only): a programming error, refused before anything is called."""
+
+
+def check_layout(lib: ctypes.CDLL, c_name: str, mirror: type[ctypes.Structure]) -> None:
+    """Compare C's ``c_name`` with its ctypes ``mirror``: the library's ``<c_name>_layout``
+    reports the struct's size and each field's name, offset and size (offsetof, sizeof);
+    a field missing on one side, at another offset or of another size, or another total
+    size raises ``LayoutMismatch`` naming it."""
+    report = getattr(lib, f"{c_name}_layout")
+    report.argtypes = [ctypes.POINTER(ctypes.c_int64), ctypes.c_int64, ctypes.POINTER(ctypes.c_char_p)]
+    report.restype = ctypes.c_int64
+    out, names = (ctypes.c_int64 * 1024)(), ctypes.c_char_p()
+    count = min(report(out, len(out), ctypes.byref(names)), len(out))
+    c_names = (names.value or b"").decode().rstrip(",").split(",")
+    in_c = {name: (out[1 + 2 * k], out[2 + 2 * k]) for k, name in enumerate(c_names) if 2 + 2 * k < count}
+    in_mirror = {
+        name: (getattr(mirror, name).offset, getattr(mirror, name).size) for name, *_ in mirror._fields_
+    }
+    problems = [f"field {name!r} only in C" for name in in_c if name not in in_mirror]
+    problems += [f"field {name!r} only in the mirror" for name in in_mirror if name not in in_c]
+    for name, (offset, size) in in_mirror.items():
+        if name in in_c and in_c[name] != (offset, size):
+            c_offset, c_size = in_c[name]
+            problems.append(
+                f"field {name!r} at offset {c_offset} in C, {offset} in the mirror"
+                if c_offset != offset
+                else f"field {name!r} of size {c_size} in C, {size} in the mirror"
+            )
+    if not problems and out[0] != ctypes.sizeof(mirror):
+        problems.append(f"size {out[0]} bytes in C, {ctypes.sizeof(mirror)} in the mirror")
+    if problems:
+        raise LayoutMismatch(
+            f"C struct {c_name} and its ctypes mirror {mirror.__name__} disagree: {problems[0]}"
+            + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else "")
+        )
 
 
 @contextlib.contextmanager

@@ -12,6 +12,10 @@ Which state enters where (DESIGN §4) is what makes the method work:
   model acceleration; ``reset`` re-initialises the model from the actual COM every cycle
   (the previous work, paper Fig. 3); ``none`` leaves the model open — at the kinematic limit
   it winds up and diverges (paper §II.C), the failure VLF fixes.
+* the vertical virtual force may be asymmetric (the paper's future work, §V):
+  ``vlf_z_above_scale`` scales it (K_z and C_z alike) while the model is above the robot —
+  at the height limit, where the robot cannot follow — and leaves it whole below; 0 makes
+  it one-sided (the model is only ever pulled up to the robot, never down).
 
 Gain convention. With the paper's form ``x~_Z = d_x + k (d_xG - x_G) + c (d_dxG - dx_G)``
 and ``ddx = zeta^2 (x - x_Z)``, the tracking error obeys ``dde = zeta^2 ((1 + k) e + c de)``:
@@ -44,6 +48,7 @@ class ComZmpParams:
     vlf_stiffness: tuple[float, float, float] = (300.0, 300.0, 300.0)  # K = diag, s^-2
     vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)  # C = diag, s^-1
     coupling: str = "vlf"
+    vlf_z_above_scale: float = 1.0  # the vertical u_t's factor while ref z_G > z_G (0..1)
 
     def __post_init__(self) -> None:
         if self.coupling not in COUPLING_MODES:
@@ -52,6 +57,8 @@ class ComZmpParams:
             raise ValueError("mass, pole factors and vertical bandwidth must be > 0")
         if min(self.vlf_stiffness) < 0 or min(self.vlf_damping) < 0:
             raise ValueError("VLF stiffness K and damping C must be >= 0")
+        if not 0.0 <= self.vlf_z_above_scale <= 1.0:  # softer above: the stability test holds
+            raise ValueError(f"vlf_z_above_scale must be within [0, 1], got {self.vlf_z_above_scale!r}")
 
 
 @dataclass(frozen=True)
@@ -112,11 +119,15 @@ def constrain(
 
 
 def vlf_acceleration(params: ComZmpParams, model: ComState, actual: ComState) -> np.ndarray:
-    """Eq. (14): u_t = K (ref p_G - p_G) + C (ref dp_G - dp_G), K and C diagonal."""
+    """Eq. (14): u_t = K (ref p_G - p_G) + C (ref dp_G - dp_G), K and C diagonal; its
+    vertical component times ``vlf_z_above_scale`` while the model is above the robot."""
     stiffness, damping = np.asarray(params.vlf_stiffness), np.asarray(params.vlf_damping)
-    return stiffness * (model.position_m - actual.position_m) + damping * (
+    u_t = stiffness * (model.position_m - actual.position_m) + damping * (
         model.velocity_m_s - actual.velocity_m_s
     )
+    if model.position_m[2] > actual.position_m[2]:
+        u_t[2] *= params.vlf_z_above_scale
+    return u_t
 
 
 def model_acceleration(

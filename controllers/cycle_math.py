@@ -97,6 +97,7 @@ def estimate_inputs(robot: RobotModel) -> Layout:
             ("w_z", 1),
             ("stiffness", 3),  # K
             ("damping", 3),  # C
+            ("vlf_z_above", 1),  # the vertical u_t's factor while the model is above the robot
             ("latency", 1),  # tau of the latency compensation
             ("vlf", 1),  # coupling: vlf (1) or not
             ("reset", 1),  # coupling: reset (1) or not
@@ -330,6 +331,8 @@ def _model_step(robot: RobotModel, u: dict[str, ca.SX], com: ca.SX, velocity: ca
     acceleration = ca.vertcat(horizontal, fz_ref / m - GRAVITY_M_S2)
     # (14) u_t = K (ref p_G - p_G) + C (ref dp_G - dp_G), subtracted in (13)
     u_t = u["stiffness"] * (model_p - actual_p) + u["damping"] * (model_v - actual_v)
+    above = ca.if_else(model_p[2] > actual_p[2], u["vlf_z_above"], 1.0)  # asymmetric VLF
+    u_t = ca.vertcat(u_t[0], u_t[1], above * u_t[2])
     vlf = u["vlf"] > 0.5
     acceleration = ca.if_else(vlf, acceleration - u_t, acceleration)
     u_t = ca.if_else(vlf, u_t, ca.SX.zeros(3))

@@ -29,14 +29,24 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, replace
+from enum import StrEnum
 
 import numpy as np
 
 from minihumanoid.controllers.com_zmp import ComDesired, pendulum_zeta
-from minihumanoid.controllers.support import SUPPORT_DOUBLE, SUPPORT_LEFT, SUPPORT_RIGHT
+from minihumanoid.controllers.support import Support
 
 MODES = ("walk", "stand")
-STAND, SHIFT, SINGLE, DOUBLE, CLOSE = "stand", "shift", "single", "double", "close"
+
+
+class GaitPhase(StrEnum):
+    """The generator's phases, in walking order (a str: recorded as its value)."""
+
+    STAND = "stand"  # both soles down, the COM at the stance centre
+    SHIFT = "shift"  # the first weight transfer onto the first support sole
+    SINGLE = "single"  # one sole swings to its next footstep
+    DOUBLE = "double"  # both down, the ZMP crossing to the new support sole
+    CLOSE = "close"  # the last step closed: back to the stance centre
 
 
 @dataclass(frozen=True)
@@ -128,13 +138,13 @@ class Pose2:
 class GaitState:
     """The generator's state between cycles (explicit, immutable)."""
 
-    phase: str
+    phase: GaitPhase
     cycle_in_phase: int
     cycles_in_phase: int
     frame: Pose2  # walking frame of the latest planned footstep
     left: Pose2  # sole poses (planted, or the swing's start)
     right: Pose2
-    support: str  # single support: the stance side; shift/double: the side the load moves
+    support: Support  # single support: the stance side; shift/double: the side the load moves
     # to; close: the side it leaves; stand: 'double'
     swing_target: Pose2 | None
     com_m: np.ndarray  # desired COM position
@@ -151,7 +161,7 @@ class GaitReference:
     left_yaw_rad: float
     right_sole_m: np.ndarray
     right_yaw_rad: float
-    support: str  # 'left' | 'right' | 'double'
+    support: Support
     desired: ComDesired
     torso_yaw_rad: float
     walking: bool
@@ -164,13 +174,13 @@ def initial_state(params: GaitParams, height_m: float, center: Pose2 | None = No
     center = center or Pose2(0.0, 0.0, 0.0)
     half = params.stance_width_m / 2
     return GaitState(
-        phase=STAND,
+        phase=GaitPhase.STAND,
         cycle_in_phase=0,
         cycles_in_phase=1,
         frame=center,
         left=center.compose(0.0, half),
         right=center.compose(0.0, -half),
-        support=SUPPORT_DOUBLE,
+        support=Support.DOUBLE,
         swing_target=None,
         com_m=np.array([center.x, center.y, height_m]),
         xi_m=np.array([center.x, center.y]),
@@ -183,7 +193,9 @@ def _cycles(duration_s: float, dt_s: float) -> int:
     return max(1, round(duration_s / dt_s))
 
 
-def _enter(state: GaitState, phase: str, duration_s: float, dt_s: float, **changes: object) -> GaitState:
+def _enter(
+    state: GaitState, phase: GaitPhase, duration_s: float, dt_s: float, **changes: object
+) -> GaitState:
     """The state at the first cycle of ``phase`` (lasting ``duration_s``)."""
     return replace(state, phase=phase, cycle_in_phase=0, cycles_in_phase=_cycles(duration_s, dt_s), **changes)
 
@@ -192,15 +204,15 @@ def _walking(cmd: GaitCommand) -> bool:
     return cmd.mode == "walk"
 
 
-def _first_support(cmd: GaitCommand) -> str:
+def _first_support(cmd: GaitCommand) -> Support:
     """The sole that carries the first step: the one away from where the walk goes first."""
     if cmd.vy_m_s < 0.0 or (cmd.vy_m_s == 0.0 and cmd.yaw_rate_rad_s < 0.0):
-        return SUPPORT_LEFT  # the right sole moves first
-    return SUPPORT_RIGHT
+        return Support.LEFT  # the right sole moves first
+    return Support.RIGHT
 
 
-def _other(side: str) -> str:
-    return SUPPORT_RIGHT if side == SUPPORT_LEFT else SUPPORT_LEFT
+def _other(side: Support) -> Support:
+    return Support.RIGHT if side == Support.LEFT else Support.LEFT
 
 
 def _clamp(value: float, limit: float) -> float:
@@ -214,20 +226,20 @@ def _advance_frame(frame: Pose2, cmd: GaitCommand, params: GaitParams, swing: st
     t = params.step_s
     max_x, max_y = params.max_step_m
     dx = _clamp(cmd.vx_m_s * t, max_x)
-    leading = SUPPORT_LEFT if cmd.vy_m_s > 0 else SUPPORT_RIGHT
+    leading = Support.LEFT if cmd.vy_m_s > 0 else Support.RIGHT
     dy = _clamp(2.0 * cmd.vy_m_s * t, max_y) if swing == leading else 0.0
     dyaw = _clamp(cmd.yaw_rate_rad_s * t, params.max_step_yaw_rad)
     # translate at the middle of the turn, so a turning walk stays on its arc
     return frame.compose(0.0, 0.0, dyaw / 2).compose(dx, dy, dyaw / 2)
 
 
-def _footstep(frame: Pose2, side: str, params: GaitParams) -> Pose2:
+def _footstep(frame: Pose2, side: Support, params: GaitParams) -> Pose2:
     half = params.stance_width_m / 2
-    return frame.compose(0.0, half if side == SUPPORT_LEFT else -half)
+    return frame.compose(0.0, half if side == Support.LEFT else -half)
 
 
-def _sole(state: GaitState, side: str) -> Pose2:
-    return state.left if side == SUPPORT_LEFT else state.right
+def _sole(state: GaitState, side: Support) -> Pose2:
+    return state.left if side == Support.LEFT else state.right
 
 
 def _centre(a: Pose2, b: Pose2) -> np.ndarray:
@@ -273,28 +285,28 @@ def _zmp_plan(
     state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float
 ) -> tuple[np.ndarray, _Segment | None, tuple[_Segment, ...]]:
     """The ZMP now, the rest of the current phase's segment, and the preview after it."""
-    if state.phase == STAND:
+    if state.phase == GaitPhase.STAND:
         return _centre(state.left, state.right), None, ()
     progress = state.cycle_in_phase / state.cycles_in_phase
     remaining_s = (state.cycles_in_phase - state.cycle_in_phase) * dt_s
     sole = _sole(state, state.support)
-    if state.phase == CLOSE:
+    if state.phase == GaitPhase.CLOSE:
         start, end = _xy(sole), tuple(_centre(state.left, state.right).tolist())
-    elif state.phase == SINGLE:
+    elif state.phase == GaitPhase.SINGLE:
         start = end = _xy(sole)
-    else:  # SHIFT or DOUBLE: the load moves onto sole[support]
+    else:  # shift or double: the load moves onto sole[support]
         start = (
             tuple(_centre(state.left, state.right).tolist())
-            if state.phase == SHIFT
+            if state.phase == GaitPhase.SHIFT
             else _xy(_sole(state, _other(state.support)))
         )
         end = _xy(sole)
     now = (start[0] + (end[0] - start[0]) * progress, start[1] + (end[1] - start[1]) * progress)
     first = _Segment(remaining_s, now, end)
-    if state.phase == CLOSE:
+    if state.phase == GaitPhase.CLOSE:
         return np.array(now), first, ()
     preview = _preview(
-        state.phase == SINGLE, state.support, state.left, state.right, state.frame, state.closing,
+        state.phase == GaitPhase.SINGLE, state.support, state.left, state.right, state.frame, state.closing,
         state.swing_target, cmd, params,
     )  # fmt: skip
     return np.array(now), first, preview
@@ -314,14 +326,14 @@ def _preview(
 ) -> tuple[_Segment, ...]:
     """The ZMP segments after the current phase's: a pure function of what stays constant
     through a phase, so it is planned once per phase (and command), not every cycle."""
-    sole = {SUPPORT_LEFT: left, SUPPORT_RIGHT: right}
+    sole = {Support.LEFT: left, Support.RIGHT: right}
     pending = swing_target if single else None  # single support: lands when the phase ends
     segments: list[_Segment] = []
     for _ in range(params.preview_steps):
         if pending is None:  # a transfer has just ended
             step = _plan_step(frame, _other(support), closing, cmd, params, sole[_other(support)])
             if step is None:
-                centre = _centre(sole[SUPPORT_LEFT], sole[SUPPORT_RIGHT])
+                centre = _centre(sole[Support.LEFT], sole[Support.RIGHT])
                 segments.append(_Segment(params.close_s, _xy(sole[support]), tuple(centre.tolist())))
                 break
             frame, pending, closing = step
@@ -377,16 +389,16 @@ def _knee_bends(state: GaitState, params: GaitParams) -> tuple[float, float]:
     """(left, right) knee-bend request of this cycle, each in [0, 1], continuous in time
     (see ``GaitParams.swing_knee_bend_rad``)."""
     progress = state.cycle_in_phase / state.cycles_in_phase
-    bend = {SUPPORT_LEFT: 0.0, SUPPORT_RIGHT: 0.0}
-    swing = _other(state.support) if state.support != SUPPORT_DOUBLE else None
-    if state.phase == SHIFT and swing is not None:
+    bend = {Support.LEFT: 0.0, Support.RIGHT: 0.0}
+    swing = _other(state.support) if state.support != Support.DOUBLE else None
+    if state.phase == GaitPhase.SHIFT and swing is not None:
         bend[swing] = _smoothstep(progress)  # the first swing leg gets ready
-    elif state.phase == SINGLE and swing is not None:
+    elif state.phase == GaitPhase.SINGLE and swing is not None:
         release_start = 1.0 - params.swing_release
         bend[swing] = 1.0 - _smoothstep((progress - release_start) / params.swing_release)
-    elif state.phase == DOUBLE and swing is not None and not state.closing:
+    elif state.phase == GaitPhase.DOUBLE and swing is not None and not state.closing:
         bend[swing] = _smoothstep(progress)  # the trailing leg gets ready for its swing
-    return bend[SUPPORT_LEFT], bend[SUPPORT_RIGHT]
+    return bend[Support.LEFT], bend[Support.RIGHT]
 
 
 def desired_height(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> float:
@@ -421,13 +433,13 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
     left = np.array([state.left.x, state.left.y, 0.0])
     right = np.array([state.right.x, state.right.y, 0.0])
     left_yaw, right_yaw = state.left.yaw, state.right.yaw
-    support = SUPPORT_DOUBLE
-    if state.phase == SINGLE and state.swing_target is not None:
+    support = Support.DOUBLE
+    if state.phase == GaitPhase.SINGLE and state.swing_target is not None:
         support = state.support
         tau = state.cycle_in_phase / state.cycles_in_phase
         swing_start = _sole(state, _other(support))
         position, yaw = _swing_pose(swing_start, state.swing_target, tau, params)
-        if support == SUPPORT_LEFT:
+        if support == Support.LEFT:
             right, right_yaw = position, yaw
         else:
             left, left_yaw = position, yaw
@@ -445,9 +457,9 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
         support=support,
         desired=desired,
         torso_yaw_rad=0.5 * (left_yaw + right_yaw),
-        walking=state.phase != STAND,
+        walking=state.phase != GaitPhase.STAND,
         knee_bend=_knee_bends(state, params),
-        footstep=state.swing_target if support != SUPPORT_DOUBLE else None,
+        footstep=state.swing_target if support != Support.DOUBLE else None,
     )
 
 
@@ -468,26 +480,26 @@ def gait_advance(
         zeta_rad_s=zeta,
         cycle_in_phase=state.cycle_in_phase + 1,
     )
-    if state.phase == STAND:
+    if state.phase == GaitPhase.STAND:
         if _walking(cmd):
-            return _enter(state, SHIFT, params.shift_s, dt_s, support=_first_support(cmd))
+            return _enter(state, GaitPhase.SHIFT, params.shift_s, dt_s, support=_first_support(cmd))
         return replace(state, cycle_in_phase=0)
     if state.cycle_in_phase < state.cycles_in_phase:
         return state
-    if state.phase in (SHIFT, DOUBLE):
+    if state.phase in (GaitPhase.SHIFT, GaitPhase.DOUBLE):
         return _start_step(state, cmd, params, dt_s)
-    if state.phase == SINGLE:  # the swing sole lands and carries the next step
+    if state.phase == GaitPhase.SINGLE:  # the swing sole lands and carries the next step
         landed = state.swing_target
         assert landed is not None
         swing = _other(state.support)
         state = (
             replace(state, left=landed, swing_target=None)
-            if swing == SUPPORT_LEFT
+            if swing == Support.LEFT
             else replace(state, right=landed, swing_target=None)
         )
-        return _enter(state, DOUBLE, params.double_support_s, dt_s, support=swing)
-    # CLOSE done: standing
-    return _enter(state, STAND, dt_s, dt_s, support=SUPPORT_DOUBLE, closing=False)
+        return _enter(state, GaitPhase.DOUBLE, params.double_support_s, dt_s, support=swing)
+    # close done: standing
+    return _enter(state, GaitPhase.STAND, dt_s, dt_s, support=Support.DOUBLE, closing=False)
 
 
 def _start_step(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitState:
@@ -495,11 +507,10 @@ def _start_step(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: fl
     swing = _other(state.support)
     step = _plan_step(state.frame, swing, state.closing, cmd, params, _sole(state, swing))
     if step is None:  # the closing step has landed: back to the centre, then stand
-        return _enter(state, CLOSE, params.close_s, dt_s)
+        return _enter(state, GaitPhase.CLOSE, params.close_s, dt_s)
     frame, target, closing = step
-    return _enter(
-        state, SINGLE, params.single_support_s, dt_s, frame=frame, swing_target=target, closing=closing
-    )
+    single_s = params.single_support_s
+    return _enter(state, GaitPhase.SINGLE, single_s, dt_s, frame=frame, swing_target=target, closing=closing)
 
 
 def sole_load_weights(state: GaitState) -> tuple[float, float]:
@@ -508,16 +519,16 @@ def sole_load_weights(state: GaitState) -> tuple[float, float]:
     transfers, half each standing. Continuous through every phase change, so a state
     estimate anchored on the loaded soles with these weights never jumps."""
     progress = min(state.cycle_in_phase / max(state.cycles_in_phase, 1), 1.0)
-    if state.phase == STAND or state.support == SUPPORT_DOUBLE:
+    if state.phase == GaitPhase.STAND or state.support == Support.DOUBLE:
         on_support = 0.5
-    elif state.phase == SINGLE:
+    elif state.phase == GaitPhase.SINGLE:
         on_support = 1.0
-    elif state.phase == SHIFT:
+    elif state.phase == GaitPhase.SHIFT:
         on_support = 0.5 + 0.5 * progress
-    elif state.phase == DOUBLE:
+    elif state.phase == GaitPhase.DOUBLE:
         on_support = progress
-    else:  # CLOSE: back to the stance centre
+    else:  # close: back to the stance centre
         on_support = 1.0 - 0.5 * progress
-    if state.support == SUPPORT_RIGHT:
+    if state.support == Support.RIGHT:
         return 1.0 - on_support, on_support
     return on_support, 1.0 - on_support

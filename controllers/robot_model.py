@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-ROBOT_NAME = "minihumanoid"
 LEG_JOINTS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
 ARM_JOINTS = ("shoulder_pitch", "shoulder_roll", "elbow")
 SOLE_FRAMES = ("left_sole", "right_sole")

@@ -1,5 +1,7 @@
 """Safety filter between the IK and the servos (DESIGN §2): nothing non-finite, nothing
-outside the joint limits, nothing faster than the joint velocity limits."""
+outside the joint limits, nothing faster than the joint velocity limits; and the checks
+that end a walk: the model running away, the robot fallen (``FallPolicy``, one rule for
+the daemon, the lockstep and the simulated robot)."""
 
 from __future__ import annotations
 
@@ -54,3 +56,26 @@ def tilt_rad(quat_xyzw: np.ndarray) -> float:
     what a fall check compares with its limit."""
     x, y = float(quat_xyzw[0]), float(quat_xyzw[1])
     return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
+
+
+FALL_TILT_RAD = 0.5  # torso tilt beyond which the robot has fallen (safety.fall_tilt_rad)
+FALL_PELVIS_MIN_M = 0.2  # pelvis below this has fallen (known where the ground truth is: a simulation)
+
+
+@dataclass(frozen=True)
+class FallPolicy:
+    """When the robot has fallen: its torso tilted past ``tilt_rad`` (what the daemon sees
+    through the IMU), or, where the pelvis height is known (a simulation's ground truth),
+    the pelvis below ``pelvis_min_m`` (a robot that sinks upright)."""
+
+    tilt_rad: float = FALL_TILT_RAD
+    pelvis_min_m: float = FALL_PELVIS_MIN_M
+
+    def fallen(self, orientation_xyzw: np.ndarray, pelvis_z_m: float | None = None) -> str | None:
+        """The fault message when fallen, else None."""
+        tilt = tilt_rad(orientation_xyzw)
+        if pelvis_z_m is None:
+            return f"fall: torso tilt {tilt:.2f} rad" if tilt > self.tilt_rad else None
+        if tilt > self.tilt_rad or pelvis_z_m < self.pelvis_min_m:
+            return f"fall: torso tilt {tilt:.2f} rad, pelvis {pelvis_z_m:.3f} m high"
+        return None

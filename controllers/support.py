@@ -9,10 +9,17 @@ from __future__ import annotations
 
 import functools
 import math
+from enum import StrEnum
 
 import numpy as np
 
-SUPPORT_LEFT, SUPPORT_RIGHT, SUPPORT_DOUBLE = "left", "right", "double"
+
+class Support(StrEnum):
+    """What carries the robot: one sole (its side) or both (a str: recorded as its value)."""
+
+    LEFT = "left"
+    RIGHT = "right"
+    DOUBLE = "double"
 
 
 def sole_corners(center_xy: np.ndarray, yaw_rad: float, size_xy: tuple[float, float]) -> np.ndarray:
@@ -57,11 +64,11 @@ def support_polygon(
     """Counter-clockwise vertices of S for the given support phase (read-only: computed
     once for where the soles are, not every cycle; the same array while they stay)."""
     size = (float(sole_size_xy[0]), float(sole_size_xy[1]))
-    if support == SUPPORT_LEFT:
+    if support == Support.LEFT:
         return _single_support(float(left_xy[0]), float(left_xy[1]), float(left_yaw_rad), size)
-    if support == SUPPORT_RIGHT:
+    if support == Support.RIGHT:
         return _single_support(float(right_xy[0]), float(right_xy[1]), float(right_yaw_rad), size)
-    if support == SUPPORT_DOUBLE:
+    if support == Support.DOUBLE:
         left_x, left_y = (float(v) for v in left_xy[:2])
         right_x, right_y = (float(v) for v in right_xy[:2])
         return _double_support_hull(

@@ -91,6 +91,7 @@ class RobotDriver:
             self._rows.append(slice(start, start + len(on_bus[name])))
             self._bus_of_servo += [(bus, i) for i in range(len(on_bus[name]))]
             start += len(on_bus[name])
+        self.servos.set_buses(self._rows)
         # joint order <-> block order
         self._order = np.concatenate([table.joint_indices(name) for name in table.bus_names]).astype(np.intp)
         self._row_of_joint = np.argsort(self._order)
@@ -223,7 +224,7 @@ class RobotDriver:
             bus, index = self._bus_of_servo[row]
             bus.reject([(index, reason)])
         now_s = self.clock()
-        for row, code, reason in self.servos.account(now_s, self.policy, self._rows):
+        for row, code, reason in self.servos.account(now_s, self.policy):
             bus, index = self._bus_of_servo[row]
             bus.latch([(index, code, reason)])
         for bus in self.buses:  # each bus lists its servos' faults before its own (as alone)

@@ -9,14 +9,17 @@ counted per servo and per bus. Faults latch and are never cleared here, and they
 happened:
 
 * a servo is silent when it has left ``silent_fault_commands`` commands actually sent
-  unanswered, the first of them at least ``silent_fault_s`` ago (a late reply is an
-  answer; a loop that stalls sends nothing, so its stall is no servo's silence);
+  unanswered, the first of them at least ``silent_fault_s`` ago, and as many of them in
+  cycles in which its bus answered (a late reply is an answer; a loop that stalls sends
+  nothing, and a bus quiet as a whole is the stall below, so neither is a servo's silence —
+  nor is the cycle after a stall in which the rest of the bus answers first);
 * every servo of a bus silent at once is a stall of the bus or of the robot side (a
   simulator descheduled, a cable): counted with its length, a fault only when it lasts
   ``stall_fault_s`` (the servos' own watchdog drops their gains about then);
 * a servo reporting a vendor error code (or reporting itself disabled while enabled);
-* the IMU without a complete sample for ``imu_silent_fault_cycles`` cycles and at least
-  ``imu_silent_fault_s`` (outside a stall of its bus);
+* the IMU without a complete sample for ``imu_silent_fault_cycles`` cycles in which a
+  servo of its bus answered, and at least ``imu_silent_fault_s`` (the IMU silent while its
+  bus talks; a bus gone quiet as a whole is the stall above, whichever threshold is lower);
 * malformed frames above ``flood_frames_per_cycle`` for ``flood_fault_cycles`` cycles.
 
 Time comes from the clock the bus is given (the monotonic clock; a lockstep simulation
@@ -117,6 +120,7 @@ _SHARED = (
     "ever_replied",
     "unanswered",
     "unanswered_since_s",
+    "alone",
     "silent",
     "missing",
     "late",
@@ -154,6 +158,9 @@ class ServoArrays:
                 setattr(self, name, getattr(parent, name)[rows])
         else:
             self._allocate(n)
+        # which bus each servo is on (0 .. buses - 1; set_buses): the block accounts per bus
+        self.bus_of = np.zeros(n, dtype=np.int64)
+        self._heard = np.zeros(max(n, 1), dtype=bool)  # per bus: a servo answered this cycle
         lib = servo_pass.library() if compiled else None
         # the compiled pass over these arrays (None: the numpy path, its reference)
         self.compiled = None if lib is None else servo_pass.ServoPass(lib, self, _KNOWN_STATE, _ERROR_STATE)
@@ -178,6 +185,9 @@ class ServoArrays:
         # commands sent since the servo last answered (on time or late), the first one's time
         self.unanswered = np.zeros(n, dtype=np.int64)
         self.unanswered_since_s = np.zeros(n)
+        # of those, the ones left unanswered in a cycle in which its bus answered (the servo's
+        # own silence; a stall, the bus quiet as a whole, adds none)
+        self.alone = np.zeros(n, dtype=np.int64)
         self.silent = np.zeros(n, dtype=bool)  # by the policy's rule, at the last accounting
         self.missing = np.zeros(n, dtype=np.int64)
         self.late = np.zeros(n, dtype=np.int64)
@@ -201,6 +211,11 @@ class ServoArrays:
         if self.compiled is not None:
             return bool(self.compiled.all_silent())
         return len(self.actuators) > 0 and bool(self.silent.all())
+
+    def set_buses(self, buses: Sequence[slice]) -> None:
+        """The rows of each bus in this block (the default: one bus), for the accounting."""
+        for k, rows in enumerate(buses):
+            self.bus_of[rows] = k
 
     def block(self, start: int, actuators: Sequence[Actuator]) -> ServoArrays:
         """The servos ``start .. start + len(actuators)``, sharing this block's arrays."""
@@ -240,41 +255,43 @@ class ServoArrays:
         self.ever_replied |= fresh
         return rejected
 
-    def account(
-        self, now_s: float, policy: BusPolicy, buses: Sequence[slice] = ()
-    ) -> list[tuple[int, FaultCode, str]]:
+    def account(self, now_s: float, policy: BusPolicy) -> list[tuple[int, FaultCode, str]]:
         """End of a cycle: unanswered commands counted missing, silence judged, and the new
-        servo faults returned, (servo index, code, reason) — each servo latches once. ``buses``:
-        the rows of each bus in this block (default: one bus); a bus whose every servo is
-        silent is stalled, which is no servo's fault (``ServoBus.account`` judges it)."""
+        servo faults returned, (servo index, code, reason) — each servo latches once.
+        ``silent`` is silence by count and time, which a stall (a bus whose every servo is
+        silent, ``ServoBus.account`` judges it) is made of; a servo's fault is its own
+        silence, the commands it left unanswered while its bus answered (``alone``)."""
         if self.compiled is not None:
             if not self.compiled.account(now_s, policy):
                 return []
-            return self._new_faults(self.compiled.new_fault, now_s, buses)
+            return self._new_faults(self.compiled.new_fault, now_s, policy)
         missed = self.awaiting
         self.missing += missed
         self.awaiting[:] = False
         fresh = self.fresh
-        self.unanswered *= ~(fresh & ~self.late_taken)  # an answer to this cycle's command
+        kept = ~(fresh & ~self.late_taken)  # False: an answer to this cycle's command
+        self.unanswered *= kept
+        self.alone *= kept
+        heard = self._heard
+        heard[:] = False
+        heard[self.bus_of[fresh]] = True  # the bus answered (on time or late)
+        self.alone += (self.unanswered > 0) & heard[self.bus_of]
         silent = self.silent
         np.greater_equal(self.unanswered, policy.silent_fault_commands, out=silent)
         silent &= now_s - self.unanswered_since_s >= policy.silent_fault_s
         error = fresh & _ERROR_STATE[self.state & 0xF]
         disabled = fresh & (self.state == STATE_DISABLED) & self.expect_enabled
-        new = (silent | error | disabled) & ~self.faulted
+        new = ((silent & (self.alone >= policy.silent_fault_commands)) | error | disabled) & ~self.faulted
         if not new.any():
             return []
-        return self._new_faults(new, now_s, buses)
+        return self._new_faults(new, now_s, policy)
 
     def _new_faults(
-        self, new: np.ndarray, now_s: float, buses: Sequence[slice]
+        self, new: np.ndarray, now_s: float, policy: BusPolicy
     ) -> list[tuple[int, FaultCode, str]]:
         """The faults of the servos in ``new`` (rare: Python), each latched."""
-        silent = self.silent
+        silent = self.silent & (self.alone >= policy.silent_fault_commands)
         error = self.fresh & _ERROR_STATE[self.state & 0xF]
-        for rows in buses or (slice(None),):
-            if silent[rows].all():
-                new[rows] &= ~silent[rows]  # stalled: not a silence of each servo
         faults = []
         for i in np.flatnonzero(new):  # rare: a Python loop
             if silent[i]:
@@ -471,7 +488,9 @@ class ServoBus:
         if self._imu is not None:
             if self._got_imu:
                 self.imu_silent_cycles, self._last_imu_s = 0, now_s
-            else:
+            elif not self.actuators or self.servos.fresh.any():
+                # counted only while its bus answers: quiet with the rest of the bus (a
+                # simulator or cable stopped, not yet a stall), it is the bus that is silent
                 self.imu_silent_cycles += 1
             self._got_imu = False
             silent_s = now_s - self._last_imu_s
@@ -554,6 +573,7 @@ class ServoBus:
                 self.late[index] += 1  # the answer to a command whose deadline had passed
                 self.counters.late += 1
                 self.unanswered[index] = 0  # late, but an answer: the servo is not silent
+                self.alone[index] = 0
                 # and the servo's newest state: decoded with the next cycle's replies
                 self._raw_bytes[FRAME_BYTES * index : FRAME_BYTES * (index + 1)] = message.data
                 self.late_pending[index] = True

@@ -16,6 +16,7 @@
  * path is the fallback without a compiler and the reference the tests hold this against.
  */
 #include <math.h>
+#include "mh_layout.h"
 #include <stdint.h>
 
 /* a contiguous block of n servos: pointers into one ServoArrays' arrays */
@@ -33,6 +34,9 @@ typedef struct {
     double *unanswered_since_s;
     int8_t *rejected;   /* out: 0, or why a reply was not believed (1 id, 2 state, 3 range) */
     uint8_t *new_fault; /* out: servos that fault this cycle */
+    int64_t *alone;     /* unanswered commands left in cycles in which the servo's bus answered */
+    const int64_t *bus_of; /* the bus of each servo, 0 .. n - 1 */
+    uint8_t *heard;     /* scratch, per bus: a servo of it answered this cycle */
 } mh_servo_block;
 
 static uint64_t word_of(const uint8_t *frame) {
@@ -92,21 +96,27 @@ int64_t mh_servo_decode(const mh_servo_block *b) {
 }
 
 /* Unanswered commands counted missing; a fresh answer to this cycle's command clears the
- * servo's unanswered count; silence by the policy (N commands unanswered over at least T);
- * a fresh reply with an error code, or disabled while enabled is expected. Returns how many
- * servos fault now (`new_fault`; each latches once: `faulted` is the caller's to set). */
+ * servo's unanswered counts; silence by the policy (N commands unanswered over at least T:
+ * `silent`, what a stall is made of), the servo's own when N of them were left in cycles in
+ * which its bus answered (`alone`); a fresh reply with an error code, or disabled while
+ * enabled is expected. Returns how many servos fault now (`new_fault`; each latches once:
+ * `faulted` is the caller's to set). */
 int64_t mh_servo_account(const mh_servo_block *b, double now_s, int64_t silent_commands, double silent_s) {
     int64_t count = 0;
+    for (int64_t i = 0; i < b->n; ++i) b->heard[i] = 0;
+    for (int64_t i = 0; i < b->n; ++i)
+        if (b->fresh[i]) b->heard[b->bus_of[i]] = 1;
     for (int64_t i = 0; i < b->n; ++i) {
         b->missing[i] += b->awaiting[i];
         b->awaiting[i] = 0;
         const int fresh = b->fresh[i];
-        if (fresh && !b->late_taken[i]) b->unanswered[i] = 0;
+        if (fresh && !b->late_taken[i]) b->unanswered[i] = b->alone[i] = 0;
+        if (b->unanswered[i] > 0 && b->heard[b->bus_of[i]]) ++b->alone[i];
         const int silent = b->unanswered[i] >= silent_commands && now_s - b->unanswered_since_s[i] >= silent_s;
         b->silent[i] = (uint8_t)silent;
         const int error = fresh && b->error_state[b->state[i] & 0xF];
         const int disabled = fresh && b->state[i] == 0 && b->expect_enabled[i];
-        const int fault = (silent || error || disabled) && !b->faulted[i];
+        const int fault = ((silent && b->alone[i] >= silent_commands) || error || disabled) && !b->faulted[i];
         b->new_fault[i] = (uint8_t)fault;
         count += fault;
     }
@@ -269,3 +279,46 @@ void mh_decode_commands(const mh_command_fields *c) {
         }
     }
 }
+
+/* ---- the layouts the ctypes mirrors in servo_pass.py are checked against at load ---- */
+
+#define MH_SERVO_BLOCK_FIELDS(X) \
+    X(mh_servo_block, n) X(mh_servo_block, id_nibble) X(mh_servo_block, p_low) \
+    X(mh_servo_block, p_high) X(mh_servo_block, known_state) X(mh_servo_block, error_state) \
+    X(mh_servo_block, reply_lo) X(mh_servo_block, reply_span) X(mh_servo_block, reply_steps) \
+    X(mh_servo_block, raw) X(mh_servo_block, awaiting) X(mh_servo_block, fresh) \
+    X(mh_servo_block, late_taken) X(mh_servo_block, expect_enabled) X(mh_servo_block, faulted) \
+    X(mh_servo_block, silent) X(mh_servo_block, ever_replied) X(mh_servo_block, position_rad) \
+    X(mh_servo_block, velocity_rad_s) X(mh_servo_block, torque_nm) \
+    X(mh_servo_block, temperature_c) X(mh_servo_block, state) X(mh_servo_block, unanswered) \
+    X(mh_servo_block, missing) X(mh_servo_block, unanswered_since_s) X(mh_servo_block, rejected) \
+    X(mh_servo_block, new_fault) X(mh_servo_block, alone) X(mh_servo_block, bus_of) \
+    X(mh_servo_block, heard)
+MH_LAYOUT(mh_servo_block, MH_SERVO_BLOCK_FIELDS)
+
+#define MH_COMMANDS_FIELDS(X) \
+    X(mh_commands, n) X(mh_commands, joint_rows) X(mh_commands, lower_rad) \
+    X(mh_commands, upper_rad) X(mh_commands, order) X(mh_commands, row_frame) \
+    X(mh_commands, row_offset) X(mh_commands, lo64) X(mh_commands, hi64) X(mh_commands, lo32) \
+    X(mh_commands, span32) X(mh_commands, steps32) X(mh_commands, torque_moves) \
+    X(mh_commands, rows) X(mh_commands, frames) X(mh_commands, adjusted) \
+    X(mh_commands, not_finite) X(mh_commands, n_adjusted) X(mh_commands, n_clamped) \
+    X(mh_commands, first_clamped)
+MH_LAYOUT(mh_commands, MH_COMMANDS_FIELDS)
+
+#define MH_JOINTS_FIELDS(X) \
+    X(mh_joints, n) X(mh_joints, row_of_joint) X(mh_joints, offset_rad) X(mh_joints, direction) \
+    X(mh_joints, position) X(mh_joints, velocity) X(mh_joints, torque) X(mh_joints, q) \
+    X(mh_joints, dq) X(mh_joints, tau)
+MH_LAYOUT(mh_joints, MH_JOINTS_FIELDS)
+
+#define MH_REPLIES_FIELDS(X) \
+    X(mh_replies, n) X(mh_replies, nibble) X(mh_replies, state) X(mh_replies, values) \
+    X(mh_replies, lo64) X(mh_replies, hi64) X(mh_replies, lo32) X(mh_replies, span32) \
+    X(mh_replies, steps32) X(mh_replies, frames)
+MH_LAYOUT(mh_replies, MH_REPLIES_FIELDS)
+
+#define MH_COMMAND_FIELDS_FIELDS(X) \
+    X(mh_command_fields, n) X(mh_command_fields, raw) X(mh_command_fields, lo32) \
+    X(mh_command_fields, span32) X(mh_command_fields, steps32) X(mh_command_fields, values)
+MH_LAYOUT(mh_command_fields, MH_COMMAND_FIELDS_FIELDS)

@@ -48,6 +48,7 @@ class _ServoBlock(ctypes.Structure):
         *((name, _P) for name in ("state", "unanswered", "missing", "unanswered_since_s")),
         ("rejected", _P),
         ("new_fault", _P),
+        *((name, _P) for name in ("alone", "bus_of", "heard")),
     ]
 
 
@@ -87,6 +88,15 @@ class _CommandFields(ctypes.Structure):
     ]
 
 
+_STRUCTS = (
+    ("mh_servo_block", _ServoBlock),
+    ("mh_commands", _Commands),
+    ("mh_joints", _Joints),
+    ("mh_replies", _Replies),
+    ("mh_command_fields", _CommandFields),
+)
+
+
 def c_source() -> str:
     return (resources.files("minihumanoid.drivers") / "servo_pass.c").read_text()
 
@@ -95,10 +105,14 @@ def c_source() -> str:
 def library() -> ctypes.CDLL | None:
     """The compiled pass (built once per machine, cached), or None without a compiler."""
     try:
-        lib = native.build([("servo_pass.c", c_source())], "can", "CAN drivers' per-cycle pass")
+        lib = native.build(
+            [("servo_pass.c", c_source()), native.layout_header()], "can", "CAN drivers' per-cycle pass"
+        )
     except native.NoCompiler as exc:
         warnings.warn(f"{exc}; the CAN pass runs in numpy (slower)", CanPassFallbackWarning, stacklevel=2)
         return None
+    for c_name, mirror in _STRUCTS:  # a field moved on one side only fails here, loudly
+        native.check_layout(lib, c_name, mirror)
     lib.mh_servo_decode.argtypes = [_P]
     lib.mh_servo_decode.restype = ctypes.c_int64
     lib.mh_servo_account.argtypes = [_P, ctypes.c_double, ctypes.c_int64, ctypes.c_double]
@@ -159,8 +173,9 @@ class ServoPass:
             setattr(s, name, _pointer(getattr(servos, name), np.bool_, (n,)))
         for name in ("position_rad", "velocity_rad_s", "torque_nm", "temperature_c", "unanswered_since_s"):
             setattr(s, name, _pointer(getattr(servos, name), np.float64, (n,)))
-        for name in ("state", "unanswered", "missing"):
+        for name in ("state", "unanswered", "missing", "alone", "bus_of"):
             setattr(s, name, _pointer(getattr(servos, name), np.int64, (n,)))
+        s.heard = _pointer(servos._heard, np.bool_, (max(n, 1),))
         s.rejected = _pointer(self.rejected, np.int8, (n,))
         s.new_fault = _pointer(self.new_fault, np.bool_, (n,))
         address = ctypes.addressof(s)

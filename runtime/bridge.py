@@ -43,14 +43,22 @@ from minihumanoid.runtime.commands import (
 )
 from minihumanoid.runtime.telemetry.scene import Scene, SceneError
 from minihumanoid.runtime.telemetry.types import (
+    DEFAULT_ROBOT_NAME,
     DEFAULT_SCENE_RATE_HZ,
+    KEY_PREFIX,
     TOPICS,
     TelemetryDecoder,
     TelemetryRejected,
     channel_topic,
     schema_of,
 )
-from minihumanoid.runtime.zenoh_link import ATTACHMENT, command_key, open_session, telemetry_key
+from minihumanoid.runtime.zenoh_link import (
+    ATTACHMENT,
+    close_session,
+    command_key,
+    open_session,
+    telemetry_key,
+)
 
 log = logging.getLogger(__name__)
 
@@ -92,8 +100,8 @@ def velocity_payload(data: bytes) -> bytes:
 
 @dataclass
 class BridgeOptions:
-    robot: str = "minihumanoid"
-    key_prefix: str = "minihumanoid"
+    robot: str = DEFAULT_ROBOT_NAME
+    key_prefix: str = KEY_PREFIX
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     zenoh_config: str = ""
     host: str = "127.0.0.1"
@@ -294,6 +302,6 @@ class Bridge:
             if self._moving:  # the bridge going away is a released joystick too
                 self._send(session, {"vx": 0.0, "vy": 0.0, "yaw_rate": 0.0}, time.monotonic())
             subscriber.undeclare()
-            session.close()
+            close_session(session)
             self.server.stop()
         return self.counters

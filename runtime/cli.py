@@ -91,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
         cmd_run,
         cmd_servo,
         cmd_sim,
+        cmd_study,
     )
 
     parser = OneLineErrorParser(
@@ -104,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     cmd_demo.add_parser(sub)
     cmd_sim.add_parser(sub)
+    cmd_study.add_parser(sub)
     cmd_plot.add_parser(sub)
     cmd_report.add_parser(sub)
     cmd_model.add_parser(sub)

@@ -57,6 +57,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="each run twice: quiet, then with another process flooding the command keys",
     )
     loop.add_argument(
+        "--spin-us",
+        type=float,
+        action="append",
+        metavar="US",
+        help="each run (and empty cycle) once per value: the last US of each period polled, not slept, "
+        "the loop pinned to one CPU (realtime.spin_us; default 0; e.g. --spin-us 0 --spin-us 300 pairs them)",
+    )
+    loop.add_argument(
         "--baseline",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -106,21 +114,30 @@ def run_loop(args: argparse.Namespace) -> int:
     logging.getLogger("minihumanoid").setLevel(logging.ERROR)  # the table says it all
     rates = args.rate or [250.0, 1000.0]
     fifos = {"off": [False], "on": [True], "both": [False, True]}[args.fifo]
+    spins = args.spin_us or [0.0]
+    for spin in spins:
+        if not 0.0 <= spin < min(1e6 / rate for rate in rates):
+            sys.stderr.write(f"minihumanoid bench loop: error: --spin-us {spin:g}: not within a period\n")
+            return 2
     results, baselines = [], []
     with tempfile.TemporaryDirectory() as workdir:
         for rate in rates:
             for fifo in fifos:
-                what = f"{rate:g} Hz, SCHED_FIFO {'on' if fifo else 'off'}, {args.seconds:g} s"
-                if args.baseline:
+                for spin in spins:
+                    scheduling = f"SCHED_FIFO {'on' if fifo else 'off'}, spin {spin:g} us"
+                    what = f"{rate:g} Hz, {scheduling}, {args.seconds:g} s"
+                    if args.baseline:
+                        if sys.stderr.isatty():
+                            sys.stderr.write(f"bench loop: empty cycle, {what}\n")
+                        baselines.append(run_machine_baseline(rate, args.seconds, fifo, spin))
                     if sys.stderr.isatty():
-                        sys.stderr.write(f"bench loop: empty cycle, {what}\n")
-                    baselines.append(run_machine_baseline(rate, args.seconds, fifo))
-                if sys.stderr.isatty():
-                    sys.stderr.write(f"bench loop: {what}\n")
-                for flood in (False, True) if args.flood else (False,):
-                    if flood and sys.stderr.isatty():
-                        sys.stderr.write(f"bench loop: {what}, a local process flooding the command keys\n")
-                    results.append(run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot, flood))
+                        sys.stderr.write(f"bench loop: {what}\n")
+                    for flood in (False, True) if args.flood else (False,):
+                        if flood and sys.stderr.isatty():
+                            sys.stderr.write(f"bench loop: {what}, another process flooding the commands\n")
+                        results.append(
+                            run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot, flood, spin)
+                        )
     if args.json:
         report = {"runs": [r.as_dict() for r in results], "machine": [b.as_dict() for b in baselines]}
         print(json.dumps(report, indent=2))

@@ -11,6 +11,7 @@ import time
 
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.commands import DAEMON_MODES
+from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,8 +22,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--zenoh-config", metavar="FILE", help="a Zenoh configuration file under the session: TLS, mTLS"
     )
-    p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name")
-    p.add_argument("--prefix", type=robot_name, default="minihumanoid", help="key prefix")
+    p.add_argument("--robot", type=robot_name, default=DEFAULT_ROBOT_NAME, help="robot name")
+    p.add_argument("--prefix", type=robot_name, default=KEY_PREFIX, help="key prefix")
     p.add_argument(
         "--timeout",
         type=positive_float,
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     from minihumanoid.runtime.telemetry.types import CommandReply
     from minihumanoid.runtime.zenoh_link import (
+        close_session,
         command_key,
         liveliness_key,
         open_session,
@@ -116,4 +118,4 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{prog}: error: {key}: no answer from the daemon within {args.timeout:g} s\n")
         return 1
     finally:
-        session.close()
+        close_session(session)

@@ -88,7 +88,7 @@ def run_check(args: argparse.Namespace) -> int:
     config, scenario = prepare_or_exit(args.config, "minihumanoid check-config")
     buses = ", ".join(f"{name} ({s['interface']} {s['channel']})" for name, s in config.buses.items())
     plays = f", scenario {scenario.name} ({scenario.duration_s:g} s)" if scenario is not None else ""
-    print(f"{args.config}: ok — robot {config.robot_name}, {config.rate_hz:g} Hz, buses {buses}{plays}")
+    print(f"{args.config}: ok — robot {config.robot_name!r}, {config.rate_hz:g} Hz, buses {buses}{plays}")
     return 0
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from minihumanoid.controllers.com_zmp import COUPLING_MODES
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
-from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ
+from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, DEFAULT_SCENE_RATE_HZ
 from minihumanoid.sim.faults import InjectedFault, parse_fault
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
@@ -29,9 +29,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--coupling", choices=COUPLING_MODES, default=None, help="model-robot coupling")
     p.add_argument("--K", nargs=3, type=finite_float, metavar=("KX", "KY", "KZ"), help="VLF stiffness (s^-2)")
     p.add_argument("--C", nargs=3, type=finite_float, metavar=("CX", "CY", "CZ"), help="VLF damping (s^-1)")
+    p.add_argument(
+        "--friction", type=positive_float, metavar="MU", help="whole body: the soles' friction coefficient"
+    )
     p.add_argument("--rate", type=positive_float, metavar="HZ", help="control rate (default: the scenario's)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="simulated seconds")
-    p.add_argument("--robot", type=robot_name, default="minihumanoid", help="robot name in the topic names")
+    p.add_argument("--robot", type=robot_name, default=DEFAULT_ROBOT_NAME, help="robot name in topics")
     p.add_argument("--out", metavar="RUN.mcap", help="recording to write")
     add_inject_argument(p, "pybullet only: inject a fault S seconds into the walk")
     p.add_argument(
@@ -135,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
             C=args.C,
             rate_hz=args.rate,
             duration_s=args.duration,
+            friction=args.friction,
         )
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")

@@ -11,7 +11,7 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [robot]      name, urdf, actuators          the description (default: packaged)
     [buses.X]    python-can settings of bus X   interface, channel, bitrate, fd, ...
     [loop]       rate_hz, reply_deadline_us, overrun_fault_cycles, warn_interval_s
-    [realtime]   sched_fifo, priority, lock_memory, cpu_affinity
+    [realtime]   sched_fifo, priority, lock_memory, cpu_affinity, spin_us
     [controller] coupling, K, C, pole_factors, vertical_bandwidth_rad_s, com_velocity_cutoff_hz,
                  latency_compensation_s, ankle_damping_nm_s_rad, ankle_recovery_s
     [gait]       single_support_s, double_support_s
@@ -223,6 +223,12 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
             f"telemetry.listen: {', '.join(insecure)} accepts commands from the network without TLS "
             "(anyone who reaches it can walk the robot); listen on tcp/127.0.0.1, use tls/ endpoints, "
             "or set telemetry.allow_insecure_network = true"
+        )
+    period_us, spin_us = 1e6 / values["loop"]["rate_hz"], values["realtime"]["spin_us"]
+    if spin_us >= period_us:
+        raise ConfigError(
+            f"realtime.spin_us: {spin_us:g} us is not within the loop's period ({period_us:g} us at "
+            f"{values['loop']['rate_hz']:g} Hz)"
         )
     ports: dict[int, str] = {}
     for name, settings in buses.items():

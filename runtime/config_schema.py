@@ -15,9 +15,10 @@ import msgspec
 from msgspec import Meta
 
 from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.controllers.safety import FALL_TILT_RAD
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
 from minihumanoid.runtime import whole_body_settings as whole_body
-from minihumanoid.runtime.telemetry.types import RECORDER_SCENE_RATE_HZ
+from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX, RECORDER_SCENE_RATE_HZ
 
 _ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"
 
@@ -71,7 +72,7 @@ class Section(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class Robot(Section):
     """[robot] the description: its name (Zenoh keys, MCAP topics), URDF and actuator table."""
 
-    name: Name = "minihumanoid"
+    name: Name = DEFAULT_ROBOT_NAME
     urdf: Path = ""  # "": the packaged URDF
     actuators: Path = ""  # "": the packaged actuator table
 
@@ -95,6 +96,9 @@ class Realtime(Section):
     priority: Integer(1, 99) = 80
     lock_memory: bool = True
     cpu_affinity: list[Integer(0, 4095)] = []
+    spin_us: Number(
+        0.0, 1e6, "the last this long of each period polled, not slept (the loop pinned to a CPU of its own)"
+    ) = 0.0
 
 
 class Controller(Section):
@@ -103,6 +107,9 @@ class Controller(Section):
     coupling: Literal["vlf", "reset", "none"] = "vlf"
     K: Numbers(0.0, 1e5, 3, "VLF stiffness, s^-2, eq. (14)") = listed(300.0, 300.0, 300.0)
     C: Numbers(0.0, 1e4, 3, "VLF damping, s^-1") = listed(40.0, 40.0, 40.0)
+    vlf_z_above_scale: Number(
+        0.0, 1.0, "the vertical virtual force's factor while the model is above the robot; 1: symmetric"
+    ) = 1.0
     pole_factors: Numbers(0.1, 10.0, 2, "horizontal poles at -q zeta, eqs. (7)(8)") = listed(
         *whole_body.POLE_FACTORS
     )
@@ -145,11 +152,11 @@ class Lifecycle(Section):
 class Safety(Section):
     """[safety] the faults: fall, silent servos, stalls, a silent IMU."""
 
-    fall_tilt_rad: Number(0.05, 1.5) = 0.5
+    fall_tilt_rad: Number(0.05, 1.5, "torso tilt that is a fall (the IMU's)") = FALL_TILT_RAD
     silent_fault_commands: Integer(1, 10_000, "a servo is silent after this many commands unanswered") = 5
     silent_fault_ms: Number(0.0, 10_000.0, "... over at least this long") = 20.0
     stall_fault_ms: Number(1.0, 10_000.0, "every servo of a bus silent this long: a stall fault") = 100.0
-    imu_silent_fault_cycles: Integer(1, 10_000) = 5
+    imu_silent_fault_cycles: Integer(1, 10_000, "no IMU sample for this many cycles its bus answered in") = 5
     imu_silent_fault_ms: Number(0.0, 10_000.0) = 20.0
 
 
@@ -179,7 +186,7 @@ class Telemetry(Section):
 
     listen: list[Endpoint] = listed("tcp/127.0.0.1:7447")
     connect: list[Endpoint] = []
-    key_prefix: Name = "minihumanoid"
+    key_prefix: Name = KEY_PREFIX
     queue_size: Integer(16, 1_000_000) = 4096
     # listening beyond loopback without TLS lets anyone on the network command the robot
     allow_insecure_network: bool = False

@@ -61,6 +61,9 @@ class ControllerConfig:
     coupling: str = "vlf"
     vlf_stiffness: tuple[float, float, float] = (300.0, 300.0, 300.0)
     vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)
+    # the vertical virtual force's factor while the model is above the robot (asymmetric
+    # VLF, controllers/com_zmp.py; 1: symmetric, as the paper)
+    vlf_z_above_scale: float = 1.0
     pole_factors: tuple[float, float] = (1.5, 1.5)
     vertical_bandwidth_rad_s: float = 10.0
     # what the IK may ask of a joint: servos accelerate no faster (DESIGN §8, servo model)
@@ -117,6 +120,7 @@ def com_zmp_params(config: ControllerConfig, mass_kg: float) -> ComZmpParams:
         vlf_stiffness=config.vlf_stiffness,
         vlf_damping=config.vlf_damping,
         coupling=config.coupling,
+        vlf_z_above_scale=config.vlf_z_above_scale,
     )
 
 
@@ -158,6 +162,7 @@ def set_constant_inputs(math_: CycleMath, params: ComZmpParams, config: Controll
     u["w_z"][0] = params.vertical_bandwidth_rad_s
     u["stiffness"][:] = params.vlf_stiffness
     u["damping"][:] = params.vlf_damping
+    u["vlf_z_above"][0] = params.vlf_z_above_scale
     u["latency"][0] = config.latency_compensation_s
     u["vlf"][0] = params.coupling == "vlf"
     u["reset"][0] = params.coupling == "reset"

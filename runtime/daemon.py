@@ -36,7 +36,7 @@ from minihumanoid import __version__
 from minihumanoid.controllers.ankle_damping import AnkleDampingParams
 from minihumanoid.controllers.gait import GaitCommand, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
-from minihumanoid.controllers.safety import tilt_rad
+from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
@@ -57,14 +57,16 @@ from minihumanoid.runtime.commands import (
 )
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.lifecycle import Lifecycle, LifecycleState
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
-from minihumanoid.runtime.realtime import apply_realtime
+from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms
 from minihumanoid.runtime.sd_notify import Notifier
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Servos, Timing
 from minihumanoid.runtime.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
+    close_session,
     command_key,
     liveliness_key,
     open_session,
@@ -76,6 +78,9 @@ log = logging.getLogger("minihumanoid.daemon")
 # command drain and the scenario), run_cycle's phases, "publish" (fault checks, telemetry)
 DAEMON_PHASES = ("commands", *PHASES, "publish")
 GIL_SWITCH_INTERVAL_S = 2e-4
+# a gap this long between two cycles is reported as a stall of the loop, with how much of it
+# its thread ran (five periods at 250 Hz; the servos' watchdog is 100 ms)
+LOOP_STALL_NS = 20_000_000
 SERVOS_RATE_HZ = 10.0  # the servos topic: states and temperatures change slowly
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
 COMMAND_CHANNEL_CAPACITY = 64  # commands waiting for the loop, at most (more wait in Zenoh)
@@ -121,6 +126,7 @@ def controller_config_from(config: DaemonConfig) -> ControllerConfig:
         coupling=c["coupling"],
         vlf_stiffness=tuple(c["K"]),
         vlf_damping=tuple(c["C"]),
+        vlf_z_above_scale=c["vlf_z_above_scale"],
         pole_factors=tuple(c["pole_factors"]),
         vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"]
         or coupled_vertical_bandwidth_rad_s(
@@ -167,7 +173,8 @@ class Daemon:
         self._drain_budget_ns = int(config["commands"]["drain_budget_us"] * 1e3)
         self._last_rejection = ""
         self.stop_reason: str | None = None  # set by a signal or a stop command
-        self.enabled = False
+        self.lifecycle = Lifecycle()
+        self.fall_policy = FallPolicy(tilt_rad=config["safety"]["fall_tilt_rad"])  # the IMU's tilt
         self.cycle = 0
         self.t0_ns = time.monotonic_ns()
         self.command = GaitCommand(height_m=config["lifecycle"]["d_z_m"], mode="stand")
@@ -190,6 +197,15 @@ class Daemon:
         self.realtime_status = None
 
     # ---- plumbing -----------------------------------------------------------------------
+    @property
+    def enabled(self) -> bool:
+        """The servos have gains (ACTIVE, or a fault while ACTIVE: the safe stop is due)."""
+        return self.lifecycle.enabled
+
+    def _enter(self, state: LifecycleState) -> None:
+        log.debug("lifecycle: %s -> %s", self.lifecycle.state, state)
+        self.lifecycle.to(state)
+
     def t_s(self) -> float:
         return (time.monotonic_ns() - self.t0_ns) * 1e-9
 
@@ -336,10 +352,8 @@ class Daemon:
         if faults:
             raise DaemonFault(faults[0])
         imu = self.driver.imu
-        if imu is not None:
-            tilt = tilt_rad(imu.orientation_xyzw)
-            if tilt > self.config["safety"]["fall_tilt_rad"]:
-                raise DaemonFault(Fault(FaultCode.FALL, f"fall: the IMU tilts {tilt:.2f} rad"))
+        if imu is not None and (fallen := self.fall_policy.fallen(imu.orientation_xyzw)) is not None:
+            raise DaemonFault(Fault(FaultCode.FALL, fallen))
         limit = self.config["loop"]["overrun_fault_cycles"]
         if self.clock.consecutive_overruns >= limit:
             message = f"{self.clock.consecutive_overruns} consecutive overruns (limit {limit})"
@@ -373,6 +387,14 @@ class Daemon:
         status = apply_realtime(rt["sched_fifo"], rt["priority"], False, ())
         status.memory_locked, status.cpus = pinned.memory_locked, pinned.cpus
         status.warnings[:0] = pinned.warnings
+        spin_us = rt["spin_us"]
+        if spin_us > 0 and status.cpus:  # polling the clock is only free on a CPU of the loop's own
+            self.clock.spin_ns = int(spin_us * 1e3)
+        elif spin_us > 0:
+            status.warnings.append(
+                f"realtime.spin_us = {spin_us:g} ignored: the loop is not pinned to a CPU of its own "
+                "(realtime.cpu_affinity), and polling would take a CPU others need"
+            )
         self.realtime_status = status
         for warning in status.warnings:
             self.event("warning", "realtime", warning)
@@ -432,6 +454,7 @@ class Daemon:
         self.io.read()
         n = self.driver.n_joints
         loads = ", ".join(f"{b} {load.load:.0%}" for b, load in self.loads.items())
+        self._enter(LifecycleState.INACTIVE)
         self.event("info", "lifecycle", f"configured: {n} of {n} servos answer; bus load {loads}")
         self._notify.ready(f"configured: {n} servos answer; enabling")
 
@@ -439,7 +462,7 @@ class Daemon:
         """ENABLE, gains ramped in at the measured pose; returns that pose."""
         q_measured, _, _ = self.driver.joint_state()
         ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
-        self.enabled = True
+        self._enter(LifecycleState.ACTIVE)  # before the first ENABLE: a fault from here stops them
         enable_servos(self.io, q_measured, ramp, self._wait_period)
         self._check_faults()
         self.event("info", "lifecycle", f"enabled: gains ramped in over {ramp} cycles")
@@ -470,6 +493,8 @@ class Daemon:
         stop_at_s: float | None = None
         last_start_ns: int | None = None
         last_wake_ns: int | None = None
+        last_wake_perf_ns, last_cpu_ns = None, 0
+        steal_at_start_ms = host_steal_ms()
         walk_t0 = self.t_s()
         self.event("info", "lifecycle", f"operating: commands from {self.config['commands']['source']}")
         self._notify.status(f"walking: commands from {self.config['commands']['source']}")
@@ -479,6 +504,12 @@ class Daemon:
         while True:
             lateness_ns = self._wait()
             wake_ns = time.perf_counter_ns()
+            cpu_ns = time.thread_time_ns()  # the loop thread's own CPU time: what a stall was
+            if last_wake_perf_ns is not None and wake_ns - last_wake_perf_ns >= LOOP_STALL_NS:
+                self._report_loop_stall(
+                    wake_ns - last_wake_perf_ns, cpu_ns - last_cpu_ns, lateness_ns, steal_at_start_ms
+                )
+            last_wake_perf_ns, last_cpu_ns = wake_ns, cpu_ns
             self._drain_mode()
             t = self.t_s()
             if scenario is not None:
@@ -575,6 +606,31 @@ class Daemon:
             if left_ns > -self.clock.period_ns // 4 and self.clock.remaining_ns() < 0:
                 self.drain_overruns += 1  # (a single command's parse outlasting the margin)
 
+    def _report_loop_stall(
+        self, period_ns: int, ran_ns: int, lateness_ns: int, steal_start_ms: float | None
+    ) -> None:
+        """A gap of LOOP_STALL_NS or more between two cycles' wake-ups, said for what it was:
+        how much of it the loop thread itself ran (little: it was stopped, kept off its CPU or
+        blocked — a signal, a higher-priority task, a call that waited; most: it computed, or
+        the machine's host took the CPU from under it, which the steal time tells)."""
+        period_ms, ran_ms, late_ms = period_ns * 1e-6, ran_ns * 1e-6, lateness_ns * 1e-6
+        if ran_ns < period_ns // 2:
+            what = "the thread was stopped, kept off its CPU or blocked, not computing"
+        else:
+            what = "the thread was on its CPU for most of it: computing, or its CPU taken by the host"
+        steal_ms = host_steal_ms()
+        steal = (
+            f"; the host took {steal_ms - steal_start_ms:.0f} ms of the machine's CPUs since the loop started"
+            if steal_ms is not None and steal_start_ms is not None
+            else ""
+        )
+        self.event(
+            "warning",
+            "stall",
+            f"the loop: {period_ms:.0f} ms between two cycles (woke {late_ms:.0f} ms late); its thread "
+            f"ran {ran_ms:.1f} ms of it: {what}{steal}",
+        )
+
     def _servos_message(self, t: float) -> Servos:
         """The servos' states and temperatures (``servos`` topic), as their replies said."""
         servos = self.driver.servos
@@ -598,7 +654,7 @@ class Daemon:
         """Gains ramped out to damping, then DISABLE; says how many servos confirm."""
         ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
         confirmed = damp_and_disable(self.io, ramp, self._wait)
-        self.enabled = False
+        self._enter(LifecycleState.INACTIVE)
         return (
             f"{reason}: gains ramped out to damping over {ramp} cycles, servos disabled "
             f"({confirmed} of {self.driver.n_joints} confirm disabled)"
@@ -632,20 +688,23 @@ class Daemon:
         except DaemonFault as exc:
             fault = exc.fault
             reason, code = f"fault: {fault}", 1
+            self._enter(LifecycleState.ERROR)
             self.event("error", "fault", fault, fault.code)
         except Exception as exc:  # a bug must still end in the safe state
             fault = Fault(FaultCode.INTERNAL_ERROR, f"{type(exc).__name__}: {exc}")
             reason, code = f"fault: {fault}", 1
+            self._enter(LifecycleState.ERROR)
             log.exception("unexpected error")
             self.event("error", "fault", reason, fault.code)
         finally:
             self._notify.stopping(reason)  # (systemctl status shows why, a fault too)
-            if self.enabled:
+            if self.lifecycle.enabled:
                 self.event("info", "lifecycle", self.safe_stop(reason))
             elif self._buses:
                 self.event("info", "lifecycle", f"{reason}: servos were not enabled")
             gc.enable()
             self.close()
+            self._enter(LifecycleState.FINALIZED)
         summary = self.stats.summary()
         return DaemonResult(
             code, reason, self.cycle, self.clock.overruns, summary, fault, self.drain_overruns
@@ -669,5 +728,5 @@ class Daemon:
         if self._token is not None:
             self._token.undeclare()
         if self.session is not None:
-            self.session.close()
+            close_session(self.session)
             self.session = None

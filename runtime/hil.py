@@ -3,11 +3,11 @@ issue, its emulated servos and IMU, on the configured CAN channels, as its own p
 
 The physics runs in 1 ms steps paced to the wall clock (absolute deadlines); between steps
 the servos answer and take every frame that has arrived; the IMU reports at the control
-rate. The robot starts in the initial stance hanging on a gantry, as a robot is brought
-up; it is released once every servo is enabled with its full gains (the daemon's enable
-ramp), and from then on it stands or falls on its own. Faults (``--inject``) count from the
-release; when every servo's watchdog has tripped (the daemon stopped commanding), the
-status says how long after the last command.
+rate, on the wall clock too. The robot starts in the initial stance hanging on a gantry,
+as a robot is brought up; it is released once every servo is enabled with its full gains
+(the daemon's enable ramp), and from then on it stands or falls on its own. Faults
+(``--inject``) count from the release; when every servo's watchdog has tripped (the
+daemon stopped commanding), the status says how long after the last command.
 """
 
 from __future__ import annotations
@@ -15,18 +15,25 @@ from __future__ import annotations
 import gc
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from minihumanoid.controllers.robot_model import load_robot_model
-from minihumanoid.controllers.safety import tilt_rad
+from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.loop_clock import LoopClock
-from minihumanoid.runtime.realtime import apply_realtime, keep_off_loop_cpus, raise_priority
+from minihumanoid.runtime.realtime import (
+    ThreadSchedStat,
+    apply_realtime,
+    host_steal_ms,
+    keep_off_loop_cpus,
+    raise_priority,
+)
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.servo_emulator import STATE_DISABLED, STATE_ENABLED, ServoEmulation
 from minihumanoid.sim.whole_body import WholeBodySim
@@ -39,19 +46,46 @@ RELEASE_AFTER_S = 0.2  # full gains this long before the gantry lets go
 # simulation slows down (counted as skipped) rather than take the CPU from the loop under test
 CATCH_UP_STEPS = 5
 GC_EVERY_STEPS = 1000  # young-generation collection, in a step's slack
-STALL_S = 0.01  # a physics step this late: the simulator itself was stopped (descheduled, throttled)
+STALL_S = 0.01  # this long between two physics steps' starts: the simulator was stopped (or slow)
 # The kernel suspends real-time processes that use 95 % of a CPU over a second (RT
 # throttling, ~50 ms: every servo silent at once). The simulator needs most of a core here,
-# so it keeps its own CPU time below DUTY_LIMIT of every DUTY_WINDOW_S: when a window's
-# budget is spent it idles out the window's rest (at most a few ms: a late reply, not a stall)
-DUTY_LIMIT = 0.85
-DUTY_WINDOW_S = 0.02
+# so it keeps its own CPU time to DUTY_LIMIT of the wall time, as a budget (a token bucket)
+# that may run ahead by DUTY_BURST_S: a burst — the catch-up after a late step — runs at full
+# speed, and over any second it uses at most 0.90 + 0.04 of a core, below the throttle's
+# 0.95 (at 0.85 + 0.05 a slow machine's walk paused 316 times and lost 2.2 s of physics).
+# Spent, it pauses until DUTY_REFILL_S of budget is back: sustained overload runs at the
+# limit in ~1 ms pauses, never one long one. (A fixed 20 ms window at 85 % paused every
+# burst too: beside a CPU-bound process, where contention for the core makes each step
+# dearer, 48 pauses a walk and 249 ms of physics skipped before a fall.)
+DUTY_LIMIT = 0.90
+DUTY_BURST_S = 0.04
+DUTY_REFILL_S = 0.001
 # the cgroup's CPU throttling counters (v2, then v1): a starved simulator says so
 CPU_STAT_FILES = (
     "/sys/fs/cgroup/cpu.stat",
     "/sys/fs/cgroup/cpu/cpu.stat",
     "/sys/fs/cgroup/cpu,cpuacct/cpu.stat",
 )
+
+
+class DutyBudget:
+    """A process's CPU time held to ``limit`` of the wall time: a token bucket that earns
+    ``limit`` ns of CPU per ns of wall time, may hold ``burst_s`` of it, and when overdrawn
+    asks for the pause that brings ``refill_s`` back."""
+
+    def __init__(
+        self, limit: float = DUTY_LIMIT, burst_s: float = DUTY_BURST_S, refill_s: float = DUTY_REFILL_S
+    ) -> None:
+        self.limit, self.burst_ns, self.refill_ns = limit, burst_s * 1e9, refill_s * 1e9
+        self.budget_ns = self.burst_ns
+
+    def pause_after(self, wall_ns: float, cpu_ns: float) -> float:
+        """The pause (ns, 0: none) after ``wall_ns`` of wall time in which ``cpu_ns`` of CPU
+        was used; the pause itself is wall time of the next call."""
+        self.budget_ns = min(self.budget_ns + self.limit * wall_ns - cpu_ns, self.burst_ns)
+        if self.budget_ns >= 0.0:
+            return 0.0
+        return (self.refill_ns - self.budget_ns) / self.limit
 
 
 def cgroup_throttled() -> int | None:
@@ -79,8 +113,8 @@ class HilStatus:
     disabled_servos: int = 0  # at the end
     cpu_share: float = 0.0  # CPU time of this process over the wall-clock time it ran
     cpu_us_per_cycle: float = 0.0  # the same per control period
-    stalls: int = 0  # physics steps STALL_S or more late: the simulator itself was stopped
-    duty_pauses: int = 0  # windows whose CPU budget ran out (idled out, DUTY_LIMIT)
+    stalls: int = 0  # STALL_S or more between two physics steps' starts: the simulator was stopped
+    duty_pauses: int = 0  # the CPU budget ran out (DUTY_LIMIT): paused until some was back
     throttled: int | None = None  # the cgroup's CPU throttling while it ran (None: unknown)
 
     def describe(self) -> str:
@@ -126,27 +160,43 @@ class HardwareInTheLoop:
             servo_level=servo_level,
         )
         self.sim.physics.hold_base(True)
-        self.imu_every = max(1, int(round(1.0 / (config.rate_hz * PHYSICS_STEP_S))))
+        self.steps_per_period = max(1, int(round(1.0 / (config.rate_hz * PHYSICS_STEP_S))))
         self.control_period_s = 1.0 / config.rate_hz
+        # the IMU reports on the wall clock, as the servos answer (a real IMU keeps its rate
+        # whatever the host does): a simulator behind real time, its steps slow, still sends a
+        # sample a control period (of the physics it has); tied to the steps, a run of slow
+        # ones left the IMU silent while its bus answered, which is the IMU's fault
+        # (stepped by another clock, as the loop bench does, it keeps the physics' time)
+        self._imu_period_ns = int(self.control_period_s * 1e9)
+        self._imu_due_ns = 0
+        self._imu_clock_ns: Callable[[], int] = lambda: round(self.sim.physics.t_s * 1e9)
         self.full_kp = np.array([a.kp for a in self.table.actuators]) * 0.95
-        self.fall_tilt_rad = config["safety"]["fall_tilt_rad"]
+        # the daemon's rule, the tilt, on the ground truth (not the pelvis height: the safe
+        # stop's damping lets a standing robot sink, which is no fall)
+        self.fall_policy = FallPolicy(tilt_rad=config["safety"]["fall_tilt_rad"])
         self.status = HilStatus()
         self._enabled_since_s: float | None = None
         self._faults = faults  # injected once released (times from the release)
-        self._window_start_ns, self._window_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
-        # the end of the last step, wall and CPU: a stall says whether it was spent working
-        self._step_end_ns, self._step_end_cpu_ns = self._window_start_ns, self._window_cpu_ns
+        # the end of the last step, wall and CPU time: what the duty budget counts
+        self._step_end_ns, self._step_end_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        # the start of the last step: wall, CPU and run-queue wait (schedstat), and the host's
+        # steal at the last stop, so a stop anywhere between two steps' starts says where its
+        # time went
+        self._sched = ThreadSchedStat()
+        self._step_start = (self._step_end_ns, self._step_end_cpu_ns, self._sched.read()[1])
+        self._paused_ns = 0  # the duty pauses since the last step started
+        self._steal_ms = host_steal_ms()
+        self._duty = DutyBudget()
 
     def step(self, k: int) -> None:
-        """One physics step with the servos in the loop (and the IMU every ``imu_every``)."""
+        """One physics step with the servos in the loop (and the IMU when one is due)."""
         servos = self.sim.robot
         servos.receive()
         servos.step(PHYSICS_STEP_S)
-        if k % self.imu_every == 0:
-            servos.send_imu()
+        self._send_imu_when_due(self._imu_clock_ns())
         now = self.sim.physics.t_s
         self.status.sim_s = now
-        if k % self.imu_every:
+        if k % self.steps_per_period:
             return  # the robot's status below: once a control period is enough (each check is numpy)
         if self.status.released_at_s is None:
             held = bool(np.all(servos.state == STATE_ENABLED) and np.all(servos.kp >= self.full_kp))
@@ -165,11 +215,21 @@ class HardwareInTheLoop:
             self.status.watchdog_after_s = now - float(servos.last_command_s.max())
             log.warning("t=%.2f s: servo watchdog: every servo at zero gains", now)
         walking = self.status.released_at_s is not None and bool(np.any(servos.state == STATE_ENABLED))
-        if walking and self.status.fell_at_s is None and k % (12 * self.imu_every) == 0:  # (disabled: sinks)
+        # (a robot whose servos are all disabled sinks: not a fall)
+        if walking and self.status.fell_at_s is None:
             _, orientation = self.sim.physics.base_pose()
-            if tilt_rad(orientation) > self.fall_tilt_rad:
+            fallen = self.fall_policy.fallen(orientation)
+            if fallen is not None:
                 self.status.fell_at_s = now
-                log.warning("t=%.2f s: the robot fell (torso tilt > %.2f rad)", now, self.fall_tilt_rad)
+                log.warning("t=%.2f s: the robot fell (%s)", now, fallen)
+
+    def _send_imu_when_due(self, now_ns: int) -> None:
+        if now_ns < self._imu_due_ns:
+            return
+        self.sim.robot.send_imu()
+        self._imu_due_ns += self._imu_period_ns
+        if self._imu_due_ns <= now_ns:  # after a stop: one sample now, not the missed ones
+            self._imu_due_ns = now_ns + self._imu_period_ns
 
     def run(self, duration_s: float | None = None, should_stop=lambda: False) -> HilStatus:
         """Real time until ``duration_s`` (None: until ``should_stop``)."""
@@ -180,6 +240,7 @@ class HardwareInTheLoop:
         gc.freeze()  # as in the daemon: no full collection in the middle of a physics step
         gc.disable()
         cpu0, wall0, throttled0 = time.process_time(), time.monotonic(), cgroup_throttled()
+        stepped_clock, self._imu_clock_ns, self._imu_due_ns = self._imu_clock_ns, time.monotonic_ns, 0
         try:
             while not should_stop() and (duration_s is None or self.status.sim_s < duration_s):
                 self._real_time_step(clock, k)
@@ -201,6 +262,7 @@ class HardwareInTheLoop:
                     next_report += 5.0
         finally:
             gc.enable()
+            self._imu_clock_ns, self._imu_due_ns = stepped_clock, 0
             self._account_cpu(cpu0, wall0, throttled0)
         return self.status
 
@@ -217,38 +279,53 @@ class HardwareInTheLoop:
         lateness_ns = clock.wait(self.sim.robot.serve)
         if lateness_ns > 1_000_000:  # a whole step late: count it
             self.status.late_steps += 1
-            if lateness_ns >= STALL_S * 1e9:
-                self.status.stalls += 1
-                since_ns = time.monotonic_ns() - self._step_end_ns
-                cpu_ns = time.thread_time_ns() - self._step_end_cpu_ns
-                # its own CPU time since the last step tells a busy simulator from a stopped one
-                cause = "busy serving frames" if cpu_ns > since_ns // 2 else "descheduled or throttled"
-                log.warning(
-                    "the simulator was stopped %.1f ms (%s: %.1f ms of CPU in the %.1f ms since a step)",
-                    lateness_ns * 1e-6,
-                    cause,
-                    cpu_ns * 1e-6,
-                    since_ns * 1e-6,
-                )
+        # (the lateness of a step after one that overran is at most CATCH_UP_STEPS: the
+        # clock skips the rest; the time between two steps' starts is how long it stopped)
+        start = (time.monotonic_ns(), time.thread_time_ns(), self._sched.read()[1])
+        if start[0] - self._step_start[0] >= STALL_S * 1e9:
+            self._report_stop(*(now - then for now, then in zip(start, self._step_start, strict=True)))
+        self._step_start, self._paused_ns = start, 0
         self.status.max_lateness_us = max(self.status.max_lateness_us, lateness_ns * 1e-3)
         self.step(k)
         self._keep_duty()
         self.status.skipped_ms = clock.skipped
 
+    def _report_stop(self, since_ns: int, ran_ns: int, waited_ns: int) -> None:
+        """STALL_S or more between two steps' starts, said for where the time went."""
+        self.status.stalls += 1
+        paused_ns = self._paused_ns
+        rest_ns = max(since_ns - ran_ns - waited_ns - paused_ns, 0)
+        steal_ms, self._steal_ms = self._steal_ms, host_steal_ms()
+        host = (
+            f"; the host took {self._steal_ms - steal_ms:.0f} ms of the machine's CPUs since the last stop"
+            if steal_ms is not None and self._steal_ms is not None
+            else ""
+        )
+        log.warning(
+            "t=%.2f s: the simulator was stopped %.1f ms: it ran %.1f ms of it (a step, frames), paused "
+            "%.1f ms for its duty limit, waited %.1f ms for its CPU (a higher-priority task or the kernel's "
+            "RT throttle), and %.1f ms none of these (blocked, or its vCPU taken by the host)%s",
+            self.status.sim_s,
+            since_ns * 1e-6,
+            ran_ns * 1e-6,
+            paused_ns * 1e-6,
+            waited_ns * 1e-6,
+            rest_ns * 1e-6,
+            host,
+        )
+
     def _keep_duty(self) -> None:
-        """Idle out the rest of the window once this window's CPU budget is spent."""
+        """Pause when the CPU budget (DutyBudget) is spent."""
         now_ns, cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        pause_ns = self._duty.pause_after(now_ns - self._step_end_ns, cpu_ns - self._step_end_cpu_ns)
         self._step_end_ns, self._step_end_cpu_ns = now_ns, cpu_ns
-        window_ns = int(DUTY_WINDOW_S * 1e9)
-        if now_ns - self._window_start_ns >= window_ns:
-            self._window_start_ns, self._window_cpu_ns = now_ns, cpu_ns
-        elif cpu_ns - self._window_cpu_ns > DUTY_LIMIT * window_ns:
-            time.sleep((self._window_start_ns + window_ns - now_ns) * 1e-9)
-            self.status.duty_pauses += 1
-            self._window_start_ns, self._window_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
-            self._step_end_ns, self._step_end_cpu_ns = self._window_start_ns, self._window_cpu_ns
+        self._paused_ns += int(pause_ns)
+        if pause_ns > 0:
+            time.sleep(pause_ns * 1e-9)
+            self.status.duty_pauses += 1  # (the pause's wall time is earned at the next step)
 
     def close(self) -> None:
+        self._sched.close()
         self.sim.close()
         self.sim.physics.close()
 

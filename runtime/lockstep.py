@@ -21,7 +21,12 @@ from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
-from minihumanoid.runtime.telemetry.types import DEFAULT_SCENE_RATE_HZ, SIM_EPOCH_NS, Event
+from minihumanoid.runtime.telemetry.types import (
+    DEFAULT_ROBOT_NAME,
+    DEFAULT_SCENE_RATE_HZ,
+    SIM_EPOCH_NS,
+    Event,
+)
 from minihumanoid.runtime.whole_body_settings import whole_body_config
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
@@ -79,7 +84,7 @@ def run_scenario(
     scenario: Scenario,
     out: str | Path,
     robot: RobotModel | None = None,
-    robot_name: str = "minihumanoid",
+    robot_name: str = DEFAULT_ROBOT_NAME,
     progress: ProgressFn | None = None,
     faults: tuple[InjectedFault, ...] = (),
     compute_delay_s: float = 0.0,
@@ -113,7 +118,15 @@ def run_scenario(
     if scenario.dynamics == "pybullet":
         from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
 
-        options = PlantOptions(compute_delay_s=compute_delay_s, can_log=can_log)
+        options = PlantOptions(
+            compute_delay_s=compute_delay_s,
+            can_log=can_log,
+            sole_friction=scenario.friction,
+            mass_scale=scenario.mass_scale,
+            floor_slope_rad=scenario.floor_slope_rad,
+            floor_step_m=scenario.floor_step_m,
+            pushes=scenario.pushes,
+        )
         plant = WholeBodyPlant(robot, q0, scenario.rate_hz, faults, options)
         sim = plant.cycle_io
     else:

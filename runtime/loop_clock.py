@@ -21,7 +21,10 @@ class LoopClock:
     """Absolute deadlines at ``rate_hz``. ``catch_up``: run up to that many missed deadlines
     back to back before skipping the rest (a simulation keeping up with the wall clock
     without taking every CPU it can when it cannot). ``now_ns`` and ``sleep_s`` are the
-    clock and the sleep (CLOCK_MONOTONIC by default); a test passes its own to drive time."""
+    clock and the sleep (CLOCK_MONOTONIC by default); a test passes its own to drive time.
+    ``spin_ns``: the last this long before each deadline is spent polling the clock instead
+    of asleep (for a loop with a CPU of its own: it wakes on time and with its caches warm,
+    rather than a scheduler's wake-up latency late); 0: sleep all the way."""
 
     def __init__(
         self,
@@ -29,11 +32,15 @@ class LoopClock:
         catch_up: int = 0,
         now_ns: Callable[[], int] = time.monotonic_ns,
         sleep_s: Callable[[float], None] = time.sleep,
+        spin_ns: int = 0,
     ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"loop rate must be positive, got {rate_hz} Hz")
         self.catch_up = catch_up
         self.period_ns = int(round(1e9 / rate_hz))
+        if not 0 <= spin_ns < self.period_ns:
+            raise ValueError(f"spin {spin_ns * 1e-3:g} us must be within [0, {self.period_ns * 1e-3:g}) us")
+        self.spin_ns = spin_ns
         self._now_ns = now_ns
         self._sleep_s = sleep_s
         self.deadline_ns = now_ns()
@@ -54,7 +61,10 @@ class LoopClock:
         now = self._now_ns()
         if now < self.deadline_ns:
             if idle is None:
-                self._sleep_s((self.deadline_ns - now) * 1e-9)
+                if (asleep_ns := self.deadline_ns - now - self.spin_ns) > 0:
+                    self._sleep_s(asleep_ns * 1e-9)
+                while self.spin_ns and self._now_ns() < self.deadline_ns:
+                    pass
             else:
                 while (left_ns := self.deadline_ns - self._now_ns()) > 0:
                     idle(left_ns * 1e-9)

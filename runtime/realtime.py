@@ -36,6 +36,46 @@ class RealtimeStatus:
         return ", ".join(parts)
 
 
+def host_steal_ms() -> float | None:
+    """The CPU time the machine's host (the hypervisor) has taken from this virtual machine's
+    CPUs since boot, in ms (``/proc/stat``'s steal column, all CPUs); None where unknown. A
+    vCPU descheduled by the host stops every thread on it, real-time or not: only this says
+    a stall came from outside the machine."""
+    try:
+        with open("/proc/stat", "rb") as f:
+            fields = f.readline().split()
+        return int(fields[8]) * 1e3 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class ThreadSchedStat:
+    """This thread's time on a CPU and waiting on a run queue for one (ns, since it started),
+    from ``/proc/thread-self/schedstat``, read with one ``pread`` of a file kept open (a few
+    µs). Between two readings they say where a stop went: computing, runnable but kept off
+    its CPU (a higher-priority task, the kernel's RT throttle), or neither (asleep, blocked,
+    or its vCPU taken by the host, which ``host_steal_ms`` tells). ``read`` gives (0, 0)
+    where the file is missing."""
+
+    def __init__(self) -> None:
+        try:
+            self._fd: int | None = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def read(self) -> tuple[int, int]:
+        """(run_ns, wait_ns) of the calling thread so far (the thread that opened it)."""
+        if self._fd is None:
+            return 0, 0
+        fields = os.pread(self._fd, 96, 0).split()
+        return int(fields[0]), int(fields[1])
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
 def keep_off_loop_cpus(loop_cpus: Sequence[int]) -> tuple[int, ...]:
     """Move this process (a simulator, a recorder) off the CPUs the loop is pinned to, when
     others are left; returns the CPUs it now runs on (unchanged if none would be left)."""

@@ -44,12 +44,14 @@ from minihumanoid.runtime.telemetry.salvage import (
 )
 from minihumanoid.runtime.telemetry.scene import Scene
 from minihumanoid.runtime.telemetry.types import (
+    DEFAULT_ROBOT_NAME,
+    KEY_PREFIX,
     RECORDER_SCENE_RATE_HZ,
     TOPICS,
     TelemetryDecoder,
     TelemetryRejected,
 )
-from minihumanoid.runtime.zenoh_link import ATTACHMENT, open_session, telemetry_key
+from minihumanoid.runtime.zenoh_link import ATTACHMENT, close_session, open_session, telemetry_key
 
 log = logging.getLogger("minihumanoid.recorder")
 
@@ -69,8 +71,8 @@ class TopicTally:
 @dataclass
 class RecorderOptions:
     out_dir: Path
-    robot: str = "minihumanoid"
-    key_prefix: str = "minihumanoid"
+    robot: str = DEFAULT_ROBOT_NAME
+    key_prefix: str = KEY_PREFIX
     connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     zenoh_config: str = ""  # a Zenoh configuration file under the session (TLS, mTLS)
     split_size_bytes: int | None = None
@@ -293,6 +295,6 @@ class Recorder:
             while (sample := subscriber.try_recv()) is not None:  # what already arrived is recorded
                 self.write(*self.unpack(sample))
             subscriber.undeclare()
-            session.close()
+            close_session(session)
             self._close()
         return list(self.files)

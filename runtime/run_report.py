@@ -16,8 +16,11 @@ import numpy as np
 from minihumanoid.controllers.gait import GaitParams
 from minihumanoid.controllers.robot_model import default_robot_model, sole_box_size
 from minihumanoid.controllers.safety import tilt_rad
-from minihumanoid.controllers.support import edge_margin, support_polygon
+from minihumanoid.controllers.support import Support, edge_margin, support_polygon
 from minihumanoid.runtime.telemetry.recording import Recording
+
+# which soles touch the ground (left, right) -> what carries the robot
+CONTACT_SUPPORT = {(True, True): Support.DOUBLE, (True, False): Support.LEFT, (False, True): Support.RIGHT}
 
 ACCELERATION_LIMIT_RAD_S2 = 200.0  # ControllerConfig's default
 
@@ -76,7 +79,7 @@ def _whole_body(rec: Recording, t: np.ndarray, support: np.ndarray) -> tuple[dic
     sim = rec.messages["sim"][:n]
     com = rec.column("sim", "com")[:n]
     estimate = rec.column("com", "actual")
-    flat = (rec.column("sim", "contact_points")[:n] >= 3).all(axis=1) & (support == "double")
+    flat = (rec.column("sim", "contact_points")[:n] >= 3).all(axis=1) & (support == Support.DOUBLE)
     world = np.linalg.norm(estimate - com, axis=1)
     figures = {
         "true_displacement_m": [float(x) for x in com[-1] - com[0]],
@@ -103,6 +106,17 @@ def _whole_body(rec: Recording, t: np.ndarray, support: np.ndarray) -> tuple[dic
     return figures, com
 
 
+def _stance_slip(rec: Recording, n: int, stances: list[tuple[int, np.ndarray]]) -> dict:
+    """How far each stance sole really slid on the ground while it stood on it (PyBullet's
+    sole, from the stance's first cycle to its last, in the ground plane): what is lost to
+    the feet, step by step, that the estimate (which anchors the soles) cannot see."""
+    soles = [rec.column("sim", f"{side}_sole")[:n, :2] for side in ("left", "right")]
+    slips = [float(np.hypot(*(soles[c][run[-1]] - soles[c][run[0]]))) for c, run in stances]
+    if not slips:
+        return {"stance_slip_mean_m": None, "stance_slip_max_m": None}
+    return {"stance_slip_mean_m": float(np.mean(slips)), "stance_slip_max_m": float(np.max(slips))}
+
+
 def _centre_of_pressure(rec: Recording, sim: list) -> dict:
     """The robot's centre of pressure (PyBullet's contact forces) each cycle on the ground:
     its margin to the edge of the true support polygon (the soles in contact, where they
@@ -115,9 +129,7 @@ def _centre_of_pressure(rec: Recording, sim: list) -> dict:
         if sample.cop is None:
             continue
         left, right = sample.left_sole, sample.right_sole
-        support = {(True, True): "double", (True, False): "left", (False, True): "right"}.get(
-            tuple(sample.contact)
-        )
+        support = CONTACT_SUPPORT.get(tuple(sample.contact))
         if support is None:
             continue
         polygon = support_polygon(support, np.array(left[:2]), left[3], np.array(right[:2]), right[3], size)
@@ -135,6 +147,61 @@ def _centre_of_pressure(rec: Recording, sim: list) -> dict:
     }
 
 
+def _yaw_rad(quat_xyzw: np.ndarray) -> np.ndarray:
+    """The heading of each orientation (rotation about the world's z), unwrapped."""
+    x, y, z, w = quat_xyzw.T
+    return np.unwrap(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def _walked(xy: np.ndarray, yaw: np.ndarray, span_s: float) -> np.ndarray:
+    """The mean velocity [forward, left] of a path ``xy`` in the frame of the heading
+    ``yaw`` (each cycle's displacement turned into that cycle's heading, so a turning walk is
+    measured along its path)."""
+    step = np.diff(xy, axis=0)
+    c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+    local = np.stack([c * step[:, 0] + s * step[:, 1], -s * step[:, 0] + c * step[:, 1]], axis=1)
+    return local.sum(axis=0) / span_s
+
+
+def _fraction(velocity: np.ndarray, yaw_rate: float, command) -> float | None:  # noqa: ANN001 (a Command)
+    """The fraction of the commanded velocity walked: the velocity's component along the
+    command's direction (a yaw rate alone: the yaw rates'); None when standing."""
+    wanted = np.array([command.vx, command.vy])
+    if np.hypot(*wanted) > 1e-9:
+        return float(velocity @ wanted / (wanted @ wanted))
+    if abs(command.yaw_rate) > 1e-9:
+        return yaw_rate / command.yaw_rate
+    return None
+
+
+def _walk_figures(rec: Recording, inside: np.ndarray, t: np.ndarray, true_com: np.ndarray | None) -> dict:
+    """How far the walk of a phase got, against its command, at each link of the chain:
+    the model's COM (``ref p_G``: what the VLF let it do), the estimated robot's (anchored
+    soles: no slip seen) and, in a whole-body run, PyBullet's (slip included). Each as the
+    fraction of the commanded velocity walked, so the speed lost to the virtual force
+    (command -> model), to tracking (model -> estimate) and to slip (estimate -> truth)
+    read apart. Headings: the soles' estimated yaw; the truth's, the pelvis's true yaw."""
+    span_s = float(t[inside[-1]] - t[inside[0]])
+    commands, command_t = rec.messages["command"], rec.column("command", "t")
+    command = commands[max(int(np.searchsorted(command_t, t[inside[-1]], side="right")) - 1, 0)]
+    feet_yaw = 0.5 * (rec.column("feet", "left")[inside, 5] + rec.column("feet", "right")[inside, 5])
+    yaw_rate = float((feet_yaw[-1] - feet_yaw[0]) / span_s)
+    figures: dict = {"commanded": [float(command.vx), float(command.vy), float(command.yaw_rate)]}
+    for name, column in (("model", "ref"), ("estimate", "actual")):
+        velocity = _walked(rec.column("com", column)[inside, :2], feet_yaw, span_s)
+        figures[f"{name}_speed_fraction"] = _fraction(velocity, yaw_rate, command)
+    if true_com is not None:
+        yaw = _yaw_rad(rec.column("sim", "base_quat_xyzw")[: len(t)])[inside]
+        true_yaw_rate = float((yaw[-1] - yaw[0]) / span_s)
+        velocity = _walked(true_com[inside, :2], yaw, span_s)
+        figures |= {
+            "true_velocity_m_s": [float(v) for v in velocity],
+            "true_yaw_rate_rad_s": true_yaw_rate,
+            "true_speed_fraction": _fraction(velocity, true_yaw_rate, command),
+        }
+    return figures
+
+
 def run_report(rec: Recording) -> dict:
     """The run's figures as plain data."""
     t = rec.column("com", "t")
@@ -146,6 +213,8 @@ def run_report(rec: Recording) -> dict:
     support = np.array(rec.strings("feet", "support"))
     stances = _stances(support, t, _single_support_s(rec))
     whole_body, true_com = _whole_body(rec, t, support) or (None, None)
+    if whole_body is not None and whole_body["sole_slip_end_m"] is not None:
+        whole_body |= _stance_slip(rec, len(t), stances)
     phases = []
     for start, end, d_z in _phases(rec):
         m = (t >= start) & (t <= end)
@@ -164,9 +233,14 @@ def run_report(rec: Recording) -> dict:
             else None,
             "gap_max_m": float(gap[m].max()),
             "gap_mean_m": float(gap[m].mean()),
+            "com_z_actual_mean_m": float(actual[m, 2].mean()),
+            "com_z_ref_mean_m": float(ref[m, 2].mean()),
+            "whole_stances": len(stance_minima),
         }
-        if true_com is not None and m.sum() > 1:
-            inside = np.flatnonzero(m)
+        inside = np.flatnonzero(m)
+        if len(inside) > 1 and t[inside[-1]] > t[inside[0]]:
+            phase |= _walk_figures(rec, inside, t, true_com)
+        if true_com is not None and len(inside) > 1:
             phase["true_speed_m_s"] = float(
                 (true_com[inside[-1], 0] - true_com[inside[0], 0]) / (t[inside[-1]] - t[inside[0]])
             )
@@ -241,7 +315,9 @@ def format_report(report: dict) -> str:
                 f"  estimate (flat)   COM error max {body['estimate_error_flat_max_m'] * 1000:.1f} mm"
                 + (f", {soles_frame * 1000:.1f} mm in the soles' frame" if soles_frame is not None else "")
             )
-    extra = f"{'true v m/s':>11}" if body is not None else ""
+    # the robot's true walk in its own frame: forward, left (m/s), yaw rate (rad/s), and the
+    # fraction of the commanded velocity it really walked
+    extra = f"{'true fwd':>9}{'left':>7}{'yaw/s':>7}{'of cmd':>7}" if body is not None else ""
     lines.append(
         f"  {'phase (s)':<14}{'d_z m':>7}{'actual z m':>18}{'ref z m':>18}{'knee min':>10}"
         f"{'stance knee [range]':>22}{'gap max cm':>11}{extra}"
@@ -250,7 +326,12 @@ def format_report(report: dict) -> str:
         a, r = p["com_z_actual_m"], p["com_z_ref_m"]
         stance = p["stance_knee_min_rad"]
         stance_text = f"{stance[1]:.3f} [{stance[0]:.3f}-{stance[2]:.3f}]" if stance else "-"
-        true_v = f"{p['true_speed_m_s']:>11.3f}" if "true_speed_m_s" in p else ""
+        true_v = ""
+        if "true_velocity_m_s" in p:
+            (forward, left), fraction = p["true_velocity_m_s"], p["true_speed_fraction"]
+            true_v = f"{forward:>9.3f}{left:>7.3f}{p['true_yaw_rate_rad_s']:>7.3f}" + (
+                f"{fraction * 100:>6.0f}%" if fraction is not None else f"{'-':>7}"
+            )
         lines.append(
             f"  {p['t_s'][0]:5.2f}-{p['t_s'][1]:<8.2f}{p['d_z_m']:>7.3f}{a[0]:>9.4f}{a[1]:>9.4f}"
             f"{r[0]:>9.4f}{r[1]:>9.4f}{p['knee_min_rad']:>10.3f}{stance_text:>22}"

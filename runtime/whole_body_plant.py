@@ -16,19 +16,19 @@ import msgspec
 import numpy as np
 
 from minihumanoid.controllers.robot_model import RobotModel
-from minihumanoid.controllers.safety import tilt_rad
+from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.telemetry.frames import can_bus_messages
 from minihumanoid.runtime.telemetry.types import SIM_EPOCH_NS, Sim
+from minihumanoid.sim import SOLE_FRICTION
 from minihumanoid.sim.can_tap import CanTap
 from minihumanoid.sim.faults import InjectedFault
+from minihumanoid.sim.pybullet_robot import PhysicsParams
+from minihumanoid.sim.scenarios import Push
 from minihumanoid.sim.whole_body import WholeBodySim, virtual_bus_settings
-
-FALL_TILT_RAD = 0.5  # torso tilt that counts as a fall
-FALL_HEIGHT_M = 0.2  # pelvis height below which the robot has fallen
 
 
 @dataclass(frozen=True)
@@ -39,6 +39,13 @@ class PlantOptions:
     # while a real-time loop computes (0: the plant waits for the controller)
     compute_delay_s: float = 0.0
     can_log: str | None = None  # every frame of the buses to this log (sim/can_tap.py)
+    sole_friction: float = SOLE_FRICTION  # the soles' Coulomb coefficient on the ground
+    # the plant unlike the controller's model of it (sim/pybullet_robot.py PhysicsParams)
+    mass_scale: float = 1.0
+    floor_slope_rad: float = 0.0
+    floor_step_m: float = 0.0
+    pushes: tuple[Push, ...] = ()  # times from the walk's start
+    fall_policy: FallPolicy = FallPolicy()  # judged on the ground truth: tilt and pelvis height
 
 
 class DelayedRead:
@@ -72,7 +79,14 @@ class WholeBodyPlant:
         table = robot_actuator_table(robot)
         settings = virtual_bus_settings(table)
         self.loads = bus_loads(table, rate_hz, settings)  # within budget: run_scenario checked
-        self.sim = WholeBodySim(str(robot.urdf_path), table, q0, settings)
+        o = self.options
+        physics = PhysicsParams(
+            sole_friction=o.sole_friction,
+            mass_scale=o.mass_scale,
+            floor_slope_rad=o.floor_slope_rad,
+            floor_step_m=o.floor_step_m,
+        )
+        self.sim = WholeBodySim(str(robot.urdf_path), table, q0, settings, physics)
         self.tap = None  # listening before the first frame, the enable's
         if self.options.can_log is not None:
             self.tap = CanTap(self.options.can_log, settings, SIM_EPOCH_NS * 1e-9)
@@ -100,6 +114,8 @@ class WholeBodyPlant:
                 InjectedFault(fault.kind, fault.t_s + self.sim.physics.t_s, fault.target, fault.code)
             )
         self.t0_s = self.sim.physics.t_s
+        for push in self.options.pushes:  # as the faults, from the walk's start
+            self.sim.physics.push(self.t0_s + push.t, push.impulse_ns, push.duration_s)
 
     def _cycles(self, seconds: float) -> int:
         return max(1, int(round(seconds / self.dt_s)))
@@ -117,10 +133,8 @@ class WholeBodyPlant:
         if faults:
             return faults[0]
         position, orientation = self.sim.physics.base_pose()  # the pelvis is all a fall needs
-        tilt = tilt_rad(orientation)
-        if tilt > FALL_TILT_RAD or position[2] < FALL_HEIGHT_M:
-            return Fault(FaultCode.FALL, f"fall: torso tilt {tilt:.2f} rad, pelvis {position[2]:.3f} m high")
-        return None
+        fallen = self.options.fall_policy.fallen(orientation, float(position[2]))
+        return None if fallen is None else Fault(FaultCode.FALL, fallen)
 
     def messages(self, t_s: float) -> list[msgspec.Struct]:
         """The ``can`` (per bus) and ``sim`` topics of this cycle."""

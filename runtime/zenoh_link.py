@@ -86,6 +86,16 @@ def open_session(
     return zenoh.open(session_config(listen, connect, zenoh_config))
 
 
+def close_session(session: zenoh.Session) -> None:
+    """Close ``session``; a close that Zenoh gives up on (``close operation timed out``, seen
+    at a daemon's exit on a loaded machine) is a warning, not a traceback: the process is
+    ending either way, and its peers see its liveliness token go."""
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        log.warning("closing the Zenoh session: %s", exc)
+
+
 def telemetry_key(prefix: str, robot: str, topic: str) -> str:
     return f"{prefix}/{robot}/telemetry/{topic}"
 

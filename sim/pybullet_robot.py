@@ -21,6 +21,7 @@ import numpy as np
 import pybullet as pb
 
 from minihumanoid import native
+from minihumanoid.sim import SOLE_FRICTION
 
 SOLE_LINKS = ("left_foot", "right_foot")
 SOLE_FRAMES = ("left_sole", "right_sole")  # the URDF's sole frames (centre of the sole's face)
@@ -29,7 +30,12 @@ SOLE_FRAMES = ("left_sole", "right_sole")  # the URDF's sole frames (centre of t
 @dataclass(frozen=True)
 class PhysicsParams:
     time_step_s: float = 1e-3
-    sole_friction: float = 0.8  # Coulomb coefficient sole-ground (the ground's is 1)
+    sole_friction: float = SOLE_FRICTION
+    # the plant unlike the model the controller has of it (beyond the paper's conditions):
+    mass_scale: float = 1.0  # every link's mass and inertia times this
+    floor_slope_rad: float = 0.0  # the floor pitched about y: rising toward +x when > 0
+    floor_step_m: float = 0.0  # a step up in the floor this high, from floor_step_x_m on
+    floor_step_x_m: float = 0.45  # (fig8/fig10 reach it at ~4.5 s, walking at the limit)
     solver_iterations: int = 50
     gravity_m_s2: float = 9.81
 
@@ -73,6 +79,21 @@ class PyBulletRobot:
             0, pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=c), physicsClientId=c
         )
         pb.changeDynamics(self.plane, -1, lateralFriction=1.0, physicsClientId=c)
+        if self.params.floor_slope_rad:
+            pitched = pb.getQuaternionFromEuler([0.0, -self.params.floor_slope_rad, 0.0])
+            pb.resetBasePositionAndOrientation(self.plane, [0, 0, 0], pitched, physicsClientId=c)
+        self.ground = [self.plane]  # what the soles stand on: the floor, and a step on it
+        if self.params.floor_step_m > 0.0:
+            half = [5.0, 5.0, self.params.floor_step_m / 2]
+            step = pb.createMultiBody(
+                0,
+                pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c),
+                basePosition=[self.params.floor_step_x_m + half[0], 0.0, half[2]],
+                physicsClientId=c,
+            )
+            pb.changeDynamics(step, -1, lateralFriction=1.0, physicsClientId=c)
+            self.ground.append(step)
+        self._pushes: list[tuple[float, float, np.ndarray]] = []  # (from, until, force N) on the pelvis
         with native.silenced(1):  # PyBullet's URDF importer prints every merged link to C stdout
             self.body = pb.loadURDF(
                 urdf_path,
@@ -97,6 +118,16 @@ class PyBulletRobot:
             )
         for link in self.sole_link_ids:
             pb.changeDynamics(self.body, link, lateralFriction=self.params.sole_friction, physicsClientId=c)
+        if self.params.mass_scale != 1.0:  # the robot heavier or lighter than its URDF says
+            for link in range(-1, pb.getNumJoints(self.body, physicsClientId=c)):
+                info = pb.getDynamicsInfo(self.body, link, physicsClientId=c)
+                pb.changeDynamics(
+                    self.body,
+                    link,
+                    mass=info[0] * self.params.mass_scale,
+                    localInertiaDiagonal=[i * self.params.mass_scale for i in info[2]],
+                    physicsClientId=c,
+                )
         for j, armature in zip(self.joint_ids, armature_kg_m2, strict=True):
             axis = np.abs(np.array(pb.getJointInfo(self.body, j, physicsClientId=c)[13]))
             inertia = np.array(pb.getDynamicsInfo(self.body, j, physicsClientId=c)[2])
@@ -168,7 +199,11 @@ class PyBulletRobot:
         c = self.client
         points, forces, cops = [], [], []
         for link in self.sole_link_ids:
-            contact = pb.getContactPoints(self.body, self.plane, link, -1, physicsClientId=c)
+            contact = [
+                p
+                for ground in self.ground
+                for p in pb.getContactPoints(self.body, ground, link, -1, physicsClientId=c)
+            ]
             # (positionOnB: the point on the ground; normalForce, N)
             f = np.array([p[9] for p in contact])
             where = np.array([p[6][:2] for p in contact]).reshape(-1, 2)
@@ -199,8 +234,20 @@ class PyBulletRobot:
             forces=torque_nm.tolist(),
             physicsClientId=self.client,
         )
+        for start_s, end_s, force_n in self._pushes:
+            if start_s <= self.t_s < end_s:  # (external forces last one step in PyBullet)
+                position, _ = pb.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+                pb.applyExternalForce(
+                    self.body, -1, force_n.tolist(), position, pb.WORLD_FRAME, physicsClientId=self.client
+                )
         pb.stepSimulation(physicsClientId=self.client)
         self.t_s += self.params.time_step_s
+
+    def push(self, at_s: float, impulse_ns: Sequence[float], duration_s: float) -> None:
+        """A horizontal push on the pelvis: ``impulse_ns`` [x, y] (N s, the world frame) spread
+        over ``duration_s`` from the physics time ``at_s`` on."""
+        force = np.array([impulse_ns[0], impulse_ns[1], 0.0]) / duration_s
+        self._pushes.append((at_s, at_s + duration_s, force))
 
     def hold_base(self, held: bool) -> None:
         """Hold the pelvis where it is (a gantry, while the servos ramp in) or let it go."""

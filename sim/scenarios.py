@@ -10,6 +10,8 @@ the next (step changes, as in the paper's d_z schedule). A TOML scenario::
     K = [300, 300, 300]       # VLF stiffness, s^-2
     C = [50, 50, 50]          # VLF damping, s^-1
     rate_hz = 250
+    # dynamics = "pybullet"   # the whole body (default "kinematic")
+    # friction = 0.8          # whole body: the soles' Coulomb friction coefficient
 
     [[timeline]]
     t = 0.0
@@ -43,6 +45,7 @@ from msgspec import UNSET, Meta, UnsetType
 from minihumanoid.controllers.com_zmp import COUPLING_MODES, vlf_instability
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
+from minihumanoid.sim import SOLE_FRICTION
 
 
 class ScenarioError(ValueError):
@@ -63,6 +66,16 @@ class CommandPoint:
 
 
 @dataclass(frozen=True)
+class Push:
+    """A horizontal push on the pelvis: ``impulse_ns`` [x, y] (N s, the world frame) spread
+    over ``duration_s``, ``t`` seconds into the walk."""
+
+    t: float
+    impulse_ns: tuple[float, float]
+    duration_s: float = 0.1
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     duration_s: float
@@ -73,6 +86,12 @@ class Scenario:
     K: tuple[float, float, float] = (300.0, 300.0, 300.0)
     C: tuple[float, float, float] = (50.0, 50.0, 50.0)
     rate_hz: float = 250.0
+    friction: float = SOLE_FRICTION  # whole body: the soles' Coulomb coefficient on the ground
+    # whole body, beyond the paper's conditions: the plant unlike the controller's model
+    mass_scale: float = 1.0  # every link's mass and inertia times this
+    floor_slope_rad: float = 0.0  # the floor pitched about y, rising toward +x when > 0
+    floor_step_m: float = 0.0  # a step up this high in the floor, 0.45 m ahead of the start
+    pushes: tuple[Push, ...] = ()  # horizontal pushes on the pelvis during the walk
     source: str = field(default="built-in", compare=False)
 
     def command_at(self, t_s: float) -> CommandPoint:
@@ -88,6 +107,7 @@ class Scenario:
     def to_dict(self) -> dict:
         data = asdict(self)
         data["timeline"] = [asdict(p) for p in self.timeline]
+        data["pushes"] = [asdict(p) | {"impulse_ns": list(p.impulse_ns)} for p in self.pushes]
         return data
 
     def with_overrides(self, **overrides: object) -> Scenario:
@@ -104,6 +124,8 @@ class Scenario:
             data["timeline"] = [
                 p for i, p in enumerate(data["timeline"]) if not i or p["t"] <= data["duration_s"]
             ]
+            if "pushes" not in changes:  # those of the scenario that a shorter run reaches
+                data["pushes"] = [p for p in data["pushes"] if p["t"] <= data["duration_s"]]
         return parse_scenario(data, self.name, self.source)
 
 
@@ -148,6 +170,28 @@ def _whole_body(name: str, description: str, stiffness: float, damping: float) -
     )
 
 
+def _whole_body_direction(
+    name: str,
+    description: str,
+    stiffness: tuple[float, float],
+    damping: tuple[float, float],
+    **velocity: float,
+) -> Scenario:
+    """fig7's timeline (d_z to 0.30 at 2 s) in the whole body for 16 s, with per-axis VLF
+    gains (xy, z) where ``minihumanoid study`` found that direction walks at the limit
+    (docs/walking.md, "Every direction at the limit")."""
+    (k_xy, k_z), (c_xy, c_z) = stiffness, damping
+    return Scenario(
+        name=name,
+        description=f"{description}, K = ({k_xy:g}, {k_xy:g}, {k_z:g}), C = ({c_xy:g}, {c_xy:g}, {c_z:g})",
+        duration_s=16.0,
+        timeline=(_point(0.0, d_z=0.26, **velocity), _point(2.0, d_z=0.30, **velocity)),
+        dynamics="pybullet",
+        K=(k_xy, k_xy, k_z),
+        C=(c_xy, c_xy, c_z),
+    )
+
+
 BUILTIN: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -174,6 +218,24 @@ BUILTIN: dict[str, Scenario] = {
             40,
         ),
         _whole_body("fig10", "paper Fig. 9-10 (whole body): the fig8 schedule", 10, 4),
+        _whole_body_direction(
+            "wb-backward", "whole body: backward 0.1 m/s, d_z -> 0.30 at 2 s", (300, 10), (40, 4), vx=-0.1
+        ),
+        _whole_body_direction(
+            "wb-sideward",
+            "whole body: sideward 0.05 m/s to the left, d_z -> 0.30 at 2 s",
+            (100, 100),
+            (19, 19),
+            vy=0.05,
+        ),
+        _whole_body_direction(
+            "wb-turning",
+            "whole body: turning 0.2 rad/s at 0.05 m/s, d_z -> 0.30 at 2 s",
+            (100, 100),
+            (19, 19),
+            vx=0.05,
+            yaw_rate=0.2,
+        ),
         Scenario(
             name="nocouple",
             description="fig6 with coupling none: the open model winds up at the limit (why VLF exists)",
@@ -213,6 +275,17 @@ class PointFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     mode: Literal["walk", "stand"] | UnsetType = UNSET
 
 
+class PushFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """One ``[[pushes]]`` entry: a horizontal push on the pelvis during the walk."""
+
+    t: Time
+    impulse_ns: Annotated[
+        list[Annotated[float, Meta(ge=-50.0, le=50.0)]],
+        Meta(min_length=2, max_length=2, description="[x, y] N s, the world frame"),
+    ]
+    duration_s: Annotated[float, Meta(ge=0.001, le=2.0, description="s")] = 0.1
+
+
 class ScenarioFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """A TOML scenario as written (the module docstring)."""
 
@@ -227,6 +300,19 @@ class ScenarioFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     rate_hz: Annotated[float, Meta(ge=50.0, le=2000.0, description="control rate", extra={"unit": "Hz"})] = (
         250.0
     )
+    friction: Annotated[
+        float, Meta(ge=0.05, le=3.0, description="whole body: the soles' Coulomb friction coefficient")
+    ] = SOLE_FRICTION
+    mass_scale: Annotated[
+        float, Meta(ge=0.5, le=2.0, description="whole body: the robot's masses and inertias times this")
+    ] = 1.0
+    floor_slope_rad: Annotated[
+        float, Meta(ge=-0.2, le=0.2, description="whole body: the floor's pitch, rising toward +x when > 0")
+    ] = 0.0
+    floor_step_m: Annotated[
+        float, Meta(ge=0.0, le=0.05, description="whole body: a step up this high, 0.45 m ahead of the start")
+    ] = 0.0
+    pushes: Annotated[list[PushFile], Meta(max_length=100)] = msgspec.field(default_factory=list)
 
 
 DYNAMICS = typing.get_args(typing.get_type_hints(ScenarioFile, include_extras=True)["dynamics"])
@@ -279,6 +365,18 @@ def parse_scenario(raw: object, name: str = "scenario", source: str = "") -> Sce
         previous = replace(previous, t=item.t, mode=mode, **given)
         points.append(previous)
     _check_stability(file.K, file.C, file.rate_hz)
+    if file.dynamics == "kinematic":  # the plant's options: the whole body's alone
+        plant = {"friction": SOLE_FRICTION, "mass_scale": 1.0, "floor_slope_rad": 0.0, "floor_step_m": 0.0}
+        for key, default in plant.items():
+            if getattr(file, key) != default:
+                raise ScenarioError(f'{key}: only a whole-body scenario (dynamics = "pybullet") has a plant')
+        if file.pushes:
+            raise ScenarioError('pushes: only a whole-body scenario (dynamics = "pybullet") can be pushed')
+    for i, push in enumerate(file.pushes):
+        if push.t > file.duration_s:
+            raise ScenarioError(
+                f"pushes[{i}].t: {push.t} s is after the end (duration_s = {file.duration_s})"
+            )
     return Scenario(
         name=name if file.name is UNSET else file.name,
         description=file.description,
@@ -289,6 +387,11 @@ def parse_scenario(raw: object, name: str = "scenario", source: str = "") -> Sce
         K=tuple(file.K),
         C=tuple(file.C),
         rate_hz=file.rate_hz,
+        friction=file.friction,
+        mass_scale=file.mass_scale,
+        floor_slope_rad=file.floor_slope_rad,
+        floor_step_m=file.floor_step_m,
+        pushes=tuple(Push(p.t, (p.impulse_ns[0], p.impulse_ns[1]), p.duration_s) for p in file.pushes),
         source=source,
     )
 

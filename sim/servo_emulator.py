@@ -134,7 +134,9 @@ class EmulatedRobot:
         self.imu_silent = False
         self._flooding: set[str] = set()
         self._imu_sequence = 0
-        self._previous_base_velocity: np.ndarray | None = None
+        # the base velocity and simulated time at the last sample, and the acceleration it gave
+        self._previous_base_velocity: tuple[float, np.ndarray] | None = None
+        self._acceleration = np.zeros(3)
         self._imu_bus = self.buses[table.imu.bus] if table.imu is not None else None
         # a servo of a 6-byte MIT model answers in its layout (the same values: mit6_from_damiao)
         self._short_reply = [a.ranges.reply_layout == ReplyLayout.MIT_6 for a in actuators]
@@ -227,7 +229,9 @@ class EmulatedRobot:
             self._pending.append((now + self.emulation.command_latency_s, joints, values[:, joints]))
         if answered:
             self._oldest_command_s = float(self.last_command_s.min())
-            self._reply(np.array(answered), theta, omega)
+            # one reply per servo however many of its frames were waiting: a backlog (the
+            # simulator stopped while the host sent on) is answered at once, not frame by frame
+            self._reply(np.unique(np.array(answered)), theta, omega)
         for bus_name in self._flooding:
             self._flood(self.buses[bus_name])
 
@@ -300,11 +304,15 @@ class EmulatedRobot:
         _, orientation = self.physics.base_pose()
         linear, angular = self.physics.base_velocity()
         rotation = self.physics.rotation_matrix(orientation)
-        dt = self.physics.params.time_step_s
+        now_s = self.physics.t_s
         previous = self._previous_base_velocity
-        # the acceleration of the last physics step (the IMU's own filter would smooth more)
-        acceleration = np.zeros(3) if previous is None else (linear - previous) / dt
-        self._previous_base_velocity = linear
+        # the mean acceleration since the last sample (the IMU's own filter would smooth more);
+        # a sample with no physics step since the last one (a simulator behind the wall clock,
+        # whose IMU keeps reporting) repeats it
+        if previous is not None and now_s > previous[0]:
+            self._acceleration = (linear - previous[1]) / (now_s - previous[0])
+        self._previous_base_velocity = (now_s, linear)
+        acceleration = self._acceleration
         gravity = np.array([0.0, 0.0, -self.physics.params.gravity_m_s2])
         # unchecked: encode_imu refuses a non-finite value (PyBullet's, if it ever blew up)
         sample = ImuSample.decoded(

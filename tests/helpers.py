@@ -76,7 +76,7 @@ def mcap_js_check(path: Path):  # -> dict, or pytest.skip
     return json.loads(proc.stdout)
 
 
-def read_scene(path: Path, robot: str = "minihumanoid") -> dict[str, list]:
+def read_scene(path: Path, robot: str = "robot") -> dict[str, list]:
     """Every 3D scene message of ``path`` (runtime/telemetry/scene.py), decoded by the
     official protobuf decoder: name -> [(log time ns, message)], and the robot
     description's text under ``robot_description``."""

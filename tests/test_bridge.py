@@ -26,7 +26,7 @@ from tests.helpers import cli, run_cli
 
 websockets = pytest.importorskip("websockets")
 
-ROBOT = "minihumanoid"
+PREFIX, ROBOT = "minihumanoid", "robot"
 SUBPROTOCOL = "foxglove.sdk.v1"
 
 
@@ -37,7 +37,7 @@ def play(rec, endpoint: str, stop: threading.Event, velocities: list) -> None:  
 
     session = open_session([endpoint], ())
     received = session.declare_subscriber(
-        command_key(ROBOT, ROBOT, "velocity"), lambda s: velocities.append(json.loads(s.payload.to_bytes()))
+        command_key(PREFIX, ROBOT, "velocity"), lambda s: velocities.append(json.loads(s.payload.to_bytes()))
     )
     encoder = msgspec.json.Encoder()
     sequence = 0
@@ -49,13 +49,13 @@ def play(rec, endpoint: str, stop: threading.Event, velocities: list) -> None:  
                 for topic in ("com", "joints", "feet", "timing"):
                     sequence += 1
                     session.put(
-                        telemetry_key(ROBOT, ROBOT, topic),
+                        telemetry_key(PREFIX, ROBOT, topic),
                         encoder.encode(rec.messages[topic][cycle]),
                         attachment=ATTACHMENT.pack(sequence, time.time_ns()),
                     )
                 if cycle % 50 == 0:  # what a hostile publisher may put on the same keys
-                    session.put(telemetry_key(ROBOT, ROBOT, "com"), b'{"t": "not a number"}')
-                    session.put(telemetry_key(ROBOT, ROBOT, "joints"), b"\xff" * 64)
+                    session.put(telemetry_key(PREFIX, ROBOT, "com"), b'{"t": "not a number"}')
+                    session.put(telemetry_key(PREFIX, ROBOT, "joints"), b"\xff" * 64)
                 time.sleep(0.004)
     finally:
         received.undeclare()
@@ -67,14 +67,14 @@ async def foxglove_client(port: int) -> dict:
     out: dict = {"messages": {}}
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL]) as ws:
         channels: dict[str, dict] = {}
-        while not {"/robot_description", f"/{ROBOT}/{ROBOT}/scene/tf"} <= set(channels):
+        while not {"/robot_description", f"/{PREFIX}/{ROBOT}/scene/tf"} <= set(channels):
             message = json.loads(await asyncio.wait_for(ws.recv(), 10))
             if message.get("op") == "serverInfo":
                 out["capabilities"] = message["capabilities"]
             if message.get("op") == "advertise":
                 channels.update({c["topic"]: c for c in message["channels"]})
         out["channels"] = channels
-        wanted = ["/robot_description", f"/{ROBOT}/{ROBOT}/scene/tf", f"/{ROBOT}/{ROBOT}/telemetry/com"]
+        wanted = ["/robot_description", f"/{PREFIX}/{ROBOT}/scene/tf", f"/{PREFIX}/{ROBOT}/telemetry/com"]
         subscriptions = [{"id": i, "channelId": channels[topic]["id"]} for i, topic in enumerate(wanted)]
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
         deadline = time.monotonic() + 15
@@ -159,10 +159,10 @@ def test_the_bridge_serves_the_robot_live_and_forwards_only_valid_teleop(run_rec
     # the same channels as a recording: every telemetry topic and the scene
     channels = seen["channels"]
     for topic in TOPICS:
-        entry = channels[f"/{ROBOT}/{ROBOT}/telemetry/{topic}"]
+        entry = channels[f"/{PREFIX}/{ROBOT}/telemetry/{topic}"]
         assert (entry["encoding"], entry["schemaName"]) == ("json", f"minihumanoid.{TOPICS[topic].__name__}")
     for name, schema in (("tf", "foxglove.FrameTransforms"), ("markers", "foxglove.SceneUpdate")):
-        entry = channels[f"/{ROBOT}/{ROBOT}/scene/{name}"]
+        entry = channels[f"/{PREFIX}/{ROBOT}/scene/{name}"]
         assert (entry["encoding"], entry["schemaName"]) == ("protobuf", schema)
     assert "clientPublish" in seen["capabilities"]
 
@@ -170,15 +170,15 @@ def test_the_bridge_serves_the_robot_live_and_forwards_only_valid_teleop(run_rec
     messages = seen["messages"]
     coms = [
         msgspec.json.decode(payload, type=TOPICS["com"])
-        for _, payload in messages[f"/{ROBOT}/{ROBOT}/telemetry/com"]
+        for _, payload in messages[f"/{PREFIX}/{ROBOT}/telemetry/com"]
     ]
     assert len(coms) >= 5 and all(len(c.ref) == 3 for c in coms)
-    tf_channel = channels[f"/{ROBOT}/{ROBOT}/scene/tf"]
+    tf_channel = channels[f"/{PREFIX}/{ROBOT}/scene/tf"]
     schema = Schema(
         id=1, name=tf_channel["schemaName"], encoding="protobuf", data=base64.b64decode(tf_channel["schema"])
     )
     decode = DecoderFactory().decoder_for("protobuf", schema)
-    for log_time_ns, payload in messages[f"/{ROBOT}/{ROBOT}/scene/tf"]:
+    for log_time_ns, payload in messages[f"/{PREFIX}/{ROBOT}/scene/tf"]:
         transforms = decode(payload).transforms
         assert transforms[0].child_frame_id == "pelvis" and len(transforms) == 23  # one per link
         assert abs(log_time_ns * 1e-9 - time.time()) < 120  # the daemon's wall clock

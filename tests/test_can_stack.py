@@ -246,6 +246,67 @@ def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(tabl
     ]
 
 
+def test_a_bus_going_quiet_a_servo_at_a_time_is_a_stall_and_one_silent_among_answers_a_fault(table):
+    """The robot side stopped between two servos' answers: one servo crosses the silence
+    threshold a cycle before the other, with nobody on its bus answering; that is the bus
+    going quiet (a stall once all are), not that servo's fault. Silent while the other
+    answers, it is."""
+    policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.01, stall_fault_s=0.1)
+    host, servos = _servo_bus(table, policy)
+
+    def cycle(*answering: int) -> None:
+        _cycle(host)
+        servos.commands()
+        for index in answering:
+            servos.reply(index)
+        host.collect(None)
+
+    cycle(0, 1)
+    cycle(1)  # servo 0's command of this cycle is the first it leaves unanswered
+    for k in range(8):  # then nobody: servo 0 is past the threshold a cycle before servo 1
+        cycle()
+        assert host.faults == [], k
+    assert host.stall is not None
+    cycle(0, 1)
+    assert host.faults == [] and host.stall is None and len(host.stalls_over) == 1
+    for _ in range(4):  # servo 0 silent while servo 1 answers: its own fault
+        cycle(1)
+    assert host.faults == [
+        "servo left_hip_yaw (bus left_leg, id 1) silent: no reply to 4 commands over 12 ms"
+    ]
+
+
+def test_the_cycle_after_a_stall_in_which_one_servo_answers_late_is_no_fault(table):
+    """The robot side stopped (every servo past the silence threshold), then resumed, one
+    servo's reply a cycle behind the other's as it works through its backlog: the servo
+    whose answer is late is not silent while its bus answers; it is when it stays quiet."""
+    policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.01, stall_fault_s=0.1)
+    host, servos = _servo_bus(table, policy)
+
+    def cycle(*answering: int) -> None:
+        _cycle(host)
+        servos.commands()
+        for index in answering:
+            servos.reply(index)
+        host.collect(None)
+
+    cycle(0, 1)
+    for _ in range(12):  # nobody answers for 48 ms: a stall
+        cycle()
+    assert host.stall is not None and host.faults == []
+    cycle(1)  # servo 1 first: the bus answers, servo 0 has 13 commands unanswered over 52 ms
+    cycle(1)
+    assert host.faults == [] and host.stall is None and host.alone[0] == 2
+    cycle(0, 1)
+    assert host.faults == [] and host.alone[0] == 0
+    for k in range(4):  # now silent while servo 1 answers: its own fault, over 10 ms
+        assert host.faults == [], k
+        cycle(1)
+    assert host.faults == [
+        "servo left_hip_yaw (bus left_leg, id 1) silent: no reply to 4 commands over 12 ms"
+    ]
+
+
 def test_a_malformed_flood_becomes_a_fault(table):
     host, servos = _servo_bus(table, BusPolicy(flood_frames_per_cycle=4, flood_fault_cycles=2))
     for _ in range(2):
@@ -464,3 +525,58 @@ def test_an_imu_sample_flagged_as_a_sensor_error_is_a_fault_not_an_attitude(tabl
     assert driver.imu is not None and driver.imu.sequence == 1  # the flagged sample never taken
     faults = [f for f in driver.faults if f.code == FaultCode.IMU_SENSOR_ERROR]
     assert [str(f) for f in faults] == [f"IMU (bus {mount.bus}) reports a sensor error (status 0x02)"]
+
+
+def test_an_imu_quiet_with_its_whole_bus_is_the_bus_stall_and_alone_is_its_own_fault(table):
+    """A simulator or a cable that stops takes the IMU's bus quiet as a whole: that is a
+    stall (a fault only at ``stall_fault_s``), not the IMU's silence, even where the IMU's
+    threshold is the lower; the IMU silent while its bus answers is the IMU's fault."""
+    from minihumanoid.drivers.faults import FaultCode
+    from minihumanoid.drivers.imu_frame import ImuSample, encode_imu
+
+    ends = {name: _pair(name) for name in table.bus_names}
+    policy = BusPolicy(
+        silent_fault_commands=10,
+        silent_fault_s=0.04,
+        stall_fault_s=0.1,
+        imu_silent_fault_cycles=10,
+        imu_silent_fault_s=0.04,
+    )
+    clock = _Clock()
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()}, policy, clock=clock)
+    servos = {name: _Servos(pair[1], table.on_bus(name)) for name, pair in ends.items()}
+    n, mount = len(table.actuators), table.imu
+    sequence = 0
+
+    def cycle(imu_bus_answers: bool, imu_reports: bool) -> None:
+        nonlocal sequence
+        clock.t_s += 0.004
+        driver.send_targets(np.zeros(n), np.zeros(n), driver.kp, driver.kd, np.zeros(n))
+        for name, end in servos.items():
+            end.commands()
+            if name != mount.bus or imu_bus_answers:
+                for i, a in enumerate(end.actuators):
+                    end.reply(i, p_rad=a.offset_rad)
+        if imu_reports:
+            sequence = (sequence + 1) & 0xFF
+            sample = ImuSample(
+                np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 9.81]), sequence
+            )
+            for arbitration_id, data in encode_imu(sample, mount.base_id):
+                message = can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=data)
+                ends[mount.bus][1].send(message)
+        driver.collect(None)
+
+    for _ in range(3):
+        cycle(imu_bus_answers=True, imu_reports=True)
+    for _ in range(20):  # the IMU's whole bus quiet for 80 ms: past the IMU's 10 cycles and 40 ms
+        cycle(imu_bus_answers=False, imu_reports=False)
+    by_name = {bus.name: bus for bus in driver.buses}
+    assert driver.faults == [] and by_name[mount.bus].stall is not None
+    for _ in range(9):  # the bus back, the IMU still quiet: its own silence counts from here
+        cycle(imu_bus_answers=True, imu_reports=False)
+    assert driver.faults == [] and by_name[mount.bus].counters.stalls == 1
+    cycle(imu_bus_answers=True, imu_reports=False)
+    assert [(f.code, str(f)) for f in driver.faults] == [
+        (FaultCode.IMU_SILENT, f"IMU (bus {mount.bus}) silent for 10 cycles (120 ms)")
+    ]

@@ -50,7 +50,9 @@ class Publishing:
 
 @pytest.mark.parametrize(
     ("option", "value", "at_least"),
-    [("--split-duration", "0.6", 3), ("--split-size", "0.02", 3)],  # 2.4 s; ~70 kB at 20 kB a file
+    # 6 s at ~500 messages a second: ~175 kB at 20 kB a file; 3 files even at a third of that
+    # (a slow machine's thread, sharing the GIL with the recorder, publishes less)
+    [("--split-duration", "0.6", 3), ("--split-size", "0.02", 3)],
 )
 def test_record_rotates_its_files(tmp_path, capsys, option: str, value: str, at_least: int) -> None:
     out = tmp_path / "rec"
@@ -64,7 +66,7 @@ def test_record_rotates_its_files(tmp_path, capsys, option: str, value: str, at_
             option,
             value,
             "--duration",
-            "2.4",
+            "6",
         ]
         assert main(args) == 0
     files = [Path(line) for line in capsys.readouterr().out.split()]
@@ -150,7 +152,7 @@ def test_cmd_with_no_daemon_alive_sends_nothing_and_says_so(capsys) -> None:
         subscriber.undeclare()
         session.close()
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 1 and len(err) == 1 and "no daemon alive for robot 'minihumanoid'" in err[0], err
+    assert code == 1 and len(err) == 1 and "no daemon alive for robot 'robot'" in err[0], err
     assert received == []  # nothing was sent
 
 

@@ -58,7 +58,9 @@ def robot(request, tmp_path, monkeypatch):
     stop = threading.Event()
     thread = threading.Thread(target=hil.run, kwargs={"should_stop": stop.is_set}, daemon=True)
     thread.start()
-    time.sleep(0.3)
+    deadline = time.monotonic() + 30.0  # stepping, so answering (its set-up may take a while)
+    while hil.status.sim_s <= 0.01 and time.monotonic() < deadline:
+        time.sleep(0.01)
     yield config_path, hil
     stop.set()
     thread.join(timeout=10.0)
@@ -66,6 +68,10 @@ def robot(request, tmp_path, monkeypatch):
 
 
 def servo(config: Path, *args: str):  # noqa: ANN201
+    # the emulated servos answer from a thread of this process, sharing its GIL with the tool:
+    # on a slow machine that took over the tool's 20 ms for a real servo, so 500 here
+    if "--timeout-ms" not in args:
+        args = ("--timeout-ms", "500", *args)
     return run_main("servo", "--config", str(config), "--bus", "left_leg", "--json", *args)
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from minihumanoid.controllers.com_zmp import (
     horizontal_gains,
     model_acceleration,
     pendulum_zeta,
+    vlf_acceleration,
     zmp_feedback,
 )
 from minihumanoid.controllers.support import (
@@ -92,6 +95,25 @@ def test_vlf_14_alone_is_a_spring_damper_between_model_and_robot() -> None:
         expected = g0 * (1 + C * t / 2) * math.exp(-C * t / 2)
         worst = max(worst, abs(model.position_m[2] - 0.26 - expected))
     assert worst < 5e-3 * g0
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.4, 0.0])
+def test_the_asymmetric_vlf_scales_the_vertical_force_only_while_the_model_is_above(scale: float) -> None:
+    """vlf_z_above_scale: the vertical u_t of (14) times the factor while ref z_G > z_G,
+    whole below; the horizontal components whole either way."""
+    params = ComZmpParams(
+        mass_kg=MASS,
+        vlf_stiffness=(100.0, 100.0, 300.0),
+        vlf_damping=(10.0, 10.0, 40.0),
+        vlf_z_above_scale=scale,
+    )
+    robot = ComState(np.array([0.0, 0.0, 0.28]), np.array([0.0, 0.0, 0.1]))
+    for dz, factor in ((0.01, scale), (-0.01, 1.0)):
+        model = ComState(np.array([0.02, -0.01, 0.28 + dz]), np.array([0.05, 0.0, -0.2]))
+        u_t = vlf_acceleration(params, model, robot)
+        symmetric = vlf_acceleration(replace(params, vlf_z_above_scale=1.0), model, robot)
+        assert u_t[:2] == pytest.approx(symmetric[:2], abs=0.0)
+        assert u_t[2] == pytest.approx(factor * (300.0 * dz + 40.0 * -0.3), abs=1e-12)
 
 
 def test_feedback_pushes_the_zmp_beyond_a_com_that_runs_ahead() -> None:
@@ -218,10 +240,12 @@ def test_without_vlf_there_is_no_virtual_force_and_the_step_reports_its_commands
         ({"vlf_stiffness": (300.0, -1.0, 300.0)}, "VLF stiffness K and damping C must be >= 0"),
         ({"vlf_damping": (50.0, 50.0, -0.5)}, "VLF stiffness K and damping C must be >= 0"),
         ({"coupling": "spring"}, "coupling must be one of vlf, reset, none, got 'spring'"),
+        ({"vlf_z_above_scale": 1.5}, "vlf_z_above_scale must be within [0, 1], got 1.5"),
+        ({"vlf_z_above_scale": -0.1}, "vlf_z_above_scale must be within [0, 1], got -0.1"),
     ],
 )
 def test_parameters_that_cannot_work_are_refused(changes: dict, message: str) -> None:
-    with pytest.raises(ValueError, match=f"^{message}$"):
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
         ComZmpParams(**{"mass_kg": MASS, **changes})
 
 

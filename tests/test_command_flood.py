@@ -11,7 +11,7 @@ import time
 import pytest
 
 from minihumanoid.runtime.bench.loop_bench import SCENARIO, bench_config
-from minihumanoid.runtime.commands import RejectionTally, RejectReason
+from minihumanoid.runtime.commands import RateLimiter, RejectionTally, RejectReason
 from minihumanoid.runtime.daemon import COMMAND_CHANNEL_CAPACITY, Daemon
 from minihumanoid.runtime.zenoh_link import command_key, open_session
 
@@ -42,7 +42,17 @@ def daemon(tmp_path):
     d = Daemon(config)
     d.open()
     sender = open_session((), config["telemetry"]["listen"])
-    time.sleep(1.0)  # the sessions meet: the command subscription known to the sender
+    # the sessions meet: the daemon's command subscription known to the sender (a fixed
+    # wait is a guess on a loaded machine)
+    prefix, robot = config["telemetry"]["key_prefix"], config.robot_name
+    probe, deadline = (
+        sender.declare_publisher(command_key(prefix, robot, "velocity")),
+        time.monotonic() + 30.0,
+    )
+    while not probe.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.05)
+    probe.undeclare()
+    assert time.monotonic() < deadline, "the daemon's command subscription never reached the sender"
     yield d, sender
     sender.close()
     d.close()
@@ -110,6 +120,7 @@ def test_an_oversized_command_is_refused_before_it_is_copied(daemon) -> None:
 def test_a_safer_command_is_never_rate_limited(daemon) -> None:
     d, _ = daemon
     limit = d.limits.max_rate_hz
+    d.rate_limiter = RateLimiter(0.1)  # (wall time: 10 s between two commands of a key, however slow)
     assert d.apply_command("height", b'{"d_z": 0.27}')
     assert not d.apply_command("height", b'{"d_z": 0.28}')  # faster than max_rate_hz: rejected
     assert d.command.height_m == pytest.approx(0.27)  # and it changed nothing

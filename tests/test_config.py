@@ -40,9 +40,10 @@ def check_config(tmp_path: Path, text: str, capsys) -> tuple[int, str]:
 
 
 def test_shipped_configs_validate() -> None:
-    for name in ("robot.toml", "hil-vcan.toml"):
+    # the robot at 250 Hz; the simulated robot's configurations at 125, as it shares the CPUs
+    for name, rate_hz in (("robot.toml", 250.0), ("hil-vcan.toml", 125.0)):
         config = load_config(ROOT / "configs" / name)
-        assert config.rate_hz == 250.0 and set(config.buses) == {"left_leg", "right_leg", "arms"}
+        assert config.rate_hz == rate_hz and set(config.buses) == {"left_leg", "right_leg", "arms"}
         assert config["telemetry"]["listen"] == ["tcp/127.0.0.1:7447"]  # loopback only by default
 
 
@@ -88,7 +89,7 @@ def test_the_lockstep_takes_the_whole_body_settings_behind_pybullet_only() -> No
 
 def test_check_config_ok(tmp_path, capsys) -> None:
     assert main(["check-config", str(ROOT / "configs" / "robot.toml")]) == 0
-    assert "ok — robot minihumanoid, 250 Hz" in capsys.readouterr().out
+    assert "ok — robot 'robot', 250 Hz" in capsys.readouterr().out
 
 
 BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
@@ -98,12 +99,19 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ("rate_hz = 250.0", "rate_hz = 1000.0", r"loop.rate_hz: bus left_leg: 6 servos, .* exceeds the 80 %"),
     ("K = [300.0, 300.0, 300.0]", "K = [300.0, 300.0]", r"controller.K: expected 3 values, got 2"),
     (
+        "vlf_z_above_scale = 1.0",
+        "vlf_z_above_scale = 1.5",
+        r"controller.vlf_z_above_scale: 1.5 is outside \[0, 1\]",
+    ),
+    (
         'coupling = "vlf"',
         'coupling = "loose"',
         r"controller.coupling: 'loose' is not one of none, reset, vlf",
     ),
     ("fall_tilt_rad = 0.5", "fall_tilt_rad = nan", r"safety.fall_tilt_rad: nan is outside"),
     ("sched_fifo = true", "sched_fifo = 1", r"realtime.sched_fifo: expected true or false, got 1"),
+    ("spin_us = 0.0", "spin_us = 4000.0", r"realtime.spin_us: 4000 us is not within the loop's period"),
+    ("spin_us = 0.0", "spin_us = -1.0", r"realtime.spin_us: -1"),
     (
         'listen = ["tcp/127.0.0.1:7447"]',
         'listen = ["localhost"]',

@@ -114,6 +114,7 @@ def _random_case(robot, math_, rng, trial):  # noqa: ANN001, ANN202
         vlf_stiffness=tuple(rng.uniform(0, 300, 3)),
         vlf_damping=tuple(rng.uniform(0, 50, 3)),
         coupling=("vlf", "reset", "none")[trial % 3],
+        vlf_z_above_scale=(1.0, 0.0, 0.4, 1.0, 0.7)[trial % 5],  # symmetric, one-sided, asymmetric
     )
     ankle = AnkleDampingParams(zmp_source=("model", "plan")[trial % 2], gain_scale_roll=0.5)
     u = math_.estimate_in
@@ -159,6 +160,7 @@ def _random_case(robot, math_, rng, trial):  # noqa: ANN001, ANN202
     u["poles"][:], u["w_z"][0] = params.pole_factors, params.vertical_bandwidth_rad_s
     u["stiffness"][:], u["damping"][:], u["latency"][0] = params.vlf_stiffness, params.vlf_damping, 0.0
     u["vlf"][0], u["reset"][0] = params.coupling == "vlf", params.coupling == "reset"
+    u["vlf_z_above"][0] = params.vlf_z_above_scale
     u["ankle_soles"][:] = (*left_xy, yaws[0], *right_xy, yaws[1])
     u["zmp_from_plan"][0] = ankle.zmp_source == "plan"
     u["ankle_gains"][:] = ankle_gain_inputs(ankle)
@@ -253,4 +255,7 @@ def test_the_daemon_every_cycle_compiled_equals_numpy(tmp_path, monkeypatch) -> 
     with compared_every_cycle(monkeypatch) as seen:
         result, _, _ = run_daemon(tmp_path, lambda *_: None)
     assert result.exit_code == 0, result.reason
-    assert seen.cycles == result.cycles > 500 and seen.imu_cycles == seen.cycles
+    # every cycle of the 3 s walk (750 periods) compared; comparing doubles a cycle's compute,
+    # and where that overruns (a slow machine ran 495; one 5x slower would run ~200) the loop
+    # skips deadlines, as it should
+    assert seen.cycles == result.cycles >= 100 and seen.imu_cycles == seen.cycles

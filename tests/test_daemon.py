@@ -10,6 +10,7 @@ import re
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ from minihumanoid.runtime.telemetry.recording import read_recording
 from tests.helpers import read_scene, run_cli, world_poses
 
 ROOT = Path(__file__).resolve().parents[1]
+HIL_CONFIG = tomllib.loads((ROOT / "configs" / "hil-udp.toml").read_text())
+RATE_HZ, SAFETY = HIL_CONFIG["loop"]["rate_hz"], HIL_CONFIG["safety"]
 DRIVER = Path(__file__).with_name("hil_driver.py")
 NAMESPACE_PROBLEM = namespace_available()
 pytestmark = pytest.mark.skipif(
@@ -99,14 +102,12 @@ def why(process: dict, hil: dict | None = None) -> str:
     lines = process["stderr"].splitlines()
     said = [
         line for line in lines if "fault" in line or "ERROR" in line or "Error" in line or "stall" in line
-    ]
-    if hil is not None:
-        said += [
-            line
-            for line in (hil["stdout"] + hil["stderr"]).splitlines()
-            if "hil:" in line or "stopped" in line
-        ]
-    return "\n".join(said[-14:])
+    ][-8:]
+    if hil is not None:  # its summary, whatever else it said
+        told = (hil["stdout"] + hil["stderr"]).splitlines()
+        said += [line for line in told if "stopped" in line or "fell" in line or "watchdog:" in line][-8:]
+        said += [line for line in told if line.startswith("hil:")]
+    return "\n".join(said)
 
 
 def only_file(directory: Path) -> Path:
@@ -129,11 +130,14 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
             [
                 "start",
                 "frozen",
-                [sys.executable, "-c", SUBSCRIBER, ENDPOINT, "minihumanoid/*/telemetry/com", "45"],
+                # (alive until killed below, however long the daemon takes to start)
+                [sys.executable, "-c", SUBSCRIBER, ENDPOINT, "minihumanoid/*/telemetry/com", "600"],
             ],
             ["sleep", 1.0],
             ["start", "run", cli("run", "--json", "--config", config)],
-            ["sleep", 8.0],
+            # frozen once the daemon walks (it may take long to start on a slow machine)
+            ["await", "minihumanoid/robot/telemetry/com", ENDPOINT, 60.0],
+            ["sleep", 1.0],
             ["signal", "frozen", "SIGSTOP"],
             ["mark", "frozen"],
             ["sleep", 15.0],
@@ -143,10 +147,11 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
             ["signal", "frozen", "SIGKILL"],
             *STOP_HIL_AND_RECORDER,
         ],
-        timeout_s=120,
+        timeout_s=240,
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
     assert run["rc"] == 0, why(run, hil)
+    print("\n" + hil["stdout"].strip().splitlines()[-1])  # the simulator's account: its CPU, its skips
     summary = json.loads(run["stdout"].strip().splitlines()[-1])
     assert summary["reason"] == "scenario finished"
     assert "no fall" in hil["stdout"], hil["stdout"] + hil["stderr"][-2000:]
@@ -176,15 +181,28 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
 
     # the frozen subscriber did not stall the loop (with congestion control BLOCK the publisher
     # thread would block on its put, the queue fill and drop, and the loop stall in seconds)
+    # (the loop's own cycle numbers, not the count recorded: a recorder starved on a slow
+    # machine loses messages in transport, counted as gaps above, and that is no stall)
     frozen, thawed = result["marks"]["frozen"], result["marks"]["thawed"]
-    window = np.array([t for t in timing_t if frozen <= t <= thawed])
-    assert len(window) > 0.5 * (thawed - frozen) * 1e-9 * 250.0, len(window)
-    assert np.diff(window).max() < 100e6, np.diff(window).max()  # never 0.1 s without a cycle
+    during = [
+        (t, m.cycle) for t, m in zip(timing_t, rec.messages["timing"], strict=True) if frozen <= t <= thawed
+    ]
+    window_t, window_cycle = np.array([t for t, _ in during]), np.array([c for _, c in during])
+    ran = window_cycle[-1] - window_cycle[0]
+    assert ran > 0.5 * (thawed - frozen) * 1e-9 * RATE_HZ, ran
+    next_cycle = np.diff(window_cycle) == 1
+    gaps = np.diff(window_t)[next_cycle]
+    assert next_cycle.sum() > 0.5 * len(during) and gaps.max() < 100e6, (
+        gaps.max()
+    )  # never 0.1 s between cycles
     assert rec.messages["publisher"][-1].dropped == 0
     # the servos' own reports, 10 a second: every one enabled while it walked, at the
     # emulated MOSFET temperature; disabled at the end
+    # (published: recorded or lost in transport, which a starved recorder may)
     servos = rec.messages["servos"]
-    assert abs(len(servos) - cycles / 25) <= 2, (len(servos), cycles)
+    published = tally["servos"]["recorded"] + tally["servos"]["gaps"]
+    assert len(servos) == tally["servos"]["recorded"]
+    assert abs(published - cycles / round(RATE_HZ / 10)) <= 2, (published, cycles)
     walking = servos[len(servos) // 2]
     assert len(walking.name) == 18 and set(walking.name) == set(rec.messages["joints"][0].name)
     assert walking.state == ["enabled"] * 18 and min(walking.t_mos_c) > 0
@@ -194,7 +212,7 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
     robot = default_robot_model()
     assert scene["robot_description"] == [robot.urdf_text]
     assert abs(scene["tf"][0][0] * 1e-9 - time.time()) < 300  # the wall clock, not 1970
-    per_scene = 250 / 10  # the recorder's scene: 10 Hz of the 250 Hz loop
+    per_scene = RATE_HZ / 10  # the recorder's scene: 10 Hz of the loop
     assert abs(len(scene["tf"]) - cycles / per_scene) <= 0.05 * cycles / per_scene, (len(scene["tf"]), cycles)
     joints_t = rec.log_times_ns["joints"]
     data = robot.pin_model.createData()
@@ -218,7 +236,7 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
 ) -> None:
     config = hil_config(tmp_path)
     killed_dir, rec_dir = tmp_path / "killed", tmp_path / "rec"
-    key = "minihumanoid/minihumanoid/cmd/"
+    key = "minihumanoid/robot/cmd/"
     result = run_plan(
         [
             ["start", "hil", cli("hil", "--config", config)],
@@ -234,22 +252,34 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             # (a generous --timeout: cmd runs at nice 0 beside two SCHED_FIFO processes and two
             # recorders at nice -5 on two CPUs, so it may wait long for a CPU)
             ["start", "cmd", cli("cmd", "--timeout", "15", "height", "0.27")],
-            ["wait", "cmd", 20.0],
+            ["wait", "cmd", 60.0],
             ["start", "cmd_bad", cli("cmd", "--timeout", "15", "height", "0.9")],
-            ["wait", "cmd_bad", 20.0],
-            ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive while running"],
-            ["sleep", 1.5],
+            ["wait", "cmd_bad", 60.0],
+            # the daemon stopped for 60 ms (within the servos' 100 ms watchdog): a stall of the
+            # loop, said as one, not a servo fault
+            ["signal", "run", "SIGSTOP"],
+            ["sleep", 0.06],
+            ["signal", "run", "SIGCONT"],
+            ["alive", "minihumanoid/robot/alive", ENDPOINT, "alive while running", 30.0],
+            ["sleep", 1.0],
+            # the simulated robot stopped for 50 ms: every servo and the IMU quiet at once, past
+            # their silence thresholds (10 cycles, 40 ms) and within the servos' watchdog: a
+            # stall of each bus, said as one, not the IMU's or a servo's fault
+            ["signal", "hil", "SIGSTOP"],
+            ["sleep", 0.05],
+            ["signal", "hil", "SIGCONT"],
+            ["sleep", 0.5],
             ["signal", "killed", "SIGKILL"],
             ["mark", "killed"],
             ["wait", "killed", 5.0],
             ["sleep", 1.0],
             ["signal", "run", "SIGTERM"],
             ["wait", "run", 15.0],
-            ["alive", "minihumanoid/minihumanoid/alive", ENDPOINT, "alive after exit"],
+            ["alive", "minihumanoid/robot/alive", ENDPOINT, "alive after exit"],
             ["sleep", 0.5],
             *STOP_HIL_AND_RECORDER,
         ],
-        timeout_s=90,
+        timeout_s=240,
     )
     run, hil = result["processes"]["run"], result["processes"]["hil"]
     assert run["rc"] == 0, why(run, hil)
@@ -278,6 +308,26 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     replies = rec.messages["command_reply"]
     assert [(r.key, r.accepted) for r in replies] == [("height", True), ("height", False)]
     assert rec.messages["command"][-1].d_z == pytest.approx(0.27)  # the good one took effect
+    stalls = [re.match(r"the loop: (\d+) ms between two cycles .*its thread ran ([\d.]+) ms of it: (.*)", m)
+              for m in events(rec, "stall")]  # fmt: skip
+    stalls = [m for m in stalls if m]
+    assert stalls, events(rec, "stall")
+    # the 60 ms stop among them, said as a stop (other stalls of a loaded machine may be there
+    # too, each said for what it was: a busy CPU, the host's steal)
+    stopped = [
+        m for m in stalls if int(m[1]) >= 55 and m[3].startswith("the thread was stopped, kept off its CPU")
+    ]
+    assert stopped, [m[0] for m in stalls]
+    print(f"\nthe daemon stopped 60 ms: {stopped[0][0]}")
+    bus_stalls = [re.match(r"bus (\w+): no servo answered for (\d+) ms, then all answered again", m)
+                  for m in events(rec, "stall")]  # fmt: skip
+    stalled = {m[1] for m in bus_stalls if m and int(m[2]) >= 40}
+    assert stalled == {"left_leg", "right_leg", "arms"}, events(rec, "stall")
+    hil_stops = re.findall(
+        r"the simulator was stopped ([\d.]+) ms: .* and ([\d.]+) ms none of these", hil["stderr"]
+    )
+    assert any(float(stop) >= 45 and float(rest) >= 35 for stop, rest in hil_stops), hil["stderr"][-3000:]
+    print(f"the simulator stopped 50 ms: buses quiet {[int(m[2]) for m in bus_stalls if m]} ms")
     lifecycle = events(rec, "lifecycle")
     stop = [i for i, m in enumerate(lifecycle) if m.startswith("stopping (SIGTERM)")]
     disabled = [i for i, m in enumerate(lifecycle) if m.startswith("SIGTERM: gains ramped out to damping")]
@@ -309,14 +359,16 @@ def test_sigkill_of_the_daemon_leaves_the_servos_to_their_watchdog(tmp_path) -> 
             ["start", "hil", cli("hil", "--config", config)],
             ["sleep", 1.0],
             ["start", "run", cli("run", "--config", config)],
-            ["sleep", 7.0],
+            # standing, released from the gantry (however long a slow machine takes to get there)
+            ["await", "minihumanoid/robot/telemetry/com", ENDPOINT, 60.0],
+            ["sleep", 2.0],
             ["signal", "run", "SIGKILL"],
             ["wait", "run", 5.0],
             ["sleep", 1.0],
             ["signal", "hil", "SIGTERM"],
             ["wait", "hil", 10.0],
         ],
-        timeout_s=60,
+        timeout_s=180,
     )
     hil = result["processes"]["hil"]["stdout"]
     match = re.search(r"watchdog: every servo at zero gains (\d+) ms after the last command", hil)
@@ -333,29 +385,39 @@ def test_a_servo_that_stops_replying_mid_walk_is_a_fault_then_damping_and_disabl
             ["start", "rec", cli("record", "--config", config, "--out", str(rec_dir))],
             ["sleep", 1.0],
             ["start", "run", cli("run", "--config", config)],
-            ["wait", "run", 30.0],
+            ["wait", "run", 90.0],  # (start-up on a slow machine took over 20 s)
             ["sleep", 0.5],
             *STOP_HIL_AND_RECORDER,
         ],
-        timeout_s=60,
+        timeout_s=180,
     )
-    run = result["processes"]["run"]
+    run, hil = result["processes"]["run"], result["processes"]["hil"]
     assert run["rc"] == 1, run["stderr"][-2000:]
     rec = read_recording(only_file(rec_dir))
     (fault,) = events(rec, "fault")
-    assert [e.code for e in rec.messages["events"] if e.kind == "fault"] == ["servo_silent"]
+    codes = [e.code for e in rec.messages["events"] if e.kind == "fault"]
+    assert codes == ["servo_silent"], f"{fault}\n{why(run, hil)}"
     silent = re.fullmatch(
         r"servo left_knee \(bus left_leg, id 4\) silent: no reply to (\d+) commands over (\d+) ms", fault
     )
     assert silent, fault
-    # the configured rule (10 commands over 40 ms), met within a few periods of it
+    # the configured rule (N commands over T ms), met within a few periods of it
     commands, waited_ms = int(silent.group(1)), int(silent.group(2))
-    assert 10 <= commands <= 13 and 40 <= waited_ms <= 52, fault
-    assert events(rec, "stall") == []  # one servo silent is that servo's fault, not a stall
+    n, t_ms, period_ms = SAFETY["silent_fault_commands"], SAFETY["silent_fault_ms"], 1e3 / RATE_HZ
+    assert n <= commands <= max(n, t_ms / period_ms + 1) + 3, fault
+    # (wall time: a loop that overran sent its commands later; a few periods more)
+    assert t_ms <= waited_ms <= max(t_ms, (n - 1) * period_ms) + 6 * period_ms, fault
+    # one servo silent is that servo's fault, never a stall of its bus: a bus stall here can
+    # only be the simulator stopping (a slow machine's), every bus quiet at once
+    stalls = [(e.t, e.message.split(":")[0]) for e in rec.messages.get("events", []) if e.kind == "stall"]
+    for t, bus in stalls:
+        if bus.startswith("bus "):
+            near = {b for u, b in stalls if abs(u - t) < 0.05}
+            assert near >= {"bus left_leg", "bus right_leg", "bus arms"}, (t, bus, stalls)
     final = events(rec, "lifecycle")[-1]
     assert final.startswith(f"fault: {fault}: gains ramped out"), final
     assert final.endswith("(17 of 18 confirm disabled)"), final
-    assert "17 servos disabled" in result["processes"]["hil"]["stdout"]
+    assert "17 servos disabled" in hil["stdout"]
 
 
 def test_udp_multicast_is_refused_outside_a_loopback_only_namespace() -> None:

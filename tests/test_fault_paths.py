@@ -23,6 +23,7 @@ from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.runtime.bench.loop_bench import SCENARIO, SimulatedRobotClock, bench_config
 from minihumanoid.runtime.daemon import Daemon, DaemonResult
 from minihumanoid.runtime.hil import HardwareInTheLoop
+from minihumanoid.runtime.lifecycle import LifecycleState
 from minihumanoid.runtime.lockstep import run_scenario
 from minihumanoid.runtime.realtime import scheduling_restored
 from minihumanoid.runtime.telemetry.recording import read_recording
@@ -99,7 +100,7 @@ def assert_safe_state(
     assert result.fault is not None and result.fault.code is code, repr(result.fault)
     assert result.reason.startswith(f"fault: {fault}"), result.reason
     assert FAULT_AT_CYCLE <= result.cycles <= FAULT_AT_CYCLE + 30, result.cycles
-    assert not daemon.enabled
+    assert not daemon.enabled and daemon.lifecycle.state is LifecycleState.FINALIZED
     assert (hil.sim.robot.state == STATE_DISABLED).all()  # every servo, as the servos see it
     assert (hil.sim.robot.kp == 0).all()  # the stiffness ramped out before the disable
 
@@ -121,7 +122,7 @@ def test_a_fall_seen_by_the_imu_is_a_fault_then_damping_and_disable(tmp_path) ->
             physics.base_pose = leaning
 
     result, daemon, hil = run_daemon(tmp_path, script)
-    assert_safe_state(result, daemon, hil, FaultCode.FALL, "fall: the IMU tilts 0.80 rad")
+    assert_safe_state(result, daemon, hil, FaultCode.FALL, "fall: torso tilt 0.80 rad")
     assert result.cycles <= FAULT_AT_CYCLE + 3  # the next IMU sample is the fault
 
 
@@ -223,3 +224,32 @@ def test_a_target_beyond_a_joint_limit_is_clamped_and_reported(tmp_path, caplog)
         "command_clamped: 1 joint target(s) beyond a URDF limit clamped to it before sending "
         "(1 in all; the last: left_knee 5.000 rad)"
     ]
+
+
+def test_the_simulator_s_duty_budget_lets_bursts_through_and_holds_the_long_run_below_rt_throttling() -> None:
+    """hil's CPU budget (runtime/hil.py DutyBudget): a catch-up burst at full speed is not
+    paused; a simulator that would need 100 % of a core for 3 s is held to DUTY_LIMIT with
+    short pauses, and no second of it reaches the kernel's RT throttle (95 %)."""
+    from minihumanoid.runtime.hil import DUTY_BURST_S, DUTY_LIMIT, DutyBudget
+
+    step_ns = 1_000_000
+    burst = DutyBudget()
+    # 30 ms of back-to-back steps, then its usual 60 %: never a pause
+    pauses = [burst.pause_after(step_ns, step_ns) for _ in range(30)]
+    pauses += [burst.pause_after(step_ns, 0.6 * step_ns) for _ in range(1000)]
+    assert max(pauses) == 0.0
+    # saturated for 3 s: every step's CPU is its wall time, and the pauses it is given
+    budget, wall_ns, used = DutyBudget(), [], []
+    pause_ns = 0.0
+    while sum(wall_ns) < 3e9:
+        wall_ns.append(step_ns + pause_ns)
+        used.append(step_ns)
+        pause_ns = budget.pause_after(wall_ns[-1], used[-1])
+        assert pause_ns <= 2.5 * step_ns  # short pauses, never a stall
+    t = np.cumsum(wall_ns)
+    cpu = np.cumsum(used)
+    for start in np.arange(0.0, t[-1] - 1e9, 0.1e9):  # every 1 s window
+        a, b = np.searchsorted(t, [start, start + 1e9])
+        share = (cpu[b - 1] - cpu[a]) / (t[b - 1] - t[a])
+        assert share < 0.95 and share < DUTY_LIMIT + DUTY_BURST_S + 0.01, (start, share)
+    assert (cpu[-1] - cpu[len(cpu) // 2]) / (t[-1] - t[len(t) // 2]) == pytest.approx(DUTY_LIMIT, abs=0.01)

@@ -98,6 +98,33 @@ def test_idle_work_fills_the_wait_until_the_deadline() -> None:
     assert timeouts_s == pytest.approx([0.0019, 0.0013, 0.0007, 0.0001], abs=1e-12) and t.sleeps_s == []
 
 
+def test_a_spinning_clock_sleeps_to_the_spin_then_polls_to_the_deadline() -> None:
+    t = FakeTime()
+    reads_ns: list[int] = []
+    tick_ns = 0  # what a read of the clock costs, once the loop runs
+
+    def now_ns() -> int:
+        reads_ns.append(t.t_ns)
+        t.work(tick_ns)
+        return t.t_ns
+
+    clock = LoopClock(1000.0, now_ns=now_ns, sleep_s=t.sleep_s, spin_ns=200_000)
+    deadline_ns = t.t_ns + 1_000_000
+    tick_ns = 10_000
+    t.work(300_000)  # a cycle of 0.3 ms: then asleep until 0.2 ms before the deadline, then polling
+    reads_ns.clear()
+    lateness_ns = clock.wait()
+    assert t.sleeps_s == pytest.approx([0.00049], abs=1e-12)  # (the first read took 10 us)
+    polled = [r for r in reads_ns if r >= deadline_ns - 200_000]
+    assert len(polled) >= 19  # the last 0.2 ms spent reading the clock, 10 us a read
+    assert 0 <= lateness_ns <= 2 * tick_ns and clock.overruns == 0  # awake at the deadline
+
+
+def test_a_spin_of_a_whole_period_or_more_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"spin 1000 us must be within \[0, 1000\) us"):
+        LoopClock(1000.0, spin_ns=1_000_000)
+
+
 def test_a_restart_takes_deadlines_from_now() -> None:
     clock, t = fake_clock(1000.0)
     t.work(7_000_000)  # set-up work that was not part of the loop
@@ -151,3 +178,21 @@ def test_bench_loop_runs_the_daemon_against_the_in_process_robot(capsys) -> None
     assert 0 < timing["python_can_us"]["p50"] < timing["read_us"]["p50"] + timing["write_us"]["p50"]
     assert timing["compute_us"]["p50"] < timing["total_us"]["p50"]
     assert timing["first_cycle_us"]["compute"] > 0  # the first operating cycle, reported
+
+
+def test_bench_loop_pairs_runs_with_and_without_the_spin(capsys) -> None:
+    args = ["bench", "loop", "--rate", "250", "--seconds", "1", "--fifo", "off", "--json"]
+    cpus = os.sched_getaffinity(0)
+    assert main([*args, "--spin-us", "0", "--spin-us", "300"]) == 0
+    assert os.sched_getaffinity(0) == cpus  # pinned for the spin's runs only
+    report = json.loads(capsys.readouterr().out)
+    # the daemon took realtime.spin_us: the bench pins it to one CPU, so the spin applies
+    assert [run["spin_us"] for run in report["runs"]] == [0.0, 300.0]
+    assert [machine["spin_us"] for machine in report["machine"]] == [0.0, 300.0]
+    assert all(run["reason"] == "scenario finished" for run in report["runs"])
+
+
+def test_a_spin_beyond_the_period_is_refused_by_the_bench(capsys) -> None:
+    assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--spin-us", "5000"]) == 2
+    err = capsys.readouterr().err
+    assert err == "minihumanoid bench loop: error: --spin-us 5000: not within a period\n", err

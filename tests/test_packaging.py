@@ -46,6 +46,9 @@ def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
         "minihumanoid/configs/hil-udp.toml",
         "minihumanoid/configs/minihumanoid.service",
         "minihumanoid/controllers/ik/boxqp.c",
+        "minihumanoid/controllers/ik/solve.c",
+        "minihumanoid/drivers/servo_pass.c",
+        "minihumanoid/mh_layout.h",
         "minihumanoid/runtime/cli.py",
         "minihumanoid/drivers/__init__.py",
         "minihumanoid/sim/__init__.py",
@@ -79,3 +82,25 @@ def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
     )
     assert probe.returncode == 0, probe.stderr
     assert Path(probe.stdout.strip()).is_relative_to(target)
+    # and its C sources are there to build: the CAN pass compiles and loads from the wheel's files
+    probe = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from minihumanoid.drivers import servo_pass; lib = servo_pass.library(); "
+            "print(servo_pass.__file__, lib is not None)",
+        ],
+        capture_output=True,
+        text=True,
+        env={
+            "PYTHONPATH": str(target),
+            "PATH": "/usr/bin:/bin",
+            "MINIHUMANOID_CACHE_DIR": str(tmp_path / "cache"),
+        },
+        cwd=tmp_path,
+        timeout=300,
+        check=False,
+    )
+    assert probe.returncode == 0, probe.stderr
+    where, loaded = probe.stdout.split()
+    assert Path(where).is_relative_to(target) and loaded == "True", probe.stdout + probe.stderr

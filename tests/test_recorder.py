@@ -24,7 +24,7 @@ from tests.helpers import mcap_js_check, run_cli
 
 
 def key(topic: str) -> str:
-    return telemetry_key("minihumanoid", "minihumanoid", topic)
+    return telemetry_key("minihumanoid", "robot", topic)
 
 
 def timing(sequence: int) -> tuple[str, bytes, bytes]:
@@ -75,7 +75,7 @@ import sys, time, msgspec
 from pathlib import Path
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.types import Timing
-rec = McapRecorder(Path(sys.argv[1]), "minihumanoid")
+rec = McapRecorder(Path(sys.argv[1]), "robot")
 for k in range(1, 100000):
     rec.write(Timing(t=k * 0.004, cycle=k, compute_us=1.0), k * 4_000_000)
     if k % 500 == 0:
@@ -107,7 +107,7 @@ for k in range(1, 100000):
 
 
 def _recording(path: Path, messages: int, chunk_bytes: int = 4096) -> None:
-    rec = McapRecorder(path, "minihumanoid", chunk_size=chunk_bytes)
+    rec = McapRecorder(path, "robot", chunk_size=chunk_bytes)
     for k in range(1, messages + 1):
         rec.write(Timing(t=k * 0.004, cycle=k, compute_us=1.0), k * 4_000_000)
     rec.close()
@@ -215,7 +215,14 @@ def test_malformed_or_hostile_telemetry_is_counted_and_skipped_and_the_file_stay
         deadline = time.monotonic() + 30.0
         while not recorder.files and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(1.0)  # the subscription reaches the publisher's session
+        # sent once the recorder's subscription has reached this session (a fixed second
+        # lost the first dozen puts on a loaded machine)
+        probe = publisher_session.declare_publisher(key("timing"))
+        while not probe.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.05)
+        probe.undeclare()
+        assert time.monotonic() < deadline, "the recorder's subscription never reached the publisher"
+        deadline = time.monotonic() + 30.0
         extra = msgspec.json.encode({"t": 0.5, "cycle": 0, "compute_us": 1.0, "smuggled": [1, 2, 3]})
         sent = 0
         for _ in range(3):
@@ -253,7 +260,7 @@ def test_malformed_or_hostile_telemetry_is_counted_and_skipped_and_the_file_stay
         topics = {channel.topic for _, channel, _ in make_reader(path.open("rb")).iter_messages()}
     # what was published: the valid timing messages only; beside them, the recorder's own
     # robot description (the scene: nothing else of it, no joints or feet were sent)
-    expected = {"/minihumanoid/minihumanoid/telemetry/timing", "/robot_description"}
+    expected = {"/minihumanoid/robot/telemetry/timing", "/robot_description"}
     assert len(decoded) == sent and topics == expected, (len(decoded), sent, recorder.rejected)
     assert b"smuggled" not in path.read_bytes()  # re-encoded as its schema
     rejected = json.loads(metadata(path)["reconciliation"]["rejected"])

@@ -26,7 +26,7 @@ def test_channels_schemas_times_metadata_and_urdf(run_recorded, robot: RobotMode
     rec, summary, _ = run_recorded("fig6")
     assert set(rec.channels) == set(TOPICS) - set(WHOLE_BODY_TOPICS) - set(DAEMON_TOPICS)  # a kinematic run
     for topic, channel in rec.channels.items():
-        assert channel == f"/minihumanoid/minihumanoid/telemetry/{topic}"
+        assert channel == f"/minihumanoid/robot/telemetry/{topic}"
     # log time = controller time in ns from the simulations' epoch (2000-01-01), for every message
     for topic in ("com", "joints", "feet", "ik", "timing", "command"):
         times = [SIM_EPOCH_NS + round(m.t * 1e9) for m in rec.messages[topic]]
@@ -63,7 +63,7 @@ def test_foxglove_indexed_reader_opens_the_recording(run_recorded) -> None:
         assert entry["count"] == len(rec.messages[topic]) and entry["invalid"] == 0
     # the scene: Foxglove's schemas, each message decoded and verified by protobufjs
     for name, schema in SCENE_SCHEMAS.items():
-        entry = report["channels"][f"/minihumanoid/minihumanoid/scene/{name}"]
+        entry = report["channels"][f"/minihumanoid/robot/scene/{name}"]
         assert (entry["messageEncoding"], entry["schemaEncoding"]) == ("protobuf", "protobuf")
         assert entry["schemaName"] == schema and entry["count"] > 0 and entry["invalid"] == 0, entry
     description = report["channels"]["/robot_description"]

@@ -94,7 +94,7 @@ def test_every_event_is_logged_and_the_robot_description_is_the_urdf(fig6_scene,
     events = rec.messages["events"]
     logs = scene["log"]
     assert [m.message for _, m in logs] == [e.message for e in events]
-    assert [m.name for _, m in logs] == [f"minihumanoid/{e.kind}" for e in events]
+    assert [m.name for _, m in logs] == [f"robot/{e.kind}" for e in events]
     levels = {"info": 2, "warning": 3, "error": 4}  # foxglove.LogLevel
     assert [m.level for _, m in logs] == [levels[e.level] for e in events]
     assert [t for t, _ in logs] == rec.log_times_ns["events"]
@@ -103,7 +103,7 @@ def test_every_event_is_logged_and_the_robot_description_is_the_urdf(fig6_scene,
 
 def test_a_scene_rate_that_is_not_positive_is_refused(robot: RobotModel) -> None:
     with pytest.raises(ValueError, match="rate_hz must be > 0"):
-        Scene(robot, "minihumanoid", rate_hz=0.0)
+        Scene(robot, "robot", rate_hz=0.0)
 
 
 def test_the_foxglove_layout_names_what_the_recordings_hold(run_recorded, robot: RobotModel) -> None:
@@ -195,7 +195,7 @@ def test_what_the_scene_cannot_draw_is_counted_and_the_telemetry_kept(run_record
     @settings(max_examples=300, deadline=None)
     @given(st.lists(hostile, min_size=1, max_size=4), st.integers(-(2**70), 2**70))
     def never_more_than_a_scene_error(messages, log_time_ns) -> None:  # noqa: ANN001
-        scene = Scene(robot, "minihumanoid")
+        scene = Scene(robot, "robot")
         for message in [*messages, *good]:
             with contextlib.suppress(SceneError):
                 scene.observe(message, log_time_ns)
@@ -205,7 +205,7 @@ def test_what_the_scene_cannot_draw_is_counted_and_the_telemetry_kept(run_record
     never_more_than_a_scene_error()
 
     path = tmp_path / "hostile.mcap"
-    with McapRecorder(path, "minihumanoid", scene=Scene(robot, "minihumanoid")) as recorder:
+    with McapRecorder(path, "robot", scene=Scene(robot, "robot")) as recorder:
         other = msgspec.structs.replace(good[1], name=["a", "b"], q=[0.0, 1.0])
         recorder.write(good[0], 1000)
         recorder.write(other, 1000)  # not this robot's joints: kept, not drawn

@@ -24,8 +24,9 @@ def _listener(address: str) -> socket.socket:
 def test_the_notifier_speaks_to_a_path_or_an_abstract_socket(tmp_path, abstract: bool) -> None:
     address = f"@minihumanoid-test-{uuid.uuid4().hex}" if abstract else str(tmp_path / "notify")
     listener = _listener(address)
-    notifier = Notifier.from_env({"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "200000"})
-    assert notifier.enabled and notifier.watchdog_interval_ns == 100_000_000  # half of WatchdogSec
+    # (a 20 s watchdog: the second feed below is not due however slow the machine)
+    notifier = Notifier.from_env({"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "20000000"})
+    assert notifier.enabled and notifier.watchdog_interval_ns == 10_000_000_000  # half of WatchdogSec
     notifier.ready("configured")
     assert listener.recv(4096) == b"READY=1\nSTATUS=configured"
     notifier.feed_watchdog()

@@ -56,6 +56,7 @@ def _random_state(rng: np.random.Generator, arrays: ServoArrays) -> dict[str, np
     }
     state |= {
         "unanswered": rng.integers(0, 6, N),
+        "alone": rng.integers(0, 6, N),
         "unanswered_since_s": rng.uniform(0.0, 1.0, N),
         "missing": rng.integers(0, 9, N),
         "position_rad": rng.normal(size=N),
@@ -87,6 +88,8 @@ def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
     compiled, reference = ServoArrays(ACTUATORS), ServoArrays(ACTUATORS, compiled=False)
     buses = [slice(0, 4), slice(4, 11), slice(11, N)]
     blocks = [[a.block(r.start, ACTUATORS[r]) for r in buses] for a in (compiled, reference)]
+    for arrays in (compiled, reference):
+        arrays.set_buses(buses)
     seen_rejections, seen_faults, stalled = set(), set(), 0
     for trial in range(150):
         state = _random_state(rng, compiled)
@@ -103,7 +106,7 @@ def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
             silent_fault_commands=int(rng.integers(1, 5)), silent_fault_s=rng.choice([0.0, 0.3])
         )
         now_s = float(rng.uniform(0.5, 1.5))
-        faults = [arrays.account(now_s, policy, buses) for arrays in (compiled, reference)]
+        faults = [arrays.account(now_s, policy) for arrays in (compiled, reference)]
         assert faults[0] == faults[1]
         seen_faults |= {code for _, code, _ in faults[0]}
         stalls = [[block.all_silent() for block in row] for row in blocks]
@@ -268,3 +271,36 @@ def test_the_emulated_servos_encode_and_decode_as_numpy_does() -> None:
     fast.state[0] = 16  # not a 4-bit code: refused, as numpy refuses it
     fast.reply_values[:] = 0.0
     assert not fast.encode_replies()
+
+
+def test_a_c_struct_and_its_ctypes_mirror_are_compared_at_load_field_by_field():
+    """A field moved, retyped or added on one side only is refused by name when the
+    library loads (the real libraries load, so their mirrors agree)."""
+    import ctypes
+
+    from minihumanoid import native
+    from minihumanoid.controllers.ik.solver import _CSolver
+    from minihumanoid.drivers import servo_pass
+
+    lib = servo_pass.library()
+    assert lib is not None
+    for c_name, mirror in servo_pass._STRUCTS:
+        native.check_layout(lib, c_name, mirror)
+    fields = list(servo_pass._Joints._fields_)
+
+    def mirror(changed: list) -> type:
+        return type("_Joints", (ctypes.Structure,), {"_fields_": changed})
+
+    swapped = [fields[0], fields[2], fields[1], *fields[3:]]  # two pointers in the other order
+    narrow = [("n", ctypes.c_int32), *fields[1:]]  # the same offsets, a narrower count
+    for changed, detail in (
+        (swapped, r"field 'offset_rad' at offset 16 in C, 8 in the mirror \(and 1 more\)"),
+        (narrow, "field 'n' of size 8 in C, 4 in the mirror"),
+        (fields[:-1], "field 'tau' only in C"),
+        ([*fields, ("spare", ctypes.c_double)], "field 'spare' only in the mirror"),
+    ):
+        with pytest.raises(
+            native.LayoutMismatch, match=f"mh_joints and its ctypes mirror _Joints disagree: {detail}$"
+        ):
+            native.check_layout(lib, "mh_joints", mirror(changed))
+    assert len(_CSolver._fields_) > 30  # (the IK's mirror is checked in IkSolver, on every build)

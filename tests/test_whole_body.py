@@ -332,3 +332,44 @@ def test_every_can_frame_goes_to_a_log_python_can_and_canplayer_replay(stand_sce
     assert "enabled" in states and states[-1] == "disabled"  # walked on, left disabled by the safe stop
     imu = {line["frame"] for line in named if line["kind"] == "imu"}
     assert imu == {"orientation", "angular_rate", "acceleration"}
+
+
+@pytest.mark.parametrize(
+    ("name", "least_fraction"),
+    [
+        ("wb-backward", 0.9),
+        # sideward the model itself walks ~86 % of the command (the virtual force holds it back
+        # against the robot's sway) and slip takes ~4 % more: docs/walking.md
+        ("wb-sideward", 0.75),
+        ("wb-turning", 0.9),
+    ],
+)
+def test_every_direction_walks_at_the_height_limit_with_knees_stretched(tmp_path, name, least_fraction):
+    """fig7's directions in the whole body (16 s, d_z 0.30 beyond reach from 2 s): no fall,
+    every whole stance at the limit from 4 s on with its knee below 0.1 rad, the COM at the
+    top of its reach, and the true walk along the command (PyBullet's COM, in the pelvis's
+    true heading) at least ``least_fraction`` of it."""
+    from minihumanoid.runtime.study import limit_phase
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    out = tmp_path / f"{name}.mcap"
+    summary = run_scenario(BUILTIN[name], out, scene_rate_hz=0.0)
+    assert summary.fault is None and summary.sim_s == 16.0, summary.fault
+    rec = read_recording(out)
+    report = run_report(rec)
+    assert report["whole_body"]["tilt_max_rad"] < 0.3
+    t, q = rec.column("com", "t"), rec.column("joints", "q")
+    com = rec.column("sim", "com")[: len(t)]
+    support = np.array(rec.strings("feet", "support"))
+    steps = 0
+    for side, knee in (("left", 3), ("right", 9)):
+        stance = np.flatnonzero((t > 4.0) & (support == side))
+        for step in np.split(stance, np.flatnonzero(np.diff(stance) > 1) + 1):
+            if len(step) == 0 or t[step[-1]] - t[step[0]] < 0.35:
+                continue
+            assert q[step, knee].min() < 0.1 and com[step, 2].max() > 0.285, (side, t[step[0]])
+            steps += 1
+    assert steps >= 14, steps  # 12 s of 0.7 s steps
+    phase = limit_phase(report)
+    assert phase["d_z_m"] == 0.30 and phase["stance_knee_min_rad"][1] < 0.02
+    assert least_fraction <= phase["true_speed_fraction"] < 1.15, phase

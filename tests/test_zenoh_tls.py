@@ -101,7 +101,9 @@ def test_mtls_lets_only_the_certified_client_in(pki: Path) -> None:
         for name in ("operator", "ca_only", None):
             client = open_session((), [endpoint], pki / f"{name}.json5" if name else None)
             try:
-                deadline = time.monotonic() + 3.0
+                # the certified client until it is in (a slow machine's handshake may take
+                # seconds); the others for 3 s, which must not get them in
+                deadline = time.monotonic() + (30.0 if name == "operator" else 3.0)
                 while time.monotonic() < deadline and not (name == "operator" and got):
                     client.put("mh/x", str(name).encode())
                     time.sleep(0.1)
@@ -115,16 +117,19 @@ def test_mtls_lets_only_the_certified_client_in(pki: Path) -> None:
 def test_cmd_reaches_a_tls_daemon_only_with_the_certificates(pki: Path) -> None:
     endpoint = f"tls/127.0.0.1:{_free_port()}"
     daemon = open_session([endpoint], (), pki / "daemon.json5")  # stands in for the daemon
-    token = daemon.liveliness().declare_token(liveliness_key("minihumanoid", "minihumanoid"))
+    token = daemon.liveliness().declare_token(liveliness_key("minihumanoid", "robot"))
     got: list[bytes] = []
     daemon.declare_subscriber(
-        command_key("minihumanoid", "minihumanoid", "mode"), lambda s: got.append(s.payload.to_bytes())
+        command_key("minihumanoid", "robot", "mode"), lambda s: got.append(s.payload.to_bytes())
     )
     try:
         base = ("cmd", "--connect", endpoint, "--timeout", "3")
         refused = run_cli(*base, "mode", "stop")
         assert refused.returncode == 1 and "no daemon" in refused.stderr and not got
-        certified = run_cli(*base, "--zenoh-config", str(pki / "operator.json5"), "mode", "stop")
+        certified = run_cli(  # (longer: the TLS handshake and the token's spread on a slow machine)
+            "cmd", "--connect", endpoint, "--timeout", "8", "--zenoh-config", str(pki / "operator.json5"),
+            "mode", "stop",
+        )  # fmt: skip
         # it reached the daemon and sent; this stand-in never answers
         assert certified.returncode == 1 and "answer" in certified.stderr, certified.stderr
         assert got and json.loads(got[0]) == {"mode": "stop"}

@@ -63,6 +63,8 @@ def demo(k: int) -> tuple[bool, str]:
         text=True,
         timeout=120,
     )
+    if report.returncode != 0:  # (a walk that ended before it recorded a cycle)
+        return False, f"FAILED: {run} | report: {report.stderr.strip()[-200:]}"
     limit = [p for p in json.loads(report.stdout)["phases"] if abs(p["d_z_m"] - 0.30) < 1e-9]
     knees = [p["stance_knee_min_rad"] for p in limit if p["stance_knee_min_rad"]]
     worst = max((k[2] for k in knees), default=float("nan"))

@@ -135,7 +135,11 @@ def load_library(
     """The compiled (cached) library of ``functions`` plus ``extra_sources``, or None —
     with a ``CompilerFallbackWarning`` — when there is no working C compiler. ``label``
     names the functions in the log and the warnings; ``prefix`` the cached file."""
-    sources = [("mh_ik.c", _generate(functions)), *((src.name, src.read_text()) for src in extra_sources)]
+    sources = [
+        ("mh_ik.c", _generate(functions)),
+        *((src.name, src.read_text()) for src in extra_sources),
+        native.layout_header(),
+    ]
     try:
         lib = native.build(sources, prefix, f"{label} functions")
         for fn in functions:

@@ -5,6 +5,8 @@
  * tests check that both twins give the same configurations and iteration counts.
  */
 #include <math.h>
+#include "mh_layout.h"
+#include <stdint.h>
 
 typedef long long mh_int;
 typedef int (*mh_kernel)(const double **arg, double **res, mh_int *iw, double *w, int mem);
@@ -124,3 +126,24 @@ int mh_ik_solve(mh_ik_solver *s, int *out) {
     out[3] = relaxed;
     return 0;
 }
+
+/* ---- the layouts the ctypes mirrors in solver.py are checked against at load ---- */
+
+#define MH_CALL_FIELDS(X) \
+    X(mh_call, fn) X(mh_call, arg) X(mh_call, res) X(mh_call, iw) X(mh_call, w)
+MH_LAYOUT(mh_call, MH_CALL_FIELDS)
+
+#define MH_IK_SOLVER_FIELDS(X) \
+    X(mh_ik_solver, step) X(mh_ik_solver, errors) X(mh_ik_solver, advance) X(mh_ik_solver, nq) \
+    X(mh_ik_solver, nv) X(mh_ik_solver, n_joints) X(mh_ik_solver, n_level0) \
+    X(mh_ik_solver, max_iterations) X(mh_ik_solver, max_passes) X(mh_ik_solver, use_step_bound) \
+    X(mh_ik_solver, pad) X(mh_ik_solver, step_tol2) X(mh_ik_solver, feas_tol) \
+    X(mh_ik_solver, task_tol) X(mh_ik_solver, carry2) X(mh_ik_solver, accel_dt2) \
+    X(mh_ik_solver, q) X(mh_ik_solver, q_next) X(mh_ik_solver, lam) X(mh_ik_solver, lam_next) \
+    X(mh_ik_solver, hessian) X(mh_ik_solver, gradient) X(mh_ik_solver, step_lo) \
+    X(mh_ik_solver, step_hi) X(mh_ik_solver, dv) X(mh_ik_solver, stats) \
+    X(mh_ik_solver, error_stats) X(mh_ik_solver, joint_lo) X(mh_ik_solver, joint_hi) \
+    X(mh_ik_solver, q_lower) X(mh_ik_solver, q_upper) X(mh_ik_solver, step_bound) \
+    X(mh_ik_solver, active) X(mh_ik_solver, qp_work) X(mh_ik_solver, qp_iwork) \
+    X(mh_ik_solver, q_start) X(mh_ik_solver, last_motion)
+MH_LAYOUT(mh_ik_solver, MH_IK_SOLVER_FIELDS)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minihumanoid import native
 from minihumanoid.controllers.ik import boxqp
 from minihumanoid.controllers.ik.codegen import function_factories, load_library
 from minihumanoid.controllers.ik.problem import SETTINGS, IkProblem
@@ -62,7 +63,8 @@ class _Call(ctypes.Structure):
 
 
 class _CSolver(ctypes.Structure):
-    """Mirror of ``mh_ik_solver`` in solve.c (same field order and types)."""
+    """Mirror of ``mh_ik_solver`` in solve.c (same field order and types; checked against
+    the C layout when the library loads, ``native.check_layout``)."""
 
     _fields_ = (
         [(name, _Call) for name in ("step", "errors", "advance")]
@@ -400,6 +402,9 @@ class IkSolver:
         self.options = options or IkOptions()
         functions = [problem.step, problem.errors, problem.advance]
         self.lib = load_library(functions, [boxqp.c_source(), c_source()])
+        if self.lib is not None:  # a field moved on one side only fails here, loudly
+            native.check_layout(self.lib, "mh_call", _Call)
+            native.check_layout(self.lib, "mh_ik_solver", _CSolver)
         self.factories = function_factories(functions, self.lib)
 
     @property

@@ -2,7 +2,8 @@
 
 Each struct gives the JSON encoding (msgspec: ~2.5 us for 100 floats) and its JSON Schema
 (``schema_of``). Topic names map to MCAP channels ``/minihumanoid/<robot>/telemetry/<name>``
-and, in the daemon, to Zenoh keys ``minihumanoid/<robot>/telemetry/<name>``. Vectors are
+and, in the daemon, to Zenoh keys ``minihumanoid/<robot>/telemetry/<name>`` (``<robot>``:
+``[robot] name``, by default ``robot``). Vectors are
 lists of floats in SI units; poses are ``[x, y, z, roll, pitch, yaw]`` (m, rad); ``t`` is
 controller time in seconds. See docs/telemetry.md for every field.
 """
@@ -188,6 +189,12 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
 # (Foxglove then shows a date that is plainly not a real one, and never 1970); the
 # daemon's are the wall clock
 SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
+
+# the names in every key and topic, ``<prefix>/<robot>/telemetry/<topic>``: the project's
+# prefix, then which robot (a fleet names each; one robot on its own is just "robot", so
+# its keys read minihumanoid/robot/..., not the prefix twice)
+KEY_PREFIX = "minihumanoid"
+DEFAULT_ROBOT_NAME = "robot"
 
 # the recordings' 3D scene (runtime/telemetry/scene.py): every 5th cycle at 250 Hz in a
 # simulation; 10 Hz in the recorder process, which shares the robot's computer with the
