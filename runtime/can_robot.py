@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minihumanoid.controllers.controller import JointCommand
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.drivers.actuators import ActuatorTable, load_actuator_table
@@ -56,11 +57,15 @@ class CanRobot:
         self.kp_scale = 1.0
         self.sent_kp_scale = 0.0  # the scale of the last command the servos were really sent
         self.kd_scale = 1.0
-        self.elapsed_s: float | None = None  # since the last write, when not one period (the daemon sets it)
         self.last_q_cmd: np.ndarray | None = None
         self._q = robot.neutral_q()
 
-    def read(self) -> Measurement:
+    def read(self, t_s: float, period_s: float) -> Measurement:
+        """The cycle's replies (until the reply deadline) as the robot's measurement."""
+        return self.measure()
+
+    def measure(self) -> Measurement:
+        """The replies until the reply deadline (outside a cycle too: the lifecycle's ramps)."""
         deadline = None
         if self.reply_deadline_s is not None:
             start_s = time.monotonic() if self.cycle_start_ns is None else self.cycle_start_ns() * 1e-9
@@ -73,8 +78,12 @@ class CanRobot:
         orientation = imu.orientation_xyzw if imu is not None else IDENTITY_XYZW
         return Measurement(self._q.copy(), dq, tau, orientation)
 
-    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
-        """Joint targets with their rate as velocity target (the base is the robot's own)."""
+    def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
+        """The step's joint targets, with their rate over ``period_s`` as velocity target
+        (the base is the robot's own)."""
+        self._send(command.q_joints_rad, period_s)
+
+    def _send(self, q_cmd_joints: np.ndarray, period_s: float) -> None:
         driver = self.driver
         q, dq, kp, kd, tau_ff = driver.command_rows  # filled in place: nothing allocated
         np.copyto(q, q_cmd_joints)
@@ -82,7 +91,7 @@ class CanRobot:
             dq.fill(0.0)
         else:
             np.subtract(q, self.last_q_cmd, out=dq)
-            dq /= self.elapsed_s or self.dt_s
+            dq /= period_s
         np.multiply(driver.kp, self.kp_scale, out=kp)
         np.multiply(driver.kd, self.kd_scale, out=kd)
         tau_ff.fill(0.0)
@@ -96,7 +105,7 @@ class CanRobot:
     def hold(self, q_cmd_joints: np.ndarray) -> None:
         """Command a standing target with no velocity (lifecycle ramps)."""
         self.last_q_cmd = np.array(q_cmd_joints)
-        self.write(q_cmd_joints, self._q[:7])
+        self._send(q_cmd_joints, self.dt_s)
 
 
 def enable_servos(io: CanRobot, q_hold: np.ndarray, ramp_cycles: int, between: Callable[[], None]) -> None:
@@ -105,13 +114,13 @@ def enable_servos(io: CanRobot, q_hold: np.ndarray, ramp_cycles: int, between: C
     wait for the next period)."""
     io.driver.send_special(ENABLE)
     between()
-    io.read()
+    io.measure()
     io.driver.expect_enabled(True)
     for k in range(1, ramp_cycles + 1):
         io.kp_scale = io.kd_scale = k / ramp_cycles
         io.hold(q_hold)
         between()
-        io.read()
+        io.measure()
 
 
 def damp_and_disable(
@@ -131,12 +140,12 @@ def damp_and_disable(
         io.kd_scale = 1.0
         io.hold(q_hold)
         between()
-        io.read()
+        io.measure()
     confirmed = np.zeros(io.driver.n_joints, dtype=bool)
     for _ in range(confirm_cycles + 1):
         io.driver.send_special(DISABLE)  # idempotent: a servo that confirmed stays disabled
         between()
-        io.read()
+        io.measure()
         confirmed |= io.driver.confirmed_disabled()
         if confirmed.all():
             break

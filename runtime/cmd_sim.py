@@ -143,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
-    from minihumanoid.runtime.cycle import ControllerConfig
+    from minihumanoid.controllers.controller import ControllerConfig
 
     try:  # checked before anything runs: a bad option names itself
         apply_overrides(ControllerConfig(), args.set)

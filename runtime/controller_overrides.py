@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # the CLI parses --set before it imports the controller
     from minihumanoid.controllers.ankle_damping import AnkleDampingParams
-    from minihumanoid.runtime.cycle import ControllerConfig
+    from minihumanoid.controllers.controller import ControllerConfig
 
 # options of the scenario, with their own flags (the paper's K and C among them)
 SCENARIO_FLAGS = {
@@ -103,7 +103,7 @@ def _damping_on(config: ControllerConfig) -> AnkleDampingParams:
 
 def apply_overrides(config: ControllerConfig, assignments: Sequence[tuple[str, object]]) -> ControllerConfig:
     """``config`` with each (key, value) applied in order; OverrideError names a bad one."""
-    from minihumanoid.runtime.cycle import com_zmp_params
+    from minihumanoid.controllers.controller import com_zmp_params
 
     for key, value in assignments:
         head, _, rest = key.partition(".")

@@ -34,6 +34,7 @@ import zenoh
 
 from minihumanoid import __version__
 from minihumanoid.controllers.ankle_damping import AnkleDampingParams
+from minihumanoid.controllers.controller import Controller, ControllerConfig
 from minihumanoid.controllers.gait import GaitCommand, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import FallPolicy
@@ -56,7 +57,7 @@ from minihumanoid.runtime.commands import (
     parse_command,
 )
 from minihumanoid.runtime.config import DaemonConfig
-from minihumanoid.runtime.cycle import PHASES, Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.cycle import PHASES, compute_us, run_cycle
 from minihumanoid.runtime.lifecycle import Lifecycle, LifecycleState
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms
@@ -451,7 +452,7 @@ class Daemon:
             probe.collect(time.monotonic() + self.io.reply_deadline_s)
         self.driver.send_special(DISABLE)  # the loop's driver starts from fresh replies
         self._wait()
-        self.io.read()
+        self.io.measure()
         n = self.driver.n_joints
         loads = ", ".join(f"{b} {load.load:.0%}" for b, load in self.loads.items())
         self._enter(LifecycleState.INACTIVE)
@@ -476,7 +477,7 @@ class Daemon:
             blend = s * s * (3.0 - 2.0 * s)
             self.io.hold(q_from + (q_stance - q_from) * blend)
             self._wait_period()
-            self.io.read()
+            self.io.measure()
             self._check_faults()
             if self.stop_reason:
                 return
@@ -533,9 +534,9 @@ class Daemon:
             if last_wake_ns is not None and now_ns - last_wake_ns > 1.5 * self.clock.period_ns:
                 elapsed_s = min(now_ns - last_wake_ns, 3 * self.clock.period_ns) * 1e-9
             last_wake_ns = now_ns
-            self.io.elapsed_s = elapsed_s
+            period_s = self.dt_s if elapsed_s is None else elapsed_s
             try:
-                record = run_cycle(controller, self.io, self.command, self.cycle, marks, elapsed_s, t)
+                record = run_cycle(controller, self.io, self.command, t, period_s, marks)
             except ValueError as exc:  # a non-finite target: nothing was sent
                 raise DaemonFault(Fault(FaultCode.NON_FINITE_TARGET, str(exc))) from None
             publish_start = time.perf_counter_ns()
@@ -559,7 +560,7 @@ class Daemon:
             timing = Timing(
                 t=t,
                 cycle=self.cycle,
-                compute_us=record.compute_us,
+                compute_us=compute_us(marks),
                 period_us=None if last_start_ns is None else (int(marks[0]) - last_start_ns) * 1e-3,
                 lateness_us=lateness_ns * 1e-3,
                 overruns=self.clock.overruns,

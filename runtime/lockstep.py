@@ -10,14 +10,17 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from minihumanoid import __version__
+from minihumanoid.controllers.controller import Controller, ControllerConfig
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
 from minihumanoid.drivers.faults import Fault
 from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.controller_overrides import apply_overrides
-from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.cycle import PHASES, compute_us, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
@@ -26,6 +29,7 @@ from minihumanoid.runtime.telemetry.types import (
     DEFAULT_SCENE_RATE_HZ,
     SIM_EPOCH_NS,
     Event,
+    Timing,
 )
 from minihumanoid.runtime.whole_body_settings import whole_body_config
 from minihumanoid.sim.faults import InjectedFault
@@ -130,7 +134,7 @@ def run_scenario(
         plant = WholeBodyPlant(robot, q0, scenario.rate_hz, faults, options)
         sim = plant.cycle_io
     else:
-        sim = KinematicRobot(robot, q0, dt)
+        sim = KinematicRobot(robot, q0)
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     joint_names = list(robot.joint_names)
     detector = EventDetector()
@@ -161,17 +165,19 @@ def run_scenario(
             ),
             0,
         )
+        marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
         for cycle in range(cycles):
             if should_stop is not None and should_stop():  # at a cycle's edge: the file stays whole
                 cycle -= 1
                 break
             t = cycle * dt
             command = scenario.command_at(t).command()
-            record = run_cycle(controller, sim, command, cycle)
+            record = run_cycle(controller, sim, command, t, dt, marks)
             t_ns = sim_log_time_ns(t)
             for message in detector.events(record):
                 recorder.write(message, t_ns)
-            for message in cycle_messages(record, joint_names, scenario.coupling):
+            timing = Timing(t=t, cycle=cycle, compute_us=compute_us(marks))
+            for message in cycle_messages(record, joint_names, scenario.coupling, timing):
                 recorder.write(message, t_ns)
             fault = record.fault
             if plant is not None:

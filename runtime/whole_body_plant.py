@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import msgspec
 import numpy as np
 
+from minihumanoid.controllers.controller import JointCommand
+from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.drivers.bus_load import bus_loads
@@ -54,13 +56,13 @@ class DelayedRead:
     def __init__(self, io: CanRobot, sim: WholeBodySim, delay_s: float) -> None:
         self.io, self.sim, self.delay_s = io, sim, delay_s
 
-    def read(self):  # noqa: ANN201 - a Measurement, as CanRobot's
-        measurement = self.io.read()
+    def read(self, t_s: float, period_s: float) -> Measurement:
+        measurement = self.io.read(t_s, period_s)
         self.sim.advance(self.delay_s)
         return measurement
 
-    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
-        self.io.write(q_cmd_joints, base_q)
+    def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
+        self.io.write(t_s, period_s, command)
 
 
 class WholeBodyPlant:
@@ -101,7 +103,7 @@ class WholeBodyPlant:
         for _ in range(self._cycles(self.options.settle_s)):
             self.io.hold(q0[7:])
             self.advance()
-            self.io.read()
+            self.io.measure()
         self.events.append(("info", "lifecycle", "servos enabled, gains ramped in, released from the gantry"))
         delay = self.options.compute_delay_s
         if not 0.0 <= delay < self.dt_s:

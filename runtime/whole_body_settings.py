@@ -38,7 +38,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from minihumanoid.runtime.cycle import ControllerConfig
+    from minihumanoid.controllers.controller import ControllerConfig
 
 POLE_FACTORS = (0.5, 0.5)
 VERTICAL_BANDWIDTH_SQUARED_PER_K = 0.4  # w_z^2 / K_z

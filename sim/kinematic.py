@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from minihumanoid.controllers.controller import JointCommand
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
 
@@ -14,20 +15,19 @@ from minihumanoid.controllers.robot_model import RobotModel
 class KinematicRobot:
     """A robot that takes every joint command exactly (within limits)."""
 
-    def __init__(self, robot: RobotModel, q0: np.ndarray, dt_s: float) -> None:
+    def __init__(self, robot: RobotModel, q0: np.ndarray) -> None:
         self.robot = robot
-        self.dt_s = dt_s
         self._q = np.array(q0, dtype=float)
         self._dq = np.zeros(robot.n_joints)
 
-    def read(self) -> Measurement:
+    def read(self, t_s: float, period_s: float) -> Measurement:
         return Measurement(
             q=self._q.copy(), dq_joints_rad_s=self._dq.copy(), tau_joints_nm=np.zeros(self.robot.n_joints)
         )
 
-    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
+    def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
         """Apply joint targets; the base pose (7) is the IK's (nothing else moves it here)."""
-        joints = np.clip(q_cmd_joints, self.robot.q_lower_rad, self.robot.q_upper_rad)
-        self._dq = (joints - self._q[7:]) / self.dt_s
-        self._q[:7] = base_q
+        joints = np.clip(command.q_joints_rad, self.robot.q_lower_rad, self.robot.q_upper_rad)
+        self._dq = (joints - self._q[7:]) / period_s
+        self._q[:7] = command.base_q
         self._q[7:] = joints

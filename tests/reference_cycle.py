@@ -12,19 +12,19 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from minihumanoid.controllers import controller
 from minihumanoid.controllers.ankle_damping import damping_step, desired_ankle_torques, desired_sole_cops
 from minihumanoid.controllers.com_zmp import ComState, com_zmp_step
 from minihumanoid.controllers.estimator import Estimator, Measurement, SoleAnchor
 from minihumanoid.controllers.gait import sole_load_weights
 from minihumanoid.controllers.safety import safety_filter
-from minihumanoid.runtime import cycle
 
 # the compiled and the numpy code differ in the order of floating-point operations only
 RTOL = ATOL = 1e-9
 
 
-def reference_estimate_and_model(ctrl: cycle.Controller, measurement: Measurement, gait, dt_s: float):  # noqa: ANN001, ANN201
-    """What ``cycle.estimate_and_model`` computes, in numpy: (estimate, step, gap, offsets)."""
+def reference_estimate_and_model(ctrl: controller.Controller, measurement: Measurement, gait, dt_s: float):  # noqa: ANN001, ANN201
+    """What ``controller.estimate_and_model`` computes, in numpy: (estimate, step, gap, offsets)."""
     state, config, robot = ctrl.state, ctrl.config, ctrl.robot
     weights = sole_load_weights(state.gait)
     anchor = None
@@ -37,7 +37,7 @@ def reference_estimate_and_model(ctrl: cycle.Controller, measurement: Measuremen
     com = estimate.com
     actual = com if tau == 0.0 else ComState(com.position_m + com.velocity_m_s * tau, com.velocity_m_s)
     step = com_zmp_step(
-        ctrl.com_params, state.model, actual, gait.desired, cycle.support_region(ctrl, gait), dt_s
+        ctrl.com_params, state.model, actual, gait.desired, controller.support_region(ctrl, gait), dt_s
     )
     gap = math.dist(step.state.position_m.tolist(), estimate.com.position_m.tolist())
     offsets = None
@@ -59,8 +59,8 @@ def reference_estimate_and_model(ctrl: cycle.Controller, measurement: Measuremen
     return estimate, step, gap, offsets
 
 
-def reference_command(ctrl: cycle.Controller, q_ik: np.ndarray, ankle_offsets, dt_s: float):  # noqa: ANN001, ANN201
-    """What ``cycle.command_targets`` computes, in numpy: (q_ref, SafetyResult)."""
+def reference_command(ctrl: controller.Controller, q_ik: np.ndarray, ankle_offsets, dt_s: float):  # noqa: ANN001, ANN201
+    """What ``controller.command_targets`` computes, in numpy: (q_ref, SafetyResult)."""
     q_ref = np.array(q_ik, dtype=float)
     if ankle_offsets is not None:
         q_ref[7 + ctrl.ankle_indices] += ankle_offsets
@@ -99,7 +99,7 @@ def compared_every_cycle(monkeypatch: pytest.MonkeyPatch) -> Iterator[Comparison
     """Inside: every cycle's compiled calls also run through the numpy twin on the same
     inputs, and must agree (the compiled results drive the walk)."""
     seen = Comparison()
-    compiled_estimate, compiled_command = cycle.estimate_and_model, cycle.command_targets
+    compiled_estimate, compiled_command = controller.estimate_and_model, controller.command_targets
 
     def estimate_and_model(ctrl, measurement, gait, dt_s):  # noqa: ANN001, ANN202
         expected = reference_estimate_and_model(ctrl, measurement, gait, dt_s)
@@ -138,6 +138,6 @@ def compared_every_cycle(monkeypatch: pytest.MonkeyPatch) -> Iterator[Comparison
         return q_ref, safe
 
     with monkeypatch.context() as patch:
-        patch.setattr(cycle, "estimate_and_model", estimate_and_model)
-        patch.setattr(cycle, "command_targets", command_targets)
+        patch.setattr(controller, "estimate_and_model", estimate_and_model)
+        patch.setattr(controller, "command_targets", command_targets)
         yield seen

@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from minihumanoid.controllers.controller import JointCommand
 from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.runtime.bench.loop_bench import SCENARIO, SimulatedRobotClock, bench_config
 from minihumanoid.runtime.daemon import Daemon, DaemonResult
@@ -202,11 +203,11 @@ def test_a_target_beyond_a_joint_limit_is_clamped_and_reported(tmp_path, caplog)
             pushed.append(True)
             write = daemon.io.write
 
-            def beyond(q_cmd: np.ndarray, base_q: np.ndarray) -> None:
-                q = q_cmd.copy()
+            def beyond(t_s: float, period_s: float, command: JointCommand) -> None:
+                q = command.q_joints_rad.copy()
                 q[knee] = 5.0
                 daemon.io.write = write  # this cycle only
-                write(q, base_q)
+                write(t_s, period_s, JointCommand(q, command.base_q))
 
             daemon.io.write = beyond
         robot = hil.sim.robot

@@ -172,7 +172,7 @@ def test_bench_loop_runs_the_daemon_against_the_in_process_robot(capsys) -> None
     assert run["reason"] == "scenario finished"
     assert run["cycles"] >= 200  # 1 s walked + the stop, at 250 Hz (skipped cycles excluded)
     timing = run["timing_us"]
-    for phase in ("read", "plan", "estimate_model", "ik", "write", "publish", "total", "lateness"):
+    for phase in ("read", "step", "write", "publish", "total", "lateness"):
         assert timing[f"{phase}_us"]["p50"] > 0, phase  # every phase is measured
     # python-can's own share is reported beside the compute, and is part of read and write
     assert 0 < timing["python_can_us"]["p50"] < timing["read_us"]["p50"] + timing["write_us"]["p50"]

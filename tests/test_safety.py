@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-import minihumanoid.runtime.cycle as cycle
+import minihumanoid.controllers.controller as controller
+from minihumanoid.controllers.controller import Controller, ControllerConfig, JointCommand
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import MODEL_DIVERGENCE_LIMIT_M, model_divergence, safety_filter
 from minihumanoid.drivers.faults import FaultCode
-from minihumanoid.runtime.cycle import Controller, ControllerConfig, run_cycle
+from minihumanoid.runtime.cycle import PHASES, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector
 from minihumanoid.sim.kinematic import KinematicRobot
 
@@ -51,9 +52,15 @@ class _RecordingRobot(KinematicRobot):
         super().__init__(*args, **kwargs)
         self.sent: list[np.ndarray] = []
 
-    def write(self, q_cmd_joints: np.ndarray, base_q: np.ndarray) -> None:
-        self.sent.append(np.array(q_cmd_joints))
-        super().write(q_cmd_joints, base_q)
+    def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
+        self.sent.append(np.array(command.q_joints_rad))
+        super().write(t_s, period_s, command)
+
+
+def _cycle(ctrl: Controller, sim: _RecordingRobot, command: GaitCommand, k: int):  # noqa: ANN202
+    """One cycle of the loop (read, step, write) at cycle ``k``: its record."""
+    dt = ctrl.config.dt_s
+    return run_cycle(ctrl, sim, command, k * dt, dt, np.zeros(len(PHASES) + 1, dtype=np.int64))
 
 
 def test_a_nan_reference_never_reaches_the_robot(
@@ -61,12 +68,12 @@ def test_a_nan_reference_never_reaches_the_robot(
 ) -> None:  # noqa: ANN001
     config = ControllerConfig()
     ctrl = Controller(robot, config, nominal_q)
-    sim = _RecordingRobot(robot, nominal_q, config.dt_s)
+    sim = _RecordingRobot(robot, nominal_q)
     detector = EventDetector()
     command = GaitCommand(vx_m_s=0.1)
     for k in range(20):
-        detector.events(run_cycle(ctrl, sim, command, k))
-    real_solve = cycle.solve_ik
+        detector.events(_cycle(ctrl, sim, command, k))
+    real_solve = controller.solve_ik
 
     def poisoned(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         result, q_ref = real_solve(*args, **kwargs)
@@ -74,9 +81,9 @@ def test_a_nan_reference_never_reaches_the_robot(
         q_ref[7 + robot.joint_index("left_knee")] = np.nan
         return result, q_ref
 
-    monkeypatch.setattr(cycle, "solve_ik", poisoned)
+    monkeypatch.setattr(controller, "solve_ik", poisoned)
     before = sim.sent[-1].copy()
-    record = run_cycle(ctrl, sim, command, 20)
+    record = _cycle(ctrl, sim, command, 20)
     events = detector.events(record)
     assert record.safety.rejected
     assert np.isfinite(sim.sent[-1]).all() and np.array_equal(sim.sent[-1], before)  # held
@@ -89,9 +96,9 @@ def test_a_nan_reference_never_reaches_the_robot(
 def test_a_fault_sends_nothing_new(robot: RobotModel, nominal_q: np.ndarray) -> None:
     config = ControllerConfig()
     ctrl = Controller(robot, config, nominal_q)
-    sim = _RecordingRobot(robot, nominal_q, config.dt_s)
+    sim = _RecordingRobot(robot, nominal_q)
     for k in range(10):
-        run_cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), k)
+        _cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), k)
     # the model runs away (as with coupling none at the limit): move it 0.5 m off
     state = ctrl.state
     ctrl.state = type(state)(
@@ -101,6 +108,6 @@ def test_a_fault_sends_nothing_new(robot: RobotModel, nominal_q: np.ndarray) -> 
         q_cmd=state.q_cmd,
     )
     before = sim.sent[-1].copy()
-    record = run_cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), 10)
+    record = _cycle(ctrl, sim, GaitCommand(vx_m_s=0.1), 10)
     assert record.fault is not None and record.fault.code is FaultCode.MODEL_DIVERGED, repr(record.fault)
     assert np.array_equal(sim.sent[-1], before)  # the last command holds

@@ -127,7 +127,7 @@ def test_joints_stay_within_the_acceleration_limit(run_recorded, name: str) -> N
     """The IK asks no more of a joint than the servos can do (200 rad/s^2), except on the
     rare cycles where holding the soles needs more (the limit gives way to level 0, by
     steps)."""
-    from minihumanoid.runtime.cycle import ControllerConfig
+    from minihumanoid.controllers.controller import ControllerConfig
 
     rec, _, _ = run_recorded(name)
     limit = ControllerConfig().joint_acceleration_limit_rad_s2

@@ -15,9 +15,12 @@ import argparse
 import json
 import time
 
+import numpy as np
+
+from minihumanoid.controllers.controller import Controller
 from minihumanoid.controllers.robot_model import load_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
-from minihumanoid.runtime.cycle import Controller, run_cycle
+from minihumanoid.runtime.cycle import PHASES, run_cycle
 from minihumanoid.runtime.lockstep import controller_config
 from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant
 from minihumanoid.sim.scenarios import BUILTIN
@@ -43,6 +46,7 @@ def walk_with_stalls(
     io = plant.cycle_io
     stall_cycles = {int(round(t * rate_hz)) for t in stalls_s}
     t_s, fault = 0.0, None
+    marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
     try:
         for cycle in range(int(round(scenario.duration_s * rate_hz)) + 1):
             elapsed_s = None
@@ -51,10 +55,9 @@ def walk_with_stalls(
                     plant.advance()
                 t_s += periods * dt_s
                 elapsed_s = min(periods + 1, cap) * dt_s
-            # the measured joint velocities over the time that really passed (up to 3 periods)
-            io.elapsed_s = None if elapsed_s is None else min(periods + 1, ELAPSED_CAP_PERIODS) * dt_s
             command = scenario.command_at(t_s).command()
-            record = run_cycle(controller, io, command, cycle, None, elapsed_s, t_s)
+            period_s = dt_s if elapsed_s is None else elapsed_s
+            record = run_cycle(controller, io, command, t_s, period_s, marks)
             plant.advance()
             t_s += dt_s
             fault = record.fault or plant.fault()

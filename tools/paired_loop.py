@@ -34,7 +34,14 @@ CYCLE = r"""
 import gc, json, statistics, sys, time
 from minihumanoid.controllers.robot_model import default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
-from minihumanoid.runtime.cycle import Controller, run_cycle
+try:  # the pure step (controllers/controller.py) and the loop's run_cycle with its period
+    import numpy as np
+    from minihumanoid.controllers.controller import Controller
+    from minihumanoid.runtime.cycle import PHASES, run_cycle
+    MARKS = np.zeros(len(PHASES) + 1, dtype=np.int64)
+except ImportError:  # a tree from before it
+    from minihumanoid.runtime.cycle import Controller, run_cycle
+    MARKS = None
 from minihumanoid.runtime.lockstep import controller_config
 from minihumanoid.sim.kinematic import KinematicRobot
 from minihumanoid.sim.scenarios import BUILTIN
@@ -51,14 +58,17 @@ robot = default_robot_model()
 config = controller_config(scenario)
 q0 = stance_configuration(robot, scenario.timeline[0].d_z)
 ctrl = Controller(robot, config, q0)
-io = KinematicRobot(robot, q0, config.dt_s)
+io = KinematicRobot(robot, q0) if MARKS is not None else KinematicRobot(robot, q0, config.dt_s)
 reference = [reference_us()]
 gc.disable()
 times = []
 for cycle in range(2501):
     command = scenario.command_at(cycle * config.dt_s).command()
     started = time.perf_counter_ns()
-    run_cycle(ctrl, io, command, cycle)
+    if MARKS is None:
+        run_cycle(ctrl, io, command, cycle)
+    else:
+        run_cycle(ctrl, io, command, cycle * config.dt_s, config.dt_s, MARKS)
     times.append((time.perf_counter_ns() - started) * 1e-3)
 reference.append(reference_us())
 p50 = statistics.median(times)

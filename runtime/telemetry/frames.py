@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minihumanoid.controllers.controller import CycleRecord
 from minihumanoid.controllers.gait import GaitCommand
-from minihumanoid.runtime.cycle import CycleRecord
 from minihumanoid.runtime.telemetry.types import CanBus, Com, Command, Event, Feet, Ik, Joints, Timing
 
 
@@ -19,11 +19,9 @@ def _sole_ref(position: np.ndarray, yaw: float) -> list[float]:
     return [float(position[0]), float(position[1]), float(position[2]), 0.0, 0.0, float(yaw)]
 
 
-def cycle_messages(
-    record: CycleRecord, joint_names: list[str], coupling: str, timing: Timing | None = None
-) -> list:
-    """The per-cycle telemetry of one record; ``timing`` replaces the record's own (the
-    daemon's carries period, lateness, overruns and phases)."""
+def cycle_messages(record: CycleRecord, joint_names: list[str], coupling: str, timing: Timing) -> list:
+    """The per-cycle telemetry of one record and the loop's ``timing`` of it (the daemon's
+    also carries period, lateness, overruns and phases)."""
     t = record.t_s
     est, com, gait, cmd = record.estimate, record.com, record.gait, record.command
     step = gait.footstep
@@ -69,7 +67,7 @@ def cycle_messages(
             solve_us=record.ik.solve_us,
             errors=record.ik_errors,
         ),
-        timing or Timing(t=t, cycle=record.cycle, compute_us=record.compute_us),
+        timing,
         Command(
             t=t, vx=cmd.vx_m_s, vy=cmd.vy_m_s, yaw_rate=cmd.yaw_rate_rad_s, d_z=cmd.height_m, mode=cmd.mode
         ),

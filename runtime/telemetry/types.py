@@ -77,7 +77,7 @@ class Timing(msgspec.Struct, frozen=True):
     period_us: float | None = None  # daemon: measured period
     lateness_us: float | None = None  # daemon: start of the cycle after its deadline
     overruns: int | None = None  # daemon: cycles that ran past the next deadline, so far
-    # daemon: commands, read, plan, estimate_model, ik, write, advance, publish (the whole cycle)
+    # daemon: commands, read, step, write, publish (the whole cycle)
     phase_us: dict[str, float] | None = None
     can_us: float | None = None  # daemon: of those, the time inside python-can's send and recv
 

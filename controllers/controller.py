@@ -1,0 +1,366 @@
+"""The controller — the data path of DESIGN §2 between a robot's read and its write, as
+one pure step::
+
+    measurement -> pattern generator -> [state estimate -> COM-ZMP model (7)-(14)
+                -> ankle damping] -> prioritized IK -> [ankle offsets -> safety filter]
+                -> joint command
+
+The bracketed steps are the two compiled calls of ``controllers/cycle_math.py`` (the
+gait's plan does not depend on the estimate, so it comes first). ``Controller`` holds
+the constant parts (robot model, parameters, the IK solver, the compiled functions and
+their buffers: Pinocchio's Model and Data together) and the explicit per-run state
+(generator state, model state, last estimate, last command). ``step`` is the only place
+the steps are called, each a plain function of explicit inputs: no I/O, no clock — the
+time and the period are given, as ros2_control gives ``update(time, period)``. The loops
+that read the robot, step and write (the daemon's, the lockstep's) are in ``runtime/``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from minihumanoid.controllers.ankle_damping import AnkleDampingParams, ankle_joint_indices
+from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep
+from minihumanoid.controllers.cycle_math import CycleMath, ankle_gain_inputs
+from minihumanoid.controllers.estimator import Measurement, StateEstimate
+from minihumanoid.controllers.gait import (
+    GaitCommand,
+    GaitParams,
+    GaitReference,
+    GaitState,
+    gait_advance,
+    gait_reference,
+    initial_state,
+    sole_load_weights,
+)
+from minihumanoid.controllers.ik.solver import IkResult
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.controllers.safety import SafetyResult, model_divergence
+from minihumanoid.controllers.support import support_polygon
+from minihumanoid.controllers.whole_body_ik import COM, WholeBodyIk, loop_ik_options
+from minihumanoid.drivers.faults import Fault, FaultCode
+
+# the IK weighs the COM's height less than its horizontal position: at the kinematic
+# limit the height is what gives way, and the walk (the ZMP) keeps going
+COM_AXIS_WEIGHTS = (1.0, 1.0, 0.1)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = 250.0
+    coupling: str = "vlf"
+    vlf_stiffness: tuple[float, float, float] = (300.0, 300.0, 300.0)
+    vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)
+    # the vertical virtual force's factor while the model is above the robot (asymmetric
+    # VLF, controllers/com_zmp.py; 1: symmetric, as the paper)
+    vlf_z_above_scale: float = 1.0
+    pole_factors: tuple[float, float] = (1.5, 1.5)
+    vertical_bandwidth_rad_s: float = 10.0
+    # what the IK may ask of a joint: servos accelerate no faster (DESIGN §8, servo model)
+    joint_acceleration_limit_rad_s2: float | None = 200.0
+    # low-pass of the estimated COM velocity (None: raw finite difference, for exact simulations)
+    com_velocity_cutoff_hz: float | None = None
+    # the robot's COM as the model sees it, predicted this far ahead (p + v tau): the time
+    # between the measurement and the command taking effect, beyond one period (a real-time
+    # loop's compute time and the bus); 0 in a lockstep whose plant waits for the controller
+    latency_compensation_s: float = 0.0
+    # ankle damping control of the loaded soles (None: stiff ankles, the IK's angles)
+    ankle_damping: AnkleDampingParams | None = None
+    gait: GaitParams = field(default_factory=GaitParams)
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    gait: GaitState
+    model: ComState  # ref p_G, ref dp_G
+    estimate: StateEstimate | None
+    q_cmd: np.ndarray  # last joint command sent
+    # ankle damping offsets (left pitch, roll, right pitch, roll), added to the IK's angles
+    ankle_offsets: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """Everything one cycle knew: the source of its telemetry."""
+
+    t_s: float
+    command: GaitCommand
+    estimate: StateEstimate
+    gait: GaitReference
+    com: ComZmpStep
+    ik: IkResult
+    ik_errors: dict[str, float]
+    q_ref: np.ndarray  # IK output (nq)
+    safety: SafetyResult
+    fault: Fault | None  # a fault ends the walk: the runtime goes to its safe state
+
+
+def com_zmp_params(config: ControllerConfig, mass_kg: float) -> ComZmpParams:
+    """The COM-ZMP model's parameters of a configuration (checked: ValueError)."""
+    return ComZmpParams(
+        mass_kg=mass_kg,
+        pole_factors=config.pole_factors,
+        vertical_bandwidth_rad_s=config.vertical_bandwidth_rad_s,
+        vlf_stiffness=config.vlf_stiffness,
+        vlf_damping=config.vlf_damping,
+        coupling=config.coupling,
+        vlf_z_above_scale=config.vlf_z_above_scale,
+    )
+
+
+class Controller:
+    """Constant parts of the controller and its explicit state."""
+
+    def __init__(self, robot: RobotModel, config: ControllerConfig, q0: np.ndarray) -> None:
+        self.robot = robot
+        if config.gait.planning_height_m == GaitParams().planning_height_m:  # not given: the robot's
+            from minihumanoid.controllers.whole_body_ik import com_height_range_m
+
+            config = replace(config, gait=replace(config.gait, planning_height_m=com_height_range_m(robot)))
+        self.config = config  # resolved
+        self.com_params = com_zmp_params(config, robot.mass_kg)
+        self.math = CycleMath(robot)  # the compiled estimate, model step, ankle damping, safety
+        self.polygon_written: np.ndarray | None = None  # the support region in its input buffer
+        set_constant_inputs(self.math, self.com_params, config)
+        self.ankle_indices = ankle_joint_indices(robot)
+        ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
+        self.ik = WholeBodyIk(robot, ik_options, walking=True)
+        self.ik.data.set_weight(COM, COM_AXIS_WEIGHTS)
+        self.ik.data.set_configuration(q0)
+        at_rest = first_estimate(self.math, q0)
+        gait = replace(
+            initial_state(config.gait, float(at_rest[2])), com_m=at_rest.copy(), xi_m=at_rest[:2].copy()
+        )
+        self.state = ControllerState(
+            gait=gait,
+            model=ComState(at_rest.copy(), np.zeros(3)),
+            estimate=None,
+            q_cmd=np.array(q0[7:]),
+        )
+
+
+def set_constant_inputs(math_: CycleMath, params: ComZmpParams, config: ControllerConfig) -> None:
+    """The compiled cycle's inputs a run does not change: gains, coupling, filters."""
+    u = math_.estimate_in
+    u["poles"][:] = params.pole_factors
+    u["w_z"][0] = params.vertical_bandwidth_rad_s
+    u["stiffness"][:] = params.vlf_stiffness
+    u["damping"][:] = params.vlf_damping
+    u["vlf_z_above"][0] = params.vlf_z_above_scale
+    u["latency"][0] = config.latency_compensation_s
+    u["vlf"][0] = params.coupling == "vlf"
+    u["reset"][0] = params.coupling == "reset"
+    u["filter"][0] = config.com_velocity_cutoff_hz is not None
+    damping = config.ankle_damping or AnkleDampingParams()  # (unused when off: offsets not applied)
+    u["zmp_from_plan"][0] = damping.zmp_source == "plan"
+    u["ankle_gains"][:] = ankle_gain_inputs(damping)
+    u["imu_xyzw"][:] = (0.0, 0.0, 0.0, 1.0)
+    u["dt"][0] = config.dt_s  # (the model step of the first estimate must be finite)
+    u["zeta"][0] = 1.0
+    u["polygon"][:] = 0.0
+
+
+def first_estimate(math_: CycleMath, q: np.ndarray) -> np.ndarray:
+    """The robot's COM at ``q`` (base included), before any walk: the model's start."""
+    u = math_.estimate_in
+    u["q"][:] = q
+    u["use_imu"][0] = 0.0
+    u["has_prev"][0] = 0.0
+    math_.estimate_fn()
+    return math_.estimate_out["com"].copy()
+
+
+def plan_gait(ctrl: Controller, command: GaitCommand, dt_s: float) -> GaitReference:
+    return gait_reference(ctrl.state.gait, command, ctrl.config.gait, dt_s)
+
+
+def support_region(ctrl: Controller, gait: GaitReference) -> np.ndarray:
+    """S of (5): the support sole's rectangle or both soles' hull (counter-clockwise)."""
+    return support_polygon(
+        gait.support,
+        gait.left_sole_m[:2],
+        gait.left_yaw_rad,
+        gait.right_sole_m[:2],
+        gait.right_yaw_rad,
+        ctrl.robot.sole_size_m[:2],
+    )
+
+
+def estimate_and_model(
+    ctrl: Controller, measurement: Measurement, gait: GaitReference, dt_s: float
+) -> tuple[StateEstimate, ComZmpStep, float, np.ndarray]:
+    """The compiled call before the IK (controllers/cycle_math.py): the state estimate,
+    the COM-ZMP model's step (7)-(14) on the robot's COM predicted by the latency
+    compensation (p_G + tau dp_G), the model's distance from the robot's COM and the ankle
+    damping's next offsets. Inputs written in place, outputs read from one copy."""
+    state = ctrl.state
+    u = ctrl.math.estimate_in
+    u["q"][:] = measurement.q
+    with_imu = measurement.imu_orientation_xyzw is not None
+    u["use_imu"][0] = with_imu
+    weights = sole_load_weights(state.gait)
+    if with_imu:
+        left, right = state.gait.left, state.gait.right
+        u["imu_xyzw"][:] = measurement.imu_orientation_xyzw
+        u["anchor_left"][:] = (left.x, left.y, left.yaw)
+        u["anchor_right"][:] = (right.x, right.y, right.yaw)
+    u["weights"][:] = weights
+    previous = state.estimate
+    u["has_prev"][0] = previous is not None
+    if previous is not None:
+        u["prev_com"][:] = previous.com.position_m
+        u["prev_com_velocity"][:] = previous.com.velocity_m_s
+    cutoff = ctrl.config.com_velocity_cutoff_hz
+    if cutoff is not None:
+        u["alpha"][0] = 1.0 - math.exp(-2.0 * math.pi * cutoff * dt_s)
+    u["dt"][0] = dt_s
+    u["model_p"][:] = state.model.position_m
+    u["model_v"][:] = state.model.velocity_m_s
+    desired = gait.desired
+    u["desired_p"][:] = desired.position_m
+    u["desired_v"][:] = desired.velocity_m_s
+    u["desired_zmp"][:] = desired.zmp_m
+    u["zeta"][0] = desired.zeta_rad_s
+    vertices = support_region(ctrl, gait)
+    if vertices is not ctrl.polygon_written:  # the same (memoised) S as last cycle: in place
+        polygon, flat = u["polygon"], vertices.ravel()
+        polygon[: flat.size] = flat
+        for k in range(flat.size, polygon.size, 2):  # padded with the first vertex
+            polygon[k : k + 2] = flat[:2]
+        ctrl.polygon_written = vertices
+    soles = u["ankle_soles"]
+    soles[0:2] = gait.left_sole_m[:2]
+    soles[2] = gait.left_yaw_rad
+    soles[3:5] = gait.right_sole_m[:2]
+    soles[5] = gait.right_yaw_rad
+    u["ankle_offsets"][:] = state.ankle_offsets
+    u["tau"][:] = measurement.tau_joints_nm
+    ctrl.math.estimate_fn()
+    y = ctrl.math.estimate_result()
+    estimate = StateEstimate(
+        q=y["q"],
+        dq_joints_rad_s=measurement.dq_joints_rad_s,
+        tau_joints_nm=measurement.tau_joints_nm,
+        com=ComState(y["com"], y["com_velocity"]),
+        left_sole=y["left_sole"],
+        right_sole=y["right_sole"],
+    )
+    step = ComZmpStep(
+        state=ComState(y["model_p"], y["model_v"]),
+        zmp_cmd_m=y["zmp_cmd"],
+        zmp_ref_m=y["zmp_ref"],
+        fz_cmd_n=float(y["fz_cmd"][0]),
+        fz_ref_n=float(y["fz_ref"][0]),
+        vlf_accel_m_s2=y["vlf_accel"],
+        acceleration_m_s2=y["acceleration"],
+    )
+    return estimate, step, float(y["gap"][0]), y["ankle_offsets"]
+
+
+def solve_ik(ctrl: Controller, gait: GaitReference, com_target_m: np.ndarray) -> tuple[IkResult, np.ndarray]:
+    """Soles (level 0) where the generator wants them, the COM (level 1) at ref p_G.
+    Returns the result and the IK's configuration (its own buffer: read, not kept)."""
+    ik = ctrl.ik
+    ik.set_walk_targets(
+        gait.left_sole_m,
+        gait.left_yaw_rad,
+        gait.right_sole_m,
+        gait.right_yaw_rad,
+        gait.torso_yaw_rad,
+        gait.knee_bend,
+        ctrl.config.gait.swing_knee_bend_rad,
+        com_target_m,
+    )
+    return ik.solve(), ik.q
+
+
+def command_targets(
+    ctrl: Controller, q_ik: np.ndarray, ankle_offsets: np.ndarray | None, dt_s: float
+) -> tuple[np.ndarray, SafetyResult]:
+    """The compiled call after the IK: the ankle offsets (None: none) added to the IK's
+    joints, then the safety filter. Returns the reference (nq, the IK's base) and the
+    filter's result."""
+    u = ctrl.math.command_in
+    u["q_ref"][:] = q_ik[7:]
+    if ankle_offsets is None:
+        u["ankle_offsets"][:] = 0.0
+    else:
+        u["ankle_offsets"][:] = ankle_offsets
+    u["q_prev"][:] = ctrl.state.q_cmd
+    u["dt"][0] = dt_s
+    ctrl.math.command_fn()
+    y = ctrl.math.command_out
+    q_ref = np.concatenate((q_ik[:7], y["q_ref"]))
+    return q_ref, SafetyResult(
+        y["q_cmd"].copy(), clamped=bool(y["clamped"][0]), rejected=bool(y["rejected"][0])
+    )
+
+
+@dataclass(frozen=True)
+class JointCommand:
+    """What a step asks of the robot: joint targets (the safety filter's output, joint
+    order) and the base pose the IK assumed (a kinematic robot takes it; a real one ignores it)."""
+
+    q_joints_rad: np.ndarray
+    base_q: np.ndarray
+
+
+def step(
+    ctrl: Controller, measurement: Measurement, command: GaitCommand, t_s: float, dt_s: float
+) -> tuple[JointCommand, CycleRecord]:
+    """One control period, DESIGN §2 in order: the joint command for the robot and the
+    record of everything the cycle knew; advances ``ctrl.state``. ``dt_s``: the period
+    that really passed (after a skipped deadline the estimate's velocity, the gait and the
+    model advance by it); ``t_s`` labels the record. On a fault (a model that
+    diverged, a non-finite IK result) the last command holds and the record says why."""
+    gait = plan_gait(ctrl, command, dt_s)  # the pattern generator: soles, d p_G, the ZMP
+    # compiled: the estimate, the model (7)-(9), (10)(11), (13)(14), the ankle damping
+    estimate, com, gap_m, new_offsets = estimate_and_model(ctrl, measurement, gait, dt_s)
+    diverged = model_divergence(com.state.position_m, gap_m)
+    fault = None if diverged is None else Fault(FaultCode.MODEL_DIVERGED, diverged)
+    # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
+    com_target = com.state.position_m if fault is None else estimate.com.position_m
+    ik_result, q_ik = solve_ik(ctrl, gait, com_target)
+    ankle_offsets = ctrl.state.ankle_offsets
+    damping = ctrl.config.ankle_damping is not None and fault is None
+    if damping:
+        ankle_offsets = new_offsets
+    q_ref, safe = command_targets(ctrl, q_ik, ankle_offsets if damping else None, dt_s)  # compiled
+    if safe.rejected and fault is None:  # the filter held the last command; the walk ends here
+        joints = [ctrl.robot.joint_names[i] for i in np.flatnonzero(~np.isfinite(q_ref[7:]))]
+        shown = ", ".join(joints[:3]) + (f" and {len(joints) - 3} more" if len(joints) > 3 else "")
+        fault = Fault(
+            FaultCode.IK_NON_FINITE, f"the IK's joint reference is not finite ({shown or 'its base'})"
+        )
+    base = q_ref[:7]
+    if fault is not None:  # nothing new is sent on a fault: the last command holds
+        if not safe.rejected:  # (a rejected reference: the filter already held it)
+            safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
+        base = measurement.q[:7]
+    ctrl.state = ControllerState(
+        gait=gait_advance(ctrl.state.gait, gait, command, ctrl.config.gait, dt_s),
+        model=com.state,
+        estimate=estimate,
+        q_cmd=safe.q_cmd,
+        ankle_offsets=ankle_offsets,
+    )
+    record = CycleRecord(
+        t_s=t_s,
+        command=command,
+        estimate=estimate,
+        gait=gait,
+        com=com,
+        ik=ik_result,
+        ik_errors=ctrl.ik.data.task_errors(),
+        q_ref=q_ref,
+        safety=safe,
+        fault=fault,
+    )
+    return JointCommand(safe.q_cmd, base), record

@@ -1,0 +1,62 @@
+"""The controller's step is pure (DESIGN §2, issue 14): its command and record are a
+function of the controller, the measurement, the gait command, the time and the period —
+no robot, no clock, no I/O. The loop (``runtime/cycle.py``) reads, steps and writes."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from minihumanoid.controllers.controller import Controller, ControllerConfig, step
+from minihumanoid.controllers.estimator import Measurement
+from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.robot_model import RobotModel
+from minihumanoid.runtime.cycle import PHASES, run_cycle
+from minihumanoid.sim.kinematic import KinematicRobot
+
+CYCLES = 150
+
+
+class _ReadLog(KinematicRobot):
+    """The kinematic robot, keeping every measurement it handed the loop."""
+
+    def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+        super().__init__(*args, **kwargs)
+        self.measured: list[Measurement] = []
+
+    def read(self, t_s: float, period_s: float) -> Measurement:
+        measurement = super().read(t_s, period_s)
+        self.measured.append(measurement)
+        return measurement
+
+
+def test_the_step_alone_reproduces_the_loop_from_its_measurements(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    """A walk run by the loop against the kinematic robot, then the same measurements fed
+    to ``step`` of a second controller with no robot, slowly and with an uneven period
+    where the loop had one: the same commands, to the bit, and the record's time is the
+    one given."""
+    config = ControllerConfig()
+    dt = config.dt_s
+    command = GaitCommand(vx_m_s=0.1)
+    periods = [dt * (3 if k == 60 else 1) for k in range(CYCLES)]  # one skipped deadline
+    looped, robot_io = Controller(robot, config, nominal_q), _ReadLog(robot, nominal_q)
+    marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+    sent = []
+    for k, period_s in enumerate(periods):
+        record = run_cycle(looped, robot_io, command, k * dt, period_s, marks)
+        assert record.fault is None, record.fault
+        sent.append(record.safety.q_cmd.copy())
+    assert np.all(np.diff(marks) >= 0)  # the loop timed read, step and write
+    stepped = Controller(robot, config, nominal_q)
+    for k, (measurement, period_s) in enumerate(zip(robot_io.measured, periods, strict=True)):
+        if k % 50 == 0:
+            time.sleep(0.02)  # the wall clock moves on: the step does not see it
+        joint_command, record = step(stepped, measurement, command, k * dt, period_s)
+        np.testing.assert_array_equal(joint_command.q_joints_rad, sent[k], err_msg=f"cycle {k}")
+        assert record.t_s == k * dt
+    # and the walk moved the robot: the commands are not a standstill
+    assert np.abs(sent[-1] - sent[0]).max() > 0.05
+    np.testing.assert_array_equal(stepped.state.q_cmd, looped.state.q_cmd)
