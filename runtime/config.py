@@ -293,8 +293,8 @@ def check_robot(config: DaemonConfig) -> None:
     from minihumanoid.controllers.com_zmp import vlf_instability
     from minihumanoid.controllers.robot_model import load_robot_model
     from minihumanoid.drivers.actuators import ActuatorTableError
+    from minihumanoid.drivers.can_robot import robot_actuator_table
     from minihumanoid.drivers.servo_models import ReplyLayout
-    from minihumanoid.runtime.can_robot import robot_actuator_table
     from minihumanoid.runtime.daemon import controller_config_from
 
     urdf = config["robot"]["urdf"]

@@ -4,7 +4,7 @@
 
 The robot is anything with ``read(t_s, period_s)`` and ``write(t_s, period_s, command)``,
 ros2_control's hardware-interface shape with the period passed explicitly: CAN on the
-robot (``can_robot.CanRobot``), a simulator in lockstep. The controller's step is pure
+robot (``drivers/can_robot.py``), a simulator in lockstep. The controller's step is pure
 (``controllers/controller.py``); the timing marks are the loop's, here. The daemon and the
 lockstep both call ``run_cycle``.
 """

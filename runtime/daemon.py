@@ -41,11 +41,11 @@ from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
+from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.mit_protocol import DISABLE, STATE_NAMES
 from minihumanoid.drivers.robot_driver import BusOpenError, RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
-from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.commands import (
     MAX_PAYLOAD_BYTES,
     CommandLimits,

@@ -24,7 +24,7 @@ import numpy as np
 from minihumanoid.controllers.robot_model import load_robot_model
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
-from minihumanoid.runtime.can_robot import robot_actuator_table
+from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.loop_clock import LoopClock
 from minihumanoid.runtime.realtime import (

@@ -17,8 +17,8 @@ from minihumanoid.controllers.controller import Controller, ControllerConfig
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
+from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import Fault
-from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import PHASES, compute_us, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages

@@ -20,9 +20,9 @@ from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.drivers.bus_load import bus_loads
+from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
-from minihumanoid.runtime.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.runtime.telemetry.frames import can_bus_messages
 from minihumanoid.runtime.telemetry.types import SIM_EPOCH_NS, Sim
 from minihumanoid.sim import SOLE_FRICTION

@@ -12,6 +12,7 @@ import pytest
 
 from minihumanoid.drivers.actuators import ActuatorTableError, parse_actuator_table
 from minihumanoid.drivers.bus_load import BusBudgetError, bus_loads, check_bus_budget, classic_frame_bits
+from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.mit_protocol import (
     ENABLE,
     RangeArrays,
@@ -23,7 +24,6 @@ from minihumanoid.drivers.mit_protocol import (
 )
 from minihumanoid.drivers.robot_driver import RobotDriver
 from minihumanoid.drivers.servo_bus import BusPolicy, ServoBus
-from minihumanoid.runtime.can_robot import robot_actuator_table
 
 
 @pytest.fixture

@@ -22,7 +22,7 @@ def test_encode_zero_command_in_cansend_syntax() -> None:
 
 def test_encode_the_short_velocity_option_of_the_issue() -> None:
     # `--v` as the issue spells it; the top-level parser must not abbreviate its own
-    # --version / --verbose (allow_abbrev=False in runtime/cli.py), or --v is ambiguous
+    # --version / --verbose (allow_abbrev=False in runtime/cli/__init__.py), or --v is ambiguous
     proc = run_main(
         "can", "encode", "--id", "1", "--p", "0", "--v", "0", "--kp", "0", "--kd", "0", "--t", "0"
     )

@@ -19,7 +19,7 @@ import pytest
 from mcap.reader import make_reader
 
 from minihumanoid.controllers.robot_model import default_robot_model
-from minihumanoid.runtime.cmd_demo import playing_scenario
+from minihumanoid.runtime.cli.demo import playing_scenario
 from minihumanoid.runtime.netns import in_loopback_namespace, namespace_available
 from minihumanoid.runtime.telemetry.recording import read_recording
 from tests.helpers import read_scene, run_cli, world_poses

@@ -49,7 +49,7 @@ def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
         "minihumanoid/controllers/ik/solve.c",
         "minihumanoid/drivers/servo_pass.c",
         "minihumanoid/mh_layout.h",
-        "minihumanoid/runtime/cli.py",
+        "minihumanoid/runtime/cli/__init__.py",
         "minihumanoid/drivers/__init__.py",
         "minihumanoid/sim/__init__.py",
     ):

@@ -14,9 +14,9 @@ from hypothesis import strategies as st
 
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.safety import safety_filter
+from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.mit_protocol import decode_command, special_frame_name
 from minihumanoid.drivers.robot_driver import RobotDriver
-from minihumanoid.runtime.can_robot import robot_actuator_table
 
 ROBOT: RobotModel = default_robot_model()
 N = ROBOT.n_joints

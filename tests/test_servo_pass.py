@@ -19,11 +19,11 @@ import pytest
 
 from minihumanoid.controllers.robot_model import default_robot_model
 from minihumanoid.drivers import servo_pass
+from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.drivers.mit_protocol import STATE_NAMES, decode_command_fields, encode_replies
 from minihumanoid.drivers.robot_driver import RobotDriver
 from minihumanoid.drivers.servo_bus import _SHARED, BusPolicy, ServoArrays
-from minihumanoid.runtime.can_robot import robot_actuator_table
 from minihumanoid.runtime.lockstep import run_scenario
 from minihumanoid.runtime.telemetry.recording import read_recording
 from minihumanoid.sim.scenarios import BUILTIN

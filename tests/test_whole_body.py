@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from minihumanoid.drivers.can_robot import CanRobot, enable_servos, robot_actuator_table
 from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.drivers.mit_protocol import ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
-from minihumanoid.runtime.can_robot import CanRobot, enable_servos, robot_actuator_table
 from minihumanoid.runtime.lockstep import run_scenario
 from minihumanoid.runtime.run_report import run_report
 from minihumanoid.runtime.telemetry.recording import read_recording

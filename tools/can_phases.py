@@ -17,8 +17,7 @@ import collections
 import functools
 import time
 
-from minihumanoid.drivers import robot_driver, servo_bus
-from minihumanoid.runtime import can_robot
+from minihumanoid.drivers import can_robot, robot_driver, servo_bus
 from minihumanoid.runtime.cli import main as cli_main
 
 TIMED = (

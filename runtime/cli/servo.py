@@ -88,7 +88,7 @@ def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple
     """(the bus's name, its python-can settings, the table's actuators on it)."""
     from minihumanoid.controllers.robot_model import load_robot_model
     from minihumanoid.drivers.actuators import ActuatorTableError
-    from minihumanoid.runtime.can_robot import robot_actuator_table
+    from minihumanoid.drivers.can_robot import robot_actuator_table
     from minihumanoid.runtime.config import ConfigError, load_config
 
     if args.config and (args.interface or args.channel):

@@ -7,7 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
-from minihumanoid.runtime.cmd_plot import open_recording
+from minihumanoid.runtime.cli.plot import open_recording
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

@@ -76,22 +76,22 @@ def positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from minihumanoid.runtime import (
-        cmd_bench,
-        cmd_bridge,
-        cmd_can,
-        cmd_cmd,
-        cmd_demo,
-        cmd_hil,
-        cmd_ik,
-        cmd_model,
-        cmd_plot,
-        cmd_record,
-        cmd_report,
-        cmd_run,
-        cmd_servo,
-        cmd_sim,
-        cmd_study,
+    from minihumanoid.runtime.cli import (
+        bench,
+        bridge,
+        can,
+        cmd,
+        demo,
+        hil,
+        ik,
+        model,
+        plot,
+        record,
+        report,
+        run,
+        servo,
+        sim,
+        study,
     )
 
     parser = OneLineErrorParser(
@@ -103,21 +103,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineErrorParser)
     sub.required = True
-    cmd_demo.add_parser(sub)
-    cmd_sim.add_parser(sub)
-    cmd_study.add_parser(sub)
-    cmd_plot.add_parser(sub)
-    cmd_report.add_parser(sub)
-    cmd_model.add_parser(sub)
-    cmd_ik.add_parser(sub)
-    cmd_bench.add_parser(sub)
-    cmd_can.add_parser(sub)
-    cmd_servo.add_parser(sub)
-    cmd_run.add_parser(sub)
-    cmd_hil.add_parser(sub)
-    cmd_record.add_parser(sub)
-    cmd_bridge.add_parser(sub)
-    cmd_cmd.add_parser(sub)
+    demo.add_parser(sub)
+    sim.add_parser(sub)
+    study.add_parser(sub)
+    plot.add_parser(sub)
+    report.add_parser(sub)
+    model.add_parser(sub)
+    ik.add_parser(sub)
+    bench.add_parser(sub)
+    can.add_parser(sub)
+    servo.add_parser(sub)
+    run.add_parser(sub)
+    hil.add_parser(sub)
+    record.add_parser(sub)
+    bridge.add_parser(sub)
+    cmd.add_parser(sub)
     return parser
 
 
@@ -181,7 +181,3 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Terminated:
         sys.stderr.write(f"{parser.prog}: terminated\n")
         return 143
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

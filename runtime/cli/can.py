@@ -459,8 +459,8 @@ def _table_or_exit(path: str, prog: str):  # noqa: ANN202 - (DaemonConfig, Actua
     """A configuration's actuator table, resolved against its robot; exit 2, one line."""
     from minihumanoid.controllers.robot_model import load_robot_model
     from minihumanoid.drivers.actuators import ActuatorTableError
-    from minihumanoid.runtime.can_robot import robot_actuator_table
-    from minihumanoid.runtime.cmd_run import load_or_exit
+    from minihumanoid.drivers.can_robot import robot_actuator_table
+    from minihumanoid.runtime.cli.run import load_or_exit
 
     config = load_or_exit(path, prog)
     try:

@@ -76,7 +76,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run_ik(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.bench.ik_bench import format_table, run_benchmark
-    from minihumanoid.runtime.cmd_plot import open_recording
+    from minihumanoid.runtime.cli.plot import open_recording
 
     walk = None
     if args.walk is not None:

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from minihumanoid.runtime.cli import positive_float, robot_name
-from minihumanoid.runtime.cmd_run import load_or_exit
+from minihumanoid.runtime.cli.run import load_or_exit
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.realtime import raise_priority
 

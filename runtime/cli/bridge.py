@@ -7,7 +7,7 @@ import signal
 import sys
 
 from minihumanoid.runtime.cli import positive_float, robot_name
-from minihumanoid.runtime.cmd_record import client_options
+from minihumanoid.runtime.cli.record import client_options
 
 PROG = "minihumanoid bridge"
 

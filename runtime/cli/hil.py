@@ -7,8 +7,8 @@ import argparse
 import signal
 
 from minihumanoid.runtime.cli import positive_float
-from minihumanoid.runtime.cmd_run import load_or_exit
-from minihumanoid.runtime.cmd_sim import add_inject_argument
+from minihumanoid.runtime.cli.run import load_or_exit
+from minihumanoid.runtime.cli.sim import add_inject_argument
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
