@@ -23,7 +23,7 @@ from pathlib import Path
 
 from minihumanoid.runtime.cli import positive_float
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"  # the package's, beside runtime/
 # fig8's command timeline: (t, vx, d_z); the walk then stands 1.5 s before it ends
 FIG8_TIMELINE = ((0.0, 0.1, 0.26), (2.0, 0.1, 0.30), (13.0, 0.1, 0.26))
 
