@@ -262,11 +262,13 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
             ["signal", "run", "SIGCONT"],
             ["alive", "minihumanoid/robot/alive", ENDPOINT, "alive while running", 30.0],
             ["sleep", 1.0],
-            # the simulated robot stopped for 50 ms: every servo and the IMU quiet at once, past
-            # their silence thresholds (10 cycles, 40 ms) and within the servos' watchdog: a
-            # stall of each bus, said as one, not the IMU's or a servo's fault
+            # the simulated robot stopped for 65 ms: every servo and the IMU quiet at once, past
+            # their silence thresholds (5 commands over 40 ms: at 125 Hz the 6th command's
+            # deadline comes up to 48.6 ms into a stop, so 50 ms left a bus on the edge, and a
+            # loaded machine's late cycle saw one bus answer first) and within the servos'
+            # 100 ms watchdog: a stall of each bus, said as one, not the IMU's or a servo's fault
             ["signal", "hil", "SIGSTOP"],
-            ["sleep", 0.05],
+            ["sleep", 0.065],
             ["signal", "hil", "SIGCONT"],
             ["sleep", 0.5],
             ["signal", "killed", "SIGKILL"],
@@ -322,12 +324,12 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     bus_stalls = [re.match(r"bus (\w+): no servo answered for (\d+) ms, then all answered again", m)
                   for m in events(rec, "stall")]  # fmt: skip
     stalled = {m[1] for m in bus_stalls if m and int(m[2]) >= 40}
-    assert stalled == {"left_leg", "right_leg", "arms"}, events(rec, "stall")
+    assert stalled == {"left_leg", "right_leg", "arms"}, f"{events(rec, 'stall')}\n{why(run, hil)}"
     hil_stops = re.findall(
         r"the simulator was stopped ([\d.]+) ms: .* and ([\d.]+) ms none of these", hil["stderr"]
     )
     assert any(float(stop) >= 45 and float(rest) >= 35 for stop, rest in hil_stops), hil["stderr"][-3000:]
-    print(f"the simulator stopped 50 ms: buses quiet {[int(m[2]) for m in bus_stalls if m]} ms")
+    print(f"the simulator stopped 65 ms: buses quiet {[int(m[2]) for m in bus_stalls if m]} ms")
     lifecycle = events(rec, "lifecycle")
     stop = [i for i, m in enumerate(lifecycle) if m.startswith("stopping (SIGTERM)")]
     disabled = [i for i, m in enumerate(lifecycle) if m.startswith("SIGTERM: gains ramped out to damping")]
