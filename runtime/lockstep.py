@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,20 +22,24 @@ from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import Fault
 from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import PHASES, compute_us, run_cycle
-from minihumanoid.runtime.telemetry.frames import EventDetector, cycle_messages
+from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
 from minihumanoid.runtime.telemetry.types import (
     DEFAULT_ROBOT_NAME,
     DEFAULT_SCENE_RATE_HZ,
-    SIM_EPOCH_NS,
     Event,
+    Sim,
     Timing,
 )
 from minihumanoid.runtime.whole_body_settings import whole_body_config
+from minihumanoid.sim import SIM_EPOCH_NS
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
 from minihumanoid.sim.scenarios import Scenario
+
+if TYPE_CHECKING:  # PyBullet is imported only when a run asks for it
+    from minihumanoid.sim.whole_body_plant import WholeBodyPlant
 
 ProgressFn = Callable[[float, float, float], None]  # (t_sim, duration, wall seconds)
 
@@ -59,6 +64,29 @@ class RunSummary:
 def sim_log_time_ns(t_s: float) -> int:
     """The log time of a simulation's controller time ``t_s``."""
     return SIM_EPOCH_NS + int(round(t_s * 1e9))
+
+
+def plant_messages(plant: WholeBodyPlant, t_s: float) -> list:
+    """The whole-body robot's telemetry of this cycle: the ``can`` topic (per bus) and the
+    ``sim`` topic (PyBullet's ground truth: base, COM, soles, contacts, centre of pressure)."""
+    out: list = list(can_bus_messages(plant.driver.buses, plant.loads, t_s))
+    truth = plant.sim.ground_truth()
+    cop = truth.sole_contacts.cop_xy
+    out.append(
+        Sim(
+            t=t_s,
+            base_pos=truth.base_pos_m.tolist(),
+            base_quat_xyzw=truth.base_quat_xyzw.tolist(),
+            com=truth.com_m.tolist(),
+            contact=[n > 0 for n in truth.sole_contacts.points],
+            contact_points=list(truth.sole_contacts.points),
+            left_sole=truth.sole_poses[0].tolist(),
+            right_sole=truth.sole_poses[1].tolist(),
+            sole_force_n=truth.sole_contacts.force_n.tolist(),
+            cop=None if cop is None else cop.tolist(),
+        )
+    )
+    return out
 
 
 def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -> ControllerConfig:
@@ -120,7 +148,7 @@ def run_scenario(
     config = controller.config  # resolved (the gait's planning heights from the robot)
     plant = None
     if scenario.dynamics == "pybullet":
-        from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
+        from minihumanoid.sim.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
 
         options = PlantOptions(
             compute_delay_s=compute_delay_s,
@@ -182,7 +210,7 @@ def run_scenario(
             fault = record.fault
             if plant is not None:
                 # the ground truth of the moment the cycle measured, before the physics moves on
-                for message in plant.messages(t):
+                for message in plant_messages(plant, t):
                     recorder.write(message, t_ns)
                 plant.advance()
                 fault = fault or plant.fault()
@@ -195,7 +223,7 @@ def run_scenario(
         end_t = max(cycle, 0) * dt
         if plant is not None:
             stopped = plant.safe_stop()
-            for message in plant.messages(end_t):
+            for message in plant_messages(plant, end_t):
                 recorder.write(message, sim_log_time_ns(end_t))
             recorder.write(Event(end_t, "info", "lifecycle", stopped), sim_log_time_ns(end_t))
             plant.close()

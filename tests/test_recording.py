@@ -8,8 +8,8 @@ from pathlib import Path
 import msgspec
 
 from minihumanoid.controllers.robot_model import RobotModel
-from minihumanoid.runtime.lockstep import SIM_EPOCH_NS
 from minihumanoid.runtime.telemetry.types import DAEMON_TOPICS, TOPICS, WHOLE_BODY_TOPICS, schema_of
+from minihumanoid.sim import SIM_EPOCH_NS
 from tests.helpers import mcap_js_check
 
 SCENE_SCHEMAS = {

@@ -86,7 +86,7 @@ def test_friction_is_a_whole_body_option_and_pybullet_applies_it(robot, nominal_
         parse_scenario(
             {"duration_s": 1.0, "dynamics": "pybullet", "friction": 0.01, "timeline": [{"t": 0.0}]}
         )
-    from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant
+    from minihumanoid.sim.whole_body_plant import PlantOptions, WholeBodyPlant
 
     plant = WholeBodyPlant(robot, nominal_q, 250.0, options=PlantOptions(sole_friction=0.35))
     try:

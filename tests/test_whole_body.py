@@ -288,7 +288,7 @@ def test_every_can_frame_goes_to_a_log_python_can_and_canplayer_replay(stand_sce
 
     import can
 
-    from minihumanoid.runtime.telemetry.types import SIM_EPOCH_NS
+    from minihumanoid.sim import SIM_EPOCH_NS
     from tests.helpers import run_main
 
     log = tmp_path / "bus.log"

@@ -22,8 +22,8 @@ from minihumanoid.controllers.robot_model import load_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.runtime.cycle import PHASES, run_cycle
 from minihumanoid.runtime.lockstep import controller_config
-from minihumanoid.runtime.whole_body_plant import PlantOptions, WholeBodyPlant
 from minihumanoid.sim.scenarios import BUILTIN
+from minihumanoid.sim.whole_body_plant import PlantOptions, WholeBodyPlant
 
 ELAPSED_CAP_PERIODS = 3  # runtime/daemon.py: a cycle after a skipped deadline spans at most 3
 

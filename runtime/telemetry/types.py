@@ -185,11 +185,6 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
 }
 
 
-# A simulation's log times: its controller time from this fixed epoch, 2000-01-01T00:00:00Z
-# (Foxglove then shows a date that is plainly not a real one, and never 1970); the
-# daemon's are the wall clock
-SIM_EPOCH_NS = 946_684_800 * 1_000_000_000
-
 # the names in every key and topic, ``<prefix>/<robot>/telemetry/<topic>``: the project's
 # prefix, then which robot (a fleet names each; one robot on its own is just "robot", so
 # its keys read minihumanoid/robot/..., not the prefix twice)

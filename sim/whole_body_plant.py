@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import msgspec
 import numpy as np
 
 from minihumanoid.controllers.controller import JointCommand
@@ -23,9 +22,7 @@ from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
 from minihumanoid.drivers.faults import Fault, FaultCode
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
-from minihumanoid.runtime.telemetry.frames import can_bus_messages
-from minihumanoid.runtime.telemetry.types import SIM_EPOCH_NS, Sim
-from minihumanoid.sim import SOLE_FRICTION
+from minihumanoid.sim import SIM_EPOCH_NS, SOLE_FRICTION
 from minihumanoid.sim.can_tap import CanTap
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.pybullet_robot import PhysicsParams
@@ -137,27 +134,6 @@ class WholeBodyPlant:
         position, orientation = self.sim.physics.base_pose()  # the pelvis is all a fall needs
         fallen = self.options.fall_policy.fallen(orientation, float(position[2]))
         return None if fallen is None else Fault(FaultCode.FALL, fallen)
-
-    def messages(self, t_s: float) -> list[msgspec.Struct]:
-        """The ``can`` (per bus) and ``sim`` topics of this cycle."""
-        out: list[msgspec.Struct] = list(can_bus_messages(self.driver.buses, self.loads, t_s))
-        truth = self.sim.ground_truth()
-        cop = truth.sole_contacts.cop_xy
-        out.append(
-            Sim(
-                t=t_s,
-                base_pos=truth.base_pos_m.tolist(),
-                base_quat_xyzw=truth.base_quat_xyzw.tolist(),
-                com=truth.com_m.tolist(),
-                contact=[n > 0 for n in truth.sole_contacts.points],
-                contact_points=list(truth.sole_contacts.points),
-                left_sole=truth.sole_poses[0].tolist(),
-                right_sole=truth.sole_poses[1].tolist(),
-                sole_force_n=truth.sole_contacts.force_n.tolist(),
-                cop=None if cop is None else cop.tolist(),
-            )
-        )
-        return out
 
     def safe_stop(self) -> str:
         """Gains ramped out to damping, then every servo disabled; says how many confirmed."""
