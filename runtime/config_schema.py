@@ -14,10 +14,10 @@ import can
 import msgspec
 from msgspec import Meta
 
+from minihumanoid.controllers import whole_body_settings as whole_body
 from minihumanoid.controllers.gait import GaitParams
 from minihumanoid.controllers.safety import FALL_TILT_RAD
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
-from minihumanoid.runtime import whole_body_settings as whole_body
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX, RECORDER_SCENE_RATE_HZ
 
 _ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"

@@ -92,9 +92,9 @@ def _replace(obj: object, path: str, field: str, value: object) -> object:
 
 def _damping_on(config: ControllerConfig) -> AnkleDampingParams:
     """The ankle damping turned on: as it is when on already, else the whole-body settings'
-    gains (runtime/whole_body_settings.py)."""
+    gains (controllers/whole_body_settings.py)."""
+    from minihumanoid.controllers import whole_body_settings as whole_body
     from minihumanoid.controllers.ankle_damping import AnkleDampingParams
-    from minihumanoid.runtime import whole_body_settings as whole_body
 
     if config.ankle_damping is not None:
         return config.ankle_damping

@@ -39,6 +39,7 @@ from minihumanoid.controllers.gait import GaitCommand, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.controllers.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
 from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
@@ -64,7 +65,6 @@ from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms
 from minihumanoid.runtime.sd_notify import Notifier
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Servos, Timing
-from minihumanoid.runtime.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
     close_session,

@@ -17,6 +17,7 @@ from minihumanoid import __version__
 from minihumanoid.controllers.controller import Controller, ControllerConfig
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.controllers.whole_body_settings import whole_body_config
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
 from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import Fault
@@ -32,7 +33,6 @@ from minihumanoid.runtime.telemetry.types import (
     Sim,
     Timing,
 )
-from minihumanoid.runtime.whole_body_settings import whole_body_config
 from minihumanoid.sim import SIM_EPOCH_NS
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
@@ -92,7 +92,7 @@ def plant_messages(plant: WholeBodyPlant, t_s: float) -> list:
 def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -> ControllerConfig:
     """The controller for a scenario, its model seeing the robot's COM predicted
     ``latency_compensation_s`` ahead: the paper's simplified-dynamics defaults in the
-    kinematic simulation, the whole-body settings (runtime/whole_body_settings.py) behind
+    kinematic simulation, the whole-body settings (controllers/whole_body_settings.py) behind
     PyBullet."""
     config = ControllerConfig(
         rate_hz=scenario.rate_hz,
