@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
 from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import Fault
 from minihumanoid.runtime.controller_overrides import apply_overrides
-from minihumanoid.runtime.cycle import PHASES, compute_us, run_cycle
+from minihumanoid.runtime.cycle import PHASES, RobotIO, compute_us, run_cycle
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
@@ -64,6 +64,56 @@ class RunSummary:
 def sim_log_time_ns(t_s: float) -> int:
     """The log time of a simulation's controller time ``t_s``."""
     return SIM_EPOCH_NS + int(round(t_s * 1e9))
+
+
+class SimulatedRobot(RobotIO, Protocol):
+    """A simulated robot as a lockstep run drives it: the cycle's ``read``/``write``, and
+    the lifecycle around them — ``activate`` (what it enabled, or None), ``advance`` (the
+    robot's side of a period), ``fault`` (a fault of its buses or a fall, or None),
+    ``deactivate`` (its safe stop, said, or None), ``close``."""
+
+    def activate(self) -> str | None: ...
+
+    def advance(self) -> None: ...
+
+    def fault(self) -> Fault | None: ...
+
+    def deactivate(self) -> str | None: ...
+
+    def close(self) -> None: ...
+
+
+# the simulated robots, chosen by a scenario's ``dynamics`` (as python-can chooses a bus by
+# its interface's name)
+SIM_ROBOTS = ("kinematic", "pybullet")
+
+
+def open_sim_robot(
+    scenario: Scenario,
+    robot: RobotModel,
+    q0: np.ndarray,
+    faults: tuple[InjectedFault, ...] = (),
+    compute_delay_s: float = 0.0,
+    can_log: str | None = None,
+) -> SimulatedRobot:
+    """The simulated robot named by ``scenario.dynamics`` (one of ``SIM_ROBOTS``), built at
+    ``q0``: the kinematic robot, or PyBullet behind CAN with the scenario's physics."""
+    if scenario.dynamics == "kinematic":
+        return KinematicRobot(robot, q0)
+    if scenario.dynamics != "pybullet":
+        raise ValueError(f"dynamics {scenario.dynamics!r}: not one of {', '.join(SIM_ROBOTS)}")
+    from minihumanoid.sim.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
+
+    options = PlantOptions(
+        compute_delay_s=compute_delay_s,
+        can_log=can_log,
+        sole_friction=scenario.friction,
+        mass_scale=scenario.mass_scale,
+        floor_slope_rad=scenario.floor_slope_rad,
+        floor_step_m=scenario.floor_step_m,
+        pushes=scenario.pushes,
+    )
+    return WholeBodyPlant(robot, q0, scenario.rate_hz, faults, options)
 
 
 def plant_messages(plant: WholeBodyPlant, t_s: float) -> list:
@@ -147,22 +197,9 @@ def run_scenario(
     controller = Controller(robot, config, q0)
     config = controller.config  # resolved (the gait's planning heights from the robot)
     plant = None
-    if scenario.dynamics == "pybullet":
-        from minihumanoid.sim.whole_body_plant import PlantOptions, WholeBodyPlant  # PyBullet: if asked
-
-        options = PlantOptions(
-            compute_delay_s=compute_delay_s,
-            can_log=can_log,
-            sole_friction=scenario.friction,
-            mass_scale=scenario.mass_scale,
-            floor_slope_rad=scenario.floor_slope_rad,
-            floor_step_m=scenario.floor_step_m,
-            pushes=scenario.pushes,
-        )
-        plant = WholeBodyPlant(robot, q0, scenario.rate_hz, faults, options)
-        sim = plant.cycle_io
-    else:
-        sim = KinematicRobot(robot, q0)
+    sim = open_sim_robot(scenario, robot, q0, faults, compute_delay_s, can_log)
+    plant = sim if scenario.dynamics == "pybullet" else None  # the whole body: its own telemetry
+    activated = sim.activate()
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     joint_names = list(robot.joint_names)
     detector = EventDetector()
@@ -193,6 +230,8 @@ def run_scenario(
             ),
             0,
         )
+        if activated:
+            recorder.write(Event(0.0, "info", "lifecycle", activated), 0)
         marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
         for cycle in range(cycles):
             if should_stop is not None and should_stop():  # at a cycle's edge: the file stays whole
@@ -207,13 +246,12 @@ def run_scenario(
             timing = Timing(t=t, cycle=cycle, compute_us=compute_us(marks))
             for message in cycle_messages(record, joint_names, scenario.coupling, timing):
                 recorder.write(message, t_ns)
-            fault = record.fault
             if plant is not None:
                 # the ground truth of the moment the cycle measured, before the physics moves on
                 for message in plant_messages(plant, t):
                     recorder.write(message, t_ns)
-                plant.advance()
-                fault = fault or plant.fault()
+            sim.advance()
+            fault = record.fault or sim.fault()
             if fault is not None:  # the safe state: stop here (whole body: damp, then disable)
                 recorder.write(Event(t, "error", "fault", f"{fault}; run stopped", fault.code), t_ns)
                 break
@@ -221,12 +259,13 @@ def run_scenario(
                 progress(t, scenario.duration_s, time.monotonic() - started)
         done = cycle + 1
         end_t = max(cycle, 0) * dt
+        stopped = sim.deactivate()
         if plant is not None:
-            stopped = plant.safe_stop()
             for message in plant_messages(plant, end_t):
                 recorder.write(message, sim_log_time_ns(end_t))
+        if stopped:
             recorder.write(Event(end_t, "info", "lifecycle", stopped), sim_log_time_ns(end_t))
-            plant.close()
+        sim.close()
         recorder.write(Event(end_t, "info", "end", f"{done} cycles"), sim_log_time_ns(end_t))
         messages = recorder.message_count
     wall = time.monotonic() - started

@@ -13,7 +13,8 @@ from minihumanoid.controllers.robot_model import RobotModel
 
 
 class KinematicRobot:
-    """A robot that takes every joint command exactly (within limits)."""
+    """A robot that takes every joint command exactly (within limits): nothing to enable,
+    to advance or to stop, and it never faults or falls."""
 
     def __init__(self, robot: RobotModel, q0: np.ndarray) -> None:
         self.robot = robot
@@ -31,3 +32,18 @@ class KinematicRobot:
         self._dq = (joints - self._q[7:]) / period_s
         self._q[:7] = command.base_q
         self._q[7:] = joints
+
+    def activate(self) -> None:
+        """Nothing to enable (says nothing)."""
+
+    def advance(self) -> None:
+        """Nothing moves between a write and the next read."""
+
+    def fault(self) -> None:
+        """A kinematic robot does not fault."""
+
+    def deactivate(self) -> None:
+        """Nothing to stop (says nothing)."""
+
+    def close(self) -> None:
+        """Nothing to release."""

@@ -63,7 +63,10 @@ class DelayedRead:
 
 
 class WholeBodyPlant:
-    """Everything between the controller and the simulated robot, for one run."""
+    """Everything between the controller and the simulated robot, for one run: built
+    (configured) here, ``activate`` enables the servos and releases the robot from its
+    gantry, ``read``/``write`` are the cycle's, ``advance`` runs the robot's side of a
+    period, ``deactivate`` is the safe stop."""
 
     def __init__(
         self,
@@ -93,7 +96,17 @@ class WholeBodyPlant:
         # silence and stalls judged on the simulation's clock (the lockstep outruns the wall's)
         self.driver = RobotDriver(table, self._host_buses, clock=lambda: self.sim.physics.t_s)
         self.io = CanRobot(self.driver, robot, self.dt_s)
-        self.events: list[tuple[str, str, str]] = []  # (level, kind, message) not yet published
+        delay = self.options.compute_delay_s
+        if not 0.0 <= delay < self.dt_s:
+            raise ValueError(f"compute delay {delay * 1e3:g} ms must be within [0, {self.dt_s * 1e3:g}) ms")
+        self._q0, self._faults = q0, faults
+        self.cycle_io: CanRobot | DelayedRead = self.io
+        self._delayed = False
+
+    def activate(self) -> str:
+        """Every servo enabled, its gains ramped in while the robot hangs on the gantry, then
+        released and settled; injected faults and pushes count from here. Says what it did."""
+        q0 = self._q0
         self.sim.physics.hold_base(True)
         enable_servos(self.io, q0[7:], self._cycles(self.options.ramp_s), self.advance)
         self.sim.physics.hold_base(False)
@@ -101,28 +114,33 @@ class WholeBodyPlant:
             self.io.hold(q0[7:])
             self.advance()
             self.io.measure()
-        self.events.append(("info", "lifecycle", "servos enabled, gains ramped in, released from the gantry"))
         delay = self.options.compute_delay_s
-        if not 0.0 <= delay < self.dt_s:
-            raise ValueError(f"compute delay {delay * 1e3:g} ms must be within [0, {self.dt_s * 1e3:g}) ms")
         # what the control cycle talks to; advance() then runs the rest of the period
         self.cycle_io = DelayedRead(self.io, self.sim, delay) if delay > 0 else self.io
         self._delayed = delay > 0
-        for fault in faults:  # injected faults count from the walk's start
+        for fault in self._faults:  # injected faults count from the walk's start
             self.sim.robot.inject(
                 InjectedFault(fault.kind, fault.t_s + self.sim.physics.t_s, fault.target, fault.code)
             )
         self.t0_s = self.sim.physics.t_s
         for push in self.options.pushes:  # as the faults, from the walk's start
             self.sim.physics.push(self.t0_s + push.t, push.impulse_ns, push.duration_s)
+        return "servos enabled, gains ramped in, released from the gantry"
+
+    def read(self, t_s: float, period_s: float) -> Measurement:
+        """The cycle's measurement (after the compute delay's share of the period, if any)."""
+        return self.cycle_io.read(t_s, period_s)
+
+    def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
+        """The cycle's command, to the servos over CAN."""
+        self.cycle_io.write(t_s, period_s, command)
 
     def _cycles(self, seconds: float) -> int:
         return max(1, int(round(seconds / self.dt_s)))
 
     def advance(self) -> None:
         """The robot's side of one period (of its rest, after a delayed read)."""
-        delayed = getattr(self, "_delayed", False)
-        self.sim.advance(self.dt_s - self.options.compute_delay_s if delayed else self.dt_s)
+        self.sim.advance(self.dt_s - self.options.compute_delay_s if self._delayed else self.dt_s)
         if self.tap is not None:
             self.tap.drain(self.sim.physics.t_s)
 
@@ -135,7 +153,7 @@ class WholeBodyPlant:
         fallen = self.options.fall_policy.fallen(orientation, float(position[2]))
         return None if fallen is None else Fault(FaultCode.FALL, fallen)
 
-    def safe_stop(self) -> str:
+    def deactivate(self) -> str:
         """Gains ramped out to damping, then every servo disabled; says how many confirmed."""
         self._delayed = False  # the safe stop's ramp runs whole periods
         confirmed = damp_and_disable(self.io, self._cycles(self.options.ramp_s), self.advance)

@@ -86,8 +86,12 @@ def test_standing_whole_body_estimate_matches_ground_truth(stand_scenario, tmp_p
     can_sent = rec.column("can", "sent")
     assert can_sent[-1] > can_sent[0] and (rec.column("can", "malformed") == 0).all()
     assert (rec.column("can", "missing") == 0).all()
-    stops = [m for m in rec.strings("events", "message") if m.startswith("gains ramped out")]
-    assert stops == ["gains ramped out to damping, servos disabled (18 of 18 confirm disabled)"]
+    # the robot's lifecycle, recorded: activated (enabled, released) first, the safe stop last
+    lifecycle = [e.message for e in rec.messages["events"] if e.kind == "lifecycle"]
+    assert lifecycle == [
+        "servos enabled, gains ramped in, released from the gantry",
+        "gains ramped out to damping, servos disabled (18 of 18 confirm disabled)",
+    ]
 
 
 @pytest.mark.parametrize(

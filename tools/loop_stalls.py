@@ -43,7 +43,8 @@ def walk_with_stalls(
     q0 = stance_configuration(robot, scenario.timeline[0].d_z)
     controller = Controller(robot, config, q0)
     plant = WholeBodyPlant(robot, q0, rate_hz, (), PlantOptions(sole_friction=scenario.friction))
-    io = plant.cycle_io
+    plant.activate()
+    io = plant
     stall_cycles = {int(round(t * rate_hz)) for t in stalls_s}
     t_s, fault = 0.0, None
     marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
