@@ -246,11 +246,9 @@ def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(tabl
     ]
 
 
-def test_a_bus_going_quiet_a_servo_at_a_time_is_a_stall_and_one_silent_among_answers_a_fault(table):
-    """The robot side stopped between two servos' answers: one servo crosses the silence
-    threshold a cycle before the other, with nobody on its bus answering; that is the bus
-    going quiet (a stall once all are), not that servo's fault. Silent while the other
-    answers, it is."""
+def _answering_cycle(table):  # noqa: ANN001, ANN202
+    """A bus of two servos (silent after 3 commands over 10 ms, a stall fault at 100 ms) and
+    one cycle of it, in which the servos given answer: ``cycle(0, 1)``, ``cycle()``."""
     policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.01, stall_fault_s=0.1)
     host, servos = _servo_bus(table, policy)
 
@@ -260,6 +258,18 @@ def test_a_bus_going_quiet_a_servo_at_a_time_is_a_stall_and_one_silent_among_ans
         for index in answering:
             servos.reply(index)
         host.collect(None)
+
+    cycle.host = host
+    return cycle
+
+
+def test_a_bus_going_quiet_a_servo_at_a_time_is_a_stall_and_one_silent_among_answers_a_fault(table):
+    """The robot side stopped between two servos' answers: one servo crosses the silence
+    threshold a cycle before the other, with nobody on its bus answering; that is the bus
+    going quiet (a stall once all are), not that servo's fault. Silent while the other
+    answers, it is."""
+    cycle = _answering_cycle(table)
+    host = cycle.host
 
     cycle(0, 1)
     cycle(1)  # servo 0's command of this cycle is the first it leaves unanswered
@@ -280,15 +290,8 @@ def test_the_cycle_after_a_stall_in_which_one_servo_answers_late_is_no_fault(tab
     """The robot side stopped (every servo past the silence threshold), then resumed, one
     servo's reply a cycle behind the other's as it works through its backlog: the servo
     whose answer is late is not silent while its bus answers; it is when it stays quiet."""
-    policy = BusPolicy(silent_fault_commands=3, silent_fault_s=0.01, stall_fault_s=0.1)
-    host, servos = _servo_bus(table, policy)
-
-    def cycle(*answering: int) -> None:
-        _cycle(host)
-        servos.commands()
-        for index in answering:
-            servos.reply(index)
-        host.collect(None)
+    cycle = _answering_cycle(table)
+    host = cycle.host
 
     cycle(0, 1)
     for _ in range(12):  # nobody answers for 48 ms: a stall
