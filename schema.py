@@ -23,9 +23,10 @@ import os
 import re
 import stat
 import tomllib
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import msgspec
+from msgspec import Meta
 
 T = TypeVar("T")
 
@@ -125,6 +126,34 @@ def parse_toml(text: str, where: str) -> dict[str, Any]:
         raise DocumentError(f"{where}: not valid TOML: values nested too deep") from None
 
 
+# -- types with their ranges (every bound finite: NaN and infinities never pass) ---------------
+
+
+def Number(low: float, high: float, description: str = "") -> object:  # noqa: N802 - a type
+    """A float within [low, high]."""
+    return (
+        Annotated[float, Meta(ge=low, le=high, description=description)]
+        if description
+        else (Annotated[float, Meta(ge=low, le=high)])
+    )
+
+
+def Integer(low: int, high: int, description: str = "") -> object:  # noqa: N802 - a type
+    """An int within [low, high]."""
+    return (
+        Annotated[int, Meta(ge=low, le=high, description=description)]
+        if description
+        else (Annotated[int, Meta(ge=low, le=high)])
+    )
+
+
+def Numbers(low: float, high: float, count: int, description: str) -> object:  # noqa: N802
+    """``count`` floats, each within [low, high]."""
+    return Annotated[
+        list[Number(low, high)], Meta(min_length=count, max_length=count, description=description)
+    ]
+
+
 # -- decoding and its errors ---------------------------------------------------------------
 
 _AT = re.compile(r"^(?P<message>.*?)(?: - at `\$(?P<path>.*)`)?$", re.DOTALL)
@@ -182,24 +211,31 @@ def _walk(data: object, info: Any, segments: list[str | int | None]) -> tuple[ob
             fields = getattr(info, "fields", ())
             info = next((f.type for f in fields if f.encode_name == s), None)
         elif isinstance(s, int):
-            data = data[s] if isinstance(data, list) and s < len(data) else None
-            info = getattr(info, "item_type", None)
+            data = data[s] if isinstance(data, list | tuple) and s < len(data) else None
+            items = getattr(info, "item_types", None)  # a tuple's, one per index
+            info = items[s] if items is not None and s < len(items) else getattr(info, "item_type", None)
         else:
             data, info = None, getattr(info, "value_type", None)
     extra = getattr(info, "extra", None) or {}
     return data, _plain(info), extra
 
 
+# what an optional field's union holds besides its type (msgspec names UNSET's type by version)
+_ABSENT = tuple(
+    t for t in (getattr(msgspec.inspect, n, None) for n in ("UnsetType", "NoneType")) if isinstance(t, type)
+)
+
+
 def _plain(info: Any) -> Any:
-    """The type under its metadata; of a union with UNSET (an optional field), the other."""
+    """The type under its metadata; of a union with UNSET or None (an optional field), the
+    other; of a table-or-boolean union (``ankle_damping``), the table."""
     if isinstance(info, msgspec.inspect.Metadata):
         info = info.type
     if isinstance(info, msgspec.inspect.UnionType):
-        members = [
-            t for t in info.types if not isinstance(t, msgspec.inspect.UnsetType | msgspec.inspect.NoneType)
-        ]
-        if len(members) == 1:
-            return members[0]
+        members = [t for t in info.types if not isinstance(t, _ABSENT)]
+        nodes = [t for t in members if hasattr(t, "fields")]
+        if len(members) == 1 or len(nodes) == 1:
+            return _plain(members[0] if len(members) == 1 else nodes[0])
     return info
 
 

@@ -23,37 +23,14 @@ the Pinocchio ``Data`` workspace.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
+from minihumanoid.controllers.params import AnkleDampingParams
 from minihumanoid.controllers.robot_model import RobotModel
 
 ANKLE_JOINTS = ("left_ankle_pitch", "left_ankle_roll", "right_ankle_pitch", "right_ankle_roll")
-
-
-@dataclass(frozen=True)
-class AnkleDampingParams:
-    """Gains and bounds of the damping law (module docstring)."""
-
-    damping_nm_s_rad: float = 20.0  # D: torque error per offset rate
-    recovery_s: float = 0.5  # T_recover: the offset returns to zero with this time constant
-    limit_rad: float = 0.15  # |offset| bound
-    cop_margin: float = 0.9  # desired CoP kept inside this fraction of the sole
-    gain_scale_pitch: float = 1.0  # per-axis scaling of 1/D
-    gain_scale_roll: float = 1.0
-    # whose ZMP the soles are to carry: "model" (the COM-ZMP model's ref p_Z) or "plan"
-    # (the pattern generator's desired ZMP, free of the coupling's feedback)
-    zmp_source: str = "model"
-
-    def __post_init__(self) -> None:
-        if not (self.damping_nm_s_rad > 0.0 and self.recovery_s > 0.0 and self.limit_rad >= 0.0):
-            raise ValueError("ankle damping D and T_recover must be > 0, the limit >= 0")
-        if not 0.0 < self.cop_margin <= 1.0:
-            raise ValueError(f"ankle damping cop_margin must be in (0, 1], got {self.cop_margin!r}")
-        if self.zmp_source not in ("model", "plan"):
-            raise ValueError(f"ankle damping zmp_source must be 'model' or 'plan', got {self.zmp_source!r}")
 
 
 def ankle_joint_indices(robot: RobotModel) -> np.ndarray:

@@ -29,36 +29,48 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from minihumanoid.controllers.support import nearest_point
 
+if TYPE_CHECKING:
+    from minihumanoid.controllers.params import ControllerConfig
+
 GRAVITY_M_S2 = 9.8  # the paper's g
-COUPLING_MODES = ("vlf", "reset", "none")
 
 
 @dataclass(frozen=True)
 class ComZmpParams:
-    """Constant parameters of the model and its controller."""
+    """Constant parameters of the model and its controller: the robot's mass and the
+    parameter tree's model values (``controllers/params.py``, where their defaults, ranges
+    and checks are), built by ``com_zmp_params``."""
 
     mass_kg: float
-    pole_factors: tuple[float, float] = (1.5, 1.5)  # q1, q2: horizontal poles at -q zeta
-    vertical_bandwidth_rad_s: float = 10.0  # w_z: k_z/m = w_z^2 = 100 s^-2, c_z/m = 2 w_z
-    vlf_stiffness: tuple[float, float, float] = (300.0, 300.0, 300.0)  # K = diag, s^-2
-    vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)  # C = diag, s^-1
-    coupling: str = "vlf"
-    vlf_z_above_scale: float = 1.0  # the vertical u_t's factor while ref z_G > z_G (0..1)
+    pole_factors: tuple[float, float]  # q1, q2: horizontal poles at -q zeta
+    vertical_bandwidth_rad_s: float  # w_z: k_z/m = w_z^2, c_z/m = 2 w_z
+    K: tuple[float, float, float]  # VLF stiffness, diagonal, s^-2
+    C: tuple[float, float, float]  # VLF damping, diagonal, s^-1
+    coupling: str
+    vlf_z_above_scale: float  # the vertical u_t's factor while ref z_G > z_G (0..1)
 
     def __post_init__(self) -> None:
-        if self.coupling not in COUPLING_MODES:
-            raise ValueError(f"coupling must be one of {', '.join(COUPLING_MODES)}, got {self.coupling!r}")
-        if not (self.mass_kg > 0 and min(self.pole_factors) > 0 and self.vertical_bandwidth_rad_s > 0):
-            raise ValueError("mass, pole factors and vertical bandwidth must be > 0")
-        if min(self.vlf_stiffness) < 0 or min(self.vlf_damping) < 0:
-            raise ValueError("VLF stiffness K and damping C must be >= 0")
-        if not 0.0 <= self.vlf_z_above_scale <= 1.0:  # softer above: the stability test holds
-            raise ValueError(f"vlf_z_above_scale must be within [0, 1], got {self.vlf_z_above_scale!r}")
+        if not self.mass_kg > 0:
+            raise ValueError(f"mass must be > 0, got {self.mass_kg!r}")
+
+
+def com_zmp_params(config: ControllerConfig, mass_kg: float) -> ComZmpParams:
+    """The model's parameters: ``config``'s (checked by the tree) for a robot of ``mass_kg``."""
+    return ComZmpParams(
+        mass_kg=mass_kg,
+        pole_factors=tuple(config.pole_factors),
+        vertical_bandwidth_rad_s=config.vertical_bandwidth_rad_s,
+        K=tuple(config.K),
+        C=tuple(config.C),
+        coupling=config.coupling,
+        vlf_z_above_scale=config.vlf_z_above_scale,
+    )
 
 
 @dataclass(frozen=True)
@@ -121,7 +133,7 @@ def constrain(
 def vlf_acceleration(params: ComZmpParams, model: ComState, actual: ComState) -> np.ndarray:
     """Eq. (14): u_t = K (ref p_G - p_G) + C (ref dp_G - dp_G), K and C diagonal; its
     vertical component times ``vlf_z_above_scale`` while the model is above the robot."""
-    stiffness, damping = np.asarray(params.vlf_stiffness), np.asarray(params.vlf_damping)
+    stiffness, damping = np.asarray(params.K), np.asarray(params.C)
     u_t = stiffness * (model.position_m - actual.position_m) + damping * (
         model.velocity_m_s - actual.velocity_m_s
     )

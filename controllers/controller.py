@@ -20,15 +20,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import msgspec
 import numpy as np
 
-from minihumanoid.controllers.ankle_damping import AnkleDampingParams, ankle_joint_indices
-from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep
+from minihumanoid.controllers.ankle_damping import ankle_joint_indices
+from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep, com_zmp_params
 from minihumanoid.controllers.cycle_math import CycleMath, ankle_gain_inputs
 from minihumanoid.controllers.estimator import Measurement, StateEstimate
 from minihumanoid.controllers.gait import (
     GaitCommand,
-    GaitParams,
     GaitReference,
     GaitState,
     gait_advance,
@@ -37,6 +37,7 @@ from minihumanoid.controllers.gait import (
     sole_load_weights,
 )
 from minihumanoid.controllers.ik.solver import IkResult
+from minihumanoid.controllers.params import AnkleDampingParams, ControllerConfig, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import SafetyResult, model_divergence
 from minihumanoid.controllers.support import support_polygon
@@ -46,34 +47,6 @@ from minihumanoid.drivers.faults import Fault, FaultCode
 # the IK weighs the COM's height less than its horizontal position: at the kinematic
 # limit the height is what gives way, and the walk (the ZMP) keeps going
 COM_AXIS_WEIGHTS = (1.0, 1.0, 0.1)
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    rate_hz: float = 250.0
-    coupling: str = "vlf"
-    vlf_stiffness: tuple[float, float, float] = (300.0, 300.0, 300.0)
-    vlf_damping: tuple[float, float, float] = (50.0, 50.0, 50.0)
-    # the vertical virtual force's factor while the model is above the robot (asymmetric
-    # VLF, controllers/com_zmp.py; 1: symmetric, as the paper)
-    vlf_z_above_scale: float = 1.0
-    pole_factors: tuple[float, float] = (1.5, 1.5)
-    vertical_bandwidth_rad_s: float = 10.0
-    # what the IK may ask of a joint: servos accelerate no faster (DESIGN §8, servo model)
-    joint_acceleration_limit_rad_s2: float | None = 200.0
-    # low-pass of the estimated COM velocity (None: raw finite difference, for exact simulations)
-    com_velocity_cutoff_hz: float | None = None
-    # the robot's COM as the model sees it, predicted this far ahead (p + v tau): the time
-    # between the measurement and the command taking effect, beyond one period (a real-time
-    # loop's compute time and the bus); 0 in a lockstep whose plant waits for the controller
-    latency_compensation_s: float = 0.0
-    # ankle damping control of the loaded soles (None: stiff ankles, the IK's angles)
-    ankle_damping: AnkleDampingParams | None = None
-    gait: GaitParams = field(default_factory=GaitParams)
-
-    @property
-    def dt_s(self) -> float:
-        return 1.0 / self.rate_hz
 
 
 @dataclass(frozen=True)
@@ -102,19 +75,6 @@ class CycleRecord:
     fault: Fault | None  # a fault ends the walk: the runtime goes to its safe state
 
 
-def com_zmp_params(config: ControllerConfig, mass_kg: float) -> ComZmpParams:
-    """The COM-ZMP model's parameters of a configuration (checked: ValueError)."""
-    return ComZmpParams(
-        mass_kg=mass_kg,
-        pole_factors=config.pole_factors,
-        vertical_bandwidth_rad_s=config.vertical_bandwidth_rad_s,
-        vlf_stiffness=config.vlf_stiffness,
-        vlf_damping=config.vlf_damping,
-        coupling=config.coupling,
-        vlf_z_above_scale=config.vlf_z_above_scale,
-    )
-
-
 class Controller:
     """Constant parts of the controller and its explicit state."""
 
@@ -123,7 +83,9 @@ class Controller:
         if config.gait.planning_height_m == GaitParams().planning_height_m:  # not given: the robot's
             from minihumanoid.controllers.whole_body_ik import com_height_range_m
 
-            config = replace(config, gait=replace(config.gait, planning_height_m=com_height_range_m(robot)))
+            heights = tuple(float(h) for h in com_height_range_m(robot))
+            gait = msgspec.structs.replace(config.gait, planning_height_m=heights)
+            config = msgspec.structs.replace(config, gait=gait)
         self.config = config  # resolved
         self.com_params = com_zmp_params(config, robot.mass_kg)
         self.math = CycleMath(robot)  # the compiled estimate, model step, ankle damping, safety
@@ -151,8 +113,8 @@ def set_constant_inputs(math_: CycleMath, params: ComZmpParams, config: Controll
     u = math_.estimate_in
     u["poles"][:] = params.pole_factors
     u["w_z"][0] = params.vertical_bandwidth_rad_s
-    u["stiffness"][:] = params.vlf_stiffness
-    u["damping"][:] = params.vlf_damping
+    u["stiffness"][:] = params.K
+    u["damping"][:] = params.C
     u["vlf_z_above"][0] = params.vlf_z_above_scale
     u["latency"][0] = config.latency_compensation_s
     u["vlf"][0] = params.coupling == "vlf"

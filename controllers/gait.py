@@ -34,6 +34,7 @@ from enum import StrEnum
 import numpy as np
 
 from minihumanoid.controllers.com_zmp import ComDesired, pendulum_zeta
+from minihumanoid.controllers.params import GaitParams
 from minihumanoid.controllers.support import Support
 
 MODES = ("walk", "stand")
@@ -67,53 +68,6 @@ class GaitCommand:
                 raise ValueError(f"command {name} must be finite")
         if not self.height_m > 0.0:
             raise ValueError(f"command height must be > 0, got {self.height_m}")
-
-
-@dataclass(frozen=True)
-class GaitParams:
-    stance_width_m: float = 0.08
-    single_support_s: float = 0.40
-    double_support_s: float = 0.10
-    shift_s: float = 0.50  # first weight transfer onto the first support sole
-    close_s: float = 0.50  # last transfer back to the stance centre
-    swing_height_m: float = 0.025
-    # The straight knee is the leg's singularity: a sole cannot be lifted from it (d foot
-    # height / d knee = 0), so the IK would lean the stance leg instead. The leg about to
-    # swing is asked (softly: a weighted IK task, below the soles) to bend its knee towards
-    # ``swing_knee_bend_rad``: the request fades in over the transfer before lift-off and
-    # fades out over the last ``swing_release`` of the swing, so the leg can stretch to land.
-    swing_knee_bend_rad: float = 0.6
-    swing_release: float = 0.4
-    preview_steps: int = 4  # steps planned ahead for the DCM (e^{-zeta 2 s} ~ 1e-5)
-    # the generator's own DCM follows the plan's, its error shrinking as e^{-dcm_gain zeta t}
-    # (a plan change — walk start, new command, new height — moves the ZMP, never the COM's
-    # velocity)
-    dcm_gain: float = 3.0
-    # the pendulum is planned at d_z clamped into this range (the robot's reachable COM
-    # heights): a height beyond reach would plan a pendulum the robot cannot be
-    planning_height_m: tuple[float, float] = (0.0, math.inf)
-    max_step_m: tuple[float, float] = (0.08, 0.06)  # |dx|, |dy| of the frame per step
-    max_step_yaw_rad: float = 0.3
-    # the desired COM height: at most ``height_ceiling_m`` (None: the command, even beyond
-    # reach, as the paper asks) and moving toward the command at most ``height_rate_m_s``
-    # (None: a step when the command steps, which no pendulum follows)
-    height_ceiling_m: float | None = None
-    height_rate_m_s: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("single_support_s", "double_support_s", "shift_s", "close_s", "stance_width_m"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"gait {name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("height_ceiling_m", "height_rate_m_s"):
-            value = getattr(self, name)
-            if value is not None and not value > 0.0:
-                raise ValueError(f"gait {name} must be > 0 (or None), got {value!r}")
-        if self.preview_steps < 1:
-            raise ValueError(f"gait preview_steps must be >= 1, got {self.preview_steps!r}")
-
-    @property
-    def step_s(self) -> float:
-        return self.single_support_s + self.double_support_s
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,8 @@
 """The controller's settings for a robot with whole-body dynamics: the PyBullet robot
 behind CAN (``sim fig8|fig10``, ``hil``) and the daemon's defaults for the robot itself.
 
-The paper's simplified-dynamics defaults (``ControllerConfig()``: poles at -1.5 zeta,
+The values of the parameter tree's ``whole_body`` preset (``controllers/params.py``), and
+why. The paper's simplified-dynamics defaults (``ControllerConfig()``: poles at -1.5 zeta,
 w_z = 10 rad/s, 0.1 s double support, stiff ankles) assume the robot's COM follows the
 model's the moment it is asked to. A robot on compliant servos and slipping soles lags,
 and with the VLF that lag is fed back: substituting the robot = model - delta into
@@ -27,18 +28,12 @@ term small and the vertical one negative:
 
 Measured with these (docs/walking.md, "The whole body behind CAN"): fig10 (K = 10, C = 4) walks
 its 16 s at the limit with knees stretched; fig8 (K = 300, C = 40) walks too. Plain
-numbers here, so the daemon's configuration schema can quote them without importing
-Pinocchio (the ankle damping's module needs it).
+numbers here, so the parameter tree can quote them without importing Pinocchio.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import replace
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from minihumanoid.controllers.controller import ControllerConfig
 
 POLE_FACTORS = (0.5, 0.5)
 VERTICAL_BANDWIDTH_SQUARED_PER_K = 0.4  # w_z^2 / K_z
@@ -49,29 +44,10 @@ ANKLE_RECOVERY_S = 0.5
 COM_VELOCITY_CUTOFF_HZ = 20.0
 
 
-def coupled_vertical_bandwidth_rad_s(coupling: str, vlf_stiffness_z: float, otherwise_rad_s: float) -> float:
+def coupled_vertical_bandwidth_rad_s(coupling: str, k_z: float, otherwise_rad_s: float) -> float:
     """w_z = sqrt(0.4 K_z) when the model is coupled to the robot by VLF with K_z > 0;
     ``otherwise_rad_s`` when it is not (``reset``, ``none``, K_z = 0: no vertical spring for
     the feedback to be matched to)."""
-    if coupling == "vlf" and vlf_stiffness_z > 0.0:
-        return math.sqrt(VERTICAL_BANDWIDTH_SQUARED_PER_K * vlf_stiffness_z)
+    if coupling == "vlf" and k_z > 0.0:
+        return math.sqrt(VERTICAL_BANDWIDTH_SQUARED_PER_K * k_z)
     return otherwise_rad_s
-
-
-def whole_body_config(config: ControllerConfig) -> ControllerConfig:
-    """``config`` with the whole-body settings above in place of the paper's
-    simplified-dynamics defaults (w_z from ``config``'s K_z when it couples by VLF; its own
-    w_z otherwise)."""
-    from minihumanoid.controllers.ankle_damping import AnkleDampingParams
-
-    w_z = coupled_vertical_bandwidth_rad_s(
-        config.coupling, config.vlf_stiffness[2], config.vertical_bandwidth_rad_s
-    )
-    return replace(
-        config,
-        pole_factors=POLE_FACTORS,
-        vertical_bandwidth_rad_s=w_z,
-        com_velocity_cutoff_hz=COM_VELOCITY_CUTOFF_HZ,
-        ankle_damping=AnkleDampingParams(ANKLE_DAMPING_NM_S_RAD, ANKLE_RECOVERY_S),
-        gait=replace(config.gait, double_support_s=DOUBLE_SUPPORT_S),
-    )

@@ -12,10 +12,11 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [buses.X]    python-can settings of bus X   interface, channel, bitrate, fd, ...
     [loop]       rate_hz, reply_deadline_us, overrun_fault_cycles, warn_interval_s
     [realtime]   sched_fifo, priority, lock_memory, cpu_affinity, spin_us
-    [controller] coupling, K, C, pole_factors, vertical_bandwidth_rad_s, com_velocity_cutoff_hz,
-                 latency_compensation_s, ankle_damping_nm_s_rad, ankle_recovery_s
-    [gait]       single_support_s, double_support_s
-    [ik]         joint_acceleration_limit_rad_s2
+    [controller] preset, coupling, K, C, vlf_z_above_scale, pole_factors, vertical_bandwidth_rad_s,
+                 joint_acceleration_limit_rad_s2, com_velocity_cutoff_hz, latency_compensation_s
+                 — the controller's parameter tree (controllers/params.py), with its tables
+                 [controller.gait] and [controller.ankle_damping]; a key left out is the
+                 preset's (whole_body by default)
     [lifecycle]  answer_timeout_s, ramp_s, stand_up_s, d_z_m
     [safety]     fall_tilt_rad, silent_fault_commands, silent_fault_ms, stall_fault_ms,
                  imu_silent_fault_cycles, imu_silent_fault_ms
@@ -40,8 +41,9 @@ import can
 import msgspec
 
 from minihumanoid import native
+from minihumanoid.controllers.params import ControllerConfig, as_data, given_data, resolve
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
-from minihumanoid.runtime.config_schema import BUS_KEYS, SECTION_NAMES, Bus, Sections
+from minihumanoid.runtime.config_schema import BUS_KEYS, MOVED_KEYS, SECTION_NAMES, Bus, Sections
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 
 T = TypeVar("T")
@@ -104,7 +106,29 @@ def defaults() -> dict[str, dict[str, Any]]:
 
 
 def _values(sections: Sections) -> dict[str, dict[str, Any]]:
-    return {name: msgspec.structs.asdict(getattr(sections, name)) for name in SECTION_NAMES}
+    """Each section's values; the controller's its whole parameter tree (the preset's
+    values under the file's, at the loop's rate: ``controllers/params.py``)."""
+    values = {name: msgspec.structs.asdict(getattr(sections, name)) for name in SECTION_NAMES}
+    section = sections.controller
+    given = {k: v for k, v in given_data(section).items() if k != "preset"} | {
+        "rate_hz": sections.loop.rate_hz
+    }
+    try:
+        values["controller"] = as_data(resolve(section.preset, given, "controller"))
+    except SchemaError as exc:
+        raise ConfigError(str(exc)) from None
+    return values
+
+
+def _moved(data: dict[str, Any]) -> None:
+    """ConfigError naming a key of the configuration before the parameter tree, and its
+    place now."""
+    controller = data.get("controller")
+    for old, new in MOVED_KEYS.items():
+        section, _, key = old.partition(".")
+        here = (isinstance(controller, dict) and key in controller) if key else section in data
+        if here:
+            raise ConfigError(f"{old}: moved to {new} (the controller's parameter tree, configs/robot.toml)")
 
 
 def _decode(data: object, type_: type[T], where: str = "") -> T:
@@ -133,6 +157,11 @@ class DaemonConfig:
     @property
     def rate_hz(self) -> float:
         return self.values["loop"]["rate_hz"]
+
+    @property
+    def controller(self) -> ControllerConfig:
+        """The controller's parameter tree (``[controller]`` over its preset)."""
+        return msgspec.convert(self.values["controller"], ControllerConfig)
 
 
 def loopback_only_namespace(net_dev: str = "/proc/self/net/dev") -> bool:
@@ -206,6 +235,7 @@ def _bus(name: str, data: Any) -> dict[str, Any]:
 
 def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -> DaemonConfig:
     """Validate parsed TOML (the layout too); ConfigError names the first bad key."""
+    _moved(data)
     for key in data:
         if key not in SECTION_NAMES and key != "buses":
             raise ConfigError(
@@ -295,7 +325,6 @@ def check_robot(config: DaemonConfig) -> None:
     from minihumanoid.drivers.actuators import ActuatorTableError
     from minihumanoid.drivers.can_robot import robot_actuator_table
     from minihumanoid.drivers.servo_models import ReplyLayout
-    from minihumanoid.runtime.daemon import controller_config_from
 
     urdf = config["robot"]["urdf"]
     try:  # (check_layout has read the file)
@@ -327,9 +356,7 @@ def check_robot(config: DaemonConfig) -> None:
                 f"({where[0]}); each bus needs its own"
             )
         seen[where] = name
-    controller = controller_config_from(config)
-    problem = vlf_instability(
-        controller.vlf_stiffness, controller.vlf_damping, controller.vertical_bandwidth_rad_s, config.rate_hz
-    )
+    controller = config.controller
+    problem = vlf_instability(controller.K, controller.C, controller.vertical_bandwidth_rad_s, config.rate_hz)
     if problem:
         raise ConfigError(f"controller.{problem}")

@@ -14,11 +14,11 @@ import can
 import msgspec
 from msgspec import Meta
 
-from minihumanoid.controllers import whole_body_settings as whole_body
-from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.controllers.params import ControllerConfig, PresetName, given_type
 from minihumanoid.controllers.safety import FALL_TILT_RAD
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX, RECORDER_SCENE_RATE_HZ
+from minihumanoid.schema import Integer, Number, Numbers
 
 _ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"
 
@@ -33,31 +33,6 @@ Endpoint = Annotated[
          extra={"means": "a Zenoh endpoint like 'tcp/127.0.0.1:7447'"}),
 ]  # fmt: skip
 Path = Annotated[str, Meta(max_length=4096, description="a file path ('' for the default)")]
-
-
-def Number(low: float, high: float, description: str = "") -> object:  # noqa: N802 - a type
-    """A float within [low, high]."""
-    return (
-        Annotated[float, Meta(ge=low, le=high, description=description)]
-        if description
-        else (Annotated[float, Meta(ge=low, le=high)])
-    )
-
-
-def Integer(low: int, high: int, description: str = "") -> object:  # noqa: N802 - a type
-    """An int within [low, high]."""
-    return (
-        Annotated[int, Meta(ge=low, le=high, description=description)]
-        if description
-        else (Annotated[int, Meta(ge=low, le=high)])
-    )
-
-
-def Numbers(low: float, high: float, count: int, description: str) -> object:  # noqa: N802
-    """``count`` floats, each within [low, high]."""
-    return Annotated[
-        list[Number(low, high)], Meta(min_length=count, max_length=count, description=description)
-    ]
 
 
 def listed(*values: object) -> object:
@@ -101,43 +76,29 @@ class Realtime(Section):
     ) = 0.0
 
 
-class Controller(Section):
-    """[controller] the COM-ZMP model and its virtual leader-follower coupling."""
-
-    coupling: Literal["vlf", "reset", "none"] = "vlf"
-    K: Numbers(0.0, 1e5, 3, "VLF stiffness, s^-2, eq. (14)") = listed(300.0, 300.0, 300.0)
-    C: Numbers(0.0, 1e4, 3, "VLF damping, s^-1") = listed(40.0, 40.0, 40.0)
-    vlf_z_above_scale: Number(
-        0.0, 1.0, "the vertical virtual force's factor while the model is above the robot; 1: symmetric"
-    ) = 1.0
-    pole_factors: Numbers(0.1, 10.0, 2, "horizontal poles at -q zeta, eqs. (7)(8)") = listed(
-        *whole_body.POLE_FACTORS
-    )
-    vertical_bandwidth_rad_s: Number(0.0, 100.0, "w_z of (9); 0: derived from K_z") = 0.0
-    com_velocity_cutoff_hz: Number(0.1, 1000.0) = whole_body.COM_VELOCITY_CUTOFF_HZ
-    latency_compensation_s: Number(0.0, 0.05) = 0.0025
-    ankle_damping_nm_s_rad: Number(0.0, 1e4, "D of the ankle damping; 0: off") = (
-        whole_body.ANKLE_DAMPING_NM_S_RAD
-    )
-    ankle_recovery_s: Number(0.01, 100.0, "T_recover of the ankle damping") = whole_body.ANKLE_RECOVERY_S
-
-    def __post_init__(self) -> None:
-        w = self.vertical_bandwidth_rad_s
-        if w != 0.0 and w < 0.1:
-            raise ValueError(f"vertical_bandwidth_rad_s: {w!r} must be 0 (derived) or at least 0.1")
-
-
-class Gait(Section):
-    """[gait] the pattern generator's timing."""
-
-    single_support_s: Number(0.05, 5.0) = GaitParams.single_support_s
-    double_support_s: Number(0.02, 5.0) = whole_body.DOUBLE_SUPPORT_S
-
-
-class Ik(Section):
-    """[ik] the robust prioritized IK."""
-
-    joint_acceleration_limit_rad_s2: Number(1.0, 1e5) = 200.0
+# [controller], [controller.gait], [controller.ankle_damping]: the controller's parameter tree
+# (controllers/params.py), each key optional — left out, the preset's value — and the loop's
+# rate its own (loop.rate_hz)
+ControllerSection = msgspec.defstruct(
+    "ControllerSection",
+    [("preset", PresetName, "whole_body")],
+    bases=(given_type(ControllerConfig, ("rate_hz",)),),
+    kw_only=True,
+    forbid_unknown_fields=True,
+    frozen=True,
+    module=__name__,
+)
+ControllerSection.__doc__ = (
+    "[controller] the controller's parameter tree (controllers/params.py): each key left out "
+    "takes the preset's value (whole_body, or paper)"
+)
+# keys of the configuration before the parameter tree, and where they are now
+MOVED_KEYS = {
+    "gait": "controller.gait",
+    "ik": "controller",
+    "controller.ankle_damping_nm_s_rad": "controller.ankle_damping.damping_nm_s_rad",
+    "controller.ankle_recovery_s": "controller.ankle_damping.recovery_s",
+}
 
 
 class Lifecycle(Section):
@@ -219,9 +180,7 @@ class Sections(Section, kw_only=True):
     robot: Robot = msgspec.field(default_factory=Robot)
     loop: Loop = msgspec.field(default_factory=Loop)
     realtime: Realtime = msgspec.field(default_factory=Realtime)
-    controller: Controller = msgspec.field(default_factory=Controller)
-    gait: Gait = msgspec.field(default_factory=Gait)
-    ik: Ik = msgspec.field(default_factory=Ik)
+    controller: ControllerSection = msgspec.field(default_factory=ControllerSection)
     lifecycle: Lifecycle = msgspec.field(default_factory=Lifecycle)
     safety: Safety = msgspec.field(default_factory=Safety)
     commands: Commands = msgspec.field(default_factory=Commands)

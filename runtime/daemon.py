@@ -33,13 +33,11 @@ import numpy as np
 import zenoh
 
 from minihumanoid import __version__
-from minihumanoid.controllers.ankle_damping import AnkleDampingParams
-from minihumanoid.controllers.controller import Controller, ControllerConfig
-from minihumanoid.controllers.gait import GaitCommand, GaitParams
+from minihumanoid.controllers.controller import Controller
+from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
-from minihumanoid.controllers.whole_body_settings import coupled_vertical_bandwidth_rad_s
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
 from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
@@ -118,29 +116,6 @@ class DaemonResult:
     timing: dict[str, dict[str, float]]
     fault: Fault | None = None  # what ended the run, when a fault did (``.code``)
     drain_overruns: int = 0  # cycles whose slack drain of commands ended past the deadline
-
-
-def controller_config_from(config: DaemonConfig) -> ControllerConfig:
-    c, gait = config["controller"], config["gait"]
-    return ControllerConfig(
-        rate_hz=config.rate_hz,
-        coupling=c["coupling"],
-        vlf_stiffness=tuple(c["K"]),
-        vlf_damping=tuple(c["C"]),
-        vlf_z_above_scale=c["vlf_z_above_scale"],
-        pole_factors=tuple(c["pole_factors"]),
-        vertical_bandwidth_rad_s=c["vertical_bandwidth_rad_s"]
-        or coupled_vertical_bandwidth_rad_s(
-            c["coupling"], c["K"][2], ControllerConfig.vertical_bandwidth_rad_s
-        ),
-        com_velocity_cutoff_hz=c["com_velocity_cutoff_hz"],
-        latency_compensation_s=c["latency_compensation_s"],
-        joint_acceleration_limit_rad_s2=config["ik"]["joint_acceleration_limit_rad_s2"],
-        ankle_damping=AnkleDampingParams(c["ankle_damping_nm_s_rad"], c["ankle_recovery_s"])
-        if c["ankle_damping_nm_s_rad"] > 0.0
-        else None,
-        gait=GaitParams(single_support_s=gait["single_support_s"], double_support_s=gait["double_support_s"]),
-    )
 
 
 def _may_be_safer(sample: zenoh.Sample) -> bool:
@@ -673,7 +648,7 @@ class Daemon:
             warm_up_numerics()
             d_z = self.config["lifecycle"]["d_z_m"]
             q_stance = stance_configuration(self.robot, d_z)
-            controller = Controller(self.robot, controller_config_from(self.config), q_stance)
+            controller = Controller(self.robot, self.config.controller, q_stance)
             gc.collect()
             gc.freeze()  # everything built so far is never scanned again
             gc.disable()

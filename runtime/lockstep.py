@@ -7,17 +7,17 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from minihumanoid import __version__
-from minihumanoid.controllers.controller import Controller, ControllerConfig
+from minihumanoid.controllers.controller import Controller
+from minihumanoid.controllers.params import ControllerConfig, as_data, merged, resolve
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
-from minihumanoid.controllers.whole_body_settings import whole_body_config
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
 from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import Fault
@@ -139,19 +139,23 @@ def plant_messages(plant: WholeBodyPlant, t_s: float) -> list:
     return out
 
 
-def controller_config(scenario: Scenario, latency_compensation_s: float = 0.0) -> ControllerConfig:
-    """The controller for a scenario, its model seeing the robot's COM predicted
-    ``latency_compensation_s`` ahead: the paper's simplified-dynamics defaults in the
-    kinematic simulation, the whole-body settings (controllers/whole_body_settings.py) behind
-    PyBullet."""
-    config = ControllerConfig(
-        rate_hz=scenario.rate_hz,
-        coupling=scenario.coupling,
-        vlf_stiffness=scenario.K,
-        vlf_damping=scenario.C,
-        latency_compensation_s=latency_compensation_s,
-    )
-    return whole_body_config(config) if scenario.dynamics == "pybullet" else config
+def controller_config(scenario: Scenario, latency_compensation_s: float | None = None) -> ControllerConfig:
+    """The controller for a scenario (``controllers/params.py``): its preset — the
+    ``[controller]`` table's ``preset``, else that of its dynamics: ``paper`` in the kinematic
+    simulation, ``whole_body`` behind PyBullet — under the rest of that table, the
+    scenario's rate, coupling, K and C, and the model seeing the robot's COM predicted
+    ``latency_compensation_s`` ahead (None: the table's, or 0: a lockstep's plant waits for
+    the controller)."""
+    table = dict(scenario.controller)
+    preset = table.pop("preset", None) or PRESET_OF_DYNAMICS[scenario.dynamics]
+    given = merged(table, {"rate_hz": scenario.rate_hz, "coupling": scenario.coupling})
+    given |= {"K": list(scenario.K), "C": list(scenario.C)}
+    if latency_compensation_s is not None or "latency_compensation_s" not in given:
+        given["latency_compensation_s"] = latency_compensation_s or 0.0
+    return resolve(preset, given)
+
+
+PRESET_OF_DYNAMICS = {"kinematic": "paper", "pybullet": "whole_body"}
 
 
 def check_scenario_buses(scenario: Scenario, robot: RobotModel) -> None:
@@ -190,7 +194,8 @@ def run_scenario(
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
     check_scenario_buses(scenario, robot)
-    tau_s = compute_delay_s if latency_compensation_s is None else latency_compensation_s
+    # the model's look-ahead: as asked, else the compute delay, else the scenario's (or 0)
+    tau_s = (compute_delay_s or None) if latency_compensation_s is None else latency_compensation_s
     config = apply_overrides(controller_config(scenario, tau_s), controller_overrides)
     dt = config.dt_s
     q0 = stance_configuration(robot, scenario.timeline[0].d_z)
@@ -215,7 +220,7 @@ def run_scenario(
         recorder.add_metadata(
             "config",
             {
-                "json": json.dumps(asdict(config)),
+                "json": json.dumps(as_data(config)),
                 "robot": robot_name,
                 "dynamics": scenario.dynamics,
                 "version": __version__,

@@ -68,14 +68,17 @@ def _title(rec: Recording) -> str:
     else:  # the daemon's, recorded by `minihumanoid record`: its configuration file
         import tomllib
 
-        from minihumanoid.runtime.config import defaults
+        from minihumanoid.controllers.params import resolve
 
         config = tomllib.loads(rec.metadata.get("config", {}).get("toml", ""))
-        default = defaults()
-        controller = default["controller"] | config.get("controller", {})
+        table = dict(config.get("controller", {}))
+        try:  # the tree it ran with: its preset under the file's keys
+            controller = resolve(table.pop("preset", "whole_body"), table)
+        except ValueError:  # a file of another version (minihumanoid.schema.SchemaError): the defaults
+            controller = resolve("whole_body")
         name = f"daemon ({rec.metadata.get('config', {}).get('robot', 'minihumanoid')})"
-        coupling, k, c = controller["coupling"], controller["K"], controller["C"]
-        rate = config.get("loop", {}).get("rate_hz", default["loop"]["rate_hz"])
+        coupling, k, c = controller.coupling, controller.K, controller.C
+        rate = config.get("loop", {}).get("rate_hz", controller.rate_hz)
     return f"{name} — coupling {coupling}, K = diag {k[0]:g}, C = diag {c[0]:g}, {rate:g} Hz"
 
 

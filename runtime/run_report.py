@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from minihumanoid.controllers.gait import GaitParams
+from minihumanoid.controllers.params import DEFAULTS
 from minihumanoid.controllers.robot_model import default_robot_model, sole_box_size
 from minihumanoid.controllers.safety import tilt_rad
 from minihumanoid.controllers.support import Support, edge_margin, support_polygon
@@ -21,8 +21,6 @@ from minihumanoid.runtime.telemetry.recording import Recording
 
 # which soles touch the ground (left, right) -> what carries the robot
 CONTACT_SUPPORT = {(True, True): Support.DOUBLE, (True, False): Support.LEFT, (False, True): Support.RIGHT}
-
-ACCELERATION_LIMIT_RAD_S2 = 200.0  # ControllerConfig's default
 
 
 def _phases(rec: Recording) -> list[tuple[float, float, float]]:
@@ -54,7 +52,15 @@ def _single_support_s(rec: Recording) -> float:
     try:
         return float(rec.config()["gait"]["single_support_s"])
     except (KeyError, TypeError, ValueError):
-        return GaitParams.single_support_s
+        return DEFAULTS.gait.single_support_s
+
+
+def _acceleration_limit_rad_s2(rec: Recording) -> float:
+    """The IK's joint acceleration limit the run was made with (the default if unrecorded)."""
+    try:
+        return float(rec.config()["joint_acceleration_limit_rad_s2"])
+    except (KeyError, TypeError, ValueError):
+        return float(DEFAULTS.joint_acceleration_limit_rad_s2)
 
 
 def _stances(support: np.ndarray, t: np.ndarray, single_support_s: float) -> list[tuple[int, np.ndarray]]:
@@ -254,6 +260,7 @@ def run_report(rec: Recording) -> dict:
     statuses = rec.strings("ik", "status")
     dt = float(t[1] - t[0]) if len(t) > 1 else 1.0
     accelerations = np.abs(np.diff(q, 2, axis=0)).max(axis=1) / dt**2 if len(q) > 2 else np.zeros(1)
+    limit = _acceleration_limit_rad_s2(rec)
     heading = 0.5 * (left[:, 5] + right[:, 5])
     return {
         "scenario": _run_name(rec),
@@ -266,7 +273,8 @@ def run_report(rec: Recording) -> dict:
             max(m.errors["left_sole"], m.errors["right_sole"]) for m in rec.messages["ik"]
         ),
         "sole_error_applied_max_m": applied,
-        "acceleration_within_limit": float((accelerations <= ACCELERATION_LIMIT_RAD_S2 * 1.005).mean()),
+        "acceleration_limit_rad_s2": limit,
+        "acceleration_within_limit": float((accelerations <= limit * 1.005).mean()),
         "acceleration_max_rad_s2": float(accelerations.max()),
         "faults": [e.message for e in rec.messages.get("events", []) if e.kind == "fault"],
         "phases": phases,
@@ -286,7 +294,7 @@ def format_report(report: dict) -> str:
         f"  IK status cycles  converged {statuses['converged']}, limited {statuses['limited']}, "
         f"infeasible {statuses['infeasible']}",
         f"  joint accel       {report['acceleration_within_limit'] * 100:.1f} % of cycles within "
-        f"{ACCELERATION_LIMIT_RAD_S2:g} rad/s^2, max {report['acceleration_max_rad_s2']:.0f}",
+        f"{report['acceleration_limit_rad_s2']:g} rad/s^2, max {report['acceleration_max_rad_s2']:.0f}",
     ]
     body = report["whole_body"]
     if body is not None:

@@ -13,6 +13,10 @@ the next (step changes, as in the paper's d_z schedule). A TOML scenario::
     # dynamics = "pybullet"   # the whole body (default "kinematic")
     # friction = 0.8          # whole body: the soles' Coulomb friction coefficient
 
+    [controller]              # optional: the controller's parameter tree (controllers/params.py)
+    preset = "paper"          # under these keys (default: the dynamics': paper | whole_body)
+    gait = { double_support_s = 0.2 }
+
     [[timeline]]
     t = 0.0
     vx = 0.05                 # m/s
@@ -42,8 +46,15 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import UNSET, Meta, UnsetType
 
-from minihumanoid.controllers.com_zmp import COUPLING_MODES, vlf_instability
+from minihumanoid.controllers.com_zmp import vlf_instability
 from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.params import (
+    COUPLING_MODES,
+    ControllerConfig,
+    PresetName,
+    given_data,
+    given_type,
+)
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 from minihumanoid.sim import SOLE_FRICTION
 
@@ -92,6 +103,10 @@ class Scenario:
     floor_slope_rad: float = 0.0  # the floor pitched about y, rising toward +x when > 0
     floor_step_m: float = 0.0  # a step up this high in the floor, 0.45 m ahead of the start
     pushes: tuple[Push, ...] = ()  # horizontal pushes on the pelvis during the walk
+    # the controller's parameters beyond the preset of the dynamics (paper: kinematic,
+    # whole_body: pybullet) and the scenario's own rate, coupling, K and C: plain data as in
+    # the file's [controller] table (controllers/params.py)
+    controller: dict = field(default_factory=dict)
     source: str = field(default="built-in", compare=False)
 
     def command_at(self, t_s: float) -> CommandPoint:
@@ -247,6 +262,8 @@ BUILTIN: dict[str, Scenario] = {
 }
 
 
+# the scenario's own keys of the controller's tree (with their flags: --rate, --coupling, --K, --C)
+SCENARIO_KEYS = ("rate_hz", "coupling", "K", "C")
 VERTICAL_BANDWIDTH_RAD_S = 10.0  # w_z of the stability check, as ComZmpParams
 MAX_DURATION_S = 3600.0
 
@@ -286,6 +303,21 @@ class PushFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     duration_s: Annotated[float, Meta(ge=0.001, le=2.0, description="s")] = 0.1
 
 
+ScenarioController = msgspec.defstruct(
+    "ScenarioController",
+    [("preset", PresetName | None, None)],  # None: the dynamics' (paper: kinematic, whole_body: pybullet)
+    bases=(given_type(ControllerConfig, SCENARIO_KEYS),),
+    kw_only=True,
+    forbid_unknown_fields=True,
+    frozen=True,
+    module=__name__,
+)
+ScenarioController.__doc__ = (
+    "[controller] the controller's parameter tree (controllers/params.py) beyond the preset: each key "
+    "left out takes the preset's value (by default the dynamics': paper kinematic, whole_body pybullet)"
+)
+
+
 class ScenarioFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """A TOML scenario as written (the module docstring)."""
 
@@ -313,6 +345,9 @@ class ScenarioFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         float, Meta(ge=0.0, le=0.05, description="whole body: a step up this high, 0.45 m ahead of the start")
     ] = 0.0
     pushes: Annotated[list[PushFile], Meta(max_length=100)] = msgspec.field(default_factory=list)
+    # [controller]: the controller's parameter tree (controllers/params.py) beyond the preset
+    # of the dynamics; rate_hz, coupling, K and C are the scenario's own keys above
+    controller: ScenarioController | UnsetType = UNSET
 
 
 DYNAMICS = typing.get_args(typing.get_type_hints(ScenarioFile, include_extras=True)["dynamics"])
@@ -392,6 +427,7 @@ def parse_scenario(raw: object, name: str = "scenario", source: str = "") -> Sce
         floor_slope_rad=file.floor_slope_rad,
         floor_step_m=file.floor_step_m,
         pushes=tuple(Push(p.t, (p.impulse_ns[0], p.impulse_ns[1]), p.duration_s) for p in file.pushes),
+        controller={} if file.controller is UNSET else given_data(file.controller),
         source=source,
     )
 

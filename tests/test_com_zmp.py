@@ -14,6 +14,7 @@ from minihumanoid.controllers.com_zmp import (
     ComDesired,
     ComState,
     ComZmpParams,
+    com_zmp_params,
     com_zmp_step,
     constrain,
     horizontal_gains,
@@ -22,6 +23,7 @@ from minihumanoid.controllers.com_zmp import (
     vlf_acceleration,
     zmp_feedback,
 )
+from minihumanoid.controllers.params import ControllerConfig, resolve
 from minihumanoid.controllers.support import (
     contains,
     convex_hull,
@@ -35,6 +37,11 @@ DT = 0.001
 BIG_SUPPORT = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 
 
+def _params(mass_kg: float = MASS, **tree: object) -> ComZmpParams:
+    """The model's parameters of a tree with ``tree`` changed (the paper's defaults else)."""
+    return com_zmp_params(ControllerConfig(**tree), mass_kg)
+
+
 def _desired(z: float = 0.26, x: float = 0.0) -> ComDesired:
     return ComDesired(np.array([x, 0.0, z]), np.zeros(3), np.array([x, 0.0]), pendulum_zeta(z))
 
@@ -42,7 +49,7 @@ def _desired(z: float = 0.26, x: float = 0.0) -> ComDesired:
 def test_pole_placement_gives_the_designed_closed_loop() -> None:
     """Robot = model (perfect tracking): the x error decays with poles -q1 zeta, -q2 zeta."""
     q1, q2 = 1.0, 2.0
-    params = ComZmpParams(mass_kg=MASS, pole_factors=(q1, q2), coupling="none")
+    params = _params(pole_factors=(q1, q2), coupling="none")
     k, c = horizontal_gains(params, pendulum_zeta(0.26))
     assert 1 + k < 0 and c < 0  # the stability condition of the paper's sign convention
     zeta = pendulum_zeta(0.26)
@@ -63,7 +70,7 @@ def test_vertical_feedback_9_is_critically_damped_at_its_bandwidth(coupling: str
     either sign of its damping or stiffness flipped it overshoots or runs away. Under VLF
     with robot = model, u_t = 0 and nothing changes."""
     w, e0, dt = 10.0, 0.01, 1e-4
-    params = ComZmpParams(mass_kg=MASS, vertical_bandwidth_rad_s=w, coupling=coupling)
+    params = _params(vertical_bandwidth_rad_s=w, coupling=coupling)
     state = ComState(np.array([0.0, 0.0, 0.26 + e0]), np.zeros(3))
     worst = 0.0
     for k in range(1, round(1.0 / dt) + 1):
@@ -82,7 +89,7 @@ def test_vlf_14_alone_is_a_spring_damper_between_model_and_robot() -> None:
     critically damped, g(t) = g0 (1 + C t / 2) exp(-C t / 2)."""
     C = 40.0
     K = C * C / 4
-    params = ComZmpParams(mass_kg=MASS, vlf_stiffness=(K, K, K), vlf_damping=(C, C, C), coupling="vlf")
+    params = _params(K=(K, K, K), C=(C, C, C), coupling="vlf")
     robot = ComState(np.array([0.0, 0.0, 0.26]), np.zeros(3))
     g0, dt = 0.004, 1e-4
     model = ComState(np.array([0.0, 0.0, 0.26 + g0]), np.zeros(3))
@@ -101,12 +108,7 @@ def test_vlf_14_alone_is_a_spring_damper_between_model_and_robot() -> None:
 def test_the_asymmetric_vlf_scales_the_vertical_force_only_while_the_model_is_above(scale: float) -> None:
     """vlf_z_above_scale: the vertical u_t of (14) times the factor while ref z_G > z_G,
     whole below; the horizontal components whole either way."""
-    params = ComZmpParams(
-        mass_kg=MASS,
-        vlf_stiffness=(100.0, 100.0, 300.0),
-        vlf_damping=(10.0, 10.0, 40.0),
-        vlf_z_above_scale=scale,
-    )
+    params = _params(K=(100.0, 100.0, 300.0), C=(10.0, 10.0, 40.0), vlf_z_above_scale=scale)
     robot = ComState(np.array([0.0, 0.0, 0.28]), np.array([0.0, 0.0, 0.1]))
     for dz, factor in ((0.01, scale), (-0.01, 1.0)):
         model = ComState(np.array([0.02, -0.01, 0.28 + dz]), np.array([0.05, 0.0, -0.2]))
@@ -119,7 +121,7 @@ def test_the_asymmetric_vlf_scales_the_vertical_force_only_while_the_model_is_ab
 def test_feedback_pushes_the_zmp_beyond_a_com_that_runs_ahead() -> None:
     """The paper's convention: for ddx = zeta^2 (x - x_Z) to pull the COM back, a COM ahead
     of its desired value (or faster) must move the ZMP further ahead than the COM."""
-    params = ComZmpParams(mass_kg=MASS)
+    params = _params()
     desired = _desired()
     for offset, velocity in ((0.01, 0.0), (0.0, 0.05), (-0.01, 0.0), (0.0, -0.05)):
         actual = ComState(np.array([offset, 0.0, 0.26]), np.array([velocity, 0.0, 0.0]))
@@ -136,7 +138,7 @@ def test_feedback_pushes_the_zmp_beyond_a_com_that_runs_ahead() -> None:
 @pytest.mark.parametrize("coupling", ["vlf", "none", "reset"])
 def test_a_robot_stuck_below_the_target_height(coupling: str) -> None:
     """The kinematic limit as a saturation: the robot's COM stops at 0.294 m, 6 mm short."""
-    params = ComZmpParams(mass_kg=MASS, coupling=coupling)
+    params = _params(coupling=coupling)
     stuck = ComState(np.array([0.0, 0.0, 0.294]), np.zeros(3))
     model = stuck
     for _ in range(round(3.0 / DT)):
@@ -161,7 +163,7 @@ def test_constraints_10_and_11() -> None:
 
 
 def test_model_acceleration_is_eqs_1_to_4() -> None:
-    params = ComZmpParams(mass_kg=2.0)
+    params = _params(2.0)
     state = ComState(np.array([0.02, -0.01, 0.25]), np.zeros(3))
     accel = model_acceleration(params, state, np.array([0.0, 0.0]), 25.0)
     zeta2 = 25.0 / (2.0 * 0.25)
@@ -169,7 +171,7 @@ def test_model_acceleration_is_eqs_1_to_4() -> None:
 
 
 def test_vlf_force_is_subtracted_and_reported() -> None:
-    params = ComZmpParams(mass_kg=MASS, vlf_stiffness=(10, 20, 30), vlf_damping=(1, 2, 3))
+    params = _params(K=(10, 20, 30), C=(1, 2, 3))
     model = ComState(np.array([0.01, 0.02, 0.27]), np.array([0.1, 0.0, 0.0]))
     actual = ComState(np.array([0.0, 0.0, 0.26]), np.zeros(3))
     step = com_zmp_step(params, model, actual, _desired(), BIG_SUPPORT, DT)
@@ -214,7 +216,7 @@ def test_support_polygon_per_phase() -> None:
 
 @pytest.mark.parametrize("coupling", ["none", "reset"])
 def test_without_vlf_there_is_no_virtual_force_and_the_step_reports_its_commands(coupling: str) -> None:
-    params = ComZmpParams(mass_kg=MASS, coupling=coupling)
+    params = _params(coupling=coupling)
     model = ComState(np.array([0.01, 0.02, 0.27]), np.array([0.1, 0.0, 0.0]))
     actual = ComState(np.array([0.0, 0.005, 0.26]), np.array([0.02, 0.0, -0.01]))
     polygon = sole_corners(np.array([0.0, 0.0]), 0.0, (0.10, 0.06))  # the command lies outside it
@@ -231,28 +233,47 @@ def test_without_vlf_there_is_no_virtual_force_and_the_step_reports_its_commands
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
-        ({"mass_kg": 0.0}, "mass, pole factors and vertical bandwidth must be > 0"),
-        ({"mass_kg": -1.0}, "mass, pole factors and vertical bandwidth must be > 0"),
-        ({"pole_factors": (1.5, 0.0)}, "mass, pole factors and vertical bandwidth must be > 0"),
-        ({"pole_factors": (-1.0, 1.5)}, "mass, pole factors and vertical bandwidth must be > 0"),
-        ({"vertical_bandwidth_rad_s": 0.0}, "mass, pole factors and vertical bandwidth must be > 0"),
-        ({"vertical_bandwidth_rad_s": -1.0}, "mass, pole factors and vertical bandwidth must be > 0"),
-        ({"vlf_stiffness": (300.0, -1.0, 300.0)}, "VLF stiffness K and damping C must be >= 0"),
-        ({"vlf_damping": (50.0, 50.0, -0.5)}, "VLF stiffness K and damping C must be >= 0"),
-        ({"coupling": "spring"}, "coupling must be one of vlf, reset, none, got 'spring'"),
-        ({"vlf_z_above_scale": 1.5}, "vlf_z_above_scale must be within [0, 1], got 1.5"),
-        ({"vlf_z_above_scale": -0.1}, "vlf_z_above_scale must be within [0, 1], got -0.1"),
+        ({"pole_factors": (1.5, 0.0)}, "pole_factors[1]: 0.0 is outside [0.1, 10]"),
+        ({"pole_factors": (-1.0, 1.5)}, "pole_factors[0]: -1.0 is outside [0.1, 10]"),
+        ({"vertical_bandwidth_rad_s": 0.0}, "vertical_bandwidth_rad_s: 0.0 is outside [0.1, 100]"),
+        ({"vertical_bandwidth_rad_s": -1.0}, "vertical_bandwidth_rad_s: -1.0 is outside [0.1, 100]"),
+        ({"K": (300.0, -1.0, 300.0)}, "K[1]: -1.0 is outside [0, 100000]"),
+        ({"C": (50.0, 50.0, -0.5)}, "C[2]: -0.5 is outside [0, 10000]"),
+        ({"coupling": "spring"}, "coupling: 'spring' is not one of none, reset, vlf"),
+        ({"vlf_z_above_scale": 1.5}, "vlf_z_above_scale: 1.5 is outside [0, 1]"),
+        ({"vlf_z_above_scale": -0.1}, "vlf_z_above_scale: -0.1 is outside [0, 1]"),
     ],
 )
-def test_parameters_that_cannot_work_are_refused(changes: dict, message: str) -> None:
+def test_parameters_that_cannot_work_are_refused_naming_the_key(changes: dict, message: str) -> None:
+    """Through the parameter tree (controllers/params.py), as every file and flag is read."""
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
-        ComZmpParams(**{"mass_kg": MASS, **changes})
+        resolve("paper", changes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"pole_factors": (1.5, 0.0)}, "pole factors and vertical bandwidth must be > 0"),
+        ({"vertical_bandwidth_rad_s": 0.0}, "pole factors and vertical bandwidth must be > 0"),
+        ({"K": (300.0, -1.0, 300.0)}, "VLF stiffness K and damping C must be >= 0"),
+        ({"C": (50.0, 50.0, -0.5)}, "VLF stiffness K and damping C must be >= 0"),
+        ({"coupling": "spring"}, "coupling must be one of vlf, reset, none, got 'spring'"),
+        ({"vlf_z_above_scale": 1.5}, "vlf_z_above_scale must be within [0, 1], got 1.5"),
+    ],
+)
+def test_a_tree_built_in_code_is_checked_too(changes: dict, message: str) -> None:
+    """A tree built by hand (no schema on the way) still refuses what cannot work."""
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        ControllerConfig(**changes)
+
+
+@pytest.mark.parametrize("mass_kg", [0.0, -1.0])
+def test_a_robot_without_mass_is_refused(mass_kg: float) -> None:
+    with pytest.raises(ValueError, match="^mass must be > 0"):
+        _params(mass_kg)
 
 
 def test_the_smallest_parameters_that_work_are_accepted() -> None:
     # each bound alone: below 1 is fine, and K = C = 0 (no coupling force) is a valid VLF
-    params = ComZmpParams(
-        mass_kg=0.5, pole_factors=(0.5, 0.5), vertical_bandwidth_rad_s=0.5, vlf_stiffness=(0.0,) * 3,
-        vlf_damping=(0.0,) * 3,
-    )  # fmt: skip
+    params = _params(0.5, pole_factors=(0.5, 0.5), vertical_bandwidth_rad_s=0.5, K=(0.0,) * 3, C=(0.0,) * 3)
     assert params.mass_kg == 0.5

@@ -48,27 +48,71 @@ def test_shipped_configs_validate() -> None:
 
 
 def test_the_whole_body_settings_are_the_defaults_and_each_can_be_changed(tmp_path) -> None:
-    from minihumanoid.runtime.daemon import controller_config_from
-
-    shipped = controller_config_from(load_config(ROOT / "configs" / "robot.toml"))
+    shipped = load_config(ROOT / "configs" / "robot.toml").controller
     assert (shipped.ankle_damping.damping_nm_s_rad, shipped.ankle_damping.recovery_s) == (7.0, 0.5)
     assert shipped.pole_factors == (0.5, 0.5) and shipped.gait.double_support_s == 0.3
-    assert shipped.vertical_bandwidth_rad_s == pytest.approx((0.4 * 300.0) ** 0.5)  # 0: from K_z
+    assert shipped.vertical_bandwidth_rad_s == pytest.approx((0.4 * 300.0) ** 0.5)  # left out: from K_z
+    assert shipped.rate_hz == 250.0  # the loop's
     path = tmp_path / "changed.toml"
-    text = ROBOT_TOML.replace("ankle_damping_nm_s_rad = 7.0", "ankle_damping_nm_s_rad = 0.0")
-    text = text.replace("vertical_bandwidth_rad_s = 0.0", "vertical_bandwidth_rad_s = 10.0")
+    table = re.search(r"\[controller\.ankle_damping\].*?recovery_s = [^\n]*\n", ROBOT_TOML, re.DOTALL)
+    text = ROBOT_TOML.replace(table[0], "")  # the table gone, and the damping off:
+    text = text.replace('preset = "whole_body"', 'preset = "whole_body"\nankle_damping = false')
+    text = text.replace("# vertical_bandwidth_rad_s = 11.0", "vertical_bandwidth_rad_s = 10.0")
     text = text.replace("double_support_s = 0.3", "double_support_s = 0.1")
     path.write_text(text)
-    changed = controller_config_from(load_config(path))
+    changed = load_config(path).controller
     assert changed.ankle_damping is None and changed.vertical_bandwidth_rad_s == 10.0
     assert changed.gait.double_support_s == 0.1
     # w_z from K_z only under VLF coupling, as the lockstep does; 10 rad/s otherwise
     path.write_text(ROBOT_TOML.replace('coupling = "vlf"', 'coupling = "reset"'))
-    assert controller_config_from(load_config(path)).vertical_bandwidth_rad_s == 10.0
-    path.write_text(ROBOT_TOML.replace("vertical_bandwidth_rad_s = 0.0", "vertical_bandwidth_rad_s = 0.01"))
+    assert load_config(path).controller.vertical_bandwidth_rad_s == 10.0
+    path.write_text(
+        ROBOT_TOML.replace("# vertical_bandwidth_rad_s = 11.0", "vertical_bandwidth_rad_s = 0.01")
+    )
     with pytest.raises(
-        ConfigError, match=r"^controller.vertical_bandwidth_rad_s: 0.01 must be 0 \(derived\)"
+        ConfigError, match=r"^controller.vertical_bandwidth_rad_s: 0.01 is outside \[0.1, 100\]"
     ):
+        load_config(path)
+
+
+def test_the_paper_preset_gives_the_paper_values_under_what_the_file_sets(tmp_path) -> None:
+    path = tmp_path / "paper.toml"
+    path.write_text(ROBOT_TOML.replace('preset = "whole_body"', 'preset = "paper"'))
+    paper = load_config(path).controller
+    # what the file sets, over the paper's values
+    assert paper.pole_factors == (0.5, 0.5) and paper.C == (40.0, 40.0, 40.0)
+    assert paper.gait.double_support_s == 0.3 and paper.ankle_damping.damping_nm_s_rad == 7.0
+    assert paper.vertical_bandwidth_rad_s == 10.0  # left out: the paper's, not derived from K_z
+    lines = [line for line in ROBOT_TOML.splitlines() if not line.startswith(("pole_factors", "C ="))]
+    path.write_text("\n".join(lines).replace('preset = "whole_body"', 'preset = "paper"'))
+    assert load_config(path).controller.pole_factors == (1.5, 1.5)
+    assert load_config(path).controller.C == (50.0, 50.0, 50.0)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("[controller.gait]", "[gait]", r"^gait: moved to controller.gait"),
+        ("joint_acceleration_limit_rad_s2 = 200.0", "", None),
+        ("damping_nm_s_rad = 7.0", "", None),
+        ("[controller]", "[controller]\nankle_recovery_s = 0.5", r"^controller.ankle_recovery_s: moved to"),
+        ("[controller]", "[controller]\nrate_hz = 100.0", r"^controller.rate_hz: unknown key"),
+        (
+            'preset = "whole_body"',
+            'preset = "fast"',
+            r"^controller.preset: 'fast' is not one of paper, whole_body",
+        ),
+    ],
+)
+def test_keys_of_the_old_layout_and_of_the_loop_are_named(
+    tmp_path, old: str, new: str, message: str | None
+) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text(ROBOT_TOML.replace(old, new, 1))
+    if message is None:  # a key left out: the preset's
+        load_config(path)
+        return
+    with pytest.raises(ConfigError, match=message):
         load_config(path)
 
 

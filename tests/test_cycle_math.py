@@ -20,7 +20,7 @@ from minihumanoid.controllers.ankle_damping import (
     desired_ankle_torques,
     desired_sole_cops,
 )
-from minihumanoid.controllers.com_zmp import ComDesired, ComState, ComZmpParams, com_zmp_step
+from minihumanoid.controllers.com_zmp import ComDesired, ComState, com_zmp_params, com_zmp_step
 from minihumanoid.controllers.cycle_math import (
     POLYGON_VERTICES,
     CycleMath,
@@ -31,6 +31,7 @@ from minihumanoid.controllers.cycle_math import (
 )
 from minihumanoid.controllers.estimator import Estimator, Measurement, SoleAnchor, StateEstimate
 from minihumanoid.controllers.ik.codegen import function_factories
+from minihumanoid.controllers.params import ControllerConfig
 from minihumanoid.controllers.safety import safety_filter
 from minihumanoid.controllers.support import support_polygon
 from minihumanoid.runtime.lockstep import run_scenario
@@ -109,13 +110,13 @@ def _random_case(robot, math_, rng, trial):  # noqa: ANN001, ANN202
     tau = rng.normal(0.0, 1.0, robot.n_joints)
     measurement = Measurement(q, np.zeros(robot.n_joints), tau, imu)
     cutoff = None if trial % 5 == 0 else 5.0
-    params = ComZmpParams(
-        robot.mass_kg,
-        vlf_stiffness=tuple(rng.uniform(0, 300, 3)),
-        vlf_damping=tuple(rng.uniform(0, 50, 3)),
+    tree = ControllerConfig(
+        K=tuple(rng.uniform(0, 300, 3)),
+        C=tuple(rng.uniform(0, 50, 3)),
         coupling=("vlf", "reset", "none")[trial % 3],
         vlf_z_above_scale=(1.0, 0.0, 0.4, 1.0, 0.7)[trial % 5],  # symmetric, one-sided, asymmetric
     )
+    params = com_zmp_params(tree, robot.mass_kg)
     ankle = AnkleDampingParams(zmp_source=("model", "plan")[trial % 2], gain_scale_roll=0.5)
     u = math_.estimate_in
     u["q"][:] = q
@@ -158,7 +159,7 @@ def _random_case(robot, math_, rng, trial):  # noqa: ANN001, ANN202
     u["desired_zmp"][:], u["zeta"][0] = desired.zmp_m, desired.zeta_rad_s
     u["polygon"][:] = padded.ravel()
     u["poles"][:], u["w_z"][0] = params.pole_factors, params.vertical_bandwidth_rad_s
-    u["stiffness"][:], u["damping"][:], u["latency"][0] = params.vlf_stiffness, params.vlf_damping, 0.0
+    u["stiffness"][:], u["damping"][:], u["latency"][0] = params.K, params.C, 0.0
     u["vlf"][0], u["reset"][0] = params.coupling == "vlf", params.coupling == "reset"
     u["vlf_z_above"][0] = params.vlf_z_above_scale
     u["ankle_soles"][:] = (*left_xy, yaws[0], *right_xy, yaws[1])

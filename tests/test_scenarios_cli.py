@@ -268,12 +268,14 @@ def test_set_changes_a_controller_option_for_one_run_and_refuses_bad_ones(tmp_pa
     config = json.loads(meta["config"]["json"])  # what the run used, in the recording
     assert config["pole_factors"] == [1.0, 2.0] and config["gait"]["double_support_s"] == 0.2
     assert config["ankle_damping"]["damping_nm_s_rad"] == 7.0  # on: the whole-body settings' gain
+    assert config["K"] == [300.0] * 3 and config["C"] == [50.0] * 3  # the paper's names, as the flags
     for bad, message in [
-        ("nope=1", "--set nope: no such option"),
+        ("nope=1", "--set nope: unknown key (allowed: "),
         ("K=[1,1,1]", "--set K: set by the scenario; use --K"),
         ("pole_factors=[0.3]", "--set pole_factors: expected 2 values, got 1"),
-        ("pole_factors=[0,1]", "--set pole_factors: mass, pole factors and vertical bandwidth must be > 0"),
-        ("gait.double_support_s=-1", "--set gait.double_support_s: gait double_support_s must be > 0"),
+        ("pole_factors=[0,1]", "--set pole_factors[0]: 0 is outside [0.1, 10]"),
+        ("gait.double_support_s=-1", "--set gait.double_support_s: -1 is outside [0.02, 5]"),
+        ("gait.single_support_s={}", "--set gait.single_support_s: expected a value, got a table"),
         ("gait.preview_steps=2.5", "--set gait.preview_steps: expected an integer"),
         ("ankle_damping.recovery_s=nan", "--set ankle_damping.recovery_s: expected a number, got 'nan'"),
         ("ankle_damping.recovery_s=NaN", "--set ankle_damping.recovery_s: expected finite numbers"),  # JSON's
@@ -292,6 +294,59 @@ def _in_force(timeline, t_s: float):  # noqa: ANN001, ANN202 (the linear scan it
             break
         current = point
     return current
+
+
+def test_a_scenario_file_sets_the_controller_tree_under_its_dynamics_preset(tmp_path: Path) -> None:
+    """A scenario's [controller] table: the same tree and names as the daemon's TOML, over
+    the preset of its dynamics; --set over it; the scenario's own keys refused there."""
+    from minihumanoid.runtime.controller_overrides import apply_overrides
+    from minihumanoid.runtime.lockstep import controller_config
+
+    path = tmp_path / "tree.toml"
+    base = "duration_s = 1.0\ndynamics = 'pybullet'\nK = [10, 10, 10]\nC = [4, 4, 4]\n"
+    table = (
+        "[controller]\npole_factors = [0.8, 0.8]\nankle_damping = false\n[controller.gait]\nshift_s = 0.7\n"
+    )
+    path.write_text(base + table + "[[timeline]]\nt = 0.0\n")
+    scenario = load_scenario(path)
+    config = controller_config(scenario)
+    assert config.pole_factors == (0.8, 0.8) and config.ankle_damping is None and config.gait.shift_s == 0.7
+    assert config.gait.double_support_s == 0.3  # whole_body's, not given
+    assert config.vertical_bandwidth_rad_s == pytest.approx(2.0)  # whole_body's, from the scenario's K_z
+    assert config.K == (10.0, 10.0, 10.0) and config.latency_compensation_s == 0.0  # a lockstep's
+    kinematic = controller_config(scenario.with_overrides(dynamics="kinematic"))
+    assert kinematic.pole_factors == (0.8, 0.8) and kinematic.gait.double_support_s == 0.1  # the paper's
+    assert controller_config(scenario.with_overrides(duration_s=0.5)).gait.shift_s == 0.7  # kept
+    assert apply_overrides(config, [("gait.shift_s", 0.9)]).gait.shift_s == 0.9
+    path.write_text(
+        base + table.replace("[controller]\n", "[controller]\npreset = 'paper'\n") + "[[timeline]]\nt = 0.0\n"
+    )
+    paper = controller_config(load_scenario(path))  # the paper's values behind PyBullet, as asked
+    assert paper.gait.double_support_s == 0.1 and paper.vertical_bandwidth_rad_s == 10.0
+    assert paper.pole_factors == (0.8, 0.8)  # the table's, still
+    for bad, message in [
+        ("[controller]\nK = [1, 1, 1]\n", "controller.K: unknown key"),
+        ("[controller]\npole_factors = [0.0, 1.0]\n", "controller.pole_factors[0]: 0.0 is outside [0.1, 10]"),
+        ("[controller.gait]\nswing_height = 0.1\n", "controller.gait.swing_height: unknown key"),
+    ]:
+        path.write_text(base + bad + "[[timeline]]\nt = 0.0\n")
+        with pytest.raises(ScenarioError) as error:
+            load_scenario(path)
+        assert str(error.value).startswith(message), (bad, str(error.value))
+
+
+def test_sim_preset_gives_a_run_another_presets_values(tmp_path: Path) -> None:
+    out = tmp_path / "preset.mcap"
+    proc = run_cli("sim", "fig6", "--duration", "0.3", "--preset", "whole_body", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-400:]
+    with out.open("rb") as f:
+        meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    config = json.loads(meta["config"]["json"])
+    assert config["pole_factors"] == [0.5, 0.5] and config["gait"]["double_support_s"] == 0.3
+    assert config["ankle_damping"]["damping_nm_s_rad"] == 7.0 and config["K"] == [300.0] * 3
+    assert json.loads(meta["scenario"]["json"])["controller"] == {"preset": "whole_body"}
+    proc = run_main("sim", "fig6", "--preset", "fast", "--out", str(out))
+    assert proc.returncode == 2 and "--preset" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_the_point_in_force_is_found_by_bisection_on_a_long_timeline(tmp_path: Path) -> None:

@@ -7,7 +7,7 @@ import signal
 import sys
 from pathlib import Path
 
-from minihumanoid.controllers.com_zmp import COUPLING_MODES
+from minihumanoid.controllers.params import COUPLING_MODES, PRESETS
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, DEFAULT_SCENE_RATE_HZ
@@ -71,8 +71,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=[],
         type=assignment,
         metavar="KEY=VALUE",
-        help="a controller option for this run, e.g. pole_factors=[0.3,0.3], gait.double_support_s=0.3, "
-        "ankle_damping=on (runtime/controller_overrides.py); repeatable",
+        help="a key of the controller's parameter tree for this run, e.g. pole_factors=[0.3,0.3], "
+        "gait.double_support_s=0.3, ankle_damping=on (controllers/params.py); repeatable",
+    )
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default=None,
+        help="the controller's values under the scenario's and --set's: paper (the paper's simplified "
+        "dynamics) or whole_body (default: the dynamics' own, paper kinematic and whole_body pybullet)",
     )
     p.set_defaults(handler=run)
 
@@ -131,7 +138,9 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{prog}: error: the argument --out RUN.mcap is required\n")
         return 2
     try:
-        scenario = resolve_scenario(args.scenario).with_overrides(
+        scenario = resolve_scenario(args.scenario)
+        preset = None if args.preset is None else {**scenario.controller, "preset": args.preset}
+        scenario = scenario.with_overrides(
             dynamics=args.dynamics,
             coupling=args.coupling,
             K=args.K,
@@ -139,11 +148,12 @@ def run(args: argparse.Namespace) -> int:
             rate_hz=args.rate,
             duration_s=args.duration,
             friction=args.friction,
+            controller=preset,
         )
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
-    from minihumanoid.controllers.controller import ControllerConfig
+    from minihumanoid.controllers.params import ControllerConfig
 
     try:  # checked before anything runs: a bad option names itself
         apply_overrides(ControllerConfig(), args.set)
