@@ -20,13 +20,15 @@ special frames, the state codes and the arithmetic are documented in ``docs/can.
 
 The vectorised functions (``encode_commands``, ``encode_replies``, ``decode_reply_fields``,
 ``decode_command_fields``) are the per-cycle path: one numpy pass over all servos (of a bus,
-or of every bus at once: ``RobotDriver``), no Python loop per servo. The scalar ones are
-conveniences with the same maths, written independently so the tests can hold one
-against the other.
+or of every bus at once: ``RobotDriver``), no Python loop per servo. The scalar ones
+(``encode_command``, ``decode_reply``, ...: the CLI's and the servo tool's) are that codec
+on one servo, with one frame's checks: one implementation of the maths. The reference the
+tests hold it to, written independently one value at a time, is ``tests/mit_reference.py``.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -146,7 +148,6 @@ def _special_torque_moves() -> np.ndarray:
 _TORQUE_MOVES = _special_torque_moves()
 _TORQUE_MOVES.setflags(write=False)
 TORQUE_MOVES = _TORQUE_MOVES  # the table, for the compiled encoder (drivers/servo_pass.c)
-_TORQUE_MOVES_LIST = [int(c) for c in _TORQUE_MOVES]
 _FIRST_SPECIAL_WORD = _SPECIAL_WORDS.min()
 
 
@@ -167,31 +168,26 @@ def float_to_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
     ``(int)((x - offset) * ((float)((1 << bits) - 1)) / span)`` (bgkatz/motorcontrol
     Core/Src/math_ops.c, also Damiao's example code), after clamping to [x_min, x_max] as
     the hosts do: truncation toward zero, every intermediate a float32. NaN/inf refused.
+    The vectorised codec's quantiser on one value (one implementation of the maths).
     """
     _check_bits(bits)
     _check_span(x_min, x_max)
     if not math.isfinite(x):
         raise ValueError(f"value must be finite, got {x!r}")
-    lo = np.float32(x_min)
-    hi = np.float32(x_max)
-    # clamp before rounding to float32: the same result (rounding is monotone), no overflow
-    x32 = np.float32(min(max(float(x), float(x_min)), float(x_max)))
-    span = np.float32(hi - lo)
-    steps = np.float32((1 << bits) - 1)
-    return int(np.float32(np.float32(np.float32(x32 - lo) * steps) / span))
+    table = _QuantisationTable(np.array([[float(x_min)]]), np.array([[float(x_max)]]), (bits,))
+    return int(table.quantise(np.array([[float(x)]]))[0, 0])
 
 
 def uint_to_float(u: int, x_min: float, x_max: float, bits: int) -> float:
     """The value a code stands for, as the firmware computes it (float32):
-    ``((float)u) * span / ((float)((1 << bits) - 1)) + offset`` (math_ops.c)."""
+    ``((float)u) * span / ((float)((1 << bits) - 1)) + offset`` (math_ops.c); the
+    vectorised codec's dequantiser on one code."""
     _check_bits(bits)
     _check_span(x_min, x_max)
     if not 0 <= u < (1 << bits):
         raise ValueError(f"code {u!r} is outside 0..{(1 << bits) - 1}")
-    lo = np.float32(x_min)
-    span = np.float32(np.float32(x_max) - lo)
-    steps = np.float32((1 << bits) - 1)
-    return float(np.float32(np.float32(np.float32(np.float32(u) * span) / steps) + lo))
+    table = _QuantisationTable(np.array([[float(x_min)]]), np.array([[float(x_max)]]), (bits,))
+    return float(table.dequantise(np.array([[u]], dtype=np.uint64))[0, 0])
 
 
 @dataclass(frozen=True)
@@ -301,6 +297,12 @@ class RangeArrays:
         )
 
 
+@functools.lru_cache(maxsize=64)
+def _one(ranges: ServoRanges) -> RangeArrays:
+    """The vectorised codec's ranges of one servo (the scalar conveniences' path)."""
+    return RangeArrays.from_ranges([ranges])
+
+
 class _QuantisationTable:
     """Bounds of k fields x n servos, in float64 (for clamping) and float32 (the maths)."""
 
@@ -383,25 +385,14 @@ def encode_command_rows(values: np.ndarray, ranges: RangeArrays) -> tuple[np.nda
 
 
 def encode_command(cmd: ServoCommand, ranges: ServoRanges) -> tuple[bytes, bool]:
-    """One command frame and whether its torque was moved off a special frame."""
-    bounds = (
-        (cmd.p_rad, -ranges.p_max_rad, ranges.p_max_rad),
-        (cmd.v_rad_s, -ranges.v_max_rad_s, ranges.v_max_rad_s),
-        (cmd.kp, 0.0, ranges.kp_max),
-        (cmd.kd, 0.0, ranges.kd_max),
-        (cmd.t_ff_nm, -ranges.t_max_nm, ranges.t_max_nm),
-    )
-    word = 0
-    for name, bits, (value, lo, hi) in zip(_CMD_NAMES, _CMD_BITS, bounds, strict=True):  # pragma: no mutate
+    """One command frame and whether its torque was moved off a special frame
+    (``encode_commands`` on one servo). ValueError naming a value that is not finite."""
+    values = (cmd.p_rad, cmd.v_rad_s, cmd.kp, cmd.kd, cmd.t_ff_nm)
+    for name, value in zip(_CMD_NAMES, values, strict=True):
         if not math.isfinite(value):
             raise ValueError(f"{name} is not finite: {value!r}")
-        word = (word << bits) | float_to_uint(value, lo, hi, bits)
-    adjusted = False
-    if word >> 12 == _ALL_ONES_BUT_TORQUE:
-        moved = _TORQUE_MOVES_LIST[word & 0xFFF]
-        adjusted = moved != word & 0xFFF
-        word = (word & ~0xFFF) | moved
-    return word.to_bytes(FRAME_BYTES, "big"), adjusted  # pragma: no mutate (big is the default)
+    frames, adjusted = encode_command_rows(np.array(values, dtype=np.float64)[:, None], _one(ranges))
+    return bytes(frames[0]), bool(adjusted[0])
 
 
 def special_frame_name(data: bytes) -> str | None:
@@ -420,7 +411,8 @@ def _check_dlc(data: bytes, what: str) -> None:
 
 
 def decode_command(data: bytes, ranges: ServoRanges) -> ServoCommand:
-    """What a servo with these ranges makes of a command frame (firmware maths).
+    """What a servo with these ranges makes of a command frame (firmware maths:
+    ``decode_command_fields`` on one frame).
 
     FrameError ``"dlc"`` unless 8 bytes, ``"special"`` for a special frame.
     """
@@ -429,17 +421,9 @@ def decode_command(data: bytes, ranges: ServoRanges) -> ServoCommand:
     name = special_frame_name(data)
     if name is not None:
         raise FrameError("special", f"{data.hex().upper()} is the {name} special frame, not a command")
-    p = int.from_bytes(data[0:2], "big")  # pragma: no mutate (big is the default)
-    v = (data[2] << 4) | (data[3] >> 4)
-    kp = ((data[3] & 0xF) << 8) | data[4]
-    kd = (data[5] << 4) | (data[6] >> 4)
-    t = ((data[6] & 0xF) << 8) | data[7]
+    p, v, kp, kd, t = decode_command_fields(np.frombuffer(data, dtype=np.uint8)[None, :], _one(ranges))
     return ServoCommand(
-        p_rad=uint_to_float(p, -ranges.p_max_rad, ranges.p_max_rad, 16),
-        v_rad_s=uint_to_float(v, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12),
-        kp=uint_to_float(kp, 0.0, ranges.kp_max, 12),
-        kd=uint_to_float(kd, 0.0, ranges.kd_max, 12),
-        t_ff_nm=uint_to_float(t, -ranges.t_max_nm, ranges.t_max_nm, 12),
+        p_rad=float(p[0]), v_rad_s=float(v[0]), kp=float(kp[0]), kd=float(kd[0]), t_ff_nm=float(t[0])
     )
 
 
@@ -489,15 +473,20 @@ def encode_replies(
 
 
 def encode_reply(reply: ServoReply, ranges: ServoRanges) -> bytes:
-    """One reply frame (scalar ``encode_replies``, same maths)."""
+    """One reply frame (``encode_replies`` on one servo)."""
     if not 0 <= reply.state <= 0xF:
         raise ValueError(f"state must be a code 0..15, got {reply.state!r}")
-    p = float_to_uint(reply.p_rad, -ranges.p_max_rad, ranges.p_max_rad, 16)
-    v = float_to_uint(reply.v_rad_s, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12)
-    t = float_to_uint(reply.t_nm, -ranges.t_max_nm, ranges.t_max_nm, 12)
-    temps = [min(max(round(c), 0), 255) for c in (reply.t_mos_c, reply.t_rotor_c)]
-    d0 = (reply.state << 4) | (reply.servo_id & 0xF)
-    return bytes([d0, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF, *temps])
+    frames = encode_replies(
+        reply.servo_id,
+        reply.state,
+        reply.p_rad,
+        reply.v_rad_s,
+        reply.t_nm,
+        reply.t_mos_c,
+        reply.t_rotor_c,
+        _one(ranges),
+    )
+    return bytes(frames[0])
 
 
 def decode_reply_fields(
@@ -518,7 +507,7 @@ def decode_reply_fields(
 
 
 def decode_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None = None) -> ServoReply:
-    """One reply frame, validated.
+    """One reply frame, validated (``decode_reply_fields`` on one frame).
 
     FrameError ``"dlc"`` unless 8 bytes, ``"id_mismatch"`` when the id nibble is not
     ``expected_servo_id & 0xF``, ``"state"`` for a state code not in the vendor's table.
@@ -534,15 +523,13 @@ def decode_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None
         )
     if state not in STATE_NAMES:
         raise FrameError("state", f"reply state code 0x{state:X} is not a known servo state")
-    p = int.from_bytes(data[1:3], "big")  # pragma: no mutate (big is the default)
-    v = (data[3] << 4) | (data[4] >> 4)
-    t = ((data[4] & 0xF) << 8) | data[5]
+    _, _, p, v, t, _, _ = decode_reply_fields(np.frombuffer(data, dtype=np.uint8)[None, :], _one(ranges))
     return ServoReply(
         servo_id=id_nibble if expected_servo_id is None else expected_servo_id,
         state=state,
-        p_rad=uint_to_float(p, -ranges.p_max_rad, ranges.p_max_rad, 16),
-        v_rad_s=uint_to_float(v, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12),
-        t_nm=uint_to_float(t, -ranges.t_max_nm, ranges.t_max_nm, 12),
+        p_rad=float(p[0]),
+        v_rad_s=float(v[0]),
+        t_nm=float(t[0]),
         t_mos_c=data[6],
         t_rotor_c=data[7],
     )
@@ -561,19 +548,19 @@ def mit6_from_damiao(frame: bytes, servo_id: int) -> bytes:
 
 
 def encode_mit6_reply(servo_id: int, p_rad: float, v_rad_s: float, t_nm: float, ranges: ServoRanges) -> bytes:
-    """One 6-byte MIT reply, as the mini-cheetah firmware's pack_reply builds it."""
+    """One 6-byte MIT reply, as the mini-cheetah firmware's pack_reply builds it (the
+    Damiao layout's p, v and t: ``mit6_from_damiao`` of ``encode_replies``)."""
     if not 0 <= servo_id <= 0xFF:
         raise ValueError(f"servo_id must be 0..255 (one byte), got {servo_id!r}")
-    p = float_to_uint(p_rad, -ranges.p_max_rad, ranges.p_max_rad, 16)
-    v = float_to_uint(v_rad_s, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12)
-    t = float_to_uint(t_nm, -ranges.t_max_nm, ranges.t_max_nm, 12)
-    return bytes([servo_id, p >> 8, p & 0xFF, v >> 4, ((v & 0xF) << 4) | (t >> 8), t & 0xFF])
+    frames = encode_replies(servo_id, 0, p_rad, v_rad_s, t_nm, 0, 0, _one(ranges))
+    return mit6_from_damiao(bytes(frames[0]), servo_id)
 
 
 def decode_mit6_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int | None = None) -> ServoReply:
     """One 6-byte MIT reply, validated: FrameError ``"dlc"`` unless 6 bytes,
     ``"id_mismatch"`` when byte 0 is not ``expected_servo_id`` (its low 8 bits). The state is
-    ``STATE_UNREPORTED`` and the temperatures None: the layout carries neither."""
+    ``STATE_UNREPORTED`` and the temperatures None: the layout carries neither. Bytes 1-5
+    are the Damiao layout's, decoded by ``decode_reply_fields``."""
     data = bytes(data)
     if len(data) != MIT6_REPLY_BYTES:
         raise FrameError("dlc", f"6-byte MIT reply must be 6 bytes, got {len(data)}")
@@ -581,15 +568,15 @@ def decode_mit6_reply(data: bytes, ranges: ServoRanges, expected_servo_id: int |
         raise FrameError(
             "id_mismatch", f"reply carries servo id 0x{data[0]:02X}, expected servo 0x{expected_servo_id:X}"
         )
-    p = int.from_bytes(data[1:3], "big")  # pragma: no mutate (big is the default)
-    v = (data[3] << 4) | (data[4] >> 4)
-    t = ((data[4] & 0xF) << 8) | data[5]
+    frame = np.zeros((1, FRAME_BYTES), dtype=np.uint8)
+    frame[0, 1:MIT6_REPLY_BYTES] = np.frombuffer(data, dtype=np.uint8)[1:]
+    _, _, p, v, t, _, _ = decode_reply_fields(frame, _one(ranges))
     return ServoReply(
         servo_id=data[0] if expected_servo_id is None else expected_servo_id,
         state=STATE_UNREPORTED,
-        p_rad=uint_to_float(p, -ranges.p_max_rad, ranges.p_max_rad, 16),
-        v_rad_s=uint_to_float(v, -ranges.v_max_rad_s, ranges.v_max_rad_s, 12),
-        t_nm=uint_to_float(t, -ranges.t_max_nm, ranges.t_max_nm, 12),
+        p_rad=float(p[0]),
+        v_rad_s=float(v[0]),
+        t_nm=float(t[0]),
         t_mos_c=None,
         t_rotor_c=None,
     )

@@ -17,16 +17,19 @@ from minihumanoid.drivers.mit_protocol import (
     ENABLE,
     SET_ZERO,
     SPECIAL_FRAMES,
+    STATE_NAMES,
     FrameError,
     RangeArrays,
     ServoCommand,
     ServoReply,
     decode_command,
     decode_command_fields,
+    decode_mit6_reply,
     decode_reply,
     decode_reply_fields,
     encode_command,
     encode_commands,
+    encode_mit6_reply,
     encode_replies,
     encode_reply,
     float_to_uint,
@@ -35,6 +38,7 @@ from minihumanoid.drivers.mit_protocol import (
     uint_to_float,
 )
 from minihumanoid.drivers.servo_models import SERVO_MODELS, ServoRanges, servo_model
+from tests import mit_reference as reference
 
 DM4310 = servo_model("damiao-4310")
 MODELS = ["damiao-4310", "damiao-4340", "damiao-8009", "mini-cheetah", "cubemars-ak80-6"]
@@ -150,6 +154,7 @@ def test_decode_of_a_hand_computed_reply() -> None:
 def test_float_to_uint_follows_float32_where_float64_differs() -> None:
     xs = np.linspace(-12.5, 12.5, 40001)
     ours = np.array([float_to_uint(float(x), -12.5, 12.5, 16) for x in xs])
+    np.testing.assert_array_equal(ours, [reference.float_to_uint(float(x), -12.5, 12.5, 16) for x in xs])
     float64 = np.array([int((float(x) + 12.5) * 65535 / 25) for x in xs])
     differ = np.flatnonzero(ours != float64)
     # the firmware pitfall DESIGN §9 names: some values, one code apart, never more
@@ -235,7 +240,9 @@ def test_out_of_range_values_encode_as_the_range_ends(model: str) -> None:
     assert scalar == bytes(want[3])
 
 
-def test_vectorised_encoding_equals_the_scalar_one() -> None:
+def test_vectorised_encoding_equals_the_reference_one_value_at_a_time() -> None:
+    """The package's codec (vectorised; its scalar conveniences the same code on one servo)
+    against the reference written one value at a time (tests/mit_reference.py)."""
     rng = np.random.default_rng(7)
     models = [SERVO_MODELS[name] for name in rng.choice(sorted(SERVO_MODELS), size=500)]
     ranges = RangeArrays.from_ranges(models)
@@ -244,13 +251,16 @@ def test_vectorised_encoding_equals_the_scalar_one() -> None:
     values = {k: np.array([rng.uniform(-1.2, 1.2) * bi[k][1] for bi in b]) for k in FIELDS}
     frames, adjusted = encode_commands(*(values[k] for k in FIELDS), ranges)
     for i, r in enumerate(models):
-        frame, flag = encode_command(ServoCommand(*(float(values[k][i]) for k in FIELDS)), r)
+        command = ServoCommand(*(float(values[k][i]) for k in FIELDS))
+        frame, flag = reference.encode_command(command, r)
         assert bytes(frames[i]) == frame, i
         assert adjusted[i] == flag
+        assert encode_command(command, r) == (frame, flag)
     decoded = decode_command_fields(frames, ranges)
     for i in range(0, 500, 37):
-        cmd = decode_command(bytes(frames[i]), models[i])
+        cmd = reference.decode_command(bytes(frames[i]), models[i])
         assert (cmd.p_rad, cmd.v_rad_s, cmd.kp, cmd.kd, cmd.t_ff_nm) == tuple(float(d[i]) for d in decoded)
+        assert decode_command(bytes(frames[i]), models[i]) == cmd
 
 
 def test_scalar_inputs_broadcast_to_every_servo() -> None:
@@ -375,12 +385,13 @@ def test_reply_round_trip_within_one_step(model: str) -> None:
     ):
         step = 2 * half_range / ((1 << bits) - 1)
         assert np.abs(got - want).max() <= step * (1 + 1e-3)
-    for i in range(0, n, 997):  # scalar path, the same bytes and values
+    for i in range(0, n, 997):  # the reference and the scalar path: the same bytes and values
         reply = ServoReply(int(ids[i]), int(states[i]), float(p[i]), float(v[i]), float(t[i]), i % 120, 26)
-        assert encode_reply(reply, r) == bytes(raw[i])
-        back = decode_reply(bytes(raw[i]), r, expected_servo_id=int(ids[i]))
+        assert reference.encode_reply(reply, r) == bytes(raw[i]) == encode_reply(reply, r)
+        back = reference.decode_reply(bytes(raw[i]), r, expected_servo_id=int(ids[i]))
         assert (back.p_rad, back.v_rad_s, back.t_nm) == (float(p2[i]), float(v2[i]), float(t2[i]))
         assert back.is_error == (states[i] == 0xA)
+        assert decode_reply(bytes(raw[i]), r, expected_servo_id=int(ids[i])) == back
 
 
 def test_reply_servo_id_is_the_low_nibble_and_temperatures_saturate() -> None:
@@ -634,3 +645,40 @@ def test_a_six_byte_reply_is_refused_when_it_is_not_one() -> None:
     assert damiao.value.reason == "dlc"
     with pytest.raises(ValueError, match="0..255"):
         encode_mit6_reply(0x100, 0.0, 0.0, 0.0, r)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    model=st.sampled_from(MODELS),
+    fractions=st.lists(st.floats(-1.3, 1.3), min_size=5, max_size=5),
+    servo_id=st.integers(0, 0xFF),
+    state=st.sampled_from(sorted(STATE_NAMES)),
+    temps=st.tuples(st.floats(-20.0, 300.0), st.floats(-20.0, 300.0)),
+)
+def test_every_scalar_convenience_is_the_reference_on_one_servo(
+    model: str, fractions: list[float], servo_id: int, state: int, temps: tuple[float, float]
+) -> None:
+    """Commands, replies (both layouts), codes: the package's one-servo path (the vectorised
+    codec) and the reference (one value at a time), bit for bit, clamped values included."""
+    r = servo_model(model)
+    b = _bounds(r)
+    command = ServoCommand(*(f * b[k][1] for f, k in zip(fractions, FIELDS, strict=True)))
+    frame = reference.encode_command(command, r)
+    assert encode_command(command, r) == frame
+    if special_frame_name(frame[0]) is None:
+        assert decode_command(frame[0], r) == reference.decode_command(frame[0], r)
+    p, v, t = command.p_rad, command.v_rad_s, command.t_ff_nm
+    reply = ServoReply(servo_id, state, p, v, t, *temps)
+    data = reference.encode_reply(reply, r)
+    assert encode_reply(reply, r) == data
+    assert decode_reply(data, r, servo_id) == reference.decode_reply(data, r, servo_id)
+    six = reference.encode_mit6_reply(servo_id, p, v, t, r)
+    assert encode_mit6_reply(servo_id, p, v, t, r) == six
+    assert decode_mit6_reply(six, r, servo_id) == reference.decode_mit6_reply(six, r, servo_id)
+    for code, bits in (
+        (int(abs(fractions[0]) * 4095) % 4096, 12),
+        (int(abs(fractions[1]) * 65535) % 65536, 16),
+    ):
+        assert uint_to_float(code, -r.t_max_nm, r.t_max_nm, bits) == reference.uint_to_float(
+            code, -r.t_max_nm, r.t_max_nm, bits
+        )
