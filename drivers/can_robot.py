@@ -1,7 +1,10 @@
 """The robot behind its CAN buses as the control cycle sees it (``RobotIO``): ``read``
 collects the servo replies and the IMU against a deadline, ``write`` sends one MIT-mode
-command per joint. Also the servo lifecycle around a walk: enable with the gains ramped
-in, and the safe stop — gains ramped out to pure damping, then disable.
+command per joint. Also the servo lifecycle around a walk, in the shape of ros2_control's
+hardware interface, written once for the daemon and the simulated robots: ``configure``
+(every servo answers), ``activate`` (enable with the gains ramped in) and ``deactivate``
+(the safe stop: gains ramped out to pure damping, then disable), timed by
+``LifecycleParams`` (the daemon's ``[lifecycle]``).
 
 The same class serves the lockstep simulation (deadline ``None``: take what has arrived)
 and the daemon (a deadline after the cycle start).
@@ -19,10 +22,20 @@ from minihumanoid.controllers.controller import JointCommand
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.drivers.actuators import ActuatorTable, load_actuator_table
+from minihumanoid.drivers.faults import Fault, FaultCode
+from minihumanoid.drivers.lifecycle_params import LifecycleParams
 from minihumanoid.drivers.mit_protocol import DISABLE, ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver
 
 IDENTITY_XYZW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+class LifecycleFault(Exception):
+    """A fault of the lifecycle's own steps (configure); ``fault``: its message and code."""
+
+    def __init__(self, fault: Fault) -> None:
+        super().__init__(fault)
+        self.fault = fault
 
 
 def robot_actuator_table(robot: RobotModel, path: str | Path | None = None) -> ActuatorTable:
@@ -107,46 +120,81 @@ class CanRobot:
         self.last_q_cmd = np.array(q_cmd_joints)
         self._send(q_cmd_joints, self.dt_s)
 
+    # -- the lifecycle (ros2_control's hardware interface: configure, activate, deactivate);
+    # ``between`` runs after each transmission: the wait for the next period in the daemon,
+    # the physics step in a simulation
 
-def enable_servos(io: CanRobot, q_hold: np.ndarray, ramp_cycles: int, between: Callable[[], None]) -> None:
-    """ENABLE every servo, then ramp the gains in over ``ramp_cycles`` while holding
-    ``q_hold``. ``between`` runs after each transmission (the simulation's step, or the
-    wait for the next period)."""
-    io.driver.send_special(ENABLE)
-    between()
-    io.measure()
-    io.driver.expect_enabled(True)
-    for k in range(1, ramp_cycles + 1):
-        io.kp_scale = io.kd_scale = k / ramp_cycles
-        io.hold(q_hold)
-        between()
-        io.measure()
+    def cycles(self, duration_s: float) -> int:
+        """A lifecycle duration in periods (at least one)."""
+        return max(1, int(round(duration_s / self.dt_s)))
 
+    def configure(
+        self, params: LifecycleParams, between: Callable[[], None], stop_reason: Callable[[], str | None]
+    ) -> None:
+        """Until every servo answers: a DISABLE each period (safe whatever state they are
+        in), counted by a throwaway driver so the loop's starts from fresh replies.
+        ``LifecycleFault`` when ``params.answer_timeout_s`` passes first (naming the silent
+        servos) or ``stop_reason()`` says why to stop."""
+        driver = self.driver
+        probe = RobotDriver(driver.table, {bus.name: bus.bus for bus in driver.buses})
+        started = time.monotonic()
+        while not probe.all_replied():
+            if reason := stop_reason():
+                message = f"{reason} while waiting for the servos"
+                raise LifecycleFault(Fault(FaultCode.STOPPED_BEFORE_ENABLE, message))
+            if time.monotonic() - started > params.answer_timeout_s:
+                silent = [
+                    f"{a.joint} (bus {a.bus}, id {a.servo_id})"
+                    for bus in probe.buses
+                    for a, ok in zip(bus.actuators, bus.ever_replied, strict=True)
+                    if not ok
+                ]
+                message = (
+                    f"configure: no answer within {params.answer_timeout_s:g} s from {', '.join(silent)}"
+                )
+                raise LifecycleFault(Fault(FaultCode.CONFIGURE_TIMEOUT, message))
+            probe.send_special(DISABLE)
+            between()
+            probe.collect(None if self.reply_deadline_s is None else time.monotonic() + self.reply_deadline_s)
+        driver.send_special(DISABLE)
+        between()
+        self.measure()
 
-def damp_and_disable(
-    io: CanRobot, ramp_cycles: int, between: Callable[[], None], confirm_cycles: int = 25
-) -> int:
-    """The safe stop: stiffness ramped out to pure damping at the last target, then DISABLE,
-    sent again each cycle (up to ``confirm_cycles``) to the servos that have not yet
-    confirmed it: a reply delayed past one deadline is still a confirmation. Returns how
-    many servos confirmed."""
-    q_hold = io.last_q_cmd if io.last_q_cmd is not None else io.driver.joint_state()[0]
-    # from the stiffness the servos really hold: the last one sent (a fault may be a scale
-    # that could not be sent, e.g. not finite, and must not stop the safe stop itself)
-    start = io.sent_kp_scale
-    io.driver.expect_enabled(False)
-    for k in range(1, ramp_cycles + 1):
-        io.kp_scale = start * (1.0 - k / ramp_cycles)
-        io.kd_scale = 1.0
-        io.hold(q_hold)
+    def activate(self, q_hold: np.ndarray, ramp_cycles: int, between: Callable[[], None]) -> None:
+        """ENABLE every servo, then ramp the gains in over ``ramp_cycles`` while holding
+        ``q_hold``."""
+        self.driver.send_special(ENABLE)
         between()
-        io.measure()
-    confirmed = np.zeros(io.driver.n_joints, dtype=bool)
-    for _ in range(confirm_cycles + 1):
-        io.driver.send_special(DISABLE)  # idempotent: a servo that confirmed stays disabled
-        between()
-        io.measure()
-        confirmed |= io.driver.confirmed_disabled()
-        if confirmed.all():
-            break
-    return int(np.count_nonzero(confirmed))
+        self.measure()
+        self.driver.expect_enabled(True)
+        for k in range(1, ramp_cycles + 1):
+            self.kp_scale = self.kd_scale = k / ramp_cycles
+            self.hold(q_hold)
+            between()
+            self.measure()
+
+    def deactivate(self, ramp_cycles: int, between: Callable[[], None], confirm_cycles: int = 25) -> int:
+        """The safe stop: stiffness ramped out to pure damping at the last target, then
+        DISABLE, sent again each cycle (up to ``confirm_cycles``) to the servos that have not
+        yet confirmed it: a reply delayed past one deadline is still a confirmation. Returns
+        how many servos confirmed."""
+        q_hold = self.last_q_cmd if self.last_q_cmd is not None else self.driver.joint_state()[0]
+        # from the stiffness the servos really hold: the last one sent (a fault may be a scale
+        # that could not be sent, e.g. not finite, and must not stop the safe stop itself)
+        start = self.sent_kp_scale
+        self.driver.expect_enabled(False)
+        for k in range(1, ramp_cycles + 1):
+            self.kp_scale = start * (1.0 - k / ramp_cycles)
+            self.kd_scale = 1.0
+            self.hold(q_hold)
+            between()
+            self.measure()
+        confirmed = np.zeros(self.driver.n_joints, dtype=bool)
+        for _ in range(confirm_cycles + 1):
+            self.driver.send_special(DISABLE)  # idempotent: a servo that confirmed stays disabled
+            between()
+            self.measure()
+            confirmed |= self.driver.confirmed_disabled()
+            if confirmed.all():
+                break
+        return int(np.count_nonzero(confirmed))

@@ -43,6 +43,7 @@ import msgspec
 from minihumanoid import native
 from minihumanoid.controllers.params import ControllerConfig, as_data, given_data, resolve
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
+from minihumanoid.drivers.lifecycle_params import LifecycleParams
 from minihumanoid.runtime.config_schema import BUS_KEYS, MOVED_KEYS, SECTION_NAMES, Bus, Sections
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 
@@ -157,6 +158,11 @@ class DaemonConfig:
     @property
     def rate_hz(self) -> float:
         return self.values["loop"]["rate_hz"]
+
+    @property
+    def lifecycle(self) -> LifecycleParams:
+        """The servo lifecycle's parameters (``[lifecycle]``)."""
+        return msgspec.convert(self.values["lifecycle"], LifecycleParams)
 
     @property
     def controller(self) -> ControllerConfig:

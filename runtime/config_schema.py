@@ -17,6 +17,7 @@ from msgspec import Meta
 from minihumanoid.controllers.params import ControllerConfig, PresetName, given_type
 from minihumanoid.controllers.safety import FALL_TILT_RAD
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
+from minihumanoid.drivers.lifecycle_params import LifecycleParams
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX, RECORDER_SCENE_RATE_HZ
 from minihumanoid.schema import Integer, Number, Numbers
 
@@ -101,15 +102,6 @@ MOVED_KEYS = {
 }
 
 
-class Lifecycle(Section):
-    """[lifecycle] configure, enable, stand up, stop."""
-
-    answer_timeout_s: Number(0.01, 600.0, "configure: every servo answers within") = 5.0
-    ramp_s: Number(0.0, 10.0, "gains in (enable) and out (stop)") = 0.3
-    stand_up_s: Number(0.0, 30.0, "measured pose -> initial stance") = 2.0
-    d_z_m: Number(0.15, 0.40, "the initial stance's COM height") = 0.26
-
-
 class Safety(Section):
     """[safety] the faults: fall, silent servos, stalls, a silent IMU."""
 
@@ -181,7 +173,7 @@ class Sections(Section, kw_only=True):
     loop: Loop = msgspec.field(default_factory=Loop)
     realtime: Realtime = msgspec.field(default_factory=Realtime)
     controller: ControllerSection = msgspec.field(default_factory=ControllerSection)
-    lifecycle: Lifecycle = msgspec.field(default_factory=Lifecycle)
+    lifecycle: LifecycleParams = msgspec.field(default_factory=LifecycleParams)
     safety: Safety = msgspec.field(default_factory=Safety)
     commands: Commands = msgspec.field(default_factory=Commands)
     telemetry: Telemetry = msgspec.field(default_factory=Telemetry)

@@ -40,9 +40,9 @@ from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads
 from minihumanoid.drivers.bus_lock import BusLock, BusOwnedError
-from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
+from minihumanoid.drivers.can_robot import CanRobot, LifecycleFault, robot_actuator_table
 from minihumanoid.drivers.faults import Fault, FaultCode
-from minihumanoid.drivers.mit_protocol import DISABLE, STATE_NAMES
+from minihumanoid.drivers.mit_protocol import STATE_NAMES
 from minihumanoid.drivers.robot_driver import BusOpenError, RobotDriver, open_bus
 from minihumanoid.drivers.servo_bus import BusPolicy
 from minihumanoid.runtime.commands import (
@@ -153,7 +153,7 @@ class Daemon:
         self.fall_policy = FallPolicy(tilt_rad=config["safety"]["fall_tilt_rad"])  # the IMU's tilt
         self.cycle = 0
         self.t0_ns = time.monotonic_ns()
-        self.command = GaitCommand(height_m=config["lifecycle"]["d_z_m"], mode="stand")
+        self.command = GaitCommand(height_m=config.lifecycle.d_z_m, mode="stand")
         self._encoder = msgspec.json.Encoder()
         self.clock = LoopClock(config.rate_hz)
         # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
@@ -404,30 +404,9 @@ class Daemon:
         )
 
     def configure(self) -> None:
-        """Every servo answers (a DISABLE each period: safe whatever state they are in)."""
-        timeout_s = self.config["lifecycle"]["answer_timeout_s"]
-        probe = RobotDriver(self.table, self._buses)  # its silence counts are thrown away
-        started = time.monotonic()
+        """Every servo answers (``CanRobot.configure``: a DISABLE each period)."""
         self.clock.restart()
-        while not probe.all_replied():
-            if self.stop_reason:
-                message = f"{self.stop_reason} while waiting for the servos"
-                raise DaemonFault(Fault(FaultCode.STOPPED_BEFORE_ENABLE, message))
-            if time.monotonic() - started > timeout_s:
-                silent = [
-                    f"{a.joint} (bus {a.bus}, id {a.servo_id})"
-                    for bus in probe.buses
-                    for a, ok in zip(bus.actuators, bus.ever_replied, strict=True)
-                    if not ok
-                ]
-                message = f"configure: no answer within {timeout_s:g} s from {', '.join(silent)}"
-                raise DaemonFault(Fault(FaultCode.CONFIGURE_TIMEOUT, message))
-            probe.send_special(DISABLE)
-            self._wait()
-            probe.collect(time.monotonic() + self.io.reply_deadline_s)
-        self.driver.send_special(DISABLE)  # the loop's driver starts from fresh replies
-        self._wait()
-        self.io.measure()
+        self.io.configure(self.config.lifecycle, self._wait, lambda: self.stop_reason)
         n = self.driver.n_joints
         loads = ", ".join(f"{b} {load.load:.0%}" for b, load in self.loads.items())
         self._enter(LifecycleState.INACTIVE)
@@ -435,18 +414,19 @@ class Daemon:
         self._notify.ready(f"configured: {n} servos answer; enabling")
 
     def enable(self) -> np.ndarray:
-        """ENABLE, gains ramped in at the measured pose; returns that pose."""
+        """ENABLE, gains ramped in at the measured pose (``CanRobot.activate``); returns
+        that pose."""
         q_measured, _, _ = self.driver.joint_state()
-        ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
+        ramp = self.io.cycles(self.config.lifecycle.ramp_s)
         self._enter(LifecycleState.ACTIVE)  # before the first ENABLE: a fault from here stops them
-        enable_servos(self.io, q_measured, ramp, self._wait_period)
+        self.io.activate(q_measured, ramp, self._wait_period)
         self._check_faults()
         self.event("info", "lifecycle", f"enabled: gains ramped in over {ramp} cycles")
         return q_measured
 
     def stand_up(self, q_from: np.ndarray, q_stance: np.ndarray) -> None:
         """Interpolate from the measured pose to the initial stance (smoothstep)."""
-        cycles = max(1, int(round(self.config["lifecycle"]["stand_up_s"] / self.dt_s)))
+        cycles = self.io.cycles(self.config.lifecycle.stand_up_s)
         for k in range(1, cycles + 1):
             s = k / cycles
             blend = s * s * (3.0 - 2.0 * s)
@@ -627,9 +607,10 @@ class Daemon:
         self._clamps_reported, self._clamp_warned_s = self.driver.clamped, t
 
     def safe_stop(self, reason: str) -> str:
-        """Gains ramped out to damping, then DISABLE; says how many servos confirm."""
-        ramp = max(1, int(round(self.config["lifecycle"]["ramp_s"] / self.dt_s)))
-        confirmed = damp_and_disable(self.io, ramp, self._wait)
+        """Gains ramped out to damping, then DISABLE (``CanRobot.deactivate``); says how many
+        servos confirm."""
+        ramp = self.io.cycles(self.config.lifecycle.ramp_s)
+        confirmed = self.io.deactivate(ramp, self._wait)
         self._enter(LifecycleState.INACTIVE)
         return (
             f"{reason}: gains ramped out to damping over {ramp} cycles, servos disabled "
@@ -646,7 +627,7 @@ class Daemon:
             # built before the memory is locked and the servos enabled: every first-use cost
             # (BLAS buffers, compiled functions, allocations) paid before the first period
             warm_up_numerics()
-            d_z = self.config["lifecycle"]["d_z_m"]
+            d_z = self.config.lifecycle.d_z_m
             q_stance = stance_configuration(self.robot, d_z)
             controller = Controller(self.robot, self.config.controller, q_stance)
             gc.collect()
@@ -661,7 +642,7 @@ class Daemon:
             if not self.stop_reason:
                 self.operate(controller, scenario)
             reason = self.stop_reason or "stopped"
-        except DaemonFault as exc:
+        except (DaemonFault, LifecycleFault) as exc:
             fault = exc.fault
             reason, code = f"fault: {fault}", 1
             self._enter(LifecycleState.ERROR)

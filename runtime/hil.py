@@ -150,7 +150,7 @@ class HardwareInTheLoop:
     ) -> None:
         robot = load_robot_model(config["robot"]["urdf"] or None)
         self.table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
-        q0 = stance_configuration(robot, config["lifecycle"]["d_z_m"])
+        q0 = stance_configuration(robot, config.lifecycle.d_z_m)
         self.sim = WholeBodySim(
             str(robot.urdf_path),
             self.table,

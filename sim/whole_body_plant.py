@@ -10,7 +10,7 @@ safe stop: gains ramped out to damping, then disable.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -19,8 +19,9 @@ from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.drivers.bus_load import bus_loads
-from minihumanoid.drivers.can_robot import CanRobot, damp_and_disable, enable_servos, robot_actuator_table
+from minihumanoid.drivers.can_robot import CanRobot, robot_actuator_table
 from minihumanoid.drivers.faults import Fault, FaultCode
+from minihumanoid.drivers.lifecycle_params import LifecycleParams
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
 from minihumanoid.sim import SIM_EPOCH_NS, SOLE_FRICTION
 from minihumanoid.sim.can_tap import CanTap
@@ -32,7 +33,8 @@ from minihumanoid.sim.whole_body import WholeBodySim, virtual_bus_settings
 
 @dataclass(frozen=True)
 class PlantOptions:
-    ramp_s: float = 0.3  # gains ramp in (enable) and out (safe stop)
+    # gains ramp in (enable) and out (safe stop): the daemon's [lifecycle] parameters
+    lifecycle: LifecycleParams = field(default_factory=LifecycleParams)
     settle_s: float = 0.3  # released from the gantry, standing, before the walk starts
     # the robot moves on this long between the controller's read and its write, as it does
     # while a real-time loop computes (0: the plant waits for the controller)
@@ -108,7 +110,7 @@ class WholeBodyPlant:
         released and settled; injected faults and pushes count from here. Says what it did."""
         q0 = self._q0
         self.sim.physics.hold_base(True)
-        enable_servos(self.io, q0[7:], self._cycles(self.options.ramp_s), self.advance)
+        self.io.activate(q0[7:], self._cycles(self.options.lifecycle.ramp_s), self.advance)
         self.sim.physics.hold_base(False)
         for _ in range(self._cycles(self.options.settle_s)):
             self.io.hold(q0[7:])
@@ -156,7 +158,7 @@ class WholeBodyPlant:
     def deactivate(self) -> str:
         """Gains ramped out to damping, then every servo disabled; says how many confirmed."""
         self._delayed = False  # the safe stop's ramp runs whole periods
-        confirmed = damp_and_disable(self.io, self._cycles(self.options.ramp_s), self.advance)
+        confirmed = self.io.deactivate(self._cycles(self.options.lifecycle.ramp_s), self.advance)
         return (
             f"gains ramped out to damping, servos disabled "
             f"({confirmed} of {self.driver.n_joints} confirm disabled)"

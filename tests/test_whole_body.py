@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from minihumanoid.drivers.can_robot import CanRobot, enable_servos, robot_actuator_table
+from minihumanoid.drivers.can_robot import CanRobot, robot_actuator_table
 from minihumanoid.drivers.faults import FaultCode
 from minihumanoid.drivers.mit_protocol import ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver, open_bus
@@ -50,7 +50,7 @@ def test_servo_watchdog_zeroes_the_gains_when_commands_stop(robot, nominal_q):
     try:
         io = CanRobot(RobotDriver(table, buses), robot, 0.004)
         sim.physics.hold_base(True)
-        enable_servos(io, nominal_q[7:], 10, lambda: sim.advance(0.004))
+        io.activate(nominal_q[7:], 10, lambda: sim.advance(0.004))
         servos = sim.robot
         assert servos.kp == pytest.approx(io.driver.kp, abs=500 / 4095)  # one kp quantisation step
         assert not servos.watchdog_tripped.any()
