@@ -1,4 +1,5 @@
-"""The daemon's lifecycle as an explicit state machine, in the shape of ros2_control's
+"""The lifecycle as an explicit state machine — the daemon's around the CAN robot, the
+lockstep's around its simulated robot — in the shape of ros2_control's
 hardware-interface lifecycle (unconfigured -> inactive -> active, finalized at the end,
 an error path from anywhere).
 

@@ -23,6 +23,7 @@ from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import Fault
 from minihumanoid.runtime.controller_overrides import apply_overrides
 from minihumanoid.runtime.cycle import PHASES, RobotIO, compute_us, run_cycle
+from minihumanoid.runtime.lifecycle import Lifecycle, LifecycleState
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
@@ -204,6 +205,9 @@ def run_scenario(
     plant = None
     sim = open_sim_robot(scenario, robot, q0, faults, compute_delay_s, can_log)
     plant = sim if scenario.dynamics == "pybullet" else None  # the whole body: its own telemetry
+    lifecycle = Lifecycle()  # the daemon's state machine, around the simulated robot
+    lifecycle.to(LifecycleState.INACTIVE)  # built: configured
+    lifecycle.to(LifecycleState.ACTIVE)
     activated = sim.activate()
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     joint_names = list(robot.joint_names)
@@ -258,6 +262,7 @@ def run_scenario(
             sim.advance()
             fault = record.fault or sim.fault()
             if fault is not None:  # the safe state: stop here (whole body: damp, then disable)
+                lifecycle.to(LifecycleState.ERROR)
                 recorder.write(Event(t, "error", "fault", f"{fault}; run stopped", fault.code), t_ns)
                 break
             if progress is not None and (cycle % 50 == 0 or cycle == cycles - 1):
@@ -265,12 +270,14 @@ def run_scenario(
         done = cycle + 1
         end_t = max(cycle, 0) * dt
         stopped = sim.deactivate()
+        lifecycle.to(LifecycleState.INACTIVE)
         if plant is not None:
             for message in plant_messages(plant, end_t):
                 recorder.write(message, sim_log_time_ns(end_t))
         if stopped:
             recorder.write(Event(end_t, "info", "lifecycle", stopped), sim_log_time_ns(end_t))
         sim.close()
+        lifecycle.to(LifecycleState.FINALIZED)
         recorder.write(Event(end_t, "info", "end", f"{done} cycles"), sim_log_time_ns(end_t))
         messages = recorder.message_count
     wall = time.monotonic() - started
