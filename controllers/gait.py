@@ -173,6 +173,35 @@ def _clamp(value: float, limit: float) -> float:
     return min(max(value, -limit), limit)
 
 
+def step_limited(cmd: GaitCommand, params: GaitParams) -> str | None:
+    """Why a walk of ``cmd`` goes slower than it asks — the step it needs on an axis beyond
+    ``max_step_m`` / ``max_step_yaw_rad`` (``_advance_frame`` clamps it), with the fraction of
+    the command left — or None. Sideways the leading sole's step carries two steps' worth."""
+    if not _walking(cmd):
+        return None
+    t = params.step_s
+    max_x, max_y = params.max_step_m
+    axes = (
+        ("vx", cmd.vx_m_s, abs(cmd.vx_m_s) * t, max_x, "m", "gait.max_step_m[0]"),
+        ("vy", cmd.vy_m_s, 2.0 * abs(cmd.vy_m_s) * t, max_y, "m", "gait.max_step_m[1]"),
+        (
+            "yaw rate",
+            cmd.yaw_rate_rad_s,
+            abs(cmd.yaw_rate_rad_s) * t,
+            params.max_step_yaw_rad,
+            "rad",
+            "gait.max_step_yaw_rad",
+        ),
+    )
+    limited = [
+        f"{name} {value:+.3f} needs {needed:.3f} {unit} a step, beyond {key} = {limit:g}: "
+        f"{limit / needed:.0%} of it"
+        for name, value, needed, limit, unit, key in axes
+        if needed > limit + 1e-12
+    ]
+    return "; ".join(limited) if limited else None
+
+
 def _advance_frame(frame: Pose2, cmd: GaitCommand, params: GaitParams, swing: str) -> Pose2:
     """The walking frame after the step of ``swing``. Sideways, only the leading sole's
     steps move the frame (by two steps' worth): the trailing sole then closes to the

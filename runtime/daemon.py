@@ -442,7 +442,7 @@ class Daemon:
         """Walk <-> stand at the fixed rate until a stop (signal, command, scenario end)."""
         joint_names = list(self.robot.joint_names)
         coupling = controller.config.coupling
-        detector = EventDetector()
+        detector = EventDetector(gait=controller.config.gait)
         gc_every = self.config["loop"]["gc_every_cycles"]
         warn_interval_s = self.config["loop"]["warn_interval_s"]
         last_warning_s, warned_overruns = -math.inf, 0

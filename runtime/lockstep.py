@@ -211,7 +211,7 @@ def run_scenario(
     activated = sim.activate()
     cycles = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     joint_names = list(robot.joint_names)
-    detector = EventDetector()
+    detector = EventDetector(gait=controller.config.gait)
     fault: Fault | None = None
     started = time.monotonic()
     setup_s = started - setup_started

@@ -190,11 +190,13 @@ def _whole_body_direction(
     description: str,
     stiffness: tuple[float, float],
     damping: tuple[float, float],
+    controller: dict | None = None,
     **velocity: float,
 ) -> Scenario:
     """fig7's timeline (d_z to 0.30 at 2 s) in the whole body for 16 s, with per-axis VLF
     gains (xy, z) where ``minihumanoid study`` found that direction walks at the limit
-    (docs/walking.md, "Every direction at the limit")."""
+    (docs/walking.md, "Every direction at the limit"), and ``controller``: the parameter
+    tree's keys the direction needs beyond the whole-body preset."""
     (k_xy, k_z), (c_xy, c_z) = stiffness, damping
     return Scenario(
         name=name,
@@ -204,6 +206,7 @@ def _whole_body_direction(
         dynamics="pybullet",
         K=(k_xy, k_xy, k_z),
         C=(c_xy, c_xy, c_z),
+        controller=controller or {},
     )
 
 
@@ -238,9 +241,15 @@ BUILTIN: dict[str, Scenario] = {
         ),
         _whole_body_direction(
             "wb-sideward",
-            "whole body: sideward 0.05 m/s to the left, d_z -> 0.30 at 2 s",
+            "whole body: sideward 0.05 m/s to the left, d_z -> 0.30 at 2 s, steps of 0.65 s",
             (100, 100),
             (19, 19),
+            # sideways the leading sole's step carries the frame two steps' worth, 2 vy T: at
+            # the whole-body preset's T = 0.7 s that is 0.07 m, beyond the generator's 0.06 m
+            # limit, and the walk would be clamped to 86 % of the command; 0.25 s of double
+            # support (T = 0.65 s) and a 0.065 m lateral limit make the step the command's
+            # (docs/walking.md, "Every direction at the limit")
+            controller={"gait": {"double_support_s": 0.25, "max_step_m": [0.08, 0.065]}},
             vy=0.05,
         ),
         _whole_body_direction(

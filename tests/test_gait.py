@@ -115,3 +115,28 @@ def test_stop_during_the_first_weight_shift_takes_no_step() -> None:
 def test_bad_commands_are_refused(bad: dict) -> None:
     with pytest.raises(ValueError):
         GaitCommand(**bad)
+
+
+def test_a_command_beyond_the_step_limits_is_named_with_the_fraction_the_walk_keeps() -> None:
+    """Sideways the leading sole's step carries 2 vy T: at T = 0.7 s (the whole-body
+    preset's 0.3 s of double support) a 0.05 m/s command needs 0.07 m, beyond the 0.06 m
+    limit. The generator clamps it and says so, and the walk keeps exactly that fraction."""
+    from msgspec.structs import replace
+
+    from minihumanoid.controllers.gait import step_limited
+
+    slow = replace(PARAMS, double_support_s=0.3)
+    cmd = GaitCommand(vy_m_s=0.05)
+    assert step_limited(cmd, PARAMS) is None  # T = 0.5 s: 0.05 m, within
+    message = step_limited(cmd, slow)
+    assert message == "vy +0.050 needs 0.070 m a step, beyond gait.max_step_m[1] = 0.06: 86% of it"
+    assert step_limited(GaitCommand(vy_m_s=0.05, mode="stand"), slow) is None
+    state = initial_state(slow, 0.26)
+    for k in range(round(12.0 / DT)):
+        ref = gait_reference(state, cmd, slow, DT)
+        state = gait_advance(state, ref, cmd, slow, DT)
+        if k == round(4.0 / DT):
+            y0 = state.frame.y
+    walked = (state.frame.y - y0) / 8.0
+    assert walked == pytest.approx(0.05 * 0.06 / 0.07, rel=0.1)  # the clamped speed, not the command
+    assert step_limited(GaitCommand(vx_m_s=0.2, yaw_rate_rad_s=1.0), slow).count("; ") == 1  # both named

@@ -342,9 +342,7 @@ def test_every_can_frame_goes_to_a_log_python_can_and_canplayer_replay(stand_sce
     ("name", "least_fraction"),
     [
         ("wb-backward", 0.9),
-        # sideward the model itself walks ~86 % of the command (the virtual force holds it back
-        # against the robot's sway) and slip takes ~4 % more: docs/walking.md
-        ("wb-sideward", 0.75),
+        ("wb-sideward", 0.9),
         ("wb-turning", 0.9),
     ],
 )
@@ -373,7 +371,7 @@ def test_every_direction_walks_at_the_height_limit_with_knees_stretched(tmp_path
                 continue
             assert q[step, knee].min() < 0.1 and com[step, 2].max() > 0.285, (side, t[step[0]])
             steps += 1
-    assert steps >= 14, steps  # 12 s of 0.7 s steps
+    assert steps >= 14, steps  # 12 s of 0.65-0.7 s steps
     phase = limit_phase(report)
     assert phase["d_z_m"] == 0.30 and phase["stance_knee_min_rad"][1] < 0.02
     assert least_fraction <= phase["true_speed_fraction"] < 1.15, phase

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from minihumanoid.controllers.controller import CycleRecord
-from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.gait import GaitCommand, step_limited
+from minihumanoid.controllers.params import GaitParams
 from minihumanoid.runtime.telemetry.types import CanBus, Com, Command, Event, Feet, Ik, Joints, Timing
 
 
@@ -101,9 +102,11 @@ def can_bus_messages(buses: list, loads: dict, t: float) -> list[CanBus]:
 
 @dataclass
 class EventDetector:
-    """Lifecycle events from consecutive records: command changes, IK status changes,
-    safety interventions."""
+    """Lifecycle events from consecutive records: command changes (and a command the gait's
+    step limits make slower), IK status changes, safety interventions."""
 
+    # the pattern generator's parameters: a command its step limits clamp is said so
+    gait: GaitParams | None = None
     last_command: GaitCommand | None = None
     last_ik_status: str | None = None
     clamping: bool = False
@@ -123,6 +126,9 @@ class EventDetector:
                 )
             )
             self.last_command = cmd
+            limited = step_limited(cmd, self.gait) if self.gait is not None else None
+            if limited is not None:
+                out.append(Event(t, "warning", "command", f"the walk is slower than commanded: {limited}"))
         status = str(record.ik.status)
         if status != self.last_ik_status:
             level = "warning" if status == "infeasible" else "info"
