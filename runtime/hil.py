@@ -1,13 +1,11 @@
-"""Real-time hardware in the loop (``minihumanoid hil``): the PyBullet robot of the CAN
-issue, its emulated servos and IMU, on the configured CAN channels, as its own process.
+"""Real-time hardware in the loop (``minihumanoid hil``) as its own process: the simulated
+robot of ``sim/hil_robot.py`` (the PyBullet robot, its emulated servos and IMU, on the
+configured CAN channels) kept in real time.
 
 The physics runs in 1 ms steps paced to the wall clock (absolute deadlines); between steps
 the servos answer and take every frame that has arrived; the IMU reports at the control
-rate, on the wall clock too. The robot starts in the initial stance hanging on a gantry,
-as a robot is brought up; it is released once every servo is enabled with its full gains
-(the daemon's enable ramp), and from then on it stands or falls on its own. Faults
-(``--inject``) count from the release; when every servo's watchdog has tripped (the
-daemon stopped commanding), the status says how long after the last command.
+rate, on the wall clock too. The process runs SCHED_FIFO within a CPU budget (never
+RT-throttled), off the loop's CPUs, and says where its time went when it stops.
 """
 
 from __future__ import annotations
@@ -15,15 +13,11 @@ from __future__ import annotations
 import gc
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from minihumanoid.controllers.robot_model import load_robot_model
-from minihumanoid.controllers.safety import FallPolicy
-from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.loop_clock import LoopClock
@@ -35,18 +29,17 @@ from minihumanoid.runtime.realtime import (
     raise_priority,
 )
 from minihumanoid.sim.faults import InjectedFault
-from minihumanoid.sim.servo_emulator import STATE_DISABLED, STATE_ENABLED, ServoEmulation
-from minihumanoid.sim.whole_body import WholeBodySim
+from minihumanoid.sim.hil_robot import PHYSICS_STEP_S, STALL_S, HilRobot, HilStatus
+from minihumanoid.sim.servo_emulator import STATE_DISABLED
+
+__all__ = ["PHYSICS_STEP_S", "DutyBudget", "HardwareInTheLoop", "HilStatus", "run_hil"]
 
 log = logging.getLogger("minihumanoid.hil")
 
-PHYSICS_STEP_S = 1e-3
-RELEASE_AFTER_S = 0.2  # full gains this long before the gantry lets go
 # behind the wall clock, up to this many physics steps run back to back; beyond, the
 # simulation slows down (counted as skipped) rather than take the CPU from the loop under test
 CATCH_UP_STEPS = 5
 GC_EVERY_STEPS = 1000  # young-generation collection, in a step's slack
-STALL_S = 0.01  # this long between two physics steps' starts: the simulator was stopped (or slow)
 # The kernel suspends real-time processes that use 95 % of a CPU over a second (RT
 # throttling, ~50 ms: every servo silent at once). The simulator needs most of a core here,
 # so it keeps its own CPU time to DUTY_LIMIT of the wall time, as a budget (a token bucket)
@@ -101,45 +94,9 @@ def cgroup_throttled() -> int | None:
     return None
 
 
-@dataclass
-class HilStatus:
-    sim_s: float = 0.0
-    released_at_s: float | None = None
-    fell_at_s: float | None = None
-    late_steps: int = 0  # physics steps that started a whole step after their deadline
-    skipped_ms: int = 0  # wall-clock milliseconds the simulation fell behind (not simulated)
-    max_lateness_us: float = 0.0
-    watchdog_after_s: float | None = None  # every servo at zero gains, this long after the last command
-    disabled_servos: int = 0  # at the end
-    cpu_share: float = 0.0  # CPU time of this process over the wall-clock time it ran
-    cpu_us_per_cycle: float = 0.0  # the same per control period
-    stalls: int = 0  # STALL_S or more between two physics steps' starts: the simulator was stopped
-    duty_pauses: int = 0  # the CPU budget ran out (DUTY_LIMIT): paused until some was back
-    throttled: int | None = None  # the cgroup's CPU throttling while it ran (None: unknown)
-
-    def describe(self) -> str:
-        released = (
-            "never released" if self.released_at_s is None else f"released at {self.released_at_s:.2f} s"
-        )
-        fell = "no fall" if self.fell_at_s is None else f"fell at {self.fell_at_s:.2f} s"
-        watchdog = (
-            "watchdog not tripped"
-            if self.watchdog_after_s is None
-            else f"watchdog: every servo at zero gains {self.watchdog_after_s * 1e3:.0f} ms after the last "
-            "command"
-        )
-        throttled = "unknown" if self.throttled is None else str(self.throttled)
-        return (
-            f"hil: {self.sim_s:.1f} s simulated, {released}, {fell}; {self.late_steps} late steps, "
-            f"max lateness {self.max_lateness_us:.0f} us, {self.skipped_ms} ms skipped; {watchdog}; "
-            f"{self.disabled_servos} servos disabled; CPU {self.cpu_share:.0%} of a core "
-            f"({self.cpu_us_per_cycle:.0f} us a control period), {self.duty_pauses} duty pauses, "
-            f"{self.stalls} stalls of its own (>= {STALL_S * 1e3:.0f} ms), cgroup throttled {throttled} times"
-        )
-
-
-class HardwareInTheLoop:
-    """The simulated robot on real (or virtual, or multicast) CAN channels."""
+class HardwareInTheLoop(HilRobot):
+    """The simulated robot (``sim/hil_robot.py``) kept in real time: 1 ms physics steps on
+    the wall clock, within a CPU budget, its own stops reported."""
 
     def __init__(
         self,
@@ -149,34 +106,17 @@ class HardwareInTheLoop:
         servo_level: bool = False,
     ) -> None:
         robot = load_robot_model(config["robot"]["urdf"] or None)
-        self.table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
-        q0 = stance_configuration(robot, config.lifecycle.d_z_m)
-        self.sim = WholeBodySim(
-            str(robot.urdf_path),
-            self.table,
-            q0,
+        super().__init__(
+            robot,
+            robot_actuator_table(robot, config["robot"]["actuators"] or None),
             config.buses,
-            emulation=ServoEmulation(watchdog_s=watchdog_s),
-            servo_level=servo_level,
+            config.rate_hz,
+            config.lifecycle.d_z_m,
+            config["safety"]["fall_tilt_rad"],
+            watchdog_s,
+            faults,
+            servo_level,
         )
-        self.sim.physics.hold_base(True)
-        self.steps_per_period = max(1, int(round(1.0 / (config.rate_hz * PHYSICS_STEP_S))))
-        self.control_period_s = 1.0 / config.rate_hz
-        # the IMU reports on the wall clock, as the servos answer (a real IMU keeps its rate
-        # whatever the host does): a simulator behind real time, its steps slow, still sends a
-        # sample a control period (of the physics it has); tied to the steps, a run of slow
-        # ones left the IMU silent while its bus answered, which is the IMU's fault
-        # (stepped by another clock, as the loop bench does, it keeps the physics' time)
-        self._imu_period_ns = int(self.control_period_s * 1e9)
-        self._imu_due_ns = 0
-        self._imu_clock_ns: Callable[[], int] = lambda: round(self.sim.physics.t_s * 1e9)
-        self.full_kp = np.array([a.kp for a in self.table.actuators]) * 0.95
-        # the daemon's rule, the tilt, on the ground truth (not the pelvis height: the safe
-        # stop's damping lets a standing robot sink, which is no fall)
-        self.fall_policy = FallPolicy(tilt_rad=config["safety"]["fall_tilt_rad"])
-        self.status = HilStatus()
-        self._enabled_since_s: float | None = None
-        self._faults = faults  # injected once released (times from the release)
         # the end of the last step, wall and CPU time: what the duty budget counts
         self._step_end_ns, self._step_end_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         # the start of the last step: wall, CPU and run-queue wait (schedstat), and the host's
@@ -188,49 +128,6 @@ class HardwareInTheLoop:
         self._steal_ms = host_steal_ms()
         self._duty = DutyBudget()
 
-    def step(self, k: int) -> None:
-        """One physics step with the servos in the loop (and the IMU when one is due)."""
-        servos = self.sim.robot
-        servos.receive()
-        servos.step(PHYSICS_STEP_S)
-        self._send_imu_when_due(self._imu_clock_ns())
-        now = self.sim.physics.t_s
-        self.status.sim_s = now
-        if k % self.steps_per_period:
-            return  # the robot's status below: once a control period is enough (each check is numpy)
-        if self.status.released_at_s is None:
-            held = bool(np.all(servos.state == STATE_ENABLED) and np.all(servos.kp >= self.full_kp))
-            if not held:
-                self._enabled_since_s = None
-            elif self._enabled_since_s is None:
-                self._enabled_since_s = now
-            elif now - self._enabled_since_s >= RELEASE_AFTER_S:
-                self.sim.physics.hold_base(False)
-                self.status.released_at_s = now
-                log.info("t=%.2f s: every servo enabled with full gains; released from the gantry", now)
-                for fault in self._faults:
-                    servos.inject(InjectedFault(fault.kind, now + fault.t_s, fault.target, fault.code))
-        released = self.status.released_at_s is not None
-        if released and self.status.watchdog_after_s is None and servos.watchdog_tripped.all():
-            self.status.watchdog_after_s = now - float(servos.last_command_s.max())
-            log.warning("t=%.2f s: servo watchdog: every servo at zero gains", now)
-        walking = self.status.released_at_s is not None and bool(np.any(servos.state == STATE_ENABLED))
-        # (a robot whose servos are all disabled sinks: not a fall)
-        if walking and self.status.fell_at_s is None:
-            _, orientation = self.sim.physics.base_pose()
-            fallen = self.fall_policy.fallen(orientation)
-            if fallen is not None:
-                self.status.fell_at_s = now
-                log.warning("t=%.2f s: the robot fell (%s)", now, fallen)
-
-    def _send_imu_when_due(self, now_ns: int) -> None:
-        if now_ns < self._imu_due_ns:
-            return
-        self.sim.robot.send_imu()
-        self._imu_due_ns += self._imu_period_ns
-        if self._imu_due_ns <= now_ns:  # after a stop: one sample now, not the missed ones
-            self._imu_due_ns = now_ns + self._imu_period_ns
-
     def run(self, duration_s: float | None = None, should_stop=lambda: False) -> HilStatus:
         """Real time until ``duration_s`` (None: until ``should_stop``)."""
         clock = LoopClock(1.0 / PHYSICS_STEP_S, catch_up=CATCH_UP_STEPS)
@@ -240,7 +137,8 @@ class HardwareInTheLoop:
         gc.freeze()  # as in the daemon: no full collection in the middle of a physics step
         gc.disable()
         cpu0, wall0, throttled0 = time.process_time(), time.monotonic(), cgroup_throttled()
-        stepped_clock, self._imu_clock_ns, self._imu_due_ns = self._imu_clock_ns, time.monotonic_ns, 0
+        stepped_clock = self.imu_clock_ns
+        self.use_imu_clock(time.monotonic_ns)
         try:
             while not should_stop() and (duration_s is None or self.status.sim_s < duration_s):
                 self._real_time_step(clock, k)
@@ -262,7 +160,7 @@ class HardwareInTheLoop:
                     next_report += 5.0
         finally:
             gc.enable()
-            self._imu_clock_ns, self._imu_due_ns = stepped_clock, 0
+            self.use_imu_clock(stepped_clock)
             self._account_cpu(cpu0, wall0, throttled0)
         return self.status
 
@@ -326,8 +224,7 @@ class HardwareInTheLoop:
 
     def close(self) -> None:
         self._sched.close()
-        self.sim.close()
-        self.sim.physics.close()
+        super().close()
 
 
 HIL_NICE = -10  # where SCHED_FIFO is refused
