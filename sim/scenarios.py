@@ -150,12 +150,13 @@ def _point(
     return CommandPoint(t, vx, vy, yaw_rate, d_z, "walk")
 
 
-def _fig7(name: str, description: str, **velocity: float) -> Scenario:
+def _fig7(name: str, description: str, controller: dict | None = None, **velocity: float) -> Scenario:
     return Scenario(
         name=name,
         description=description,
         duration_s=8.0,
         timeline=(_point(0.0, d_z=0.26, **velocity), _point(2.0, d_z=0.30, **velocity)),
+        controller=controller or {},
     )
 
 
@@ -220,7 +221,14 @@ BUILTIN: dict[str, Scenario] = {
             timeline=_FIG6_TIMELINE,
         ),
         _fig7(
-            "fig7-backward", "paper Fig. 7: backward 0.1 m/s, d_z 0.26 -> 0.30 (above reach) at 2 s", vx=-0.1
+            "fig7-backward",
+            "paper Fig. 7: backward 0.1 m/s, d_z 0.26 -> 0.30 (above reach) at 2 s, swing knee bend 0.3 rad",
+            # walking backward the leg about to swing is the front one, still loaded while the
+            # generator asks it to bend (gait.swing_knee_bend_rad): at 0.6 rad the COM dips after
+            # the height step and the model lags the plan 2.5 cm, the ZMP it asks outside the
+            # soles in 53 % of the cycles; at 0.3 rad as clean as forward (docs/walking.md)
+            controller={"gait": {"swing_knee_bend_rad": 0.3}},
+            vx=-0.1,
         ),
         _fig7("fig7-sideward", "paper Fig. 7: sideward 0.05 m/s to the left, d_z -> 0.30 at 2 s", vy=0.05),
         _fig7(

@@ -187,3 +187,22 @@ def test_coupling_reset_runs(run_recorded) -> None:
     np.testing.assert_allclose(ref, actual + ref_vel * dt, atol=1e-12)
     assert np.abs(ref_vel - actual_vel).max() < 1.0  # one cycle of acceleration at most
     assert actual[-1, 0] - actual[0, 0] > 0.5
+
+
+@pytest.mark.parametrize("name", ["fig6", "fig7-backward"])
+def test_backward_at_the_limit_is_as_clean_as_forward(run_recorded, name: str) -> None:
+    """At the height limit (from 3 s on) the model stays on the pattern generator's plan
+    along the walk and the ZMP the feedback asks lies within the soles nearly always, walking
+    backward as forward (with the swing knee asked to bend 0.6 rad instead of 0.3, backward
+    lagged 2.5 cm with the ZMP outside the soles in 53 % of the cycles)."""
+    rec, summary, _ = run_recorded(name)
+    assert summary.fault is None
+    t = rec.column("com", "t")
+    desired, ref = rec.column("com", "desired"), rec.column("com", "ref")
+    commanded, ideal = rec.column("com", "zmp_cmd"), rec.column("com", "zmp_ref")
+    limit = (t > 3.0) & (t < 6.0)  # fig6 leaves the limit at 6 s
+    along = np.sign(np.median(np.diff(desired[limit, 0])))
+    lag = (desired[limit, 0] - ref[limit, 0]) * along
+    assert abs(lag.mean()) < 0.005 and lag.max() < 0.025, (lag.mean(), lag.max())
+    outside = np.linalg.norm(commanded[limit] - ideal[limit], axis=1) > 1e-6
+    assert outside.mean() < 0.2, outside.mean()
