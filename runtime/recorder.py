@@ -78,6 +78,9 @@ class RecorderOptions:
     split_size_bytes: int | None = None
     split_duration_s: float | None = None
     config_text: str = ""
+    # the controller's parameter tree the configuration resolves to (JSON: controllers/params.py),
+    # recorded as the lockstep records its own, so a daemon run's figures read it back
+    controller_json: str = ""
     urdf_path: str = field(default_factory=lambda: str(default_urdf_path()))
     scene_rate_hz: float = RECORDER_SCENE_RATE_HZ  # the 3D scene's rate; 0: none
 
@@ -165,10 +168,10 @@ class Recorder:
                 break
             except FileExistsError:
                 continue
-        recorder.add_metadata(
-            "config",
-            {"toml": self.options.config_text, "robot": self.options.robot, "version": __version__},
-        )
+        config = {"toml": self.options.config_text, "robot": self.options.robot, "version": __version__}
+        if self.options.controller_json:
+            config["json"] = self.options.controller_json
+        recorder.add_metadata("config", config)
         recorder.add_attachment(
             "minihumanoid.urdf", "application/xml", Path(self.options.urdf_path).read_bytes()
         )

@@ -178,6 +178,8 @@ def test_hil_walk_recorded_reconciled_and_a_frozen_subscriber_does_not_delay_the
     assert tally["timing"]["recorded"] + tally["timing"]["gaps"] == cycles
     assert meta["reconciliation"]["daemon_dropped"] == "0"
     assert meta["config"]["toml"].startswith("# Hardware in the loop on python-can udp_multicast")
+    tree = json.loads(meta["config"]["json"])  # the controller's parameter tree the daemon resolved
+    assert tree["rate_hz"] == 125.0 and tree["gait"]["double_support_s"] == 0.3 and tree["C"] == [40.0] * 3
 
     # the frozen subscriber did not stall the loop (with congestion control BLOCK the publisher
     # thread would block on its put, the queue fill and drop, and the loop stall in seconds)

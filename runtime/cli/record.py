@@ -4,10 +4,12 @@ unfinished recording."""
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 from pathlib import Path
 
+from minihumanoid.controllers.params import as_data
 from minihumanoid.runtime.cli import positive_float, robot_name
 from minihumanoid.runtime.cli.run import load_or_exit
 from minihumanoid.runtime.config import DaemonConfig
@@ -99,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
     config = client_options(options, args, "minihumanoid record")
     if config is not None:
         options.config_text = config.text
+        options.controller_json = json.dumps(as_data(config.controller))
         # every CPU, the loop's too, ahead of ordinary processes: the loop is SCHED_FIFO (an
         # ordinary process never delays it), and off its CPU the recorder shares what the
         # simulated robot leaves with everything else — starved there beside a CPU-bound
