@@ -33,7 +33,7 @@ import msgspec
 from msgspec import Meta
 
 from minihumanoid.controllers import whole_body_settings as whole_body
-from minihumanoid.schema import Integer, Number
+from minihumanoid.schema import Integer, Number, convert
 
 Coupling = Literal["vlf", "reset", "none"]  # VLF (13)(14); the previous work's reset; none
 COUPLING_MODES: tuple[str, ...] = ("vlf", "reset", "none")
@@ -203,8 +203,6 @@ def resolve(preset: str, given: Mapping[str, Any] = (), where: str = "") -> Cont
     ``whole_body`` derives w_z from the merged K_z (``whole_body_settings``) unless
     ``given`` sets it. ``minihumanoid.schema.SchemaError`` names a bad key, prefixed by
     ``where``."""
-    from minihumanoid.schema import convert
-
     if preset not in PRESETS:
         raise ValueError(f"preset: {preset!r} is not one of {', '.join(PRESETS)}")
     given = dict(given or {})
