@@ -15,7 +15,7 @@ import numpy as np
 
 from minihumanoid import __version__
 from minihumanoid.controllers.controller import Controller
-from minihumanoid.controllers.params import ControllerConfig, as_data, merged, resolve
+from minihumanoid.controllers.params import ControllerConfig, as_data, resolve
 from minihumanoid.controllers.robot_model import RobotModel, default_robot_model
 from minihumanoid.controllers.whole_body_ik import stance_configuration
 from minihumanoid.drivers.bus_load import bus_loads, check_bus_budget
@@ -149,10 +149,11 @@ def controller_config(scenario: Scenario, latency_compensation_s: float | None =
     the controller)."""
     table = dict(scenario.controller)
     preset = table.pop("preset", None) or PRESET_OF_DYNAMICS[scenario.dynamics]
-    given = merged(table, {"rate_hz": scenario.rate_hz, "coupling": scenario.coupling})
+    given = table | {"rate_hz": scenario.rate_hz, "coupling": scenario.coupling}
     given |= {"K": list(scenario.K), "C": list(scenario.C)}
-    if latency_compensation_s is not None or "latency_compensation_s" not in given:
-        given["latency_compensation_s"] = latency_compensation_s or 0.0
+    if latency_compensation_s is not None:
+        given["latency_compensation_s"] = latency_compensation_s
+    given.setdefault("latency_compensation_s", 0.0)
     return resolve(preset, given)
 
 
