@@ -83,10 +83,6 @@ class Pose2:
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         return Pose2(self.x + c * dx - s * dy, self.y + s * dx + c * dy, self.yaw + dyaw)
 
-    @property
-    def xy(self) -> np.ndarray:
-        return np.array([self.x, self.y])
-
 
 @dataclass(frozen=True)
 class GaitState:
@@ -225,8 +221,8 @@ def _sole(state: GaitState, side: Support) -> Pose2:
     return state.left if side == Support.LEFT else state.right
 
 
-def _centre(a: Pose2, b: Pose2) -> np.ndarray:
-    return 0.5 * (a.xy + b.xy)
+def _centre(a: Pose2, b: Pose2) -> tuple[float, float]:
+    return (0.5 * (a.x + b.x), 0.5 * (a.y + b.y))
 
 
 @dataclass(frozen=True)
@@ -266,20 +262,20 @@ def _xy(pose: Pose2) -> tuple[float, float]:
 
 def _zmp_plan(
     state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float
-) -> tuple[np.ndarray, _Segment | None, tuple[_Segment, ...]]:
-    """The ZMP now, the rest of the current phase's segment, and the preview after it."""
+) -> tuple[tuple[float, float], _Segment | None, tuple[_Segment, ...]]:
+    """The ZMP now (x, y), the rest of the current phase's segment, and the preview after it."""
     if state.phase == GaitPhase.STAND:
         return _centre(state.left, state.right), None, ()
     progress = state.cycle_in_phase / state.cycles_in_phase
     remaining_s = (state.cycles_in_phase - state.cycle_in_phase) * dt_s
     sole = _sole(state, state.support)
     if state.phase == GaitPhase.CLOSE:
-        start, end = _xy(sole), tuple(_centre(state.left, state.right).tolist())
+        start, end = _xy(sole), _centre(state.left, state.right)
     elif state.phase == GaitPhase.SINGLE:
         start = end = _xy(sole)
     else:  # shift or double: the load moves onto sole[support]
         start = (
-            tuple(_centre(state.left, state.right).tolist())
+            _centre(state.left, state.right)
             if state.phase == GaitPhase.SHIFT
             else _xy(_sole(state, _other(state.support)))
         )
@@ -287,12 +283,12 @@ def _zmp_plan(
     now = (start[0] + (end[0] - start[0]) * progress, start[1] + (end[1] - start[1]) * progress)
     first = _Segment(remaining_s, now, end)
     if state.phase == GaitPhase.CLOSE:
-        return np.array(now), first, ()
+        return now, first, ()
     preview = _preview(
         state.phase == GaitPhase.SINGLE, state.support, state.left, state.right, state.frame, state.closing,
         state.swing_target, cmd, params,
     )  # fmt: skip
-    return np.array(now), first, preview
+    return now, first, preview
 
 
 @functools.lru_cache(maxsize=16)
@@ -317,7 +313,7 @@ def _preview(
             step = _plan_step(frame, _other(support), closing, cmd, params, sole[_other(support)])
             if step is None:
                 centre = _centre(sole[Support.LEFT], sole[Support.RIGHT])
-                segments.append(_Segment(params.close_s, _xy(sole[support]), tuple(centre.tolist())))
+                segments.append(_Segment(params.close_s, _xy(sole[support]), centre))
                 break
             frame, pending, closing = step
             segments.append(_Segment(params.single_support_s, _xy(sole[support]), _xy(sole[support])))
@@ -348,19 +344,19 @@ def _preview_dcm(preview: tuple[_Segment, ...], zeta: float) -> tuple[float, flo
     return xi
 
 
-def _dcm_now(first: _Segment, preview: tuple[_Segment, ...], zeta: float) -> np.ndarray:
+def _dcm_now(first: _Segment, preview: tuple[_Segment, ...], zeta: float) -> tuple[float, float]:
     """Backward recursion of xi over the ZMP segments, ending at rest on the last ZMP."""
-    # in Python floats: numpy's per-call cost on 2-vectors is ~20x the arithmetic
     xi = _preview_dcm(preview, zeta) if preview else first.end
-    return np.array(_dcm_step(xi, first, zeta))
+    return _dcm_step(xi, first, zeta)
 
 
 def _swing_pose(start: Pose2, target: Pose2, tau: float, params: GaitParams) -> tuple[np.ndarray, float]:
     """Swing-sole position and yaw at phase ``tau`` in [0, 1] (zero velocity at both ends)."""
     s = tau * tau * tau * (10 - 15 * tau + 6 * tau * tau)  # quintic smoothstep
-    xy = start.xy + (target.xy - start.xy) * s
+    x = start.x + (target.x - start.x) * s
+    y = start.y + (target.y - start.y) * s
     z = params.swing_height_m * 0.5 * (1 - math.cos(2 * math.pi * tau))
-    return np.array([xy[0], xy[1], z]), start.yaw + (target.yaw - start.yaw) * s
+    return np.array([x, y, z]), start.yaw + (target.yaw - start.yaw) * s
 
 
 def _smoothstep(x: float) -> float:
@@ -398,21 +394,27 @@ def desired_height(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
 
 def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitReference:
     """The references of this cycle for ``state`` (before it advances)."""
+    # in Python floats, x and y apart: numpy's per-call cost on 2-vectors is ~20x the
+    # arithmetic (each line computes what the vector form does, in the same order)
     low, high = params.planning_height_m
     height = desired_height(state, cmd, params, dt_s)
     zeta = pendulum_zeta(min(max(height, low), high))
     zmp_plan, first, preview = _zmp_plan(state, cmd, params, dt_s)
-    xi_plan = _dcm_now(first, preview, zeta) if first is not None else zmp_plan
-    com_xy = state.com_m[:2]
-    xi = state.xi_m
+    plan_x, plan_y = _dcm_now(first, preview, zeta) if first is not None else zmp_plan
+    com_x, com_y, _ = state.com_m.tolist()
+    xi_x, xi_y = state.xi_m.tolist()
     if zeta != state.zeta_rad_s:  # a new height: same COM velocity, on the new pendulum
-        xi = com_xy + (state.zeta_rad_s / zeta) * (xi - com_xy)
+        ratio = state.zeta_rad_s / zeta
+        xi_x, xi_y = com_x + ratio * (xi_x - com_x), com_y + ratio * (xi_y - com_y)
     # DCM tracking: with the ZMP held over a cycle, xi - p grows by E = e^{zeta dt}; this
     # ZMP makes the error xi - xi_plan shrink by exactly e^{-k zeta dt} per cycle (the
     # discrete form of p = p_plan + (1 + k)(xi - xi_plan), stable at any rate)
     grow, shrink = math.exp(zeta * dt_s), math.exp(-params.dcm_gain * zeta * dt_s)
-    zmp = zmp_plan + (xi - xi_plan) * (grow - shrink) / (grow - 1.0)
-    velocity_xy = zeta * (xi - com_xy)
+    gain, denominator = grow - shrink, grow - 1.0
+    zmp = (
+        zmp_plan[0] + (xi_x - plan_x) * gain / denominator,
+        zmp_plan[1] + (xi_y - plan_y) * gain / denominator,
+    )
     left = np.array([state.left.x, state.left.y, 0.0])
     right = np.array([state.right.x, state.right.y, 0.0])
     left_yaw, right_yaw = state.left.yaw, state.right.yaw
@@ -427,9 +429,9 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
         else:
             left, left_yaw = position, yaw
     desired = ComDesired(
-        position_m=np.array([com_xy[0], com_xy[1], height]),
-        velocity_m_s=np.array([velocity_xy[0], velocity_xy[1], 0.0]),
-        zmp_m=np.asarray(zmp, dtype=float),
+        position_m=np.array([com_x, com_y, height]),
+        velocity_m_s=np.array([zeta * (xi_x - com_x), zeta * (xi_y - com_y), 0.0]),
+        zmp_m=np.array(zmp),
         zeta_rad_s=zeta,
     )
     return GaitReference(
@@ -446,20 +448,38 @@ def gait_reference(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s:
     )
 
 
+def _moved_on(state: GaitState, **changes: object) -> GaitState:
+    """``dataclasses.replace`` for the one call every cycle makes, without its per-field
+    work (4 us against 1.5): the fields copied, then ``changes`` (fields of GaitState)."""
+    moved = object.__new__(GaitState)
+    moved.__dict__.update(state.__dict__, **changes)
+    return moved
+
+
 def gait_advance(
     state: GaitState, reference: GaitReference, cmd: GaitCommand, params: GaitParams, dt_s: float
 ) -> GaitState:
     """The state one cycle later: the desired COM integrated, phases switched on time."""
-    zeta = reference.desired.zeta_rad_s
-    zmp = reference.desired.zmp_m
-    xi = reference.desired.position_m[:2] + reference.desired.velocity_m_s[:2] / zeta  # this cycle's
+    desired = reference.desired
+    zeta = desired.zeta_rad_s
+    zmp_x, zmp_y = desired.zmp_m.tolist()
+    x, y, height = desired.position_m.tolist()
+    vx, vy, _ = desired.velocity_m_s.tolist()
+    xi_x, xi_y = x + vx / zeta, y + vy / zeta  # this cycle's
+    com_x, com_y, _ = state.com_m.tolist()
     # the pendulum over one cycle with the ZMP held: xi - p grows as e^{zeta t}, and
     # x - p = (xi0 - p) sinh(zeta t) + (x0 - p) e^{-zeta t} (exact, not an Euler step)
-    com_xy = zmp + (xi - zmp) * math.sinh(zeta * dt_s) + (state.com_m[:2] - zmp) * math.exp(-zeta * dt_s)
-    state = replace(
+    grow, sinh, decay = math.exp(zeta * dt_s), math.sinh(zeta * dt_s), math.exp(-zeta * dt_s)
+    state = _moved_on(
         state,
-        com_m=np.array([com_xy[0], com_xy[1], reference.desired.position_m[2]]),
-        xi_m=zmp + (xi - zmp) * math.exp(zeta * dt_s),
+        com_m=np.array(
+            [
+                zmp_x + (xi_x - zmp_x) * sinh + (com_x - zmp_x) * decay,
+                zmp_y + (xi_y - zmp_y) * sinh + (com_y - zmp_y) * decay,
+                height,
+            ]
+        ),
+        xi_m=np.array([zmp_x + (xi_x - zmp_x) * grow, zmp_y + (xi_y - zmp_y) * grow]),
         zeta_rad_s=zeta,
         cycle_in_phase=state.cycle_in_phase + 1,
     )
