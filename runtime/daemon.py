@@ -116,6 +116,9 @@ class DaemonResult:
     timing: dict[str, dict[str, float]]
     fault: Fault | None = None  # what ended the run, when a fault did (``.code``)
     drain_overruns: int = 0  # cycles whose slack drain of commands ended past the deadline
+    # of them, drains the loop thread spent mostly off its CPU (preempted, blocked, its vCPU
+    # taken by the host): the deadline was lost to the machine, not to the drain's work
+    drain_overruns_off_cpu: int = 0
 
 
 def _may_be_safer(sample: zenoh.Sample) -> bool:
@@ -161,6 +164,7 @@ class Daemon:
         self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
         self._slack_ns = 0  # the last cycle's work in its slack (the commands drained there)
         self.drain_overruns = 0
+        self.drain_overruns_off_cpu = 0
         self._mode_taken: list[zenoh.Sample] = []  # received at a cycle's start, parsed in its slack
         self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
         self._buses: dict = {}
@@ -552,7 +556,7 @@ class Daemon:
             # the commands other than mode, in the slack: within the budget and never into
             # the period's second half (the cycle's work is done; none of it waits; one
             # command's parse under a flood can take a millisecond: the margin is for it)
-            slack_start_ns = time.perf_counter_ns()
+            slack_start_ns, slack_cpu_ns = time.perf_counter_ns(), time.thread_time_ns()
             left_ns = self.clock.remaining_ns() - self.clock.period_ns // 2
             if left_ns > 0:
                 self._drain_others(slack_start_ns + min(self._drain_budget_ns, left_ns))
@@ -561,6 +565,8 @@ class Daemon:
             self._slack_ns = time.perf_counter_ns() - slack_start_ns
             if left_ns > -self.clock.period_ns // 4 and self.clock.remaining_ns() < 0:
                 self.drain_overruns += 1  # (a single command's parse outlasting the margin)
+                if time.thread_time_ns() - slack_cpu_ns < self._slack_ns // 2:
+                    self.drain_overruns_off_cpu += 1
 
     def _report_loop_stall(
         self, period_ns: int, ran_ns: int, lateness_ns: int, steal_start_ms: float | None
@@ -664,7 +670,14 @@ class Daemon:
             self._enter(LifecycleState.FINALIZED)
         summary = self.stats.summary()
         return DaemonResult(
-            code, reason, self.cycle, self.clock.overruns, summary, fault, self.drain_overruns
+            code,
+            reason,
+            self.cycle,
+            self.clock.overruns,
+            summary,
+            fault,
+            self.drain_overruns,
+            self.drain_overruns_off_cpu,
         )
 
     def close(self) -> None:

@@ -196,3 +196,54 @@ def test_a_spin_beyond_the_period_is_refused_by_the_bench(capsys) -> None:
     assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--spin-us", "5000"]) == 2
     err = capsys.readouterr().err
     assert err == "minihumanoid bench loop: error: --spin-us 5000: not within a period\n", err
+
+
+def _flood_run(flooded: bool, p99_us: float, drain_overruns: int = 0):
+    from minihumanoid.runtime.bench.loop_bench import LoopBenchResult
+
+    def stats(p99: float) -> dict[str, float]:
+        return {"p50": p99 / 2, "p99": p99, "max": p99}
+
+    return LoopBenchResult(
+        rate_hz=250.0,
+        robot="servos",
+        fifo_requested=True,
+        fifo_applied=True,
+        cycles=2500,
+        overruns=0,
+        timing={"compute_us": stats(p99_us), "commands_us": stats(50.0), "slack_us": stats(200.0)},
+        sim_us_per_cycle=800.0,
+        reason="scenario finished",
+        flooded=flooded,
+        commands={"drain_overruns": drain_overruns, "drain_overruns_off_cpu": drain_overruns // 2}
+        if flooded
+        else None,
+    )
+
+
+def test_flood_pairs_are_summed_up_by_their_median_beside_the_quiet_runs_spread() -> None:
+    from minihumanoid.runtime.bench.loop_bench import format_flood
+
+    # quiet p99 1000, 1200, 900; flooded 1100 (1.10x), 1200 (1.00x), 1170 (1.30x)
+    runs = [
+        _flood_run(False, 1000.0),
+        _flood_run(True, 1100.0),
+        _flood_run(False, 1200.0),
+        _flood_run(True, 1200.0, drain_overruns=2),
+        _flood_run(False, 900.0),
+        _flood_run(True, 1170.0),
+    ]
+    lines = format_flood(runs).splitlines()
+    assert len(lines) == 4  # a line per pair, then the setting's summary
+    assert "(1.10x)" in lines[0] and "(1.00x)" in lines[1] and "(1.30x)" in lines[2]
+    summary = lines[3]
+    assert "SCHED_FIFO on" in summary and "3 pairs" in summary
+    assert "p99 ratio median 1.10x (each: 1.00, 1.10, 1.30)" in summary
+    # quiet against the quiet before it: 1200/1000 = 1.20, 900/1200 = 0.75
+    assert "0.75x to 1.20x" in summary
+    assert summary.endswith("from the slack's drain: 2 (the loop thread mostly off its CPU in 1)")
+
+
+def test_pairs_without_a_flood_are_refused(capsys) -> None:
+    assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--pairs", "3"]) == 2
+    assert capsys.readouterr().err == "minihumanoid bench loop: error: --pairs needs --flood\n"

@@ -15,9 +15,11 @@ at 1 kHz: the layout check refuses it).
 from __future__ import annotations
 
 import gc
+import itertools
 import json
 import os
 import socket
+import statistics
 import subprocess
 import sys
 import time
@@ -162,6 +164,7 @@ def run_loop_bench(
     commands = {
         "rejected": {str(k): v for k, v in daemon.rejections.totals.items()},
         "drain_overruns": result.drain_overruns,
+        "drain_overruns_off_cpu": result.drain_overruns_off_cpu,
     }
     if puts is not None:
         commands["flood_puts"] = puts
@@ -301,11 +304,17 @@ def format_table(results: list[LoopBenchResult]) -> str:
 
 
 def format_flood(results: list[LoopBenchResult]) -> str:
-    """Each flooded run against the quiet run before it: the ratios of the compute p50/p99."""
+    """Each flooded run against the quiet run before it: the ratios of the compute p50/p99;
+    with several pairs of one setting, their median beside the quiet runs' own spread (the
+    ratio of each quiet run's p99 to the quiet run before it: what no flood explains)."""
     lines = []
+    by_setting: dict[tuple, list[tuple[LoopBenchResult, LoopBenchResult]]] = {}
     for quiet, flooded in zip(results[::2], results[1::2], strict=False):
         if quiet.flooded or not flooded.flooded:
             continue
+        by_setting.setdefault((flooded.rate_hz, flooded.fifo_applied, flooded.spin_us), []).append(
+            (quiet, flooded)
+        )
         q, f = quiet.timing["compute_us"], flooded.timing["compute_us"]
         drain_q, drain_f = quiet.timing["commands_us"]["p99"], flooded.timing["commands_us"]["p99"]
         slack_q, slack_f = quiet.timing["slack_us"]["p99"], flooded.timing["slack_us"]["p99"]
@@ -316,6 +325,23 @@ def format_flood(results: list[LoopBenchResult]) -> str:
             f"commands phase (mode, at the cycle's start) p99 {drain_q:.0f} -> {drain_f:.0f} us; "
             f"the other commands, in the slack, p99 {slack_q:.0f} -> {slack_f:.0f} us; "
             f"overruns {quiet.overruns} -> {flooded.overruns} "
-            f"(of them past the deadline from the slack's drain: {flooded.commands['drain_overruns']})"
+            f"(of them past the deadline from the slack's drain: {flooded.commands['drain_overruns']}, "
+            f"the loop thread mostly off its CPU in {flooded.commands['drain_overruns_off_cpu']})"
+        )
+    for (rate, fifo, spin), pairs in by_setting.items():
+        if len(pairs) < 2:
+            continue
+        p99 = [(q.timing["compute_us"]["p99"], f.timing["compute_us"]["p99"]) for q, f in pairs]
+        ratios = sorted(f / q for q, f in p99)
+        quiet_spread = [b[0] / a[0] for a, b in itertools.pairwise(p99)]
+        drain_overruns = sum(f.commands["drain_overruns"] for _, f in pairs)
+        off_cpu = sum(f.commands["drain_overruns_off_cpu"] for _, f in pairs)
+        lines.append(
+            f"flood at {rate:g} Hz, SCHED_FIFO {'on' if fifo else 'off'}, spin {spin:g} us, "
+            f"{len(pairs)} pairs: p99 ratio median {statistics.median(ratios):.2f}x "
+            f"(each: {', '.join(f'{r:.2f}' for r in ratios)}); the quiet runs' own p99, each against "
+            f"the one before: {min(quiet_spread):.2f}x to {max(quiet_spread):.2f}x; "
+            f"flooded cycles past the deadline from the slack's drain: {drain_overruns} "
+            f"(the loop thread mostly off its CPU in {off_cpu})"
         )
     return "\n".join(lines)

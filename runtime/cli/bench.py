@@ -57,6 +57,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="each run twice: quiet, then with another process flooding the command keys",
     )
     loop.add_argument(
+        "--pairs",
+        type=positive_int,
+        default=1,
+        metavar="N",
+        help="with --flood: N quiet/flooded pairs in turn, summed up by their median ratio beside the "
+        "quiet runs' own spread (default 1)",
+    )
+    loop.add_argument(
         "--spin-us",
         type=float,
         action="append",
@@ -119,6 +127,9 @@ def run_loop(args: argparse.Namespace) -> int:
         if not 0.0 <= spin < min(1e6 / rate for rate in rates):
             sys.stderr.write(f"minihumanoid bench loop: error: --spin-us {spin:g}: not within a period\n")
             return 2
+    if args.pairs > 1 and not args.flood:
+        sys.stderr.write("minihumanoid bench loop: error: --pairs needs --flood\n")
+        return 2
     results, baselines = [], []
     with tempfile.TemporaryDirectory() as workdir:
         for rate in rates:
@@ -132,7 +143,7 @@ def run_loop(args: argparse.Namespace) -> int:
                         baselines.append(run_machine_baseline(rate, args.seconds, fifo, spin))
                     if sys.stderr.isatty():
                         sys.stderr.write(f"bench loop: {what}\n")
-                    for flood in (False, True) if args.flood else (False,):
+                    for flood in (False, True) * args.pairs if args.flood else (False,):
                         if flood and sys.stderr.isatty():
                             sys.stderr.write(f"bench loop: {what}, another process flooding the commands\n")
                         results.append(
