@@ -238,10 +238,10 @@ def run_scenario(
             Event(
                 0.0, "info", "start", f"scenario {scenario.name} ({scenario.dynamics}, {scenario.coupling})"
             ),
-            0,
+            SIM_EPOCH_NS,
         )
         if activated:
-            recorder.write(Event(0.0, "info", "lifecycle", activated), 0)
+            recorder.write(Event(0.0, "info", "lifecycle", activated), SIM_EPOCH_NS)
         marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
         for cycle in range(cycles):
             if should_stop is not None and should_stop():  # at a cycle's edge: the file stays whole

@@ -6,10 +6,19 @@ import json
 from pathlib import Path
 
 import msgspec
+import pytest
+from mcap.reader import make_reader
 
 from minihumanoid.controllers.robot_model import RobotModel
-from minihumanoid.runtime.telemetry.types import DAEMON_TOPICS, TOPICS, WHOLE_BODY_TOPICS, schema_of
+from minihumanoid.runtime.telemetry.types import (
+    DAEMON_TOPICS,
+    MAP_KEYS,
+    TOPICS,
+    WHOLE_BODY_TOPICS,
+    schema_of,
+)
 from minihumanoid.sim import SIM_EPOCH_NS
+from tests.foxglove_json_schema import FoxgloveRejects, foxglove_datatypes
 from tests.helpers import mcap_js_check
 
 SCENE_SCHEMAS = {
@@ -23,14 +32,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_channels_schemas_times_metadata_and_urdf(run_recorded, robot: RobotModel) -> None:
-    rec, summary, _ = run_recorded("fig6")
+    rec, summary, path = run_recorded("fig6")
     assert set(rec.channels) == set(TOPICS) - set(WHOLE_BODY_TOPICS) - set(DAEMON_TOPICS)  # a kinematic run
     for topic, channel in rec.channels.items():
         assert channel == f"/minihumanoid/robot/telemetry/{topic}"
-    # log time = controller time in ns from the simulations' epoch (2000-01-01), for every message
-    for topic in ("com", "joints", "feet", "ik", "timing", "command"):
-        times = [SIM_EPOCH_NS + round(m.t * 1e9) for m in rec.messages[topic]]
+    # log time = controller time in ns from the simulations' epoch (2000-01-01), for every
+    # message of every topic, the events at the start included (a viewer's timeline starts
+    # at the earliest: one at 0 makes it 30 years long)
+    for topic, messages in rec.messages.items():
+        times = [SIM_EPOCH_NS + round(m.t * 1e9) for m in messages]
         assert rec.log_times_ns[topic] == times, topic
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        assert min(m.log_time for _, _, m in reader.iter_messages()) == SIM_EPOCH_NS  # the scene's too
+        attachments = list(reader.iter_attachments())
+    assert [(a.name, a.log_time) for a in attachments] == [("minihumanoid.urdf", SIM_EPOCH_NS)]
     assert len(rec.messages["com"]) == summary.cycles
     scenario = rec.scenario()
     assert scenario["name"] == "fig6" and scenario["K"] == [300.0, 300.0, 300.0]
@@ -47,6 +63,34 @@ def test_every_topic_has_a_json_schema_that_matches_its_struct() -> None:
         fields = set(struct.__struct_fields__)
         assert set(schema["properties"]) == fields, topic
         assert set(schema["required"]) <= fields
+
+
+def test_foxglove_reads_every_field_of_every_topic() -> None:
+    """Each schema in the subset Foxglove's JSON Schema reader takes (tests/foxglove_json_schema.py):
+    a field of one type, a map with its keys; null is never sent (it would not validate)."""
+    for topic, struct in TOPICS.items():
+        datatypes = foxglove_datatypes(schema_of(topic), topic)
+        assert set(datatypes[topic]) == set(struct.__struct_fields__), topic
+    assert set(datatypes_of("ik")["ik.errors"]) == set(MAP_KEYS["ik", "errors"])
+    # an optional field left at None is left out, not sent as null
+    assert b"null" not in msgspec.json.encode(TOPICS["feet"](0.0, "double", [], [], [], []))
+    # msgspec's own schema (what the recordings carried before): anyOf [X, null] for X | None
+    raw = msgspec.json.schema(TOPICS["feet"])["$defs"]["Feet"]
+    with pytest.raises(FoxgloveRejects, match="unsupported type None for next_step"):
+        foxglove_datatypes(raw, "feet")
+
+
+def datatypes_of(topic: str) -> dict[str, dict]:
+    return foxglove_datatypes(schema_of(topic), topic)
+
+
+def test_the_maps_known_keys_are_those_the_ik_and_the_daemon_write(robot: RobotModel) -> None:
+    from minihumanoid.controllers.whole_body_ik import WholeBodyIk, loop_ik_options
+    from minihumanoid.runtime.daemon import DAEMON_PHASES
+
+    ik = WholeBodyIk(robot, loop_ik_options(0.004), walking=True)
+    assert MAP_KEYS["ik", "errors"] == tuple(ik.data.task_errors())
+    assert MAP_KEYS["timing", "phase_us"] == DAEMON_PHASES
 
 
 def test_foxglove_indexed_reader_opens_the_recording(run_recorded) -> None:

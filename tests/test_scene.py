@@ -122,7 +122,11 @@ def test_the_foxglove_layout_names_what_the_recordings_hold(run_recorded, robot:
     layout = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json").read_text())
     panels = layout["configById"]
     three_d = panels["3D!robot"]
-    assert three_d["layers"]["robot"]["topic"] in channels
+    # the robot drawn from the /robot_description topic: the topic entry every Foxglove has
+    # (a custom URDF layer's "topic" source is newer than 1.48, and beside the entry it
+    # draws the robot twice)
+    assert three_d["topics"]["/robot_description"]["visible"] is True
+    assert all(layer["layerId"] != "foxglove.Urdf" for layer in three_d["layers"].values())
     assert set(three_d["topics"]) <= channels
     assert panels["RosOut!log"]["topicToRender"] in channels
     plots = [panel for name, panel in panels.items() if name.startswith("Plot!")]

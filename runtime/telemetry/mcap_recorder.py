@@ -40,8 +40,9 @@ class McapRecorder:
     ) -> None:
         """``exclusive``: a new file only (FileExistsError otherwise), locked (``flock``) while
         open, so no other recorder salvages or overwrites it (the recorder process's files).
-        ``scene``: derive the 3D scene from what is written; its robot description is logged
-        at ``start_ns``."""
+        ``scene``: derive the 3D scene from what is written. ``start_ns``: the log time of
+        what belongs to the whole file (the robot description, attachments), the time its
+        messages start from (a viewer's timeline starts at the earliest)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("xb" if exclusive else "wb")
@@ -49,6 +50,7 @@ class McapRecorder:
             fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # a new file: free
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"minihumanoid/{__version__}")
+        self.start_ns = start_ns
         self._encoder = msgspec.json.Encoder()
         self._channels: dict[type, int] = {}
         self._channel_of_topic: dict[str, int] = {}
@@ -148,7 +150,10 @@ class McapRecorder:
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, {k: str(v) for k, v in data.items()})
 
-    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None) -> None:
+        """An attached file, logged at ``log_time_ns`` (default: the file's start)."""
+        if log_time_ns is None:
+            log_time_ns = self.start_ns
         self._writer.add_attachment(
             create_time=log_time_ns, log_time=log_time_ns, name=name, media_type=media_type, data=data
         )

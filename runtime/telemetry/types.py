@@ -1,5 +1,9 @@
 """Telemetry topics: one msgspec Struct per topic is the single definition (DESIGN §11).
 
+A field that may be None is left out of a message while it is None (``omit_defaults``),
+never sent as null: what a topic's JSON Schema says of a field is then one type, the
+subset of JSON Schema Foxglove reads (``schema_of``).
+
 Each struct gives the JSON encoding (msgspec: ~2.5 us for 100 floats) and its JSON Schema
 (``schema_of``). Topic names map to MCAP channels ``/minihumanoid/<robot>/telemetry/<name>``
 and, in the daemon, to Zenoh keys ``minihumanoid/<robot>/telemetry/<name>`` (``<robot>``:
@@ -34,7 +38,7 @@ class Com(msgspec.Struct, frozen=True):
     coupling: str  # vlf | reset | none
 
 
-class Joints(msgspec.Struct, frozen=True):
+class Joints(msgspec.Struct, frozen=True, omit_defaults=True):
     """Joint references and states, lists in ``name`` order."""
 
     t: float
@@ -48,7 +52,7 @@ class Joints(msgspec.Struct, frozen=True):
     base: Vec | None = None
 
 
-class Feet(msgspec.Struct, frozen=True):
+class Feet(msgspec.Struct, frozen=True, omit_defaults=True):
     """Sole references (pattern generator) and actual poses (FK of the measured joints)."""
 
     t: float
@@ -70,7 +74,7 @@ class Ik(msgspec.Struct, frozen=True):
     errors: dict[str, float]  # task name -> residual norm (m or rad)
 
 
-class Timing(msgspec.Struct, frozen=True):
+class Timing(msgspec.Struct, frozen=True, omit_defaults=True):
     t: float
     cycle: int
     compute_us: float  # wall-clock time of the cycle's computation
@@ -91,7 +95,7 @@ class Command(msgspec.Struct, frozen=True):
     mode: str  # walk | stand
 
 
-class Event(msgspec.Struct, frozen=True):
+class Event(msgspec.Struct, frozen=True, omit_defaults=True):
     t: float
     level: str  # info | warning | error
     kind: str  # e.g. start, command, ik_status, end
@@ -117,7 +121,7 @@ class CanBus(msgspec.Struct, frozen=True):
     backlog_cut: int = 0  # receives that stopped at their frame cap, a backlog left queued
 
 
-class Sim(msgspec.Struct, frozen=True):
+class Sim(msgspec.Struct, frozen=True, omit_defaults=True):
     """Ground truth of the whole-body simulation, once per cycle."""
 
     t: float
@@ -229,14 +233,36 @@ class TelemetryDecoder:
             raise TelemetryRejected("does not match its schema") from None
 
 
+# the keys of the topics' maps, listed in their schemas (Foxglove's JSON Schema reader
+# takes an object's fields from its "properties" only): the walking IK's tasks and the
+# daemon's phases (tests/test_recording.py holds both to where they are defined); other
+# keys are still valid, as "additionalProperties"
+MAP_KEYS: dict[tuple[str, str], tuple[str, ...]] = {
+    ("ik", "errors"): ("left_sole", "right_sole", "torso", "arms", "com", "knees"),
+    ("timing", "phase_us"): ("commands", "read", "step", "write", "publish"),
+}
+
+
 def schema_of(topic: str) -> dict:
-    """JSON Schema of a topic's struct (inlined, as Foxglove expects)."""
+    """JSON Schema of a topic's struct in the subset Foxglove reads (its ``parseJsonSchema``:
+    an object's fields from "properties", each of one "type"): inlined (no ``$ref``), an
+    optional field as its one type (None is never sent, see above), a map with its known
+    keys as properties."""
     schema = msgspec.json.schema(TOPICS[topic])
     definitions = schema.pop("$defs", {})
     if "$ref" in schema:
         name = schema.pop("$ref").rsplit("/", 1)[-1]
         schema = {**definitions[name], **schema}
-    return schema
+    properties = {}
+    for field, spec in schema["properties"].items():
+        alternatives = [a for a in spec.get("anyOf", ()) if a.get("type") != "null"]
+        if len(alternatives) == 1:  # X | None with default None: X, or absent
+            spec = alternatives[0]
+        if spec.get("type") == "object" and "properties" not in spec:  # a map
+            keys = MAP_KEYS.get((topic, field), ())
+            spec = {**spec, "properties": {key: spec["additionalProperties"] for key in keys}}
+        properties[field] = spec
+    return {**schema, "properties": properties}
 
 
 def channel_topic(robot: str, topic: str) -> str:
