@@ -38,7 +38,7 @@ def metadata(path: Path) -> dict[str, dict[str, str]]:
 
 
 def test_rotation_by_size_and_reconciliation_of_gaps(tmp_path) -> None:
-    options = RecorderOptions(out_dir=tmp_path, split_size_bytes=40_000, config_text="# a config\n")
+    options = RecorderOptions(out_dir=tmp_path, split_size_bytes=20_000, config_text="# a config\n")
     recorder = Recorder(options)
     recorder._open()
     for sequence in range(1, 3001):
@@ -50,11 +50,12 @@ def test_rotation_by_size_and_reconciliation_of_gaps(tmp_path) -> None:
             recorder._open()
     recorder.write(key("publisher"), msgspec.json.encode(Publisher(12.0, 3100, 3090, 10, 0)), None)
     recorder._close()
-    assert len(recorder.files) >= 3  # ~3000 messages of ~130 bytes, 40 kB per file
+    assert len(recorder.files) >= 3  # ~3000 messages of ~50 bytes (and their records), 20 kB per file
     recorded = gaps = 0
     for path in recorder.files:
         assert is_finished(path)
-        tally = json.loads(metadata(path)["reconciliation"]["topics"])["timing"]
+        topics = json.loads(metadata(path)["reconciliation"]["topics"])
+        tally = topics.get("timing", {"recorded": 0, "gaps": 0})  # (the last may hold the publisher's only)
         recorded, gaps = recorded + tally["recorded"], gaps + tally["gaps"]
         assert metadata(path)["config"]["toml"] == "# a config\n"
     assert recorded == 3000 - 30
