@@ -70,6 +70,9 @@ def test_markers_and_joint_states_are_the_recorded_telemetry(fig6_scene, robot: 
         centre = {k: entities[k].spheres[0].pose.position for k in ("model_com", "robot_com", "zmp")}
         assert [centre["model_com"].x, centre["model_com"].y, centre["model_com"].z] == com.ref
         assert [centre["robot_com"].x, centre["robot_com"].y, centre["robot_com"].z] == com.actual
+        for key, at in (("model_com", com.ref), ("robot_com", com.actual)):  # down to the ground
+            top, foot = entities[key].lines[0].points
+            assert [top.x, top.y, top.z, foot.x, foot.y, foot.z] == [at[0], at[1], at[2], at[0], at[1], 0.0]
         assert [centre["zmp"].x, centre["zmp"].y, centre["zmp"].z] == [*com.zmp_ref[:2], 0.0]
         polygon = entities["support_polygon"].lines[0].points
         assert len(polygon) >= 4 and all(e.frame_id == "world" for e in update.entities)

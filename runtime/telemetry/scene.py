@@ -151,6 +151,19 @@ def _loop(points: np.ndarray, color: fm.Color, z: float = 0.0) -> fm.LinePrimiti
     )
 
 
+def _plumb(p: list[float], color: fm.Color) -> fm.LinePrimitive:
+    """A line from ``p`` straight down to the ground: a COM's ground projection, the point
+    the COM-ZMP picture compares with the ZMP and the support polygon (and the part of a COM
+    marker a 3D view shows when the body's links hide the sphere)."""
+    return fm.LinePrimitive(
+        type=fm.LinePrimitiveLineType.LineList,
+        pose=_IDENTITY,
+        thickness=0.003,
+        points=[fm.Point3(x=p[0], y=p[1], z=p[2]), fm.Point3(x=p[0], y=p[1], z=0.0)],
+        color=color,
+    )
+
+
 @functools.lru_cache(maxsize=64)
 def _sole_loop(x: float, y: float, yaw: float, size: tuple[float, float], kind: str) -> fm.LinePrimitive:
     """A sole's outline (kept while the sole stays where it is: a planted sole, a planned step)."""
@@ -343,8 +356,16 @@ class Scene:
 
         com = self._com
         if com is not None and com.t == feet.t:
-            entity("model_com", spheres=[_sphere(com.ref, _COM_SPHERE_M, _MODEL)])
-            entity("robot_com", spheres=[_sphere(com.actual, _COM_SPHERE_M, _ROBOT)])
+            entity(
+                "model_com",
+                spheres=[_sphere(com.ref, _COM_SPHERE_M, _MODEL)],
+                lines=[_plumb(com.ref, _MODEL)],
+            )
+            entity(
+                "robot_com",
+                spheres=[_sphere(com.actual, _COM_SPHERE_M, _ROBOT)],
+                lines=[_plumb(com.actual, _ROBOT)],
+            )
             entity("zmp", spheres=[_sphere([*com.zmp_ref[:2], 0.0], _ZMP_SPHERE_M, _ZMP)])
         left, right = feet.left_ref, feet.right_ref
         polygon = support_polygon(
