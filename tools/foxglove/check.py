@@ -31,7 +31,6 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 PACKAGES = ("@foxglove/studio-base@1.48.0", "playwright-core@1", "react@17.0.2", "react-dom@17.0.2")
-SIM_EPOCH = "2000-01-01T00:00:00.000000000Z"  # the simulations' log times start here (sim/__init__.py)
 
 
 class RangeHandler(http.server.SimpleHTTPRequestHandler):
@@ -108,6 +107,19 @@ def install(prefix: Path) -> Path:
     return modules
 
 
+def first_message_time(path: Path) -> str:
+    """The log time of the recording's first message, RFC 3339 with nanoseconds."""
+    import datetime
+
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        statistics = make_reader(f).get_summary().statistics
+    sec, nsec = divmod(statistics.message_start_time, 1_000_000_000)
+    day = datetime.datetime.fromtimestamp(sec, datetime.UTC).strftime("%Y-%m-%dT%H:%M:%S")
+    return f"{day}.{nsec:09d}Z"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("recording", type=Path)
@@ -119,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         "--play-s", type=float, default=3.6, help="played from the start before the screenshot"
     )
     parser.add_argument(
-        "--start", default=SIM_EPOCH, help="the recording's start (RFC 3339; default the sim epoch)"
+        "--start", help="where the playback starts (RFC 3339; default: the recording's first message)"
     )
     args = parser.parse_args(argv)
     chromium = os.environ.get("CHROMIUM", "/usr/bin/chromium")
@@ -132,6 +144,11 @@ def main(argv: list[str] | None = None) -> int:
         if not ok:
             print(f"check.py: error: {what}: {fix}", file=sys.stderr)
             return 2
+    try:
+        start = args.start or first_message_time(args.recording)
+    except Exception as error:  # noqa: BLE001 (whatever the reader says of a file that is not MCAP)
+        print(f"check.py: error: {args.recording}: not a readable MCAP file ({error})", file=sys.stderr)
+        return 2
     modules = install(ROOT / ".venv" / "foxglove")
     with tempfile.TemporaryDirectory() as served:
         site = Path(served)
@@ -146,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         base = f"http://127.0.0.1:{server.server_address[1]}"
         try:
             run = subprocess.run(
-                ["node", str(HERE / "shoot.cjs"), base, "run.mcap", "layout.json", args.start,
+                ["node", str(HERE / "shoot.cjs"), base, "run.mcap", "layout.json", start,
                  str(int(args.play_s * 1000)), str(args.png.resolve())],
                 env={**os.environ, "NODE_PATH": str(modules), "CHROMIUM": chromium},
                 capture_output=True, text=True, timeout=600,
