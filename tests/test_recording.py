@@ -72,8 +72,11 @@ def test_foxglove_reads_every_field_of_every_topic() -> None:
         datatypes = foxglove_datatypes(schema_of(topic), topic)
         assert set(datatypes[topic]) == set(struct.__struct_fields__), topic
     assert set(datatypes_of("ik")["ik.errors"]) == set(MAP_KEYS["ik", "errors"])
-    # an optional field left at None is left out, not sent as null
+    # an optional field left at None is left out, not sent as null: every struct with one omits it
     assert b"null" not in msgspec.json.encode(TOPICS["feet"](0.0, "double", [], [], [], []))
+    for topic, struct in TOPICS.items():
+        if None in struct.__struct_defaults__:
+            assert struct.__struct_config__.omit_defaults, topic
     # msgspec's own schema (what the recordings carried before): anyOf [X, null] for X | None
     raw = msgspec.json.schema(TOPICS["feet"])["$defs"]["Feet"]
     with pytest.raises(FoxgloveRejects, match="unsupported type None for next_step"):
