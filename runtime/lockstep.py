@@ -26,6 +26,7 @@ from minihumanoid.runtime.cycle import PHASES, RobotIO, compute_us, run_cycle
 from minihumanoid.runtime.lifecycle import Lifecycle, LifecycleState
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
+from minihumanoid.runtime.telemetry.recording_process import RecordingProcess
 from minihumanoid.runtime.telemetry.scene import Scene
 from minihumanoid.runtime.telemetry.types import (
     DEFAULT_ROBOT_NAME,
@@ -181,6 +182,7 @@ def run_scenario(
     should_stop: Callable[[], bool] | None = None,
     scene_rate_hz: float = DEFAULT_SCENE_RATE_HZ,
     can_log: str | None = None,
+    recording_process: bool = True,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
@@ -191,7 +193,9 @@ def run_scenario(
     asked before each cycle: True ends the run there, the recording finished as at its end
     (a signal handled at a cycle's edge, never inside a write); ``scene_rate_hz``: the
     recording's 3D scene (runtime/telemetry/scene.py; 0: none); ``can_log``: whole body,
-    every CAN frame to this log (sim/can_tap.py). A whole-body scenario whose
+    every CAN frame to this log (sim/can_tap.py); ``recording_process``: the MCAP file
+    written by a child process on another core (runtime/telemetry/recording_process.py; the
+    same bytes as in this one, which ``False`` asks for). A whole-body scenario whose
     rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
@@ -217,7 +221,8 @@ def run_scenario(
     started = time.monotonic()
     setup_s = started - setup_started
     scene = Scene(robot, robot_name, scene_rate_hz) if scene_rate_hz > 0 else None
-    with McapRecorder(out, robot_name, scene=scene, start_ns=SIM_EPOCH_NS) as recorder:
+    recorder_type = RecordingProcess if recording_process else McapRecorder
+    with recorder_type(out, robot_name, scene=scene, start_ns=SIM_EPOCH_NS) as recorder:
         recorder.add_metadata(
             "scenario",
             {"name": scenario.name, "source": scenario.source, "json": json.dumps(scenario.to_dict())},
@@ -280,9 +285,8 @@ def run_scenario(
         sim.close()
         lifecycle.to(LifecycleState.FINALIZED)
         recorder.write(Event(end_t, "info", "end", f"{done} cycles"), sim_log_time_ns(end_t))
-        messages = recorder.message_count
-    wall = time.monotonic() - started
-    return RunSummary(scenario.name, str(out), done, end_t, wall, messages, fault, setup_s)
+    wall = time.monotonic() - started  # the file finished too
+    return RunSummary(scenario.name, str(out), done, end_t, wall, recorder.message_count, fault, setup_s)
 
 
 def terminal_progress(name: str) -> ProgressFn | None:

@@ -227,7 +227,14 @@ def run_point(base: Scenario, point: StudyPoint, recordings: str | None) -> dict
     overrides = (("vlf_z_above_scale", point.vlf_z_above),) if point.vlf_z_above != 1.0 else ()
     started = time.monotonic()
     try:
-        summary = run_scenario(scenario, out, robot=robot, scene_rate_hz=0.0, controller_overrides=overrides)
+        summary = run_scenario(  # in this worker: the pool's other workers have the other cores
+            scenario,
+            out,
+            robot=robot,
+            scene_rate_hz=0.0,
+            controller_overrides=overrides,
+            recording_process=False,
+        )
         report = run_report(read_recording(out))
     finally:
         if recordings is None:  # the run's file goes, whatever became of the run

@@ -88,26 +88,35 @@ class McapRecorder:
         channel = self._channels.get(type(message))
         if channel is None:
             raise TypeError(f"{type(message).__name__} is not a telemetry struct")
-        self._sequence[channel] += 1
-        self._writer.add_message(
-            channel_id=channel,
-            log_time=log_time_ns,
-            data=self._encoder.encode(message),
-            publish_time=log_time_ns,
-            sequence=self._sequence[channel],
-        )
-        self.message_count += 1
-        if self._scene is not None:
-            self._observe(message, log_time_ns)
+        self._add(channel, self._encoder.encode(message), log_time_ns, None, message)
 
     def write_encoded(
-        self, topic: str, data: bytes, log_time_ns: int, sequence: int, message: msgspec.Struct | None = None
+        self,
+        topic: str,
+        data: bytes,
+        log_time_ns: int,
+        sequence: int | None = None,
+        message: msgspec.Struct | None = None,
     ) -> None:
-        """Record one message already encoded as JSON (the recorder process: as received);
-        ``message``, its decoded struct, feeds the scene."""
+        """Record one message already encoded as JSON (the recorder process: as received;
+        a lockstep run's recording process: as encoded by ``write``'s encoder);
+        ``sequence``: the publisher's (default: the channel's next); ``message``, its decoded
+        struct, feeds the scene."""
         channel = self._channel_of_topic.get(topic)
         if channel is None:
             raise KeyError(f"{topic!r} is not a telemetry topic")
+        self._add(channel, data, log_time_ns, sequence, message)
+
+    def _add(
+        self,
+        channel: int,
+        data: bytes,
+        log_time_ns: int,
+        sequence: int | None,
+        message: msgspec.Struct | None,
+    ) -> None:
+        if sequence is None:
+            sequence = self._sequence[channel] = self._sequence[channel] + 1
         self._writer.add_message(
             channel_id=channel, log_time=log_time_ns, data=data, publish_time=log_time_ns, sequence=sequence
         )
