@@ -28,7 +28,8 @@ class KinematicRobot:
 
     def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
         """Apply joint targets; the base pose (7) is the IK's (nothing else moves it here)."""
-        joints = np.clip(command.q_joints_rad, self.robot.q_lower_rad, self.robot.q_upper_rad)
+        # minimum(maximum()) is np.clip's result (NaN stays NaN) at a third of its call cost
+        joints = np.minimum(np.maximum(command.q_joints_rad, self.robot.q_lower_rad), self.robot.q_upper_rad)
         self._dq = (joints - self._q[7:]) / period_s
         self._q[:7] = command.base_q
         self._q[7:] = joints
