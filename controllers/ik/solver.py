@@ -170,6 +170,10 @@ class IkData:
         errors.bind_input(1, self.targets)
         self.error_stats = errors.outputs[1]  # [0, max |e0|, max |e_lower|]
         self.residual_at_q = self.residual  # whichever residual buffer describes q now
+        # task_errors' constants: each task's first row (its rows are consecutive, in slot
+        # order: build_ik_problem) and its name
+        self._task_starts = np.array([slot.rows.start for slot in problem.slots], dtype=np.intp)
+        self._task_names = tuple(slot.task.name for slot in problem.slots)
         inf = np.full(6, np.inf)  # the base is unbounded
         self.step_lo = np.concatenate([-inf, np.zeros(robot.n_joints)])
         self.step_hi = np.concatenate([inf, np.zeros(robot.n_joints)])
@@ -387,11 +391,10 @@ class IkData:
     # -- reporting ------------------------------------------------------------------
     def task_errors(self) -> dict[str, float]:
         """Residual norm of every task at the current configuration (targets of the last solve)."""
-        slots = self.problem.slots
-        # the tasks' rows are consecutive, in slot order (build_ik_problem): every task's sum
-        # of squares in one numpy call (a norm per task costs ~2 us each)
-        squares = np.add.reduceat(np.square(self.residual_at_q), [slot.rows.start for slot in slots])
-        return {slot.task.name: math.sqrt(v) for slot, v in zip(slots, squares.tolist(), strict=True)}
+        # every task's sum of squares in one numpy call (a norm per task costs ~2 us each)
+        r = self.residual_at_q
+        squares = np.add.reduceat(r * r, self._task_starts)
+        return dict(zip(self._task_names, map(math.sqrt, squares.tolist()), strict=True))
 
 
 class IkSolver:

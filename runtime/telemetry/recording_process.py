@@ -21,6 +21,8 @@ from __future__ import annotations
 import atexit
 import gc
 import multiprocessing
+import pickle
+import select
 import signal
 import sys
 from multiprocessing.connection import Connection
@@ -103,9 +105,10 @@ class RecordingProcess:
     def _hand_over(self) -> None:
         if self._error is not None:  # as a file that failed keeps failing
             raise self._error
-        self._raise_reported()
-        try:
-            self._send.send(self._batch)
+        if select.select((self._results,), (), (), 0)[0]:  # the child said something: an error
+            self._raise_reported()
+        try:  # (plain pickle and one write: multiprocessing's send and poll cost ~3x more)
+            self._send.send_bytes(pickle.dumps(self._batch, protocol=pickle.HIGHEST_PROTOCOL))
         except OSError:  # the child is gone: say why
             self._raise_reported(wait_s=5.0)
             raise
@@ -177,7 +180,7 @@ def _serve(
         with McapRecorder(path, robot, chunk_size=chunk_size, scene=scene, start_ns=start_ns) as recorder:
             while True:
                 try:
-                    batch = receive.recv()
+                    batch = pickle.loads(receive.recv_bytes())
                 except EOFError:
                     break
                 for op in batch:
