@@ -537,7 +537,6 @@ class Daemon:
             if pub is not None:
                 c = pub.counters
                 self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth))
-                pub.flush()  # the cycle's messages to the publisher thread, in one wake-up
             phase[-1] = time.perf_counter_ns() - publish_start
             self.stats.add(int(marks[0]), lateness_ns, phase, can_ns, self._slack_ns)
             last_start_ns = int(marks[0])
@@ -567,6 +566,11 @@ class Daemon:
                 self.drain_overruns += 1  # (a single command's parse outlasting the margin)
                 if time.thread_time_ns() - slack_cpu_ns < self._slack_ns // 2:
                     self.drain_overruns_off_cpu += 1
+            if pub is not None:
+                # the cycle's messages to the publisher thread, in one wake-up, as the loop
+                # goes to sleep: woken earlier, that thread took the GIL from the loop's
+                # telemetry and command drain (a switch interval at a time, ~30 us a cycle)
+                pub.flush()
 
     def _report_loop_stall(
         self, period_ns: int, ran_ns: int, lateness_ns: int, steal_start_ms: float | None
