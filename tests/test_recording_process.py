@@ -111,13 +111,15 @@ WRITER = """
 import os, signal, sys
 from minihumanoid.runtime.telemetry.recording_process import RecordingProcess
 from minihumanoid.runtime.telemetry.types import Timing
-recorder = RecordingProcess(sys.argv[1], "robot")
+kill = sys.argv[3] == "kill"
+recorder = RecordingProcess(sys.argv[1], "robot")  # forked with Python's default SIGINT handler
+if kill:  # Ctrl-C at the terminal, to the whole group, the moment the child exists
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # this process dies of the SIGKILL below
+    os.killpg(0, signal.SIGINT)
 for i in range(int(sys.argv[2])):
     recorder.write(Timing(t=i * 0.004, cycle=i, compute_us=1.0), i)
 print(recorder.pid, flush=True)
-if sys.argv[3] == "kill":
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # this process dies of the SIGKILL below
-    os.killpg(0, signal.SIGINT)  # Ctrl-C at the terminal: the whole group (the child ignores it)
+if kill:
     os.kill(os.getpid(), signal.SIGKILL)
 # "exit": the interpreter ends without close()
 """
@@ -154,3 +156,23 @@ def test_the_file_is_finished_whatever_becomes_of_the_run_s_process(tmp_path, en
         assert log_times == list(range(count - count % BATCH_MESSAGES))
     else:
         assert log_times == list(range(count))
+
+
+def signal_set(pid: int, field: str) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1], 16)
+    raise AssertionError(f"no {field} in /proc/{pid}/status")
+
+
+def test_the_child_never_has_a_moment_with_the_default_sigint_or_sigterm(tmp_path) -> None:
+    """Blocked across the fork, then ignored: a Ctrl-C the moment the run starts (CI, once:
+    the child killed before it ignored it, no file) cannot end the file early."""
+    wanted = (1 << (signal.SIGINT - 1)) | (1 << (signal.SIGTERM - 1))
+    for _ in range(5):
+        with RecordingProcess(tmp_path / "run.mcap", "robot") as recorder:
+            # at once: whatever the child has reached, each is blocked or ignored
+            held = signal_set(recorder.pid, "SigBlk") | signal_set(recorder.pid, "SigIgn")
+            assert held & wanted == wanted
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run's own, as it was
+        assert not signal.pthread_sigmask(signal.SIG_BLOCK, set()) & {signal.SIGINT, signal.SIGTERM}

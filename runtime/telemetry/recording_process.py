@@ -40,6 +40,7 @@ BATCH_MESSAGES = 64
 CLOSE_TIMEOUT_S = 120.0
 
 _MESSAGE, _METADATA, _ATTACHMENT = 0, 1, 2
+_IGNORED_BY_CHILD = {signal.SIGINT, signal.SIGTERM}
 _TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 _DECODERS = {name: msgspec.json.Decoder(struct) for name, struct in TOPICS.items()}
 
@@ -74,7 +75,13 @@ class RecordingProcess:
             args=(receive, self._send, report, self.path, robot, chunk_size, scene, start_ns),
             name="mcap-recorder",
         )
-        self._process.start()
+        # blocked across the fork, so the child never runs a moment with their default
+        # action (a Ctrl-C right after the start killed it before it ignored them)
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _IGNORED_BY_CHILD)
+        try:
+            self._process.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         receive.close()  # the child's ends: closed here, so each side sees the other go
         report.close()
         # an interpreter that exits without close() still finishes the file (before
@@ -173,8 +180,9 @@ def _serve(
 ) -> None:
     """The child: write each batch until the run's process closes its end (or dies)."""
     parents_end.close()  # its copy: else the pipe never ends when the run's process goes
-    for number in (signal.SIGINT, signal.SIGTERM):  # the run's process decides when the file ends
+    for number in _IGNORED_BY_CHILD:  # the run's process decides when the file ends
         signal.signal(number, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _IGNORED_BY_CHILD)  # (blocked since the fork)
     gc.freeze()  # the inherited objects stay out of the collector (and their pages shared)
     try:
         with McapRecorder(path, robot, chunk_size=chunk_size, scene=scene, start_ns=start_ns) as recorder:
