@@ -157,7 +157,6 @@ class Daemon:
         self.cycle = 0
         self.t0_ns = time.monotonic_ns()
         self.command = GaitCommand(height_m=config.lifecycle.d_z_m, mode="stand")
-        self._encoder = msgspec.json.Encoder()
         self.clock = LoopClock(config.rate_hz)
         # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
         self.stats = TimingStats(DAEMON_PHASES, capacity=int(min(config.rate_hz * 600, 150_000)))
@@ -197,7 +196,7 @@ class Daemon:
 
     def publish(self, message: msgspec.Struct) -> None:
         if self.publisher is not None:
-            self.publisher.offer(TOPIC_OF[type(message)], self._encoder.encode(message), time.time_ns())
+            self.publisher.offer(TOPIC_OF[type(message)], message, time.time_ns())
 
     def _drain_commands(self) -> None:
         """The commands that arrived since the last cycle (never waits), bounded: every

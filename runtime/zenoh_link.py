@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 log = logging.getLogger(__name__)
@@ -118,17 +119,20 @@ class PublisherCounters:
 class TelemetryPublisher:
     """A bounded queue and the thread that publishes it; ``offer`` never blocks.
 
-    The loop offers a cycle's messages, then ``flush`` hands them over as one batch: the
-    publisher thread wakes once, after the loop's work (a wake-up per message had it take
-    the GIL from the loop in the middle of the cycle, up to the switch interval each time).
+    The loop offers a cycle's messages as structs, then ``flush`` hands them over as one
+    batch: the publisher thread wakes once, after the loop's work (a wake-up per message had
+    it take the GIL from the loop in the middle of the cycle, up to the switch interval each
+    time), and encodes them (JSON, msgspec: ~2 µs a message, ~25 µs a cycle the loop no
+    longer spends; a struct is never changed once offered).
     """
 
     def __init__(
         self, session: zenoh.Session, prefix: str, robot: str, topics: Sequence[str], size: int
     ) -> None:
         self._size = size  # messages queued at most (pending + handed over, not yet put)
-        self._pending: list[tuple[int, bytes, int]] = []  # offered since the last flush
-        self._batches: collections.deque[list[tuple[int, bytes, int]] | None] = collections.deque()
+        self._pending: list[tuple[int, msgspec.Struct, int]] = []  # offered since the last flush
+        self._batches: collections.deque[list[tuple[int, msgspec.Struct, int]] | None] = collections.deque()
+        self._encoder = msgspec.json.Encoder()  # the publisher thread's
         self._wake = threading.Event()
         # depth = handed over - put; each counter has one writer thread (no lost updates)
         self._handed_over = 0
@@ -147,14 +151,14 @@ class TelemetryPublisher:
         self._thread = threading.Thread(target=self._run, name="telemetry-publisher", daemon=True)
         self._thread.start()
 
-    def offer(self, topic: str, payload: bytes, log_time_ns: int) -> bool:
-        """Queue one encoded message for the next ``flush``; False (counted as dropped) if
-        the queue is full."""
+    def offer(self, topic: str, message: msgspec.Struct, log_time_ns: int) -> bool:
+        """Queue one message (``topic``'s struct, encoded by the publisher thread) for the
+        next ``flush``; False (counted as dropped) if the queue is full."""
         self.counters.offered += 1
         if self.depth >= self._size:
             self.counters.dropped += 1
             return False
-        self._pending.append((self._index[topic], payload, log_time_ns))
+        self._pending.append((self._index[topic], message, log_time_ns))
         return True
 
     def flush(self) -> None:
@@ -178,15 +182,20 @@ class TelemetryPublisher:
                 batch = self._batches.popleft()
                 if batch is None:
                     return
-                for index, payload, log_time_ns in batch:
-                    self._publish(index, payload, log_time_ns)
+                for index, message, log_time_ns in batch:
+                    self._publish(index, message, log_time_ns)
 
-    def _publish(self, index: int, payload: bytes, log_time_ns: int) -> None:
+    def _publish(self, index: int, message: msgspec.Struct, log_time_ns: int) -> None:
         self._sequence[index] += 1
         try:
-            self._publishers[index].put(
-                payload, attachment=ATTACHMENT.pack(self._sequence[index], log_time_ns)
-            )
+            payload = self._encoder.encode(message)
+        except (TypeError, msgspec.EncodeError) as exc:  # a bug, not the network: said, and on
+            log.error("telemetry message %s not encodable: %s", type(message).__name__, exc)
+            self._put += 1
+            return
+        try:
+            attachment = ATTACHMENT.pack(self._sequence[index], log_time_ns)
+            self._publishers[index].put(payload, attachment=attachment)
             self.counters.published += 1
         except zenoh.ZError as exc:  # the session is closing
             log.debug("telemetry put failed: %s", exc)
