@@ -4,6 +4,7 @@ stepped cycle by cycle (deterministic, faster than real time), recorded to MCAP.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -182,7 +183,7 @@ def run_scenario(
     should_stop: Callable[[], bool] | None = None,
     scene_rate_hz: float = DEFAULT_SCENE_RATE_HZ,
     can_log: str | None = None,
-    recording_process: bool = True,
+    recording_process: bool | None = None,
 ) -> RunSummary:
     """Run ``scenario`` in its simulation (kinematic, or PyBullet behind CAN) and record it
     to ``out`` (MCAP). ``faults`` are injected into the whole-body robot (times from the
@@ -195,7 +196,8 @@ def run_scenario(
     recording's 3D scene (runtime/telemetry/scene.py; 0: none); ``can_log``: whole body,
     every CAN frame to this log (sim/can_tap.py); ``recording_process``: the MCAP file
     written by a child process on another core (runtime/telemetry/recording_process.py; the
-    same bytes as in this one, which ``False`` asks for). A whole-body scenario whose
+    same bytes as in this one, which ``False`` asks for; default: when this process may run
+    on more than one CPU). A whole-body scenario whose
     rate overloads a CAN bus raises ``BusBudgetError`` before anything runs."""
     setup_started = time.monotonic()
     robot = robot or default_robot_model()
@@ -221,6 +223,8 @@ def run_scenario(
     started = time.monotonic()
     setup_s = started - setup_started
     scene = Scene(robot, robot_name, scene_rate_hz) if scene_rate_hz > 0 else None
+    if recording_process is None:  # on one CPU the child would only take turns with the run
+        recording_process = len(os.sched_getaffinity(0)) > 1
     recorder_type = RecordingProcess if recording_process else McapRecorder
     with recorder_type(out, robot_name, scene=scene, start_ns=SIM_EPOCH_NS) as recorder:
         recorder.add_metadata(

@@ -176,3 +176,25 @@ def test_the_child_never_has_a_moment_with_the_default_sigint_or_sigterm(tmp_pat
             assert held & wanted == wanted
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run's own, as it was
         assert not signal.pthread_sigmask(signal.SIG_BLOCK, set()) & {signal.SIGINT, signal.SIGTERM}
+
+
+def test_on_one_cpu_a_run_writes_its_recording_itself(tmp_path, monkeypatch) -> None:
+    import minihumanoid.runtime.lockstep as lockstep
+
+    opened = []  # which of the two real recorders each run opened
+
+    def opening(real: type):
+        def open_(*args, **kwargs):
+            opened.append(real)
+            return real(*args, **kwargs)
+
+        return open_
+
+    for name in ("McapRecorder", "RecordingProcess"):
+        monkeypatch.setattr(lockstep, name, opening(getattr(lockstep, name)))
+    scenario = BUILTIN["fig6"].with_overrides(duration_s=0.1)
+    for cpus, expected in (({0}, McapRecorder), ({0, 1}, RecordingProcess)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, _cpus=cpus: _cpus)
+        run_scenario(scenario, tmp_path / "run.mcap")
+        assert opened.pop() is expected
+        assert read_recording(tmp_path / "run.mcap").messages["joints"]
