@@ -198,3 +198,53 @@ def test_on_one_cpu_a_run_writes_its_recording_itself(tmp_path, monkeypatch) -> 
         run_scenario(scenario, tmp_path / "run.mcap")
         assert opened.pop() is expected
         assert read_recording(tmp_path / "run.mcap").messages["joints"]
+
+
+def test_a_non_finite_value_reaches_the_scene_as_it_was_and_the_file_is_the_same(tmp_path) -> None:
+    """NaN encodes as null, which does not decode into a float: the child must still draw
+    the cycle (as in-process) instead of failing (a fault's cycle has NaN in its telemetry)."""
+    from minihumanoid.runtime.telemetry.types import Ik
+
+    robot = default_robot_model()
+    nan = float("nan")
+    messages = [
+        (Ik(t=i * 0.004, status="converged", iterations=1, solve_us=nan if i % 7 == 0 else 9.0,
+            errors={"com": nan}), SIM_EPOCH_NS + i * 4_000_000)
+        for i in range(3 * BATCH_MESSAGES)
+    ]  # fmt: skip
+    here, there = tmp_path / "here.mcap", tmp_path / "there.mcap"
+    write_all(McapRecorder(here, "robot", scene=Scene(robot, "robot"), start_ns=SIM_EPOCH_NS), messages)
+    write_all(RecordingProcess(there, "robot", scene=Scene(robot, "robot"), start_ns=SIM_EPOCH_NS), messages)
+    assert here.read_bytes() == there.read_bytes()
+
+
+def test_two_open_at_once_each_ends_when_closed(tmp_path) -> None:
+    """A child forked while another recording is open closes its copy of that one's pipe:
+    else the first would wait for an end of file that never comes."""
+    first = RecordingProcess(tmp_path / "first.mcap", "robot")
+    second = RecordingProcess(tmp_path / "second.mcap", "robot")
+    for i in range(2 * BATCH_MESSAGES):
+        first.write(Timing(t=i * 0.004, cycle=i, compute_us=1.0), i)
+        second.write(Timing(t=i * 0.004, cycle=i, compute_us=1.0), i)
+    started = time.monotonic()
+    first.close()
+    assert time.monotonic() - started < 10.0
+    second.close()
+    for recorder in (first, second):
+        assert finished_messages(recorder.path, recorder.pid) == list(range(2 * BATCH_MESSAGES))
+
+
+def test_a_child_that_does_not_finish_in_time_is_an_error_not_a_silence(tmp_path, monkeypatch) -> None:
+    import minihumanoid.runtime.telemetry.recording_process as module
+
+    monkeypatch.setattr(module, "CLOSE_TIMEOUT_S", 1.0)
+    recorder = RecordingProcess(tmp_path / "run.mcap", "robot")
+    recorder.write(Timing(t=0.0, cycle=0, compute_us=1.0), 0)
+    os.kill(recorder.pid, signal.SIGSTOP)
+    try:
+        with pytest.raises(TimeoutError, match="did not finish"):
+            recorder.close()
+    finally:
+        os.kill(recorder.pid, signal.SIGCONT)
+    recorder._process.join(60.0)  # (a zombie until reaped)
+    assert finished_messages(recorder.path, recorder.pid) == [0]  # it still finishes, later

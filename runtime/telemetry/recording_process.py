@@ -25,6 +25,7 @@ import pickle
 import select
 import signal
 import sys
+import weakref
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -41,6 +42,7 @@ CLOSE_TIMEOUT_S = 120.0
 
 _MESSAGE, _METADATA, _ATTACHMENT = 0, 1, 2
 _IGNORED_BY_CHILD = {signal.SIGINT, signal.SIGTERM}
+_RUNS_ENDS: weakref.WeakSet[Connection] = weakref.WeakSet()  # the sending ends open in this process
 _TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 _DECODERS = {name: msgspec.json.Decoder(struct) for name, struct in TOPICS.items()}
 
@@ -65,21 +67,30 @@ class RecordingProcess:
         self._batch: list[tuple] = []
         self._closed = False
         self._error: Exception | None = None  # what the child reported, raised once reported
+        self._with_scene = scene is not None
         context = multiprocessing.get_context("fork")  # the model and the scene as they are, at no cost
         receive, self._send = context.Pipe(duplex=False)
         self._results, report = context.Pipe(duplex=False)
+        self._said = select.poll()  # (select.select refuses a descriptor past 1023)
+        self._said.register(self._results.fileno(), select.POLLIN)
         for stream in (sys.stdout, sys.stderr):  # else the child's exit writes their buffers again
             stream.flush()
         self._process = context.Process(
             target=_serve,
-            args=(receive, self._send, report, self.path, robot, chunk_size, scene, start_ns),
+            args=(receive, report, self.path, robot, chunk_size, scene, start_ns),
             name="mcap-recorder",
         )
         # blocked across the fork, so the child never runs a moment with their default
         # action (a Ctrl-C right after the start killed it before it ignored them)
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _IGNORED_BY_CHILD)
+        _RUNS_ENDS.add(self._send)  # each child closes its copy, this one's own too (else no end of file)
         try:
             self._process.start()
+        except BaseException:
+            _RUNS_ENDS.discard(self._send)
+            for end in (receive, report, self._send, self._results):
+                end.close()
+            raise
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         receive.close()  # the child's ends: closed here, so each side sees the other go
@@ -98,7 +109,13 @@ class RecordingProcess:
         topic = _TOPIC_OF.get(type(message))
         if topic is None:
             raise TypeError(f"{type(message).__name__} is not a telemetry struct")
-        self._batch.append((_MESSAGE, topic, self._encoder.encode(message), log_time_ns))
+        data = self._encoder.encode(message)
+        if self._with_scene and b"null" in data:
+            # NaN and inf encode as null, which does not decode back into the struct's float:
+            # the scene gets the struct itself (rare: a fault's cycle; pickled as it is)
+            self._batch.append((_MESSAGE, topic, data, log_time_ns, message))
+        else:
+            self._batch.append((_MESSAGE, topic, data, log_time_ns))
         if len(self._batch) >= BATCH_MESSAGES:
             self._hand_over()
 
@@ -112,7 +129,7 @@ class RecordingProcess:
     def _hand_over(self) -> None:
         if self._error is not None:  # as a file that failed keeps failing
             raise self._error
-        if select.select((self._results,), (), (), 0)[0]:  # the child said something: an error
+        if self._said.poll(0):  # the child said something: an error
             self._raise_reported()
         try:  # (plain pickle and one write: multiprocessing's send and poll cost ~3x more)
             self._send.send_bytes(pickle.dumps(self._batch, protocol=pickle.HIGHEST_PROTOCOL))
@@ -121,11 +138,14 @@ class RecordingProcess:
             raise
         self._batch = []
 
-    def _raise_reported(self, wait_s: float = 0.0) -> None:
-        """Raise what the child reported (an error), if it reported; its counts if it is done."""
+    def _raise_reported(self, wait_s: float = 0.0, final: bool = False) -> None:
+        """Raise what the child reported (an error), if it reported; its counts if it is done.
+        ``final``: the file's end is due, so no word within ``wait_s`` is an error too."""
         if not self._results.poll(wait_s):
             if wait_s and not self._process.is_alive():
                 self._fail(OSError(f"the recording process exited with code {self._process.exitcode}"))
+            if final:
+                self._fail(TimeoutError(f"the recording process did not finish {self.path} in {wait_s:g} s"))
             return
         try:
             kind, *detail = self._results.recv()
@@ -155,8 +175,9 @@ class RecordingProcess:
                 if self._batch:
                     self._hand_over()
                 self._send.close()  # end of file: the child writes the file's end and reports
-                self._raise_reported(wait_s=CLOSE_TIMEOUT_S)
+                self._raise_reported(wait_s=CLOSE_TIMEOUT_S, final=True)
         finally:
+            _RUNS_ENDS.discard(self._send)
             self._send.close()
             self._process.join(CLOSE_TIMEOUT_S)
             self._results.close()
@@ -170,7 +191,6 @@ class RecordingProcess:
 
 def _serve(
     receive: Connection,
-    parents_end: Connection,
     report: Connection,
     path: Path,
     robot: str,
@@ -179,7 +199,8 @@ def _serve(
     start_ns: int,
 ) -> None:
     """The child: write each batch until the run's process closes its end (or dies)."""
-    parents_end.close()  # its copy: else the pipe never ends when the run's process goes
+    for end in list(_RUNS_ENDS):  # its copies of the sending ends (its own run's, any other's):
+        end.close()  # else a pipe would never end when the process sending on it goes
     for number in _IGNORED_BY_CHILD:  # the run's process decides when the file ends
         signal.signal(number, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _IGNORED_BY_CHILD)  # (blocked since the fork)
@@ -193,8 +214,11 @@ def _serve(
                     break
                 for op in batch:
                     if op[0] == _MESSAGE:
-                        _, topic, data, log_time_ns = op
-                        message = _DECODERS[topic].decode(data) if scene is not None else None
+                        topic, data, log_time_ns = op[1:4]
+                        if scene is None:
+                            message = None
+                        else:  # the struct itself when it was sent (its JSON has a null)
+                            message = op[4] if len(op) > 4 else _DECODERS[topic].decode(data)
                         recorder.write_encoded(topic, data, log_time_ns, message=message)
                     elif op[0] == _METADATA:
                         recorder.add_metadata(op[1], op[2])
