@@ -169,12 +169,13 @@ def test_the_child_never_has_a_moment_with_the_default_sigint_or_sigterm(tmp_pat
     """Blocked across the fork, then ignored: a Ctrl-C the moment the run starts (CI, once:
     the child killed before it ignored it, no file) cannot end the file early."""
     wanted = (1 << (signal.SIGINT - 1)) | (1 << (signal.SIGTERM - 1))
+    handler = signal.getsignal(signal.SIGINT)  # whatever the tests before left
     for _ in range(5):
         with RecordingProcess(tmp_path / "run.mcap", "robot") as recorder:
             # at once: whatever the child has reached, each is blocked or ignored
             held = signal_set(recorder.pid, "SigBlk") | signal_set(recorder.pid, "SigIgn")
             assert held & wanted == wanted
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the run's own, as it was
+        assert signal.getsignal(signal.SIGINT) is handler  # the run's own, as it was
         assert not signal.pthread_sigmask(signal.SIG_BLOCK, set()) & {signal.SIGINT, signal.SIGTERM}
 
 
