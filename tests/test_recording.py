@@ -161,3 +161,36 @@ def test_a_sim_sample_recorded_before_the_true_soles_still_decodes() -> None:
     old += b'"contact":[true,true],"contact_points":[4,4]}'
     sample = msgspec.json.Decoder(TOPICS["sim"]).decode(old)
     assert sample.left_sole is None and sample.right_sole is None and sample.contact_points == [4, 4]
+
+
+def test_a_non_finite_number_comes_back_as_nan_and_a_wrong_type_still_fails(tmp_path) -> None:
+    """JSON has no NaN: msgspec writes NaN and inf as null, which a float field does not take
+    back (a faulted cycle's joints.q_ref); the reader makes such a null NaN, nothing else."""
+    import math
+
+    from minihumanoid.runtime.telemetry.mcap_recorder import McapRecorder
+    from minihumanoid.runtime.telemetry.recording import decode_non_finite, read_recording
+    from minihumanoid.runtime.telemetry.types import Feet, Ik, Joints
+
+    nan, inf = float("nan"), float("inf")
+    path = tmp_path / "fault.mcap"
+    with McapRecorder(path, "robot") as recorder:
+        recorder.write(
+            Ik(t=0.0, status="failed", iterations=3, solve_us=nan, errors={"com": nan, "knees": 0.5}), 1
+        )
+        recorder.write(
+            Joints(t=0.0, name=["a", "b"], q_ref=[nan, 1.0], q=[0.1, 0.2], dq=[0.0, inf], tau=[0.0, 0.0]), 1
+        )
+        zeros = [0.0] * 6
+        recorder.write(
+            Feet(t=0.0, support="double", left_ref=zeros, left=zeros, right_ref=zeros, right=zeros), 1
+        )
+    rec = read_recording(path)
+    ik, joints, feet = rec.messages["ik"][0], rec.messages["joints"][0], rec.messages["feet"][0]
+    assert math.isnan(ik.solve_us) and math.isnan(ik.errors["com"]) and ik.errors["knees"] == 0.5
+    assert math.isnan(joints.q_ref[0]) and joints.q_ref[1] == 1.0 and math.isnan(joints.dq[1])
+    assert joints.base is None and feet.next_step is None  # an absent optional stays absent
+    with pytest.raises(msgspec.ValidationError):  # not a non-finite number: still refused
+        decode_non_finite(Ik, b'{"t":0.0,"status":"x","iterations":1,"solve_us":"fast","errors":{}}')
+    with pytest.raises(msgspec.ValidationError):
+        decode_non_finite(Ik, b'{"t":null,"status":null,"iterations":1,"solve_us":1.0,"errors":{}}')
