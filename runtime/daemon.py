@@ -62,7 +62,15 @@ from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms
 from minihumanoid.runtime.sd_notify import Notifier
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
-from minihumanoid.runtime.telemetry.types import TOPICS, CommandReply, Event, Publisher, Servos, Timing
+from minihumanoid.runtime.telemetry.types import (
+    TOPIC_OF,
+    TOPICS,
+    CommandReply,
+    Event,
+    Publisher,
+    Servos,
+    Timing,
+)
 from minihumanoid.runtime.zenoh_link import (
     TelemetryPublisher,
     close_session,
@@ -84,7 +92,6 @@ SERVOS_RATE_HZ = 10.0  # the servos topic: states and temperatures change slowly
 STOP_SETTLE_S = 1.0  # after a stop command: standing this long (a step ends) before damping
 COMMAND_CHANNEL_CAPACITY = 64  # commands waiting for the loop, at most (more wait in Zenoh)
 MODE_CHANNEL_CAPACITY = 4  # mode commands waiting: every one taken each cycle
-TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 
 
 def warm_up_numerics() -> None:

@@ -33,7 +33,7 @@ import msgspec
 
 from minihumanoid.runtime.telemetry.mcap_recorder import DEFAULT_CHUNK_BYTES, McapRecorder
 from minihumanoid.runtime.telemetry.scene import Scene
-from minihumanoid.runtime.telemetry.types import TOPICS
+from minihumanoid.runtime.telemetry.types import TOPIC_OF, TOPICS
 
 # ~10 cycles of telemetry a batch: one pipe write per ~70 messages (a write costs ~20 µs)
 BATCH_MESSAGES = 64
@@ -43,7 +43,6 @@ CLOSE_TIMEOUT_S = 120.0
 _MESSAGE, _METADATA, _ATTACHMENT = 0, 1, 2
 _IGNORED_BY_CHILD = {signal.SIGINT, signal.SIGTERM}
 _RUNS_ENDS: weakref.WeakSet[Connection] = weakref.WeakSet()  # the sending ends open in this process
-_TOPIC_OF = {struct: name for name, struct in TOPICS.items()}
 _DECODERS = {name: msgspec.json.Decoder(struct) for name, struct in TOPICS.items()}
 
 
@@ -106,7 +105,7 @@ class RecordingProcess:
 
     def write(self, message: msgspec.Struct, log_time_ns: int) -> None:
         """Record one telemetry struct at ``log_time_ns`` (handed over in the next batch)."""
-        topic = _TOPIC_OF.get(type(message))
+        topic = TOPIC_OF.get(type(message))
         if topic is None:
             raise TypeError(f"{type(message).__name__} is not a telemetry struct")
         data = self._encoder.encode(message)

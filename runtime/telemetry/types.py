@@ -187,6 +187,8 @@ TOPICS: dict[str, type[msgspec.Struct]] = {
     "command_reply": CommandReply,
     "servos": Servos,
 }
+# each struct's topic (the publishers' lookup)
+TOPIC_OF: dict[type[msgspec.Struct], str] = {struct: name for name, struct in TOPICS.items()}
 
 
 # the names in every key and topic, ``<prefix>/<robot>/telemetry/<topic>``: the project's
