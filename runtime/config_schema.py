@@ -75,6 +75,12 @@ class Realtime(Section):
     spin_us: Number(
         0.0, 1e6, "the last this long of each period polled, not slept (the loop pinned to a CPU of its own)"
     ) = 0.0
+    cpu_latency_us: Integer(
+        -1,
+        1_000_000,
+        "no CPU idles in a state slower than this to wake from while the daemon runs "
+        "(/dev/cpu_dma_latency; 0: idle CPUs poll; -1: the machine's own)",
+    ) = 0
 
 
 # [controller], [controller.gait], [controller.ankle_damping]: the controller's parameter tree

@@ -59,7 +59,7 @@ from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.cycle import PHASES, compute_us, run_cycle
 from minihumanoid.runtime.lifecycle import Lifecycle, LifecycleState
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
-from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms
+from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms, tighten_timer_slack
 from minihumanoid.runtime.sd_notify import Notifier
 from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
 from minihumanoid.runtime.telemetry.types import (
@@ -370,7 +370,8 @@ class Daemon:
         # mode on a channel of its own: a stop never waits behind a flood of the other keys
         mode = zenoh.handlers.FifoChannel(MODE_CHANNEL_CAPACITY)
         self._mode_subscriber = self.session.declare_subscriber(command_key(prefix, name, "mode"), mode)
-        status = apply_realtime(rt["sched_fifo"], rt["priority"], False, ())
+        status = apply_realtime(rt["sched_fifo"], rt["priority"], False, (), rt["cpu_latency_us"])
+        tighten_timer_slack()  # the loop thread's sleeps end on time without SCHED_FIFO too
         status.memory_locked, status.cpus = pinned.memory_locked, pinned.cpus
         status.warnings[:0] = pinned.warnings
         spin_us = rt["spin_us"]
@@ -691,6 +692,8 @@ class Daemon:
         )
 
     def close(self) -> None:
+        if self.realtime_status is not None:
+            self.realtime_status.release()
         for bus in self._buses.values():
             bus.shutdown()
         self._buses = {}

@@ -27,6 +27,7 @@ from minihumanoid.runtime.realtime import (
     host_steal_ms,
     keep_off_loop_cpus,
     raise_priority,
+    tighten_timer_slack,
 )
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.hil_robot import PHYSICS_STEP_S, STALL_S, HilRobot, HilStatus
@@ -239,22 +240,26 @@ def run_hil(
     # one step below the loop's priority, on the CPUs the loop does not use, within its duty
     # limit (DUTY_LIMIT: never RT-throttled); where SCHED_FIFO is refused, at nice -10
     nice = raise_priority(HIL_NICE, "hil")
-    status = apply_realtime(rt["sched_fifo"], max(1, rt["priority"] - 10), False, ())
-    for warning in status.warnings:
+    rt_status = apply_realtime(rt["sched_fifo"], max(1, rt["priority"] - 10), False, (), rt["cpu_latency_us"])
+    tighten_timer_slack()  # its physics steps' sleeps end on time where SCHED_FIFO is refused too
+    for warning in rt_status.warnings:
         log.warning("hil: %s", warning)
     log.info(
         "hil on CPUs %s (the loop's: %s), %s, nice %s",
         cpus,
         rt["cpu_affinity"] or "any",
-        status.describe(),
+        rt_status.describe(),
         nice,
     )
-    hil = HardwareInTheLoop(config, faults=faults)
     try:
-        started = time.monotonic()
-        status = hil.run(duration_s, should_stop)
-        status.disabled_servos = int(np.count_nonzero(hil.sim.robot.state == STATE_DISABLED))
-        log.info("hil done: %.1f s simulated in %.1f s", status.sim_s, time.monotonic() - started)
-        return status
+        hil = HardwareInTheLoop(config, faults=faults)
+        try:
+            started = time.monotonic()
+            status = hil.run(duration_s, should_stop)
+            status.disabled_servos = int(np.count_nonzero(hil.sim.robot.state == STATE_DISABLED))
+            log.info("hil done: %.1f s simulated in %.1f s", status.sim_s, time.monotonic() - started)
+            return status
+        finally:
+            hil.close()
     finally:
-        hil.close()
+        rt_status.release()

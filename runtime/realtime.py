@@ -1,4 +1,5 @@
-"""Real-time options of the loop process: SCHED_FIFO, mlockall, CPU affinity (DESIGN §10).
+"""Real-time options of the loop process: SCHED_FIFO, mlockall, CPU affinity, the CPUs'
+wake-up latency (DESIGN §10).
 
 Each is applied when the configuration asks for it and the process is permitted; when it
 is not (no CAP_SYS_NICE, RLIMIT_MEMLOCK too small, a CPU that does not exist), the loop
@@ -11,11 +12,44 @@ import contextlib
 import ctypes
 import ctypes.util
 import os
+import struct
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+CPU_LATENCY_QOS = "/dev/cpu_dma_latency"  # the kernel's CPU latency PM QoS (cyclictest's)
+
+
+class CpuLatencyRequest:
+    """A PM QoS request on every CPU's wake-up latency, held while this object is open: no
+    CPU enters an idle state slower than ``latency_us`` to leave, and at 0 an idle CPU polls
+    instead of halting. Why: on this project's CI kind of machine (a KVM guest, cpuidle
+    ``haltpoll``) a controller step that follows a 3.7 ms sleep cost ~2x the same step run
+    back to back (fig6's step 120-130 against 60-70 µs p50; 80-95 µs holding 0 — docs/realtime.md),
+    since a halted vCPU goes back to the host and comes back to cold caches. It is what
+    ``cyclictest`` holds. The request lives in the open file: the kernel drops it when the
+    file is closed, or the process ends however it ends (SIGKILL too), so nothing is left
+    changed on the machine. Raises OSError where refused (root only, or no such device)."""
+
+    def __init__(self, latency_us: int) -> None:
+        self.latency_us = latency_us
+        self._fd: int | None = os.open(CPU_LATENCY_QOS, os.O_WRONLY | os.O_CLOEXEC)
+        try:
+            os.write(self._fd, struct.pack("i", latency_us))  # the binary form: a native s32
+        except OSError:
+            self.close()
+            raise
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def close(self) -> None:
+        """Drop the request (the machine's idle states are its own again); idempotent."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 @dataclass
@@ -25,15 +59,25 @@ class RealtimeStatus:
     sched_fifo: bool = False
     memory_locked: bool = False
     cpus: tuple[int, ...] = ()
+    cpu_latency_us: int = -1  # the wake-up latency requested and granted (-1: none)
+    cpu_latency: CpuLatencyRequest | None = None  # that request, held until ``release``
     warnings: list[str] = field(default_factory=list)
 
     def describe(self) -> str:
+        latency = "the machine's" if self.cpu_latency_us < 0 else f"<= {self.cpu_latency_us} us"
         parts = [
             f"SCHED_FIFO {'on' if self.sched_fifo else 'off'}",
             f"mlockall {'on' if self.memory_locked else 'off'}",
             f"CPUs {','.join(map(str, self.cpus)) if self.cpus else 'any'}",
+            f"CPU wake-up latency {latency}",
         ]
         return ", ".join(parts)
+
+    def release(self) -> None:
+        """Give back what outlives the loop's thread: the CPU latency request."""
+        if self.cpu_latency is not None:
+            self.cpu_latency.close()
+            self.cpu_latency = None
 
 
 def host_steal_ms() -> float | None:
@@ -96,11 +140,39 @@ def raise_priority(nice: int, who: str) -> int:
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
+PR_SET_TIMERSLACK = 29  # prctl(2)
+
+
+def tighten_timer_slack() -> bool:
+    """This thread's timer slack set to 1 ns (prctl PR_SET_TIMERSLACK): a normal thread's
+    sleeps may otherwise end up to 50 µs late, the kernel's default slack, to batch wake-ups
+    (a SCHED_FIFO thread has none). Threads started after this inherit it. False where
+    refused."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0
+
+
 def apply_realtime(
-    sched_fifo: bool, priority: int, lock_memory: bool, cpu_affinity: Sequence[int]
+    sched_fifo: bool,
+    priority: int,
+    lock_memory: bool,
+    cpu_affinity: Sequence[int],
+    cpu_latency_us: int = -1,
 ) -> RealtimeStatus:
-    """Apply what is asked and permitted; never raises for a refusal."""
+    """Apply what is asked and permitted; never raises for a refusal. ``cpu_latency_us`` >= 0:
+    hold a ``CpuLatencyRequest`` (the caller ``release``s the status); -1: leave the
+    machine's idle states alone."""
     status = RealtimeStatus()
+    if cpu_latency_us >= 0:
+        try:
+            status.cpu_latency = CpuLatencyRequest(cpu_latency_us)
+            status.cpu_latency_us = cpu_latency_us
+        except OSError as exc:
+            status.warnings.append(
+                f"CPU wake-up latency {cpu_latency_us} us refused ({CPU_LATENCY_QOS}: "
+                f"{exc.strerror or exc}): idle CPUs may halt, and the loop wake to cold caches; "
+                "run as root or grant write access to it (a udev rule)"
+            )
     if cpu_affinity:
         try:
             os.sched_setaffinity(0, set(cpu_affinity))

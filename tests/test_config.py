@@ -156,6 +156,8 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ("sched_fifo = true", "sched_fifo = 1", r"realtime.sched_fifo: expected true or false, got 1"),
     ("spin_us = 0.0", "spin_us = 4000.0", r"realtime.spin_us: 4000 us is not within the loop's period"),
     ("spin_us = 0.0", "spin_us = -1.0", r"realtime.spin_us: -1"),
+    ("cpu_latency_us = 0 ", "cpu_latency_us = -2 ", r"realtime.cpu_latency_us: -2 is outside \[-1, 1e\+06\]"),
+    ("cpu_latency_us = 0 ", "cpu_latency_us = 0.5 ", r"realtime.cpu_latency_us: expected an integer"),
     (
         'listen = ["tcp/127.0.0.1:7447"]',
         'listen = ["localhost"]',

@@ -32,7 +32,7 @@ import numpy as np
 
 from minihumanoid.runtime.config import parse_config
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
-from minihumanoid.runtime.realtime import apply_realtime, scheduling_restored
+from minihumanoid.runtime.realtime import apply_realtime, scheduling_restored, tighten_timer_slack
 
 ROBOT_TOML = Path(__file__).resolve().parents[2] / "configs" / "robot.toml"
 SCENARIO = """
@@ -70,11 +70,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def bench_config(rate_hz: float, fifo: bool, scenario_path: Path, spin_us: float = 0.0):
+def bench_config(
+    rate_hz: float, fifo: bool, scenario_path: Path, spin_us: float = 0.0, cpu_latency_us: int | None = None
+):
     """configs/robot.toml on virtual buses (CAN FD above 250 Hz), the bench's walk;
     ``spin_us``: the loop polls the last this long of each period, pinned to this process's
-    last allowed CPU (the bench's in-process robot runs in the loop's own thread)."""
+    last allowed CPU (the bench's in-process robot runs in the loop's own thread);
+    ``cpu_latency_us``: realtime.cpu_latency_us (None: the shipped configuration's)."""
     data = tomllib.loads(ROBOT_TOML.read_text())
+    if cpu_latency_us is not None:
+        data["realtime"]["cpu_latency_us"] = cpu_latency_us
     if spin_us > 0:
         data["realtime"].update(spin_us=spin_us, cpu_affinity=[max(os.sched_getaffinity(0))])
     run = uuid.uuid4().hex[:8]
@@ -106,12 +111,14 @@ class LoopBenchResult:
     flooded: bool = False  # a local process flooded the command keys meanwhile
     commands: dict | None = None  # rejected by reason, the drain's overruns; the flood's puts by key
     spin_us: float = 0.0  # the last this long of each period polled (realtime.spin_us)
+    cpu_latency_us: int = -1  # the CPUs' wake-up latency held (realtime.cpu_latency_us; -1: none)
 
     def as_dict(self) -> dict:
         return {
             "flooded": self.flooded,
             "commands": self.commands,
             "spin_us": self.spin_us,
+            "cpu_latency_us": self.cpu_latency_us,
             "rate_hz": self.rate_hz,
             "robot": self.robot,
             "sched_fifo": {"requested": self.fifo_requested, "applied": self.fifo_applied},
@@ -131,18 +138,19 @@ def run_loop_bench(
     robot: str = "servos",
     flood: bool = False,
     spin_us: float = 0.0,
+    cpu_latency_us: int | None = None,
 ) -> LoopBenchResult:
     """One run: the daemon walking ``seconds`` at ``rate_hz`` against the in-process robot
     (``servos``: the emulated servos on a test stand; ``pybullet``: the whole body).
     ``flood``: meanwhile another process floods the command keys (``bench/flood.py``);
-    ``spin_us``: realtime.spin_us (``bench_config``)."""
+    ``spin_us``, ``cpu_latency_us``: realtime's (``bench_config``)."""
     from minihumanoid.runtime.daemon import Daemon
     from minihumanoid.runtime.hil import HardwareInTheLoop
     from minihumanoid.sim.scenarios import load_scenario
 
     scenario_path = workdir / f"bench-walk-{seconds:g}.toml"
     scenario_path.write_text(SCENARIO.format(duration=seconds))
-    config = bench_config(rate_hz, fifo, scenario_path, spin_us)
+    config = bench_config(rate_hz, fifo, scenario_path, spin_us, cpu_latency_us)
     hil = HardwareInTheLoop(config, servo_level=robot == "servos")
     flooder = None
     if flood:  # from before the daemon listens (it connects when it can) to after it stops
@@ -181,6 +189,7 @@ def run_loop_bench(
         flood,
         commands,
         spin_us if daemon.clock.spin_ns else 0.0,
+        -1 if daemon.realtime_status is None else daemon.realtime_status.cpu_latency_us,
     )
 
 
@@ -213,9 +222,11 @@ class BaselineResult:
     lateness_us: dict[str, float]
     stalls_over_1ms: int  # wake-ups at least 1 ms late
     spin_us: float = 0.0
+    cpu_latency_us: int = -1
 
     def as_dict(self) -> dict:
         return {
+            "cpu_latency_us": self.cpu_latency_us,
             "rate_hz": self.rate_hz,
             "sched_fifo": {"requested": self.fifo_requested, "applied": self.fifo_applied},
             "cycles": self.cycles,
@@ -226,10 +237,13 @@ class BaselineResult:
         }
 
 
-def run_machine_baseline(rate_hz: float, seconds: float, fifo: bool, spin_us: float = 0.0) -> BaselineResult:
+def run_machine_baseline(
+    rate_hz: float, seconds: float, fifo: bool, spin_us: float = 0.0, cpu_latency_us: int | None = None
+) -> BaselineResult:
     """What cyclictest measures: ``LoopClock`` at ``rate_hz`` for ``seconds`` doing nothing
     (SCHED_FIFO at the shipped priority when asked; ``spin_us``: the last this long of each
-    period polled, pinned to one CPU). No cycle of the daemon can be more on time than this;
+    period polled, pinned to one CPU; ``cpu_latency_us``: the CPUs' wake-up latency held,
+    None: the shipped configuration's). No cycle of the daemon can be more on time than this;
     overruns here are the machine's (a virtual machine's vCPU descheduled)."""
     realtime = tomllib.loads(ROBOT_TOML.read_text())["realtime"]
     n = max(1, int(round(seconds * rate_hz)))
@@ -237,7 +251,9 @@ def run_machine_baseline(rate_hz: float, seconds: float, fifo: bool, spin_us: fl
     with scheduling_restored():
         # as the daemon runs (memory locked, as the shipped config asks; it stays locked)
         cpus = (max(os.sched_getaffinity(0)),) if spin_us > 0 else ()
-        status = apply_realtime(fifo, realtime["priority"], realtime["lock_memory"], cpus)
+        latency = realtime.get("cpu_latency_us", 0) if cpu_latency_us is None else cpu_latency_us
+        status = apply_realtime(fifo, realtime["priority"], realtime["lock_memory"], cpus, latency)
+        tighten_timer_slack()  # as the daemon's loop thread
         clock = LoopClock(rate_hz, spin_ns=int(spin_us * 1e3))
         gc_was_enabled = gc.isenabled()
         gc.disable()
@@ -245,25 +261,34 @@ def run_machine_baseline(rate_hz: float, seconds: float, fifo: bool, spin_us: fl
             for k in range(n):
                 lateness_us[k] = clock.wait() * 1e-3
         finally:
+            status.release()
             if gc_was_enabled:
                 gc.enable()
     summary = TimingStats.percentiles(lateness_us).as_dict()
     stalls = int(np.count_nonzero(lateness_us >= 1000.0))
-    return BaselineResult(rate_hz, fifo, status.sched_fifo, n, clock.overruns, summary, stalls, spin_us)
+    return BaselineResult(
+        rate_hz, fifo, status.sched_fifo, n, clock.overruns, summary, stalls, spin_us, status.cpu_latency_us
+    )
+
+
+def _wake(cpu_latency_us: int) -> str:
+    """The wake-up latency column: the request held, or the machine's own ('-')."""
+    return "-" if cpu_latency_us < 0 else str(cpu_latency_us)
 
 
 def format_baseline(results: list[BaselineResult]) -> str:
     """The machine's floor, one line per rate and scheduling."""
     lines = [
-        "machine (empty cycle)  SCHED_FIFO  spin (us)   cycles  overruns  lateness p50/p99/max (us)  "
-        "late >= 1 ms"
+        "machine (empty cycle)  SCHED_FIFO  spin (us)  wake (us)   cycles  overruns  "
+        "lateness p50/p99/max (us)  late >= 1 ms"
     ]
     for r in results:
         fifo = "on" if r.fifo_applied else ("refused" if r.fifo_requested else "off")
         late = r.lateness_us
         lines.append(
-            f"{r.rate_hz:5.0f} Hz               {fifo:<10} {r.spin_us:9.0f} {r.cycles:8d}  {r.overruns:8d}  "
-            f"{late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      {r.stalls_over_1ms:6d}"
+            f"{r.rate_hz:5.0f} Hz               {fifo:<10} {r.spin_us:9.0f} {_wake(r.cpu_latency_us):>10} "
+            f"{r.cycles:8d}  {r.overruns:8d}  {late['p50']:6.0f} {late['p99']:6.0f} {late['max']:7.0f}      "
+            f"{r.stalls_over_1ms:6d}"
         )
     return "\n".join(lines)
 
@@ -273,7 +298,7 @@ def format_table(results: list[LoopBenchResult]) -> str:
     the time inside python-can's send/recv), python-can's share, lateness, overruns, and
     every phase (they cover the whole cycle)."""
     lines = [
-        "rate  robot     SCHED_FIFO  spin (us)   cycles  overruns  cycle p50/p99/max (us)   "
+        "rate  robot     SCHED_FIFO  spin (us)  wake (us)   cycles  overruns  cycle p50/p99/max (us)   "
         "compute excl. python-can p50/p99 (us)  first cycle (us)  python-can p50 (us)  "
         "lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
     ]
@@ -293,7 +318,8 @@ def format_table(results: list[LoopBenchResult]) -> str:
         )
         robot = f"{r.robot}+fl" if r.flooded else r.robot
         lines.append(
-            f"{r.rate_hz:5.0f} {robot:<9} {fifo:<10} {r.spin_us:9.0f} {r.cycles:8d}  {r.overruns:8d}  "
+            f"{r.rate_hz:5.0f} {robot:<9} {fifo:<10} {r.spin_us:9.0f} {_wake(r.cpu_latency_us):>10} "
+            f"{r.cycles:8d}  {r.overruns:8d}  "
             f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}     "
             f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':7s}{r.timing['first_cycle_us']['compute']:10.0f}"
             f"{'':10s}{can['p50']:6.0f}{'':15s}"

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -73,6 +74,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "the loop pinned to one CPU (realtime.spin_us; default 0; e.g. --spin-us 0 --spin-us 300 pairs them)",
     )
     loop.add_argument(
+        "--cpu-latency-us",
+        type=int,
+        action="append",
+        metavar="US",
+        help="each run (and empty cycle) once per value: the CPUs' wake-up latency held "
+        "(realtime.cpu_latency_us; default the shipped 0: idle CPUs poll; -1: the machine's own; "
+        "e.g. --cpu-latency-us -1 --cpu-latency-us 0 pairs them)",
+    )
+    loop.add_argument(
         "--baseline",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -127,6 +137,13 @@ def run_loop(args: argparse.Namespace) -> int:
         if not 0.0 <= spin < min(1e6 / rate for rate in rates):
             sys.stderr.write(f"minihumanoid bench loop: error: --spin-us {spin:g}: not within a period\n")
             return 2
+    latencies = args.cpu_latency_us or [None]
+    for latency in latencies:
+        if latency is not None and not -1 <= latency <= 1_000_000:
+            sys.stderr.write(
+                f"minihumanoid bench loop: error: --cpu-latency-us {latency}: not within [-1, 1000000]\n"
+            )
+            return 2
     if args.pairs > 1 and not args.flood:
         sys.stderr.write("minihumanoid bench loop: error: --pairs needs --flood\n")
         return 2
@@ -134,20 +151,24 @@ def run_loop(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as workdir:
         for rate in rates:
             for fifo in fifos:
-                for spin in spins:
+                for spin, latency in itertools.product(spins, latencies):
                     scheduling = f"SCHED_FIFO {'on' if fifo else 'off'}, spin {spin:g} us"
+                    if latency is not None:
+                        scheduling += f", wake-up latency {latency} us"
                     what = f"{rate:g} Hz, {scheduling}, {args.seconds:g} s"
                     if args.baseline:
                         if sys.stderr.isatty():
                             sys.stderr.write(f"bench loop: empty cycle, {what}\n")
-                        baselines.append(run_machine_baseline(rate, args.seconds, fifo, spin))
+                        baselines.append(run_machine_baseline(rate, args.seconds, fifo, spin, latency))
                     if sys.stderr.isatty():
                         sys.stderr.write(f"bench loop: {what}\n")
                     for flood in (False, True) * args.pairs if args.flood else (False,):
                         if flood and sys.stderr.isatty():
                             sys.stderr.write(f"bench loop: {what}, another process flooding the commands\n")
                         results.append(
-                            run_loop_bench(rate, args.seconds, fifo, Path(workdir), args.robot, flood, spin)
+                            run_loop_bench(
+                                rate, args.seconds, fifo, Path(workdir), args.robot, flood, spin, latency
+                            )
                         )
     if args.json:
         report = {"runs": [r.as_dict() for r in results], "machine": [b.as_dict() for b in baselines]}
