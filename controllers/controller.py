@@ -326,3 +326,28 @@ def step(
         fault=fault,
     )
     return JointCommand(safe.q_cmd, base), record
+
+
+WARM_UP_CYCLES = 40  # Python 3.11 specialises an instruction after it has run a few times
+
+
+def warm_up(
+    robot: RobotModel, config: ControllerConfig, q0: np.ndarray, height_m: float, cycles: int = WARM_UP_CYCLES
+) -> None:
+    """Pay the step's first-use costs before a loop's first period (issue 12 item 3): a
+    throwaway controller like the loop's, stepped ``cycles`` times on a robot held at ``q0``
+    (its IMU level), standing then walking at ``height_m``. What it warms is shared with the
+    loop's controller: the interpreter's specialised bytecode, the compiled functions' code
+    pages, the generator's memoised plans (pure functions: nothing the loop's controller
+    computes changes). Measured in ``bench loop`` before it: the first two operating steps
+    424 and 349 µs against a p50 of 164. The throwaway costs ~110 ms to build."""
+    ctrl = Controller(robot, config, q0)
+    measurement = Measurement(
+        q=np.array(q0),
+        dq_joints_rad_s=np.zeros(robot.n_joints),
+        tau_joints_nm=np.zeros(robot.n_joints),
+        imu_orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+    )
+    stand, walk = GaitCommand(height_m=height_m, mode="stand"), GaitCommand(height_m=height_m, vx_m_s=0.05)
+    for k in range(cycles):
+        step(ctrl, measurement, stand if k < cycles // 4 else walk, k * config.dt_s, config.dt_s)

@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from minihumanoid import __version__
-from minihumanoid.controllers.controller import Controller
+from minihumanoid.controllers.controller import Controller, warm_up
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import FallPolicy
@@ -647,6 +647,7 @@ class Daemon:
             d_z = self.config.lifecycle.d_z_m
             q_stance = stance_configuration(self.robot, d_z)
             controller = Controller(self.robot, self.config.controller, q_stance)
+            warm_up(self.robot, self.config.controller, q_stance, d_z)  # the step's first-use costs
             gc.collect()
             gc.freeze()  # everything built so far is never scanned again
             gc.disable()

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from minihumanoid.controllers.controller import Controller, ControllerConfig, step
+from minihumanoid.controllers.controller import Controller, ControllerConfig, step, warm_up
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.robot_model import RobotModel
@@ -60,3 +60,42 @@ def test_the_step_alone_reproduces_the_loop_from_its_measurements(
     # and the walk moved the robot: the commands are not a standstill
     assert np.abs(sent[-1] - sent[0]).max() > 0.05
     np.testing.assert_array_equal(stepped.state.q_cmd, looped.state.q_cmd)
+
+
+def test_a_warm_up_before_the_loop_changes_nothing_the_loop_computes(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    """``warm_up`` (the step's first-use costs paid before the first period) steps a
+    throwaway controller; what it leaves behind — the generator's memoised plans, the
+    interpreter's warm code — must not change a single bit of the loop's walk."""
+    from minihumanoid.controllers import gait
+
+    config = ControllerConfig()
+    height_m = GaitCommand().height_m
+    # as the warm-up steps (stand, then walk): the plans it memoised are the ones looked up
+    stand, walking = GaitCommand(height_m=height_m, mode="stand"), GaitCommand(height_m=height_m, vx_m_s=0.05)
+
+    def walk() -> list[np.ndarray]:
+        ctrl, robot_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+        marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+        out = []
+        for k in range(CYCLES):
+            command = stand if k < 10 else walking
+            record = run_cycle(ctrl, robot_io, command, k * config.dt_s, config.dt_s, marks)
+            out.append(np.concatenate((record.safety.q_cmd, record.com.state.position_m, record.q_ref)))
+        return out
+
+    for memo in (gait._preview, gait._preview_dcm):
+        memo.cache_clear()
+    cold = walk()
+    cold_misses = gait._preview.cache_info().misses
+    for memo in (gait._preview, gait._preview_dcm):
+        memo.cache_clear()
+    warm_up(robot, config, nominal_q, height_m)
+    assert gait._preview.cache_info().currsize > 0  # it planned, and the plans are kept
+    misses = gait._preview.cache_info().misses
+    warm = walk()
+    # the walk found what the warm-up planned: fewer plans of its own
+    assert gait._preview.cache_info().misses - misses < cold_misses
+    for k, (a, b) in enumerate(zip(cold, warm, strict=True)):
+        np.testing.assert_array_equal(a, b, err_msg=f"cycle {k}")
