@@ -371,6 +371,7 @@ class Daemon:
         mode = zenoh.handlers.FifoChannel(MODE_CHANNEL_CAPACITY)
         self._mode_subscriber = self.session.declare_subscriber(command_key(prefix, name, "mode"), mode)
         status = apply_realtime(rt["sched_fifo"], rt["priority"], False, (), rt["cpu_latency_us"])
+        self.realtime_status = status  # (close releases what it holds, whatever fails next)
         tighten_timer_slack()  # the loop thread's sleeps end on time without SCHED_FIFO too
         status.memory_locked, status.cpus = pinned.memory_locked, pinned.cpus
         status.warnings[:0] = pinned.warnings

@@ -140,7 +140,7 @@ def raise_priority(nice: int, who: str) -> int:
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
-PR_SET_TIMERSLACK = 29  # prctl(2)
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30  # prctl(2)
 
 
 def tighten_timer_slack() -> bool:
@@ -148,7 +148,9 @@ def tighten_timer_slack() -> bool:
     sleeps may otherwise end up to 50 µs late, the kernel's default slack, to batch wake-ups
     (a SCHED_FIFO thread has none). Threads started after this inherit it. False where
     refused."""
-    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    # the process's own symbols (libc's among them): find_library would run ldconfig, a
+    # child forked from a thread that may already be SCHED_FIFO
+    libc = ctypes.CDLL(None, use_errno=True)
     return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0
 
 
@@ -206,10 +208,12 @@ def apply_realtime(
 
 @contextlib.contextmanager
 def scheduling_restored() -> Iterator[None]:
-    """Put this thread's scheduling policy, priority and CPU affinity back as they were on
-    exit (a benchmark runs the loop with and without SCHED_FIFO in one process)."""
+    """Put this thread's scheduling policy, priority, CPU affinity and timer slack back as
+    they were on exit (a benchmark runs the loop with and without SCHED_FIFO in one process)."""
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     cpus = os.sched_getaffinity(0)
+    libc = ctypes.CDLL(None, use_errno=True)
+    slack_ns = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
     try:
         yield
     finally:
@@ -217,3 +221,5 @@ def scheduling_restored() -> Iterator[None]:
             os.sched_setscheduler(0, policy, param)
         with contextlib.suppress(OSError):
             os.sched_setaffinity(0, cpus)
+        if slack_ns > 0:
+            libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0)

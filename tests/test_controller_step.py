@@ -75,8 +75,13 @@ def test_a_warm_up_before_the_loop_changes_nothing_the_loop_computes(
     # as the warm-up steps (stand, then walk): the plans it memoised are the ones looked up
     stand, walking = GaitCommand(height_m=height_m, mode="stand"), GaitCommand(height_m=height_m, vx_m_s=0.05)
 
-    def walk() -> list[np.ndarray]:
+    def walk(warm: bool = False) -> list[np.ndarray]:
         ctrl, robot_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+        if warm:  # as the daemon: the loop's controller built, then the warm-up
+            warm_up(robot, config, nominal_q, height_m)
+            assert gait._preview.cache_info().currsize > 0  # it planned, and the plans are kept
+            nonlocal misses
+            misses = gait._preview.cache_info().misses
         marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
         out = []
         for k in range(CYCLES):
@@ -85,16 +90,14 @@ def test_a_warm_up_before_the_loop_changes_nothing_the_loop_computes(
             out.append(np.concatenate((record.safety.q_cmd, record.com.state.position_m, record.q_ref)))
         return out
 
+    misses = 0
     for memo in (gait._preview, gait._preview_dcm):
         memo.cache_clear()
     cold = walk()
     cold_misses = gait._preview.cache_info().misses
     for memo in (gait._preview, gait._preview_dcm):
         memo.cache_clear()
-    warm_up(robot, config, nominal_q, height_m)
-    assert gait._preview.cache_info().currsize > 0  # it planned, and the plans are kept
-    misses = gait._preview.cache_info().misses
-    warm = walk()
+    warm = walk(warm=True)
     # the walk found what the warm-up planned: fewer plans of its own
     assert gait._preview.cache_info().misses - misses < cold_misses
     for k, (a, b) in enumerate(zip(cold, warm, strict=True)):

@@ -19,12 +19,13 @@ from minihumanoid.runtime import realtime
 from minihumanoid.runtime.cli import main
 from minihumanoid.runtime.realtime import (
     CPU_LATENCY_QOS,
+    PR_GET_TIMERSLACK,
+    PR_SET_TIMERSLACK,
     CpuLatencyRequest,
     apply_realtime,
+    scheduling_restored,
     tighten_timer_slack,
 )
-
-PR_GET_TIMERSLACK = 30
 
 
 def kernel_cpu_latency_us() -> int:
@@ -100,18 +101,23 @@ def test_apply_realtime_holds_the_request_until_release() -> None:
 
 def test_the_timer_slack_is_tightened_for_the_calling_thread_only() -> None:
     libc = ctypes.CDLL(None, use_errno=True)
+    mine = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)  # (a daemon opened in this process set it)
     seen: dict[str, int] = {}
 
     def loop_thread() -> None:
-        seen["default"] = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        seen["inherited"] = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
         assert tighten_timer_slack()
         seen["tight"] = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
 
-    thread = threading.Thread(target=loop_thread)
-    thread.start()
-    thread.join()
-    assert seen["tight"] == 1 and seen["default"] > 1, seen
-    assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) > 1  # this thread's untouched
+    assert libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(50_000), 0, 0, 0) == 0  # the kernel's default
+    try:
+        thread = threading.Thread(target=loop_thread)
+        thread.start()
+        thread.join()
+        assert seen == {"inherited": 50_000, "tight": 1}, seen
+        assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 50_000  # this thread's untouched
+    finally:
+        libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(mine), 0, 0, 0)
 
 
 @needs_qos
@@ -131,3 +137,16 @@ def test_a_latency_out_of_range_is_refused_by_the_bench(capsys) -> None:
     assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--cpu-latency-us", "-5"]) == 2
     err = capsys.readouterr().err
     assert err == "minihumanoid bench loop: error: --cpu-latency-us -5: not within [-1, 1000000]\n", err
+
+
+def test_a_benchmark_gets_its_timer_slack_back() -> None:
+    libc = ctypes.CDLL(None, use_errno=True)
+    mine = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    assert libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(50_000), 0, 0, 0) == 0
+    try:
+        with scheduling_restored():  # as bench loop runs a daemon in its own thread
+            assert tighten_timer_slack()
+            assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 1
+        assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 50_000
+    finally:
+        libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(mine), 0, 0, 0)

@@ -253,11 +253,11 @@ def run_machine_baseline(
         cpus = (max(os.sched_getaffinity(0)),) if spin_us > 0 else ()
         latency = realtime.get("cpu_latency_us", 0) if cpu_latency_us is None else cpu_latency_us
         status = apply_realtime(fifo, realtime["priority"], realtime["lock_memory"], cpus, latency)
-        tighten_timer_slack()  # as the daemon's loop thread
-        clock = LoopClock(rate_hz, spin_ns=int(spin_us * 1e3))
         gc_was_enabled = gc.isenabled()
-        gc.disable()
         try:
+            tighten_timer_slack()  # as the daemon's loop thread
+            clock = LoopClock(rate_hz, spin_ns=int(spin_us * 1e3))
+            gc.disable()
             for k in range(n):
                 lateness_us[k] = clock.wait() * 1e-3
         finally:
