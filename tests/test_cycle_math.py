@@ -21,6 +21,7 @@ from minihumanoid.controllers.ankle_damping import (
     desired_sole_cops,
 )
 from minihumanoid.controllers.com_zmp import ComDesired, ComState, com_zmp_params, com_zmp_step
+from minihumanoid.controllers.controller import WARM_UP_CYCLES
 from minihumanoid.controllers.cycle_math import (
     POLYGON_VERTICES,
     CycleMath,
@@ -258,5 +259,6 @@ def test_the_daemon_every_cycle_compiled_equals_numpy(tmp_path, monkeypatch) -> 
     assert result.exit_code == 0, result.reason
     # every cycle of the 3 s walk (750 periods) compared; comparing doubles a cycle's compute,
     # and where that overruns (a slow machine ran 495; one 5x slower would run ~200) the loop
-    # skips deadlines, as it should
-    assert seen.cycles == result.cycles >= 100 and seen.imu_cycles == seen.cycles
+    # skips deadlines, as it should; the steps of the warm-up before the loop are compared too
+    assert result.cycles >= 100 and seen.cycles == result.cycles + WARM_UP_CYCLES
+    assert seen.imu_cycles == seen.cycles
