@@ -383,7 +383,6 @@ class Daemon:
                 f"realtime.spin_us = {spin_us:g} ignored: the loop is not pinned to a CPU of its own "
                 "(realtime.cpu_affinity), and polling would take a CPU others need"
             )
-        self.realtime_status = status
         for warning in status.warnings:
             self.event("warning", "realtime", warning)
         self.event("info", "lifecycle", f"minihumanoid {__version__} daemon up: {status.describe()}")

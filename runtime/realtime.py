@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import ctypes.util
+import functools
 import os
 import struct
 import sys
@@ -143,15 +143,19 @@ def raise_priority(nice: int, who: str) -> int:
 PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30  # prctl(2)
 
 
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    """libc through the process's own symbols: ``ctypes.util.find_library`` would run
+    ldconfig, a child forked from a thread that may already be SCHED_FIFO."""
+    return ctypes.CDLL(None, use_errno=True)
+
+
 def tighten_timer_slack() -> bool:
     """This thread's timer slack set to 1 ns (prctl PR_SET_TIMERSLACK): a normal thread's
     sleeps may otherwise end up to 50 µs late, the kernel's default slack, to batch wake-ups
     (a SCHED_FIFO thread has none). Threads started after this inherit it. False where
     refused."""
-    # the process's own symbols (libc's among them): find_library would run ldconfig, a
-    # child forked from a thread that may already be SCHED_FIFO
-    libc = ctypes.CDLL(None, use_errno=True)
-    return libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0
+    return _libc().prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0
 
 
 def apply_realtime(
@@ -184,8 +188,7 @@ def apply_realtime(
                 f"CPU affinity {list(cpu_affinity)} refused ({exc.strerror}); running on any CPU"
             )
     if lock_memory:
-        libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        if _libc().mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
             status.memory_locked = True
         else:
             error = os.strerror(ctypes.get_errno())
@@ -212,7 +215,7 @@ def scheduling_restored() -> Iterator[None]:
     they were on exit (a benchmark runs the loop with and without SCHED_FIFO in one process)."""
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     cpus = os.sched_getaffinity(0)
-    libc = ctypes.CDLL(None, use_errno=True)
+    libc = _libc()
     slack_ns = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
     try:
         yield
