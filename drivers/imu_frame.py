@@ -98,16 +98,16 @@ class ImuSample:
     ) -> ImuSample:
         """A sample from a decoder whose values are finite and in range by construction:
         the checks of ``__init__`` (13 us, once per cycle) skipped, the arrays made read-only."""
-        sample = object.__new__(cls)
-        for name, array in (
-            ("orientation_xyzw", orientation_xyzw),
-            ("angular_rate_rad_s", angular_rate_rad_s),
-            ("acceleration_m_s2", acceleration_m_s2),
-        ):
+        for array in (orientation_xyzw, angular_rate_rad_s, acceleration_m_s2):
             array.setflags(write=False)
-            object.__setattr__(sample, name, array)
-        object.__setattr__(sample, "sequence", sequence)
-        object.__setattr__(sample, "status", status)
+        sample = object.__new__(cls)
+        sample.__dict__.update(  # (frozen: its fields are set once, here, as __init__ would)
+            orientation_xyzw=orientation_xyzw,
+            angular_rate_rad_s=angular_rate_rad_s,
+            acceleration_m_s2=acceleration_m_s2,
+            sequence=sequence,
+            status=status,
+        )
         return sample
 
     @property
@@ -200,23 +200,26 @@ def decode_imu(frames: dict[int, bytes] | Iterable[tuple[int, bytes]], base_id: 
 
 def _decode_checked(by_index: dict[int, bytes]) -> ImuSample:
     """The sample of three frames already checked (index -> 8 bytes, one sequence);
-    FrameError ``"quaternion"``. Scalar maths: numpy's per-call cost dominates 9 numbers."""
-    x, y, z = (c * QUATERNION_LSB for c in _INT16_X3.unpack_from(by_index[0]))
+    FrameError ``"quaternion"``. Scalar maths: numpy's per-call cost dominates 9 numbers,
+    and the sample's three arrays are views of one (one numpy call, not three)."""
+    first, second, third = by_index[0], by_index[1], by_index[2]
+    qx, qy, qz = _INT16_X3.unpack_from(first)
+    x, y, z = qx * QUATERNION_LSB, qy * QUATERNION_LSB, qz * QUATERNION_LSB
     squared = x * x + y * y + z * z
     if squared > 1.0 + QUATERNION_TOLERANCE:
         raise FrameError("quaternion", f"IMU quaternion x^2 + y^2 + z^2 = {squared:.6f} > 1")
     w = math.sqrt(max(0.0, 1.0 - squared))
-    norm = math.sqrt(squared + w * w)
-    rate = [c * ANGULAR_RATE_LSB_RAD_S for c in _INT16_X3.unpack_from(by_index[1])]
-    acceleration = [c * ACCELERATION_LSB_M_S2 for c in _INT16_X3.unpack_from(by_index[2])]
-    status = by_index[0][7] | by_index[1][7] | by_index[2][7]
-    return ImuSample.decoded(
-        np.array([x / norm, y / norm, z / norm, w / norm]),
-        np.array(rate),
-        np.array(acceleration),
-        by_index[0][6],
-        status,
-    )
+    inverse_norm = 1.0 / math.sqrt(squared + w * w)
+    wx, wy, wz = _INT16_X3.unpack_from(second)
+    ax, ay, az = _INT16_X3.unpack_from(third)
+    rate, acceleration = ANGULAR_RATE_LSB_RAD_S, ACCELERATION_LSB_M_S2
+    values = np.array(
+        (x * inverse_norm, y * inverse_norm, z * inverse_norm, w * inverse_norm,
+         wx * rate, wy * rate, wz * rate, ax * acceleration, ay * acceleration, az * acceleration)
+    )  # fmt: skip
+    values.setflags(write=False)  # (its views cannot be made writable)
+    status = first[7] | second[7] | third[7]
+    return ImuSample.decoded(values[0:4], values[4:7], values[7:10], first[6], status)
 
 
 class ImuAssembler:

@@ -218,8 +218,9 @@ class RobotDriver:
     def collect(self, deadline_s: float | None) -> None:
         """Replies of every bus until the monotonic deadline (``None``: what has arrived),
         then every servo decoded and checked at once."""
+        self.servos.begin_replies()  # once for the block of every bus
         for bus in self.buses:
-            bus.receive(deadline_s)
+            bus.take_replies(deadline_s)
         for row, reason in self.servos.decode_fresh():
             bus, index = self._bus_of_servo[row]
             bus.reject([(index, reason)])

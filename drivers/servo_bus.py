@@ -206,6 +206,13 @@ class ServoArrays:
         np.copyto(self.unanswered_since_s, now_s, where=self.unanswered == 1)
         self.awaiting[:] = True
 
+    def begin_replies(self) -> None:
+        """A cycle's receive begins: the late replies taken since the last one are its
+        first data (decoded with its replies; not answers to its commands)."""
+        np.copyto(self.fresh, self.late_pending)
+        np.copyto(self.late_taken, self.late_pending)
+        self.late_pending[:] = False
+
     def all_silent(self) -> bool:
         """Every servo of the block silent at the last accounting (a stall); False if empty."""
         if self.compiled is not None:
@@ -397,48 +404,39 @@ class ServoBus:
         """Send encoded commands, (n, 8) uint8 in actuator order; ``adjusted``: how many
         were moved off a special frame."""
         self.counters.adjusted += adjusted
-        self._drain_before_send()
+        self._take(None, after_deadline=True)  # what arrived since the deadline: late, duplicated, IMU
         data = frames.tobytes()
         if len(data) != FRAME_BYTES * len(self._messages):
             raise ValueError(f"bus {self.name}: {frames.shape} frames for {len(self._messages)} servos")
         # immutable bytes: python-can's virtual bus deep-copies a bytearray at ~4 us a frame
         for k, message in enumerate(self._messages):
             message.data = data[FRAME_BYTES * k : FRAME_BYTES * (k + 1)]
-            self._send(message)
-        self._start_waiting()
+        self._send_all()
 
     def send_special(self, frame: bytes) -> None:
         """Send a special frame (enable, disable, set zero, clear error) to every servo; each
         answers it like a command."""
-        self._drain_before_send()
+        self._take(None, after_deadline=True)
         frame = bytes(frame)
         for message in self._messages:
             message.data = frame
-            self._send(message)
-        self._start_waiting()
+        self._send_all()
 
-    def _start_waiting(self) -> None:
+    def _send_all(self) -> None:
+        """Every servo's message as it stands, then each awaits its reply."""
+        send, clock = self.bus.send, time.perf_counter_ns
+        counters, can_ns = self.counters, 0
+        for message in self._messages:
+            started = clock()  # (the loop's share of python-can: its send call, timed alone)
+            try:
+                send(message, timeout=0.0)
+                counters.sent += 1
+            except can.CanError:  # a full or broken bus: counted, the reply will be missing
+                counters.tx_errors += 1
+            can_ns += clock() - started
+        self.can_ns += can_ns
         self.servos.note_sent(self.clock())
         self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
-
-    def _send(self, message: can.Message) -> None:
-        started = time.perf_counter_ns()
-        try:
-            self.bus.send(message, timeout=0.0)
-            self.counters.sent += 1
-        except can.CanError:  # a full or broken bus: counted, the reply will be missing
-            self.counters.tx_errors += 1
-        self.can_ns += time.perf_counter_ns() - started
-
-    def _drain_before_send(self) -> None:
-        """Whatever arrived since the last deadline: late replies, duplicates, the IMU (at
-        most FRAMES_PER_RECEIVE)."""
-        for _ in range(FRAMES_PER_RECEIVE):
-            message = self._recv(0.0)
-            if message is None:
-                return
-            self._classify(message, after_deadline=True)
-        self.counters.backlog_cut += 1
 
     # ---- receive --------------------------------------------------------------------
     def collect(self, deadline_s: float | None) -> None:
@@ -452,20 +450,41 @@ class ServoBus:
 
     def receive(self, deadline_s: float | None) -> None:
         """The frame part of ``collect``: replies stored raw until the deadline."""
-        np.copyto(self.fresh, self.late_pending)  # late replies since the last cycle: data
-        np.copyto(self.late_taken, self.late_pending)
-        self.late_pending[:] = False
+        self.servos.begin_replies()
+        self.take_replies(deadline_s)
+
+    def take_replies(self, deadline_s: float | None) -> None:
+        """``receive`` after its block's ``ServoArrays.begin_replies`` (a robot-wide block
+        begins once for all its buses)."""
         self._malformed_this_cycle = 0
-        for _ in range(FRAMES_PER_RECEIVE):
-            timeout = 0.0 if deadline_s is None else max(deadline_s - time.monotonic(), 0.0)
-            # the IMU streams at its own phase: its latest sample is taken, never waited for
-            if self._waiting_for == 0:
-                timeout = 0.0  # all in: only drain what is already queued
-            message = self._recv(timeout)
-            if message is None:
-                return
-            self._classify(message, after_deadline=False)
-        self.counters.backlog_cut += 1
+        self._take(deadline_s, after_deadline=False)
+
+    def _take(self, deadline_s: float | None, after_deadline: bool) -> None:
+        """Frames off the bus, each sorted as it comes (at most FRAMES_PER_RECEIVE): until
+        every awaited reply is in or the monotonic ``deadline_s`` passed (``None``: what has
+        already arrived), then what is already queued. ``after_deadline``: the drain before
+        a send, whose replies are late."""
+        recv, clock, classify = self.bus.recv, time.perf_counter_ns, self._classify
+        can_ns = 0
+        try:
+            for _ in range(FRAMES_PER_RECEIVE):
+                timeout = 0.0
+                # the IMU streams at its own phase: its latest sample is taken, never waited for
+                if deadline_s is not None and self._waiting_for:
+                    timeout = max(deadline_s - time.monotonic(), 0.0)
+                started = clock()  # (waiting for a reply counts too: it is time inside python-can)
+                try:
+                    message = recv(timeout)
+                except can.CanError:
+                    message = None
+                    self.counters.tx_errors += 1
+                can_ns += clock() - started
+                if message is None:
+                    return
+                classify(message, after_deadline)
+            self.counters.backlog_cut += 1
+        finally:
+            self.can_ns += can_ns
 
     def reject(self, rejected: list[tuple[int, str]]) -> None:
         """Count the replies the checks did not believe (index in this bus's block)."""
@@ -543,16 +562,6 @@ class ServoBus:
             self.stalls_over.append(self.stall)
             self.stall = None
         return False
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        started = time.perf_counter_ns()
-        try:
-            return self.bus.recv(timeout)
-        except can.CanError:
-            self.counters.tx_errors += 1
-            return None
-        finally:  # (waiting for a reply counts too: it is time inside python-can)
-            self.can_ns += time.perf_counter_ns() - started
 
     def _classify(self, message: can.Message, after_deadline: bool) -> None:
         """Sort one received frame (a servo reply is stored raw, an IMU frame assembled)."""

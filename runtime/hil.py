@@ -131,12 +131,15 @@ class HardwareInTheLoop(HilRobot):
 
     def run(self, duration_s: float | None = None, should_stop=lambda: False) -> HilStatus:
         """Real time until ``duration_s`` (None: until ``should_stop``)."""
-        clock = LoopClock(1.0 / PHYSICS_STEP_S, catch_up=CATCH_UP_STEPS)
         k = 0
         next_report = 5.0
-        gc.collect()
+        gc.collect()  # (tens of ms in a process holding PyBullet, Pinocchio and CasADi)
         gc.freeze()  # as in the daemon: no full collection in the middle of a physics step
         gc.disable()
+        # the clock starts after that: the collection is neither steps late nor a stop
+        clock = LoopClock(1.0 / PHYSICS_STEP_S, catch_up=CATCH_UP_STEPS)
+        self._step_end_ns, self._step_end_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        self._step_start = (self._step_end_ns, self._step_end_cpu_ns, self._sched.read()[1])
         cpu0, wall0, throttled0 = time.process_time(), time.monotonic(), cgroup_throttled()
         stepped_clock = self.imu_clock_ns
         self.use_imu_clock(time.monotonic_ns)
@@ -167,6 +170,7 @@ class HardwareInTheLoop(HilRobot):
 
     def _account_cpu(self, cpu0_s: float, wall0_s: float, throttled0: int | None) -> None:
         wall_s = max(time.monotonic() - wall0_s, 1e-9)
+        self.status.wall_s = wall_s
         self.status.cpu_share = (time.process_time() - cpu0_s) / wall_s
         self.status.cpu_us_per_cycle = self.status.cpu_share * self.control_period_s * 1e6
         throttled = cgroup_throttled()

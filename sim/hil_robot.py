@@ -44,6 +44,7 @@ class HilStatus:
     max_lateness_us: float = 0.0
     watchdog_after_s: float | None = None  # every servo at zero gains, this long after the last command
     disabled_servos: int = 0  # at the end
+    wall_s: float = 0.0  # wall-clock time the real-time loop ran (its preparation not counted)
     cpu_share: float = 0.0  # CPU time of this process over the wall-clock time it ran
     cpu_us_per_cycle: float = 0.0  # the same per control period
     stalls: int = 0  # STALL_S or more between two physics steps' starts: the simulator was stopped

@@ -39,7 +39,7 @@ def test_a_slow_simulator_still_reports_an_imu_sample_every_control_period(tmp_p
 
         hil.sim.robot.step = slow_step
         started = time.monotonic()
-        hil.run(duration_s=80 * PHYSICS_STEP_S)  # 80 steps of >= 2 ms: 160 ms or more of wall time
+        status = hil.run(duration_s=80 * PHYSICS_STEP_S)  # 80 steps of >= 2 ms: 160 ms or more of wall time
         wall_s = time.monotonic() - started
         assembler, samples = ImuAssembler(imu.base_id), []
         while (message := listener.recv(0.0)) is not None:
@@ -51,8 +51,10 @@ def test_a_slow_simulator_still_reports_an_imu_sample_every_control_period(tmp_p
         hil.close()
     period_s = 1.0 / config.rate_hz
     # tied to the physics steps it sent 10 (one each 8 steps, half the periods); on the wall
-    # clock one a period
-    assert len(samples) >= 0.8 * wall_s / period_s, (len(samples), wall_s)
+    # clock one a period while it ran (its preparation, a full garbage collection of tens of
+    # ms, sends none and is not part of the run), and never more than that
+    assert status.wall_s >= 80 * SLOW_STEP_S
+    assert len(samples) >= 0.8 * status.wall_s / period_s, (len(samples), status.wall_s, wall_s)
     assert len(samples) <= wall_s / period_s + 2, (len(samples), wall_s)
     # held on the gantry, the pelvis at rest: the specific force is gravity's reaction, up
     force = np.array([s.acceleration_m_s2 for s in samples])

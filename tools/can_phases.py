@@ -6,8 +6,9 @@ Runs ``minihumanoid bench loop --rate 250 --fifo off --no-baseline`` in this pro
 the driver's functions wrapped in timers (each wrapper costs ~0.5 us a call, so the
 per-frame ones read a little high), then prints each one's time per cycle and calls per
 cycle. Nested functions are inside their callers' figures: ``CanRobot.read`` holds
-``RobotDriver.collect``, which holds ``ServoBus.receive``, which holds ``ServoBus._recv``
-(python-can's ``recv``) and ``ServoBus._classify``.
+``RobotDriver.collect``, which holds ``ServoBus.take_replies``, which holds ``ServoBus._take``
+(python-can's ``recv`` and ``ServoBus._classify`` per frame; the drain before a send too).
+python-can's own share is the bench's ``python-can`` column.
 """
 
 from __future__ import annotations
@@ -26,17 +27,15 @@ TIMED = (
     (
         servo_bus.ServoBus,
         (
-            "receive",
+            "take_replies",
             "account",
             "send_frames",
-            "_drain_before_send",
-            "_recv",
-            "_send",
+            "_take",
+            "_send_all",
             "_classify",
-            "_start_waiting",
         ),
     ),
-    (servo_bus.ServoArrays, ("decode_fresh", "account", "note_sent")),
+    (servo_bus.ServoArrays, ("begin_replies", "decode_fresh", "account", "note_sent")),
     (robot_driver, ("encode_command_rows",)),  # a module function, as robot_driver calls it
 )
 
