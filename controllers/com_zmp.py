@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from minihumanoid.controllers.frozen import quick_init
 from minihumanoid.controllers.support import nearest_point
 
 if TYPE_CHECKING:
@@ -73,6 +74,7 @@ def com_zmp_params(config: ControllerConfig, mass_kg: float) -> ComZmpParams:
     )
 
 
+@quick_init
 @dataclass(frozen=True)
 class ComState:
     """Position (m) and velocity (m/s) of a COM: the model's or the robot's."""
@@ -81,6 +83,7 @@ class ComState:
     velocity_m_s: np.ndarray
 
 
+@quick_init
 @dataclass(frozen=True)
 class ComDesired:
     """The pattern generator's desired values: d p_G, d dp_G and the ZMP d_x, d_y."""
@@ -91,6 +94,7 @@ class ComDesired:
     zeta_rad_s: float  # sqrt(g / d_z): the pendulum the reference was planned with
 
 
+@quick_init
 @dataclass(frozen=True)
 class ComZmpStep:
     """Everything one model step computes (all of it goes to telemetry)."""

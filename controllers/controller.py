@@ -27,6 +27,7 @@ from minihumanoid.controllers.ankle_damping import ankle_joint_indices
 from minihumanoid.controllers.com_zmp import ComState, ComZmpParams, ComZmpStep, com_zmp_params
 from minihumanoid.controllers.cycle_math import CycleMath, ankle_gain_inputs
 from minihumanoid.controllers.estimator import Measurement, StateEstimate
+from minihumanoid.controllers.frozen import quick_init
 from minihumanoid.controllers.gait import (
     GaitCommand,
     GaitReference,
@@ -49,6 +50,7 @@ from minihumanoid.drivers.faults import Fault, FaultCode
 COM_AXIS_WEIGHTS = (1.0, 1.0, 0.1)
 
 
+@quick_init
 @dataclass(frozen=True)
 class ControllerState:
     gait: GaitState
@@ -59,6 +61,7 @@ class ControllerState:
     ankle_offsets: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
+@quick_init
 @dataclass(frozen=True)
 class CycleRecord:
     """Everything one cycle knew: the source of its telemetry."""
@@ -265,6 +268,7 @@ def command_targets(
     )
 
 
+@quick_init
 @dataclass(frozen=True)
 class JointCommand:
     """What a step asks of the robot: joint targets (the safety filter's output, joint

@@ -30,9 +30,11 @@ import numpy as np
 import pinocchio as pin
 
 from minihumanoid.controllers.com_zmp import ComState
+from minihumanoid.controllers.frozen import quick_init
 from minihumanoid.controllers.robot_model import RobotModel
 
 
+@quick_init
 @dataclass(frozen=True)
 class Measurement:
     """What the robot reports in one cycle."""
@@ -52,6 +54,7 @@ class SoleAnchor:
     weights: tuple[float, float]  # (left, right), summing to 1
 
 
+@quick_init
 @dataclass(frozen=True)
 class StateEstimate:
     q: np.ndarray

@@ -34,6 +34,7 @@ from enum import StrEnum
 import numpy as np
 
 from minihumanoid.controllers.com_zmp import ComDesired, pendulum_zeta
+from minihumanoid.controllers.frozen import quick_init
 from minihumanoid.controllers.params import GaitParams
 from minihumanoid.controllers.support import Support
 
@@ -103,6 +104,7 @@ class GaitState:
     closing: bool  # the step in progress is the closing one
 
 
+@quick_init
 @dataclass(frozen=True)
 class GaitReference:
     """The generator's output for one cycle."""
@@ -225,6 +227,7 @@ def _centre(a: Pose2, b: Pose2) -> tuple[float, float]:
     return (0.5 * (a.x + b.x), 0.5 * (a.y + b.y))
 
 
+@quick_init
 @dataclass(frozen=True)
 class _Segment:
     """A piece of the ZMP plan: from ``start`` to ``end`` (x, y) linearly over ``duration_s``."""

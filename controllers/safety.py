@@ -10,9 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minihumanoid.controllers.frozen import quick_init
 from minihumanoid.controllers.robot_model import RobotModel
 
 
+@quick_init
 @dataclass(frozen=True)
 class SafetyResult:
     q_cmd: np.ndarray  # joint targets to send (rad)
