@@ -22,10 +22,9 @@ import re
 import statistics
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from trees import trees_beside
 
 # the controller cycle alone: fig6's controller and walk on the kinematic robot (no CAN, no
 # telemetry), each cycle timed, beside a fixed pure-Python workload timed in the same
@@ -122,38 +121,24 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=2)
     parser.add_argument("--seconds", type=float, default=10.0)
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory(prefix="paired-loop-") as tmp:
-        tmp_path = Path(tmp)
-        other = tmp_path / "other"
-        subprocess.run(
-            ["git", "-C", str(ROOT), "worktree", "add", "-q", "--detach", str(other), args.rev], check=True
-        )
-        try:
-            trees = {}
-            for name, tree in (("this", ROOT), (args.rev, other)):
-                link = tmp_path / f"pkg-{len(trees)}"
-                link.mkdir()
-                (link / "minihumanoid").symlink_to(tree)
-                trees[name] = link
-            results: dict[str, list[dict]] = {name: [] for name in trees}
-            for run in range(args.runs):
-                order = list(trees) if run % 2 == 0 else list(reversed(trees))
-                for name in order:
-                    out = tmp_path / f"out-{name.replace('/', '_')}-{run}"
-                    out.mkdir()
-                    result = measure(trees[name], args.seconds, out)
-                    results[name].append(result)
-                    print(f"{name:>12} run {run}: {json.dumps(result)}", flush=True)
-            medians = {
-                name: {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "phases_p50"}
-                for name, runs in results.items()
-            }
-            this, that = medians["this"], medians[args.rev]
-            for key in this:
-                ratio = this[key] / that[key]
-                print(f"{key:>16}: this {this[key]:8.1f}  {args.rev} {that[key]:8.1f}  ratio {ratio:.2f}")
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
+    with trees_beside([args.rev]) as (tmp_path, trees):
+        results: dict[str, list[dict]] = {name: [] for name in trees}
+        for run in range(args.runs):
+            order = list(trees) if run % 2 == 0 else list(reversed(trees))
+            for name in order:
+                out = tmp_path / f"out-{name.replace('/', '_')}-{run}"
+                out.mkdir()
+                result = measure(trees[name], args.seconds, out)
+                results[name].append(result)
+                print(f"{name:>12} run {run}: {json.dumps(result)}", flush=True)
+        medians = {
+            name: {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "phases_p50"}
+            for name, runs in results.items()
+        }
+        this, that = medians["this"], medians[args.rev]
+        for key in this:
+            ratio = this[key] / that[key]
+            print(f"{key:>16}: this {this[key]:8.1f}  {args.rev} {that[key]:8.1f}  ratio {ratio:.2f}")
     return 0
 
 

@@ -1,0 +1,179 @@
+"""Instructions a cycle costs, counted by valgrind: a measure of the code that the machine's
+speed does not move.
+
+    .venv/bin/python tools/cycle_instructions.py [REV ...] [--workload controller|can|can-floor]
+
+This machine's speed moves by up to 3x within minutes (another tenant on the host), so a
+change of 5 % in a cycle's time is lost in the spread of any timed run. Counted
+instructions are not: each workload runs under ``valgrind --tool=cachegrind`` twice, for
+``--short`` and ``--long`` cycles, and the difference over the extra cycles is the
+instructions of one cycle (the imports and the set-up cancel out), to the instruction from
+one run to the next (hash seed fixed, BLAS and OpenMP single-threaded). It is not time: a
+cache miss costs more than an instruction, and the loop's cycle wakes to cold caches. It
+says what a change did to the work itself.
+
+Workloads, each in a fresh interpreter with the tree's package first on ``sys.path``:
+
+* ``controller``: fig6's controller cycle on the kinematic robot (``run_cycle``; no CAN,
+  no telemetry), its walk at the limit;
+* ``can``: a cycle of the CAN exchange, ``RobotDriver.send_rows`` then ``collect`` over
+  python-can ``virtual`` buses, every servo of the actuator table answering and the IMU's
+  three frames (python-can's own calls included: the same code in every tree);
+* ``can-floor``: the same frames through python-can's calls alone, no driver; with both,
+  the table adds ``can - floor``, the driver's own instructions.
+
+Each REV is checked out beside this tree (``git worktree``) and counted the same way;
+the table gives each tree's count and its ratio to this tree's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from trees import trees_beside
+
+CONTROLLER = r"""
+import gc, os
+import numpy as np
+from minihumanoid.controllers.controller import Controller
+from minihumanoid.controllers.robot_model import default_robot_model
+from minihumanoid.controllers.whole_body_ik import stance_configuration
+from minihumanoid.runtime.cycle import PHASES, run_cycle
+from minihumanoid.runtime.lockstep import controller_config
+from minihumanoid.sim.kinematic import KinematicRobot
+from minihumanoid.sim.scenarios import BUILTIN
+
+scenario = BUILTIN["fig6"]
+robot = default_robot_model()
+config = controller_config(scenario)
+q0 = stance_configuration(robot, scenario.timeline[0].d_z)
+ctrl = Controller(robot, config, q0)
+io = KinematicRobot(robot, q0)
+marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+gc.disable()
+for cycle in range(int(os.environ["CYCLES"])):
+    command = scenario.command_at(cycle * config.dt_s).command()
+    run_cycle(ctrl, io, command, cycle * config.dt_s, config.dt_s, marks)
+"""
+
+CAN = r"""
+import gc, os, uuid
+import can
+import numpy as np
+from minihumanoid.controllers.robot_model import default_robot_model
+from minihumanoid.drivers.can_robot import robot_actuator_table
+from minihumanoid.drivers.imu_frame import ImuSample, encode_imu
+from minihumanoid.drivers.mit_protocol import ServoReply, encode_reply
+from minihumanoid.drivers.robot_driver import RobotDriver
+
+table = robot_actuator_table(default_robot_model())
+host, far = {}, {}
+for name in table.bus_names:
+    channel = f"instructions-{uuid.uuid4().hex[:8]}"
+    host[name] = can.Bus(interface="virtual", channel=channel)
+    far[name] = can.Bus(interface="virtual", channel=channel)
+driver = RobotDriver(table, host)
+replies = []
+for a in table.actuators:
+    data = encode_reply(ServoReply(a.servo_id, 1, 0.05, 0.0, 0.0, 30, 30), a.ranges)
+    replies.append((far[a.bus], can.Message(arbitration_id=a.master_id, is_extended_id=False, data=data)))
+imu = []
+if table.imu is not None:
+    sample = ImuSample(np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 9.81]), 0, 0)
+    for frame_id, data in encode_imu(sample, table.imu.base_id):
+        message = can.Message(arbitration_id=frame_id, is_extended_id=False, data=data)
+        imu.append((far[table.imu.bus], message))
+FLOOR = False  # True: python-can's calls alone, the same frames (the can-floor workload)
+commands = [(host[a.bus], can.Message(arbitration_id=a.servo_id, is_extended_id=False, dlc=8))
+            for a in table.actuators]
+for _, message in commands:
+    message.data = bytes(8)  # immutable, as the driver sends them (a bytearray is deep-copied)
+driver.expect_enabled(True)
+gc.disable()
+for cycle in range(int(os.environ["CYCLES"])):
+    if FLOOR:
+        for bus in host.values():  # the drain before the send
+            bus.recv(0.0)
+        for bus, message in commands:
+            bus.send(message, timeout=0.0)
+    else:
+        driver.send_rows()
+    for bus in far.values():  # the servos take their commands
+        while bus.recv(0.0) is not None:
+            pass
+    for bus, message in replies:
+        bus.send(message)
+    for bus, message in imu:
+        message.data[6] = cycle & 0xFF  # the sample's sequence counter
+        bus.send(message)
+    if FLOOR:
+        for bus in host.values():
+            while bus.recv(0.0) is not None:
+                pass
+    else:
+        driver.collect(None)
+        driver.take_can_ns()
+assert not driver.faults, driver.faults
+"""
+
+# can-floor: the can workload's python-can calls alone (every frame sent and received, no
+# driver): what the can workload's count minus it leaves is the driver's own
+WORKLOADS = {"controller": CONTROLLER, "can": CAN, "can-floor": CAN.replace("FLOOR = False", "FLOOR = True")}
+DETERMINISTIC = {"PYTHONHASHSEED": "0", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+
+
+def instructions(package: Path, source: str, cycles: int) -> int:
+    """The instructions valgrind counted for a run of ``cycles`` cycles."""
+    env = {**os.environ, **DETERMINISTIC, "PYTHONPATH": str(package), "CYCLES": str(cycles)}
+    command = ["valgrind", "--tool=cachegrind", "--cache-sim=no", "--cachegrind-out-file=/dev/null"]
+    run = subprocess.run(
+        [*command, sys.executable, "-c", source], env=env, capture_output=True, text=True, cwd=package.parent
+    )
+    found = re.search(r"I\s+refs:\s+([\d,]+)", run.stderr)
+    if run.returncode != 0 or found is None:
+        tail = run.stderr.strip().splitlines()[-1:] or ["no output"]
+        raise SystemExit(f"cycle_instructions: the run failed (exit {run.returncode}): {tail[0]}")
+    return int(found.group(1).replace(",", ""))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("revs", nargs="*", help="commits to count beside this tree")
+    parser.add_argument("--workload", action="append", choices=sorted(WORKLOADS), help="default: both")
+    parser.add_argument("--short", type=int, default=300, help="cycles of the first run (default 300)")
+    parser.add_argument("--long", type=int, default=1300, help="cycles of the second (default 1300)")
+    args = parser.parse_args()
+    if shutil.which("valgrind") is None:
+        print("cycle_instructions: valgrind not found (apt install valgrind)", file=sys.stderr)
+        return 2
+    if not 0 < args.short < args.long:
+        print("cycle_instructions: --short must be positive and below --long", file=sys.stderr)
+        return 2
+    counts: dict[tuple[str, str], float] = {}
+
+    def row(workload: str, name: str, per_cycle: float) -> None:
+        this = counts.setdefault((workload, "this"), per_cycle)
+        print(f"{workload:<13} {name:<12} {per_cycle:>18,.0f} {per_cycle / this:>7.3f}", flush=True)
+
+    with trees_beside(args.revs) as (_, trees):
+        print(f"{'workload':<13} {'tree':<12} {'instructions/cycle':>18} {'x this':>7}", flush=True)
+        for workload in args.workload or sorted(WORKLOADS, reverse=True):
+            for name, package in trees.items():
+                source = WORKLOADS[workload]
+                extra = instructions(package, source, args.long) - instructions(package, source, args.short)
+                counts[workload, name] = extra / (args.long - args.short)
+                row(workload, name, counts[workload, name])
+        if ("can", "this") in counts and ("can-floor", "this") in counts:  # the driver's own
+            for name in trees:
+                row("can - floor", name, counts["can", name] - counts["can-floor", name])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
