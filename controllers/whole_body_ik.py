@@ -45,6 +45,8 @@ def loop_ik_options(dt_s: float, acceleration_limit_rad_s2: float | None = None)
 
 KNEES = "knees"
 _WALK_TARGETS = (LEFT_SOLE, RIGHT_SOLE, TORSO, KNEES, COM)  # set each cycle (set_walk_targets)
+_WALK_TARGET_SIZES = (12, 12, 9, 2, 3)  # sole poses (position, rotation), a rotation, knees, COM
+_NOT_FINITE_TARGET = "target of IK task {!r} contains NaN or inf; no target changed"
 KNEE_BEND_WEIGHT = 0.05  # of the knee-bend request, beside the COM's (1, 1, 0.1)
 
 
@@ -99,19 +101,18 @@ class WholeBodyIk:
         self.data.set_posture(ARMS, np.zeros(len(arm_joint_names())))
         self.set_torso_yaw(0.0)
         self.stand(StanceTargets.standing(robot.nominal_stance_width_m))
-        # where each per-cycle target lives in the solver's target vector (the walking IK)
-        self._stage = np.empty_like(self.data.targets)
-        self._walk_slices = None
+        # where each per-cycle target lives in the solver's target vector (the walking IK):
+        # the entries set_walk_targets writes, in the order it lists their values
+        self._walk_index: np.ndarray | None = None
         if walking:
             problem = self.solver.problem
-            pose = [problem.slot(name).targets for name in (LEFT_SOLE, RIGHT_SOLE)]
-            self._walk_slices = (
-                *((slice(t.start, t.start + 3), slice(t.start + 3, t.start + 12)) for t in pose),
-                problem.slot(TORSO).targets,
-                problem.slot(KNEES).targets,
-                problem.slot(COM).targets,
-            )
-            self._walk_rows = [problem.slot(name).targets for name in _WALK_TARGETS]
+            rows = [problem.slot(name).targets for name in _WALK_TARGETS]
+            sizes = tuple(r.stop - r.start for r in rows)
+            if sizes != _WALK_TARGET_SIZES:
+                raise ValueError(f"walking IK: {_WALK_TARGETS} sized {sizes}, not {_WALK_TARGET_SIZES}")
+            self._walk_index = np.concatenate([np.arange(r.start, r.stop) for r in rows])
+            # (task, the end of its values in the list): the task a bad value belongs to
+            self._walk_ends = tuple(zip(_WALK_TARGETS, np.cumsum(sizes).tolist(), strict=True))
 
     def stand(self, stance: StanceTargets, com_m: np.ndarray | None = None) -> None:
         """Soles flat at ``stance``, torso upright; COM target default: above the stance centre."""
@@ -156,29 +157,32 @@ class WholeBodyIk:
     ) -> None:
         """Every per-cycle target of the walking IK at once (``set_soles``,
         ``set_torso_yaw``, ``set_knee_bends``, ``set_com``), written straight into the
-        solver's target buffer: a staging copy is filled, checked finite in one pass and
-        only then copied in (a non-finite target changes nothing: ValueError)."""
-        if self._walk_slices is None:
+        solver's target buffer in one indexed assignment, after every value is checked
+        finite as a Python float (a non-finite target changes nothing: ValueError)."""
+        if self._walk_index is None:
             raise TypeError("set_walk_targets needs the walking IK (walking=True)")
-        left, right, torso, knees, com = self._walk_slices
-        stage = self._stage
-        np.copyto(stage, self.data.targets)
-        for (position, rotation), xyz, yaw in ((left, left_m, left_yaw_rad), (right, right_m, right_yaw_rad)):
-            stage[position] = xyz
-            c, s = math.cos(yaw), math.sin(yaw)
-            stage[rotation] = (c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)  # level, turned by yaw
-        c, s = math.cos(torso_yaw_rad), math.sin(torso_yaw_rad)
-        stage[torso] = (c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0)
-        stage[knees] = (knee_bends[0] * bend_rad, knee_bends[1] * bend_rad)
-        stage[com] = com_m
-        if not np.isfinite(stage).all():
-            bad = [
-                name
-                for name, rows in zip(_WALK_TARGETS, self._walk_rows, strict=True)
-                if not np.isfinite(stage[rows]).all()
-            ]
-            raise ValueError(f"target of IK task {bad[0]!r} contains NaN or inf; no target changed")
-        np.copyto(self.data.targets, stage)
+        if left_m.shape != (3,) or right_m.shape != (3,) or com_m.shape != (3,):
+            shapes = f"{left_m.shape}, {right_m.shape}, {com_m.shape}"
+            raise ValueError(f"walk targets: the soles and the COM need 3 numbers each, got shapes {shapes}")
+        for task, yaw in ((LEFT_SOLE, left_yaw_rad), (RIGHT_SOLE, right_yaw_rad), (TORSO, torso_yaw_rad)):
+            if not math.isfinite(yaw):  # (before its cosine: math.cos(inf) raises its own error)
+                raise ValueError(_NOT_FINITE_TARGET.format(task))
+        cl, sl = math.cos(left_yaw_rad), math.sin(left_yaw_rad)
+        cr, sr = math.cos(right_yaw_rad), math.sin(right_yaw_rad)
+        ct, st = math.cos(torso_yaw_rad), math.sin(torso_yaw_rad)
+        values = [  # in _WALK_TARGETS order; each sole's rotation level, turned by its yaw
+            *left_m.tolist(), cl, sl, 0.0, -sl, cl, 0.0, 0.0, 0.0, 1.0,
+            *right_m.tolist(), cr, sr, 0.0, -sr, cr, 0.0, 0.0, 0.0, 1.0,
+            ct, st, 0.0, -st, ct, 0.0, 0.0, 0.0, 1.0,
+            knee_bends[0] * bend_rad, knee_bends[1] * bend_rad,
+            *com_m.tolist(),
+        ]  # fmt: skip
+        # a sum of finite values is finite but for an overflow (then: each value checked)
+        if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
+            first = next(k for k, value in enumerate(values) if not math.isfinite(value))
+            task = next(task for task, end in self._walk_ends if first < end)
+            raise ValueError(_NOT_FINITE_TARGET.format(task))
+        self.data.targets[self._walk_index] = values
 
     def solve(self) -> IkResult:
         return self.solver.solve(self.data)

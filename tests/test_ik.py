@@ -311,6 +311,49 @@ class WalkingIk:
         return cls._cache[key]
 
 
+def test_walk_targets_at_once_are_the_setters_one_by_one_and_a_non_finite_one_changes_nothing(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    options = loop_ik_options(0.004, 200.0)
+    ik = WalkingIk.get(robot, options)
+    left, right = np.array([0.01, 0.05, 0.02]), np.array([-0.02, -0.06, 0.0])
+    com = np.array([0.01, 0.0, 0.25])
+    args = (left, 0.1, right, -0.2, 0.05, (0.3, 0.7), 0.4, com)
+    ik.set_walk_targets(*args)
+    at_once = ik.data.targets.copy()
+    ik.set_walk_targets(left + 1.0, 0.0, right + 1.0, 0.0, 0.0, (0.0, 0.0), 0.0, com + 1.0)  # all moved
+    assert not np.isin(at_once, ik.data.targets).all()
+    ik.set_soles(left, 0.1, right, -0.2)
+    ik.set_torso_yaw(0.05)
+    ik.set_knee_bends(0.3, 0.7, 0.4)
+    ik.set_com(com)
+    np.testing.assert_array_equal(ik.data.targets, at_once)
+    bad_cases = {  # argument index (and, for a vector, its entry) -> the task it belongs to
+        (0, 1): "left_sole", (1, None): "left_sole", (2, 2): "right_sole", (3, None): "right_sole",
+        (4, None): "torso", (6, None): "knees", (7, 0): "com",
+    }  # fmt: skip
+    for bad in (math.nan, math.inf):
+        for (index, entry), task in bad_cases.items():
+            changed = list(args)
+            if entry is None:
+                changed[index] = bad
+            else:
+                changed[index] = args[index].copy()
+                changed[index][entry] = bad
+            with pytest.raises(ValueError, match=f"'{task}'.*NaN or inf; no target changed"):
+                ik.set_walk_targets(*changed)
+            np.testing.assert_array_equal(ik.data.targets, at_once)
+        with pytest.raises(ValueError, match="'knees'"):
+            ik.set_walk_targets(*args[:5], (0.0, bad), *args[6:])
+    with pytest.raises(ValueError, match=r"3 numbers each, got shapes \(2,\), \(4,\), \(3,\)"):
+        ik.set_walk_targets(left[:2], 0.1, np.zeros(4), *args[3:])  # 38 numbers all the same
+    np.testing.assert_array_equal(ik.data.targets, at_once)
+    # huge but finite values whose sum overflows are targets still (the sum is only a shortcut)
+    ik.set_walk_targets(np.array([1e308, 1e308, 0.0]), *args[1:])
+    assert ik.data.targets[0] == 1e308
+    ik.set_walk_targets(*args)
+
+
 # --- the options and the status logic, each bound and branch ----------------------------------
 
 
