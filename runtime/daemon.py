@@ -61,7 +61,12 @@ from minihumanoid.runtime.lifecycle import Lifecycle, LifecycleState
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 from minihumanoid.runtime.realtime import apply_realtime, host_steal_ms, tighten_timer_slack
 from minihumanoid.runtime.sd_notify import Notifier
-from minihumanoid.runtime.telemetry.frames import EventDetector, can_bus_messages, cycle_messages
+from minihumanoid.runtime.telemetry.frames import (
+    CYCLE_TOPICS,
+    EventDetector,
+    can_bus_messages,
+    cycle_messages,
+)
 from minihumanoid.runtime.telemetry.types import (
     TOPIC_OF,
     TOPICS,
@@ -534,8 +539,9 @@ class Daemon:
                 phase_us={name: float(phase[k]) * 1e-3 for k, name in enumerate(DAEMON_PHASES)},
                 can_us=can_ns * 1e-3,
             )
-            for message in cycle_messages(record, joint_names, coupling, timing):
-                self.publish(message)
+            if self.publisher is not None:  # the record's structs built off the loop, with their encoding
+                args = (record, joint_names, coupling, timing)
+                self.publisher.offer_built(CYCLE_TOPICS, cycle_messages, args, time.time_ns())
             for message in can_bus_messages(self.driver.buses, self.loads, t):
                 self.publish(message)
             if self.cycle % self._servos_every == 0:

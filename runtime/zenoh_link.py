@@ -20,7 +20,7 @@ import json
 import logging
 import struct
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,7 +119,8 @@ class PublisherCounters:
 class TelemetryPublisher:
     """A bounded queue and the thread that publishes it; ``offer`` never blocks.
 
-    The loop offers a cycle's messages as structs, then ``flush`` hands them over as one
+    The loop offers a cycle's messages as structs (or, ``offer_built``, what builds them
+    from the cycle's record), then ``flush`` hands them over as one
     batch: the publisher thread wakes once, after the loop's work (a wake-up per message had
     it take the GIL from the loop in the middle of the cycle, up to the switch interval each
     time), and encodes them (JSON, msgspec: ~2 µs a message, ~25 µs a cycle the loop no
@@ -130,8 +131,11 @@ class TelemetryPublisher:
         self, session: zenoh.Session, prefix: str, robot: str, topics: Sequence[str], size: int
     ) -> None:
         self._size = size  # messages queued at most (pending + handed over, not yet put)
-        self._pending: list[tuple[int, msgspec.Struct, int]] = []  # offered since the last flush
-        self._batches: collections.deque[list[tuple[int, msgspec.Struct, int]] | None] = collections.deque()
+        # offered since the last flush: (topic index, struct, log time), or offer_built's
+        # (topic indices, (build, args), log time); and how many messages that is
+        self._pending: list[tuple] = []
+        self._pending_messages = 0
+        self._batches: collections.deque[list[tuple] | None] = collections.deque()
         self._encoder = msgspec.json.Encoder()  # the publisher thread's
         self._wake = threading.Event()
         # depth = handed over - put; each counter has one writer thread (no lost updates)
@@ -159,20 +163,42 @@ class TelemetryPublisher:
             self.counters.dropped += 1
             return False
         self._pending.append((self._index[topic], message, log_time_ns))
+        self._pending_messages += 1
+        return True
+
+    def offer_built(
+        self,
+        topics: Sequence[str],
+        build: Callable[..., Sequence[msgspec.Struct]],
+        args: tuple,
+        log_time_ns: int,
+    ) -> bool:
+        """Queue the messages ``build(*args)`` makes, one per topic of ``topics`` in order,
+        built by the publisher thread as well as encoded (a cycle's record to its structs:
+        ~10 µs the loop no longer spends; ``args`` must not change once offered). All or
+        none: False (each counted as dropped) if the queue has no room for them all."""
+        count = len(topics)
+        self.counters.offered += count
+        if self.depth + count > self._size:
+            self.counters.dropped += count
+            return False
+        self._pending.append((tuple(self._index[topic] for topic in topics), (build, args), log_time_ns))
+        self._pending_messages += count
         return True
 
     def flush(self) -> None:
         """Hand what was offered to the publisher thread (one wake-up)."""
         if self._pending:
             batch, self._pending = self._pending, []
-            self._handed_over += len(batch)
+            self._handed_over += self._pending_messages
+            self._pending_messages = 0
             self._batches.append(batch)
             self._wake.set()
 
     @property
     def depth(self) -> int:
         """Messages offered and not yet put."""
-        return self._handed_over + len(self._pending) - self._put
+        return self._handed_over + self._pending_messages - self._put
 
     def _run(self) -> None:
         while True:
@@ -183,7 +209,23 @@ class TelemetryPublisher:
                 if batch is None:
                     return
                 for index, message, log_time_ns in batch:
-                    self._publish(index, message, log_time_ns)
+                    if isinstance(index, tuple):  # offer_built's: build them first
+                        self._publish_built(index, message, log_time_ns)
+                    else:
+                        self._publish(index, message, log_time_ns)
+
+    def _publish_built(self, indices: tuple[int, ...], deferred: tuple, log_time_ns: int) -> None:
+        build, args = deferred
+        try:
+            messages = build(*args)
+            if len(messages) != len(indices):
+                raise ValueError(f"{len(messages)} messages for {len(indices)} topics")
+        except Exception as exc:  # noqa: BLE001 (a bug in the builder: said, the loop's telemetry goes on)
+            log.error("telemetry messages of %s not built: %s", getattr(build, "__name__", build), exc)
+            self._put += len(indices)
+            return
+        for index, message in zip(indices, messages, strict=True):
+            self._publish(index, message, log_time_ns)
 
     def _publish(self, index: int, message: msgspec.Struct, log_time_ns: int) -> None:
         self._sequence[index] += 1

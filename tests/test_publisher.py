@@ -1,6 +1,7 @@
 """The daemon's telemetry publisher on real Zenoh sessions (loopback): the loop offers
-structs, the publisher thread encodes and puts them, one batch a flush; a struct that cannot
-be encoded is logged and skipped, and the thread goes on."""
+structs (or what builds them from a cycle's record), the publisher thread builds, encodes
+and puts them, one batch a flush; a struct that cannot be encoded or built is logged and
+skipped, and the thread goes on."""
 
 from __future__ import annotations
 
@@ -57,6 +58,66 @@ def test_offered_structs_arrive_encoded_in_order_and_a_bad_one_is_skipped(caplog
         assert publisher.counters.offered == 5 and publisher.counters.published == 4
         assert publisher.depth == 0  # the bad one was accounted for too
         assert any("not encodable" in r.getMessage() and "Event" in r.getMessage() for r in caplog.records)
+    finally:
+        subscriber.undeclare()
+        if sender is not None:
+            close_session(sender)
+        close_session(listener)
+
+
+def test_structs_built_by_the_thread_arrive_as_offered_ones_and_all_or_none_fit(caplog) -> None:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    listener, sender = open_session([endpoint], ()), None
+    arrived: list[tuple[str, bytes, tuple[int, int]]] = []
+    got = {3: threading.Event(), 5: threading.Event()}
+    built_on: list[str] = []
+
+    def take(sample) -> None:  # noqa: ANN001
+        attachment = ATTACHMENT.unpack(sample.attachment.to_bytes())
+        arrived.append((str(sample.key_expr).rpartition("/")[2], sample.payload.to_bytes(), attachment))
+        if len(arrived) in got:
+            got[len(arrived)].set()
+
+    def build(k: int) -> list:
+        built_on.append(threading.current_thread().name)
+        event = Event(t=k * 0.004, level="info", kind="test", message=f"cycle {k}")
+        return [Timing(t=k * 0.004, cycle=k, compute_us=float(k)), event]
+
+    def broken(k: int) -> list:
+        raise RuntimeError(f"no messages for cycle {k}")
+
+    subscriber = listener.declare_subscriber(telemetry_key("minihumanoid", "robot", "**"), take)
+    try:
+        sender = open_session((), [endpoint])
+        publisher = TelemetryPublisher(sender, "minihumanoid", "robot", list(TOPICS), size=5)
+        time.sleep(0.5)  # the two sessions connected and the subscription known
+        with caplog.at_level(logging.ERROR, logger="minihumanoid"):
+            assert publisher.offer_built(("timing", "events"), build, (1,), 1_000)
+            assert publisher.offer_built(("timing", "events"), broken, (2,), 2_000)  # logged, skipped
+            assert publisher.offer("timing", Timing(t=0.5, cycle=9, compute_us=9.0), 2_500)
+            assert publisher.depth == 5
+            assert not publisher.offer_built(("timing", "events"), build, (3,), 3_000)  # 5 + 2 > 5: none
+            publisher.flush()
+            assert got[3].wait(10.0), arrived
+            deadline = time.monotonic() + 10.0
+            while publisher.depth and time.monotonic() < deadline:  # the broken one accounted for
+                time.sleep(0.01)
+            assert publisher.depth == 0
+            assert publisher.offer_built(("events",), build, (4,), 4_000)  # two built for one topic
+            assert publisher.offer_built(("timing", "events"), build, (5,), 5_000)
+            publisher.flush()
+            assert got[5].wait(10.0), arrived
+            publisher.close()
+        assert [topic for topic, _, _ in arrived] == ["timing", "events", "timing", "timing", "events"]
+        assert msgspec.json.decode(arrived[0][1], type=Timing) == Timing(t=0.004, cycle=1, compute_us=1.0)
+        assert msgspec.json.decode(arrived[4][1], type=Event).message == "cycle 5"
+        assert [a for _, _, a in arrived] == [(1, 1_000), (1, 1_000), (2, 2_500), (3, 5_000), (2, 5_000)]
+        assert publisher.counters.offered == 10 and publisher.counters.dropped == 2
+        assert publisher.counters.published == 5 and publisher.depth == 0
+        assert set(built_on) == {"telemetry-publisher"}  # never the offering thread
+        messages = [r.getMessage() for r in caplog.records]
+        assert any("not built" in m and "no messages for cycle 2" in m for m in messages), messages
+        assert any("not built" in m and "2 messages for 1 topics" in m for m in messages), messages
     finally:
         subscriber.undeclare()
         if sender is not None:

@@ -9,7 +9,17 @@ import numpy as np
 from minihumanoid.controllers.controller import CycleRecord
 from minihumanoid.controllers.gait import GaitCommand, step_limited
 from minihumanoid.controllers.params import GaitParams
-from minihumanoid.runtime.telemetry.types import CanBus, Com, Command, Event, Feet, Ik, Joints, Timing
+from minihumanoid.runtime.telemetry.types import (
+    TOPIC_OF,
+    CanBus,
+    Com,
+    Command,
+    Event,
+    Feet,
+    Ik,
+    Joints,
+    Timing,
+)
 
 
 def _v(x: np.ndarray) -> list[float]:
@@ -20,9 +30,16 @@ def _sole_ref(position: np.ndarray, yaw: float) -> list[float]:
     return [float(position[0]), float(position[1]), float(position[2]), 0.0, 0.0, float(yaw)]
 
 
+# what cycle_messages returns, in order, and their topics (the daemon's publisher builds
+# them off the loop: TelemetryPublisher.offer_built)
+CYCLE_MESSAGE_TYPES = (Com, Joints, Feet, Ik, Timing, Command)
+CYCLE_TOPICS = tuple(TOPIC_OF[kind] for kind in CYCLE_MESSAGE_TYPES)
+
+
 def cycle_messages(record: CycleRecord, joint_names: list[str], coupling: str, timing: Timing) -> list:
     """The per-cycle telemetry of one record and the loop's ``timing`` of it (the daemon's
-    also carries period, lateness, overruns and phases)."""
+    also carries period, lateness, overruns and phases), one of each ``CYCLE_MESSAGE_TYPES``
+    in that order."""
     t = record.t_s
     est, com, gait, cmd = record.estimate, record.com, record.gait, record.command
     step = gait.footstep
