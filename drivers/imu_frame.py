@@ -209,12 +209,12 @@ def _decode_checked(by_index: dict[int, bytes]) -> ImuSample:
     if squared > 1.0 + QUATERNION_TOLERANCE:
         raise FrameError("quaternion", f"IMU quaternion x^2 + y^2 + z^2 = {squared:.6f} > 1")
     w = math.sqrt(max(0.0, 1.0 - squared))
-    inverse_norm = 1.0 / math.sqrt(squared + w * w)
+    norm = math.sqrt(squared + w * w)  # (divided by, as before: a reciprocal is not bit-exact)
     wx, wy, wz = _INT16_X3.unpack_from(second)
     ax, ay, az = _INT16_X3.unpack_from(third)
     rate, acceleration = ANGULAR_RATE_LSB_RAD_S, ACCELERATION_LSB_M_S2
     values = np.array(
-        (x * inverse_norm, y * inverse_norm, z * inverse_norm, w * inverse_norm,
+        (x / norm, y / norm, z / norm, w / norm,
          wx * rate, wy * rate, wz * rate, ax * acceleration, ay * acceleration, az * acceleration)
     )  # fmt: skip
     values.setflags(write=False)  # (its views cannot be made writable)

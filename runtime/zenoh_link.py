@@ -222,6 +222,8 @@ class TelemetryPublisher:
                 raise ValueError(f"{len(messages)} messages for {len(indices)} topics")
         except Exception as exc:  # noqa: BLE001 (a bug in the builder: said, the loop's telemetry goes on)
             log.error("telemetry messages of %s not built: %s", getattr(build, "__name__", build), exc)
+            for index in indices:  # each lost message leaves its gap in its topic's sequence
+                self._sequence[index] += 1
             self._put += len(indices)
             return
         for index, message in zip(indices, messages, strict=True):

@@ -82,6 +82,34 @@ def test_round_trip_within_half_an_lsb() -> None:
         assert angle_error_rad <= _angle_error_bound_rad(expected[3]) * 1.01
 
 
+def test_decoded_values_are_the_layouts_arithmetic_to_the_bit() -> None:
+    """Each value is its int16 times its LSB, the quaternion divided by its norm: computed
+    here from the frames' bytes with numpy, vectorised (not the decoder's scalar code), and
+    compared exactly (a reciprocal multiplied instead of the division is off by an ulp in
+    ~3 % of samples: the daemon's recordings would no longer replay bit for bit)."""
+    rng = np.random.default_rng(12)
+    quaternions = _random_unit_quaternions(rng, 2000)
+    rates, accelerations = rng.uniform(-30, 30, size=(2000, 3)), rng.uniform(-150, 150, size=(2000, 3))
+    frames, decoded = [], []
+    for q, rate, acc in zip(quaternions, rates, accelerations, strict=True):
+        sample_frames = encode_imu(_sample(q=q, rate=rate, acc=acc, seq=3), BASE)
+        frames.append(b"".join(data[:6] for _, data in sample_frames))
+        decoded.append(decode_imu(sample_frames, BASE))
+    counts = np.frombuffer(b"".join(frames), dtype=">i2").astype(float).reshape(-1, 9)
+    xyz = counts[:, 0:3] * QUATERNION_LSB
+    squared = (xyz[:, 0] * xyz[:, 0] + xyz[:, 1] * xyz[:, 1]) + xyz[:, 2] * xyz[:, 2]
+    w = np.sqrt(np.maximum(0.0, 1.0 - squared))
+    norm = np.sqrt(squared + w * w)
+    expected_q = np.column_stack((xyz / norm[:, None], w / norm))
+    np.testing.assert_array_equal(np.array([d.orientation_xyzw for d in decoded]), expected_q)
+    np.testing.assert_array_equal(np.array([d.angular_rate_rad_s for d in decoded]), counts[:, 3:6] * 1e-3)
+    np.testing.assert_array_equal(np.array([d.acceleration_m_s2 for d in decoded]), counts[:, 6:9] * 5e-3)
+    for sample in decoded[:3]:
+        for array in (sample.orientation_xyzw, sample.angular_rate_rad_s, sample.acceleration_m_s2):
+            with pytest.raises(ValueError):
+                array.setflags(write=True)
+
+
 def test_negative_w_is_flipped_and_the_quaternion_normalised() -> None:
     q = np.array([0.1, -0.2, 0.3, -0.9])
     back = decode_imu(encode_imu(_sample(q=2 * q), BASE), BASE)

@@ -111,7 +111,8 @@ def test_structs_built_by_the_thread_arrive_as_offered_ones_and_all_or_none_fit(
         assert [topic for topic, _, _ in arrived] == ["timing", "events", "timing", "timing", "events"]
         assert msgspec.json.decode(arrived[0][1], type=Timing) == Timing(t=0.004, cycle=1, compute_us=1.0)
         assert msgspec.json.decode(arrived[4][1], type=Event).message == "cycle 5"
-        assert [a for _, _, a in arrived] == [(1, 1_000), (1, 1_000), (2, 2_500), (3, 5_000), (2, 5_000)]
+        # the messages not built leave their gaps in the sequences (timing 2, events 2 and 3)
+        assert [a for _, _, a in arrived] == [(1, 1_000), (1, 1_000), (3, 2_500), (4, 5_000), (4, 5_000)]
         assert publisher.counters.offered == 10 and publisher.counters.dropped == 2
         assert publisher.counters.published == 5 and publisher.depth == 0
         assert set(built_on) == {"telemetry-publisher"}  # never the offering thread

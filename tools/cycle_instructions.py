@@ -145,7 +145,7 @@ def instructions(package: Path, source: str, cycles: int) -> int:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("revs", nargs="*", help="commits to count beside this tree")
-    parser.add_argument("--workload", action="append", choices=sorted(WORKLOADS), help="default: both")
+    parser.add_argument("--workload", action="append", choices=sorted(WORKLOADS), help="default: all three")
     parser.add_argument("--short", type=int, default=300, help="cycles of the first run (default 300)")
     parser.add_argument("--long", type=int, default=1300, help="cycles of the second (default 1300)")
     args = parser.parse_args()
