@@ -549,7 +549,7 @@ class Daemon:
             pub = self.publisher
             if pub is not None:
                 c = pub.counters
-                self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth))
+                self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth, c.failed))
             phase[-1] = time.perf_counter_ns() - publish_start
             self.stats.add(int(marks[0]), lateness_ns, phase, can_ns, self._slack_ns)
             last_start_ns = int(marks[0])

@@ -20,6 +20,7 @@ import json
 import logging
 import struct
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,9 @@ import zenoh
 log = logging.getLogger(__name__)
 
 ATTACHMENT = struct.Struct("<qq")  # (sequence per topic, log time ns)
+# a failure that repeats (a builder's bug fails every cycle) is said at most this often, with
+# the count of the ones not said: 250 lines a second would bury the log it is meant for
+FAILURE_LOG_INTERVAL_S = 10.0
 
 
 class ZenohConfigError(ValueError):
@@ -114,6 +118,7 @@ class PublisherCounters:
     offered: int = 0  # handed to the queue by the loop
     published: int = 0  # put by the publisher thread
     dropped: int = 0  # the queue was full: never published
+    failed: int = 0  # not built or not encodable (a bug): never published, logged
 
 
 class TelemetryPublisher:
@@ -152,6 +157,8 @@ class TelemetryPublisher:
         self._index = {topic: i for i, topic in enumerate(topics)}
         self._sequence = [0] * len(topics)
         self.counters = PublisherCounters()
+        # per failure (what failed, for what): when it was last said, how many since not said
+        self._failures: dict[str, tuple[float, int]] = {}
         self._thread = threading.Thread(target=self._run, name="telemetry-publisher", daemon=True)
         self._thread.start()
 
@@ -221,7 +228,8 @@ class TelemetryPublisher:
             if len(messages) != len(indices):
                 raise ValueError(f"{len(messages)} messages for {len(indices)} topics")
         except Exception as exc:  # noqa: BLE001 (a bug in the builder: said, the loop's telemetry goes on)
-            log.error("telemetry messages of %s not built: %s", getattr(build, "__name__", build), exc)
+            name = getattr(build, "__name__", build)
+            self._failed(f"telemetry messages of {name} not built", exc, len(indices))
             for index in indices:  # each lost message leaves its gap in its topic's sequence
                 self._sequence[index] += 1
             self._put += len(indices)
@@ -234,7 +242,7 @@ class TelemetryPublisher:
         try:
             payload = self._encoder.encode(message)
         except (TypeError, msgspec.EncodeError) as exc:  # a bug, not the network: said, and on
-            log.error("telemetry message %s not encodable: %s", type(message).__name__, exc)
+            self._failed(f"telemetry message {type(message).__name__} not encodable", exc, 1)
             self._put += 1
             return
         try:
@@ -244,6 +252,19 @@ class TelemetryPublisher:
         except zenoh.ZError as exc:  # the session is closing
             log.debug("telemetry put failed: %s", exc)
         self._put += 1
+
+    def _failed(self, what: str, exc: Exception, messages: int) -> None:
+        """Count ``messages`` lost to a bug; say it the first time, then at most once each
+        ``FAILURE_LOG_INTERVAL_S`` per ``what``, with how many were not said between."""
+        self.counters.failed += messages
+        now_s = time.monotonic()
+        said_s, unsaid = self._failures.get(what, (None, 0))
+        if said_s is not None and now_s - said_s < FAILURE_LOG_INTERVAL_S:
+            self._failures[what] = (said_s, unsaid + 1)
+            return
+        self._failures[what] = (now_s, 0)
+        more = f" ({unsaid} more times in the last {now_s - said_s:.0f} s)" if unsaid else ""
+        log.error("%s: %s%s", what, exc, more)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Publish what is queued (up to ``timeout_s``), then stop the thread."""

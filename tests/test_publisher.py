@@ -11,6 +11,7 @@ import time
 
 import msgspec
 
+from minihumanoid.runtime import zenoh_link
 from minihumanoid.runtime.bench.loop_bench import _free_port
 from minihumanoid.runtime.telemetry.types import TOPICS, Event, Timing
 from minihumanoid.runtime.zenoh_link import (
@@ -56,6 +57,7 @@ def test_offered_structs_arrive_encoded_in_order_and_a_bad_one_is_skipped(caplog
         assert decoded == good  # the thread's encoding, as the loop's was
         assert [a for _, _, a in arrived] == [(1, 1_000), (2, 3_000), (3, 4_000), (2, 5_000)]
         assert publisher.counters.offered == 5 and publisher.counters.published == 4
+        assert publisher.counters.failed == 1
         assert publisher.depth == 0  # the bad one was accounted for too
         assert any("not encodable" in r.getMessage() and "Event" in r.getMessage() for r in caplog.records)
     finally:
@@ -115,6 +117,7 @@ def test_structs_built_by_the_thread_arrive_as_offered_ones_and_all_or_none_fit(
         assert [a for _, _, a in arrived] == [(1, 1_000), (1, 1_000), (3, 2_500), (4, 5_000), (4, 5_000)]
         assert publisher.counters.offered == 10 and publisher.counters.dropped == 2
         assert publisher.counters.published == 5 and publisher.depth == 0
+        assert publisher.counters.failed == 3  # cycle 2's two, cycle 4's one (a topic for two)
         assert set(built_on) == {"telemetry-publisher"}  # never the offering thread
         messages = [r.getMessage() for r in caplog.records]
         assert any("not built" in m and "no messages for cycle 2" in m for m in messages), messages
@@ -124,3 +127,47 @@ def test_structs_built_by_the_thread_arrive_as_offered_ones_and_all_or_none_fit(
         if sender is not None:
             close_session(sender)
         close_session(listener)
+
+
+def test_a_failure_that_repeats_is_counted_each_time_and_said_once_an_interval(caplog, monkeypatch) -> None:
+    """A builder's bug fails every cycle: 250 log lines a second would bury the log, so the
+    repeats are counted and said with the next line an interval later."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    sender = open_session([endpoint], ())
+    monkeypatch.setattr(zenoh_link, "FAILURE_LOG_INTERVAL_S", 0.5)
+
+    def broken(k: int) -> list:
+        raise RuntimeError(f"no messages for cycle {k}")
+
+    def drained(publisher: TelemetryPublisher) -> None:
+        deadline = time.monotonic() + 10.0
+        while publisher.depth and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert publisher.depth == 0
+
+    try:
+        publisher = TelemetryPublisher(sender, "minihumanoid", "robot", list(TOPICS), size=64)
+        with caplog.at_level(logging.ERROR, logger="minihumanoid"):
+            for k in range(40):
+                assert publisher.offer_built(("timing", "events"), broken, (k,), k)
+                publisher.flush()
+                drained(publisher)
+            bad = Event(t=0.0, level="info", kind="test", message=object())
+            assert publisher.offer("events", bad, 1)  # another failure: said on its own
+            publisher.flush()
+            drained(publisher)
+            said = [r.getMessage() for r in caplog.records if "not built" in r.getMessage()]
+            assert said == ["telemetry messages of broken not built: no messages for cycle 0"], said
+            time.sleep(0.6)  # the interval over: the next is said, with the count between
+            assert publisher.offer_built(("timing",), broken, (40,), 40)
+            publisher.flush()
+            drained(publisher)
+            publisher.close()
+        said = [r.getMessage() for r in caplog.records if "not built" in r.getMessage()]
+        assert len(said) == 2, said
+        assert said[1].startswith("telemetry messages of broken not built: no messages for cycle 40")
+        assert "(39 more times in the last" in said[1], said
+        assert sum("not encodable" in r.getMessage() for r in caplog.records) == 1
+        assert publisher.counters.failed == 40 * 2 + 1 + 1 and publisher.counters.published == 0
+    finally:
+        close_session(sender)

@@ -171,6 +171,7 @@ class Publisher(msgspec.Struct, frozen=True):
     published: int  # messages put on Zenoh
     dropped: int  # messages dropped because the queue was full
     queue_depth: int
+    failed: int = 0  # messages not built or not encodable (a bug; logged): never put
 
 
 TOPICS: dict[str, type[msgspec.Struct]] = {
