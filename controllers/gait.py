@@ -347,9 +347,23 @@ def _preview_dcm(preview: tuple[_Segment, ...], zeta: float) -> tuple[float, flo
     return xi
 
 
+# the last (preview, zeta, xi): through a phase ``_preview`` returns the same tuple, so its
+# xi is known by identity, without hashing its segments for the lru_cache every cycle (-3 %
+# of fig6's cycle in instructions). The memo holds the tuple, so no other object can take
+# its id; it is read and replaced whole, so a second thread's controller cannot mix two.
+_last_preview_dcm: list[tuple | None] = [None]
+
+
 def _dcm_now(first: _Segment, preview: tuple[_Segment, ...], zeta: float) -> tuple[float, float]:
     """Backward recursion of xi over the ZMP segments, ending at rest on the last ZMP."""
-    xi = _preview_dcm(preview, zeta) if preview else first.end
+    memo = _last_preview_dcm[0]
+    if not preview:
+        xi = first.end
+    elif memo is not None and preview is memo[0] and zeta == memo[1]:
+        xi = memo[2]
+    else:
+        xi = _preview_dcm(preview, zeta)
+        _last_preview_dcm[0] = (preview, zeta, xi)
     return _dcm_step(xi, first, zeta)
 
 
