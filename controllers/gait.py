@@ -287,11 +287,23 @@ def _zmp_plan(
     first = _Segment(remaining_s, now, end)
     if state.phase == GaitPhase.CLOSE:
         return now, first, ()
-    preview = _preview(
+    key = (
         state.phase == GaitPhase.SINGLE, state.support, state.left, state.right, state.frame, state.closing,
         state.swing_target, cmd, params,
     )  # fmt: skip
+    memo = _last_preview[0]
+    if memo is not None and memo[0] == key:  # the same phase: equal by identity but cmd's
+        preview = memo[1]
+    else:
+        preview = _preview(*key)
+        _last_preview[0] = (key, preview)
     return now, first, preview
+
+
+# the last (key, preview) of ``_preview``: through a phase its arguments are the same objects
+# (a new but equal command each cycle), so comparing them with the last is cheaper than
+# hashing them all for the lru_cache (~1.2 us); read and replaced whole (thread-safe)
+_last_preview: list[tuple | None] = [None]
 
 
 @functools.lru_cache(maxsize=16)

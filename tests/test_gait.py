@@ -140,3 +140,37 @@ def test_a_command_beyond_the_step_limits_is_named_with_the_fraction_the_walk_ke
     walked = (state.frame.y - y0) / 8.0
     assert walked == pytest.approx(0.05 * 0.06 / 0.07, rel=0.1)  # the clamped speed, not the command
     assert step_limited(GaitCommand(vx_m_s=0.2, yaw_rate_rad_s=1.0), slow).count("; ") == 1  # both named
+
+
+def test_the_per_phase_memos_give_what_planning_afresh_gives() -> None:
+    """The preview and its DCM are remembered through a phase (by the arguments' identity
+    and equality): every reference of a walk with command, height and direction changes is
+    the one planned with the memos and the lru_caches emptied before each cycle."""
+    from minihumanoid.controllers import gait
+
+    def commands(t: float) -> GaitCommand:
+        if t < 1.5:
+            return GaitCommand(vx_m_s=0.1)
+        if t < 3.0:
+            return GaitCommand(vx_m_s=0.05, vy_m_s=0.02, yaw_rate_rad_s=0.2, height_m=0.25)
+        return GaitCommand(height_m=0.25) if t < 4.0 else GaitCommand(mode="stand", height_m=0.25)
+
+    params = GaitParams(height_rate_m_s=0.05)  # the height, so zeta, moves within a phase
+    state = initial_state(params, 0.26)
+    phases, zetas = set(), set()
+    for k in range(round(5.0 / DT)):
+        cmd = commands(k * DT)
+        ref = gait_reference(state, cmd, params, DT)
+        gait._last_preview[0] = gait._last_preview_dcm[0] = None
+        gait._preview.cache_clear()
+        gait._preview_dcm.cache_clear()
+        afresh = gait_reference(state, cmd, params, DT)
+        for name in ("left_sole_m", "right_sole_m"):
+            np.testing.assert_array_equal(getattr(ref, name), getattr(afresh, name), err_msg=f"cycle {k}")
+        for name in ("position_m", "velocity_m_s", "zmp_m"):
+            got, want = getattr(ref.desired, name), getattr(afresh.desired, name)
+            np.testing.assert_array_equal(got, want, err_msg=f"cycle {k} {name}")
+        phases.add(state.phase)
+        zetas.add(ref.desired.zeta_rad_s)
+        state = gait_advance(state, ref, cmd, params, DT)
+    assert len(phases) == 5 and len(zetas) > 10  # every phase, and the pendulum moving
