@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
@@ -287,25 +288,42 @@ def _zmp_plan(
     first = _Segment(remaining_s, now, end)
     if state.phase == GaitPhase.CLOSE:
         return now, first, ()
-    key = (
+    preview = _preview(
         state.phase == GaitPhase.SINGLE, state.support, state.left, state.right, state.frame, state.closing,
         state.swing_target, cmd, params,
     )  # fmt: skip
-    memo = _last_preview[0]
-    if memo is not None and memo[0] == key:  # the same phase: equal by identity but cmd's
-        preview = memo[1]
-    else:
-        preview = _preview(*key)
-        _last_preview[0] = (key, preview)
     return now, first, preview
 
 
-# the last (key, preview) of ``_preview``: through a phase its arguments are the same objects
-# (a new but equal command each cycle), so comparing them with the last is cheaper than
-# hashing them all for the lru_cache (~1.2 us); read and replaced whole (thread-safe)
-_last_preview: list[tuple | None] = [None]
+def _remember_last(cached: Callable) -> Callable:
+    """``cached`` (an ``lru_cache``d pure function) behind a one-entry memo of its last call,
+    found by comparing the arguments with the last ones (``==`` on their tuple: identity
+    first, as the cache's own lookup after the hash). Through a phase the plan's arguments
+    are the same objects (an equal command), so this skips hashing them all every cycle
+    (~2 us: three poses, the command, the parameters, the preview's segments); the cache
+    stays for what a phase change brings back. The memo is read and replaced whole, so
+    threads cannot mix two; ``cache_clear`` forgets it too."""
+    last: list[tuple | None] = [None]
+
+    @functools.wraps(cached)
+    def remembered(*args: object) -> object:
+        memo = last[0]
+        if memo is not None and memo[0] == args:
+            return memo[1]
+        result = cached(*args)
+        last[0] = (args, result)
+        return result
+
+    def cache_clear() -> None:
+        last[0] = None
+        cached.cache_clear()
+
+    remembered.cache_clear = cache_clear
+    remembered.cache_info = cached.cache_info
+    return remembered
 
 
+@_remember_last
 @functools.lru_cache(maxsize=16)
 def _preview(
     single: bool,
@@ -350,6 +368,7 @@ def _dcm_step(xi: tuple[float, float], seg: _Segment, zeta: float) -> tuple[floa
     )
 
 
+@_remember_last
 @functools.lru_cache(maxsize=16)
 def _preview_dcm(preview: tuple[_Segment, ...], zeta: float) -> tuple[float, float]:
     """xi where the preview starts, ending at rest on its last ZMP (once per phase and height)."""
@@ -359,23 +378,9 @@ def _preview_dcm(preview: tuple[_Segment, ...], zeta: float) -> tuple[float, flo
     return xi
 
 
-# the last (preview, zeta, xi): through a phase ``_preview`` returns the same tuple, so its
-# xi is known by identity, without hashing its segments for the lru_cache every cycle (-3 %
-# of fig6's cycle in instructions). The memo holds the tuple, so no other object can take
-# its id; it is read and replaced whole, so a second thread's controller cannot mix two.
-_last_preview_dcm: list[tuple | None] = [None]
-
-
 def _dcm_now(first: _Segment, preview: tuple[_Segment, ...], zeta: float) -> tuple[float, float]:
     """Backward recursion of xi over the ZMP segments, ending at rest on the last ZMP."""
-    memo = _last_preview_dcm[0]
-    if not preview:
-        xi = first.end
-    elif memo is not None and preview is memo[0] and zeta == memo[1]:
-        xi = memo[2]
-    else:
-        xi = _preview_dcm(preview, zeta)
-        _last_preview_dcm[0] = (preview, zeta, xi)
+    xi = _preview_dcm(preview, zeta) if preview else first.end
     return _dcm_step(xi, first, zeta)
 
 

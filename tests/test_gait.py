@@ -7,7 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from minihumanoid.controllers.gait import GaitCommand, GaitParams, gait_advance, gait_reference, initial_state
+from minihumanoid.controllers.gait import (
+    GaitCommand,
+    GaitParams,
+    GaitPhase,
+    Pose2,
+    gait_advance,
+    gait_reference,
+    initial_state,
+)
+from minihumanoid.controllers.support import Support
 
 DT = 0.004
 PARAMS = GaitParams()
@@ -142,11 +151,30 @@ def test_a_command_beyond_the_step_limits_is_named_with_the_fraction_the_walk_ke
     assert step_limited(GaitCommand(vx_m_s=0.2, yaw_rate_rad_s=1.0), slow).count("; ") == 1  # both named
 
 
-def test_the_per_phase_memos_give_what_planning_afresh_gives() -> None:
-    """The preview and its DCM are remembered through a phase (by the arguments' identity
-    and equality): every reference of a walk with command, height and direction changes is
-    the one planned with the memos and the lru_caches emptied before each cycle."""
+def _plan_afresh(state, cmd, params):  # noqa: ANN001, ANN202
+    """The reference with the generator's memos and caches emptied first."""
     from minihumanoid.controllers import gait
+
+    gait._preview.cache_clear()  # the memo in front of the cache too
+    gait._preview_dcm.cache_clear()
+    return gait_reference(state, cmd, params, DT)
+
+
+def _assert_same_reference(ref, afresh, what: str) -> None:  # noqa: ANN001
+    for name in ("left_sole_m", "right_sole_m"):
+        np.testing.assert_array_equal(getattr(ref, name), getattr(afresh, name), err_msg=f"{what} {name}")
+    for name in ("position_m", "velocity_m_s", "zmp_m"):
+        got, want = getattr(ref.desired, name), getattr(afresh.desired, name)
+        np.testing.assert_array_equal(got, want, err_msg=f"{what} {name}")
+
+
+def test_the_per_phase_memos_give_what_planning_afresh_gives() -> None:
+    """The preview and its DCM are remembered through a phase (the last call's arguments,
+    compared): every reference of two walks stepped in turn (the second with a shorter
+    preview), with command, height and phase changes, is the one planned afresh; and a
+    state that differs from the last planned in any one of the preview's arguments is
+    planned for itself."""
+    from dataclasses import replace
 
     def commands(t: float) -> GaitCommand:
         if t < 1.5:
@@ -155,22 +183,40 @@ def test_the_per_phase_memos_give_what_planning_afresh_gives() -> None:
             return GaitCommand(vx_m_s=0.05, vy_m_s=0.02, yaw_rate_rad_s=0.2, height_m=0.25)
         return GaitCommand(height_m=0.25) if t < 4.0 else GaitCommand(mode="stand", height_m=0.25)
 
-    params = GaitParams(height_rate_m_s=0.05)  # the height, so zeta, moves within a phase
-    state = initial_state(params, 0.26)
-    phases, zetas = set(), set()
+    walkers = [GaitParams(height_rate_m_s=0.05), GaitParams(height_rate_m_s=0.05, preview_steps=2)]
+    states = [initial_state(params, 0.26) for params in walkers]
+    phases, zetas, probed = set(), set(), 0
     for k in range(round(5.0 / DT)):
         cmd = commands(k * DT)
-        ref = gait_reference(state, cmd, params, DT)
-        gait._last_preview[0] = gait._last_preview_dcm[0] = None
-        gait._preview.cache_clear()
-        gait._preview_dcm.cache_clear()
-        afresh = gait_reference(state, cmd, params, DT)
-        for name in ("left_sole_m", "right_sole_m"):
-            np.testing.assert_array_equal(getattr(ref, name), getattr(afresh, name), err_msg=f"cycle {k}")
-        for name in ("position_m", "velocity_m_s", "zmp_m"):
-            got, want = getattr(ref.desired, name), getattr(afresh.desired, name)
-            np.testing.assert_array_equal(got, want, err_msg=f"cycle {k} {name}")
-        phases.add(state.phase)
-        zetas.add(ref.desired.zeta_rad_s)
-        state = gait_advance(state, ref, cmd, params, DT)
-    assert len(phases) == 5 and len(zetas) > 10  # every phase, and the pendulum moving
+        for w, params in enumerate(walkers):  # each call follows the other walker's
+            state = states[w]
+            ref = gait_reference(state, cmd, params, DT)
+            _assert_same_reference(ref, _plan_afresh(state, cmd, params), f"walker {w} cycle {k}")
+            phases.add(state.phase)
+            zetas.add(ref.desired.zeta_rad_s)
+            states[w] = gait_advance(state, ref, cmd, params, DT)
+        state, params = states[0], walkers[0]
+        if k % 50 == 25 and state.phase in (GaitPhase.SINGLE, GaitPhase.DOUBLE, GaitPhase.SHIFT):
+            moved = Pose2(state.left.x + 0.01, state.left.y, state.left.yaw)
+            single_or_not = {True: GaitPhase.DOUBLE, False: GaitPhase.SINGLE}
+            other_side = {Support.LEFT: Support.RIGHT, Support.RIGHT: Support.LEFT}
+            variants = {  # each one argument of the preview apart from the state just planned
+                "single": replace(state, phase=single_or_not[state.phase == GaitPhase.SINGLE]),
+                "support": replace(state, support=other_side[state.support]),
+                "left": replace(state, left=moved),
+                "right": replace(state, right=moved),
+                "frame": replace(state, frame=moved),
+                "closing": replace(state, closing=not state.closing),
+                "swing_target": replace(state, swing_target=moved),
+            }
+            for name, variant in variants.items():
+                gait_reference(state, cmd, params, DT)  # the memo holds this state's plan
+                got = gait_reference(variant, cmd, params, DT)
+                _assert_same_reference(got, _plan_afresh(variant, cmd, params), f"{name} at cycle {k}")
+                probed += 1
+            gait_reference(state, cmd, params, DT)
+            faster = replace(cmd, vx_m_s=cmd.vx_m_s + 0.02)
+            _assert_same_reference(
+                gait_reference(state, faster, params, DT), _plan_afresh(state, faster, params), "cmd"
+            )
+    assert len(phases) == 5 and len(zetas) > 10 and probed > 50  # every phase, the pendulum moving
