@@ -129,11 +129,19 @@ class TelemetryPublisher:
     batch: the publisher thread wakes once, after the loop's work (a wake-up per message had
     it take the GIL from the loop in the middle of the cycle, up to the switch interval each
     time), and encodes them (JSON, msgspec: ~2 µs a message, ~25 µs a cycle the loop no
-    longer spends; a struct is never changed once offered).
+    longer spends; a struct is never changed once offered). A message that cannot be built
+    or encoded is counted (``counters.failed``) and logged, a repeat at most once each
+    ``FAILURE_LOG_INTERVAL_S`` by ``clock``.
     """
 
     def __init__(
-        self, session: zenoh.Session, prefix: str, robot: str, topics: Sequence[str], size: int
+        self,
+        session: zenoh.Session,
+        prefix: str,
+        robot: str,
+        topics: Sequence[str],
+        size: int,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._size = size  # messages queued at most (pending + handed over, not yet put)
         # offered since the last flush: (topic index, struct, log time), or offer_built's
@@ -157,8 +165,10 @@ class TelemetryPublisher:
         self._index = {topic: i for i, topic in enumerate(topics)}
         self._sequence = [0] * len(topics)
         self.counters = PublisherCounters()
-        # per failure (what failed, for what): when it was last said, how many since not said
-        self._failures: dict[str, tuple[float, int]] = {}
+        # per failure (what failed, the exception's type): when it was last said, how many
+        # since not said; the clock is the publisher thread's (a test's may be its own)
+        self._failures: dict[tuple[str, str], tuple[float, int]] = {}
+        self._clock = clock
         self._thread = threading.Thread(target=self._run, name="telemetry-publisher", daemon=True)
         self._thread.start()
 
@@ -239,14 +249,14 @@ class TelemetryPublisher:
 
     def _publish(self, index: int, message: msgspec.Struct, log_time_ns: int) -> None:
         self._sequence[index] += 1
-        try:
-            payload = self._encoder.encode(message)
-        except (TypeError, msgspec.EncodeError) as exc:  # a bug, not the network: said, and on
+        try:  # any exception: one escaping would end the thread, and all telemetry with it
+            payload = self._encoder.encode(message)  # (a lone surrogate: UnicodeEncodeError)
+            attachment = ATTACHMENT.pack(self._sequence[index], log_time_ns)
+        except Exception as exc:  # noqa: BLE001 (a bug, not the network: said, and on)
             self._failed(f"telemetry message {type(message).__name__} not encodable", exc, 1)
             self._put += 1
             return
         try:
-            attachment = ATTACHMENT.pack(self._sequence[index], log_time_ns)
             self._publishers[index].put(payload, attachment=attachment)
             self.counters.published += 1
         except zenoh.ZError as exc:  # the session is closing
@@ -255,16 +265,21 @@ class TelemetryPublisher:
 
     def _failed(self, what: str, exc: Exception, messages: int) -> None:
         """Count ``messages`` lost to a bug; say it the first time, then at most once each
-        ``FAILURE_LOG_INTERVAL_S`` per ``what``, with how many were not said between."""
+        ``FAILURE_LOG_INTERVAL_S`` per failure (``what`` and the exception's type), with how
+        many were not said since (the rest said at ``close``)."""
         self.counters.failed += messages
-        now_s = time.monotonic()
-        said_s, unsaid = self._failures.get(what, (None, 0))
+        key, now_s = (what, type(exc).__name__), self._clock()
+        said_s, unsaid = self._failures.get(key, (None, 0))
         if said_s is not None and now_s - said_s < FAILURE_LOG_INTERVAL_S:
-            self._failures[what] = (said_s, unsaid + 1)
+            self._failures[key] = (said_s, unsaid + 1)
             return
-        self._failures[what] = (now_s, 0)
-        more = f" ({unsaid} more times in the last {now_s - said_s:.0f} s)" if unsaid else ""
-        log.error("%s: %s%s", what, exc, more)
+        self._failures[key] = (now_s, 0)
+        more = (
+            f" (and {unsaid} more times in the {now_s - said_s:.0f} s since it was last said)"
+            if unsaid
+            else ""
+        )
+        log.error("%s: %s: %s%s", what, type(exc).__name__, exc, more)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Publish what is queued (up to ``timeout_s``), then stop the thread."""
@@ -272,5 +287,9 @@ class TelemetryPublisher:
         self._batches.append(None)
         self._wake.set()
         self._thread.join(timeout_s)
+        if not self._thread.is_alive():  # the failures not said yet (the thread's dict, now still)
+            for (what, kind), (_, unsaid) in self._failures.items():
+                if unsaid:
+                    log.error("%s: %s, %d more times before the publisher closed", what, kind, unsaid)
         for publisher in self._publishers:
             publisher.undeclare()

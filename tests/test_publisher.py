@@ -129,45 +129,64 @@ def test_structs_built_by_the_thread_arrive_as_offered_ones_and_all_or_none_fit(
         close_session(listener)
 
 
-def test_a_failure_that_repeats_is_counted_each_time_and_said_once_an_interval(caplog, monkeypatch) -> None:
+def test_a_failure_that_repeats_is_counted_each_time_and_said_once_an_interval(caplog) -> None:
     """A builder's bug fails every cycle: 250 log lines a second would bury the log, so the
-    repeats are counted and said with the next line an interval later."""
+    repeats are counted and said with the next line an interval later (by the publisher's
+    clock, here the test's), the rest at close; a failure of another kind is said on its
+    own; a message msgspec refuses with another exception does not end the thread."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     sender = open_session([endpoint], ())
-    monkeypatch.setattr(zenoh_link, "FAILURE_LOG_INTERVAL_S", 0.5)
+    now_s = [100.0]
 
     def broken(k: int) -> list:
+        if k == 20:
+            raise KeyError("another bug")
         raise RuntimeError(f"no messages for cycle {k}")
 
     def drained(publisher: TelemetryPublisher) -> None:
+        publisher.flush()
         deadline = time.monotonic() + 10.0
         while publisher.depth and time.monotonic() < deadline:
-            time.sleep(0.005)
+            time.sleep(0.002)
         assert publisher.depth == 0
 
+    def said(text: str) -> list[str]:
+        return [r.getMessage() for r in caplog.records if text in r.getMessage()]
+
     try:
-        publisher = TelemetryPublisher(sender, "minihumanoid", "robot", list(TOPICS), size=64)
+        publisher = TelemetryPublisher(
+            sender, "minihumanoid", "robot", list(TOPICS), 64, clock=lambda: now_s[0]
+        )
         with caplog.at_level(logging.ERROR, logger="minihumanoid"):
-            for k in range(40):
+            for k in range(40):  # k = 20 a KeyError: said on its own
                 assert publisher.offer_built(("timing", "events"), broken, (k,), k)
-                publisher.flush()
                 drained(publisher)
-            bad = Event(t=0.0, level="info", kind="test", message=object())
-            assert publisher.offer("events", bad, 1)  # another failure: said on its own
-            publisher.flush()
+                now_s[0] += 0.004
+            surrogate = Event(t=0.0, level="info", kind="test", message="bad \udcff")  # UnicodeEncodeError
+            for _ in range(3):
+                assert publisher.offer("events", surrogate, 1)
             drained(publisher)
-            said = [r.getMessage() for r in caplog.records if "not built" in r.getMessage()]
-            assert said == ["telemetry messages of broken not built: no messages for cycle 0"], said
-            time.sleep(0.6)  # the interval over: the next is said, with the count between
+            assert said("not built") == [
+                "telemetry messages of broken not built: RuntimeError: no messages for cycle 0",
+                "telemetry messages of broken not built: KeyError: 'another bug'",
+            ]
+            encodable = said("not encodable")
+            assert len(encodable) == 1, encodable
+            assert encodable[0].startswith("telemetry message Event not encodable: UnicodeEncodeError: ")
+            now_s[0] += zenoh_link.FAILURE_LOG_INTERVAL_S  # the interval over: said, with the count between
             assert publisher.offer_built(("timing",), broken, (40,), 40)
-            publisher.flush()
+            assert publisher.offer("timing", Timing(t=0.5, cycle=9, compute_us=9.0), 2)  # the thread lives
             drained(publisher)
+            assert said("no messages for cycle 40") == [
+                "telemetry messages of broken not built: RuntimeError: no messages for cycle 40 "
+                "(and 38 more times in the 10 s since it was last said)"
+            ]
+            assert publisher.counters.published == 1
             publisher.close()
-        said = [r.getMessage() for r in caplog.records if "not built" in r.getMessage()]
-        assert len(said) == 2, said
-        assert said[1].startswith("telemetry messages of broken not built: no messages for cycle 40")
-        assert "(39 more times in the last" in said[1], said
-        assert sum("not encodable" in r.getMessage() for r in caplog.records) == 1
-        assert publisher.counters.failed == 40 * 2 + 1 + 1 and publisher.counters.published == 0
+        assert said("before the publisher closed") == [
+            "telemetry message Event not encodable: UnicodeEncodeError, 2 more times"
+            " before the publisher closed"
+        ]
+        assert publisher.counters.failed == 40 * 2 + 1 + 3 and publisher.depth == 0
     finally:
         close_session(sender)
