@@ -43,6 +43,9 @@ class Measurement:
     dq_joints_rad_s: np.ndarray  # joint velocities
     tau_joints_nm: np.ndarray  # joint torques
     imu_orientation_xyzw: np.ndarray | None = None  # base (pelvis) orientation; None: q has the base
+    # False: some bus of the robot has answered nothing for a while (a stall of the bus or
+    # of the robot side): the servos are not following the commands, and the plan holds
+    answered: bool = True
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,12 @@ class Estimator:
             com = base.act(com)
             q[:3] = base.translation
             q[3:7] = pin.Quaternion(base.rotation).coeffs()
-        velocity = np.zeros(3) if previous is None else (com - previous.com.position_m) / dt_s
+        if previous is None:
+            velocity = np.zeros(3)
+        elif dt_s == 0.0:  # a held plan: its time did not move, so nor does the velocity
+            velocity = previous.com.velocity_m_s.copy()
+        else:
+            velocity = (com - previous.com.position_m) / dt_s
         if previous is not None and self.com_velocity_cutoff_hz is not None:
             alpha = 1.0 - math.exp(-2.0 * math.pi * self.com_velocity_cutoff_hz * dt_s)
             velocity = previous.com.velocity_m_s + alpha * (velocity - previous.com.velocity_m_s)

@@ -28,6 +28,12 @@ from minihumanoid.drivers.mit_protocol import DISABLE, ENABLE
 from minihumanoid.drivers.robot_driver import RobotDriver
 
 IDENTITY_XYZW = np.array([0.0, 0.0, 0.0, 1.0])
+# a bus that answered nothing this many cycles running is stalled (it, or the robot side,
+# stopped): the measurement says so, and the plan holds until it answers. One is enough: a
+# robot that did not answer a whole cycle has most likely not moved either, and a plan
+# that waits one period for a lost batch of replies costs less than one that runs on
+# without its robot (docs/realtime.md, "Stalls")
+QUIET_CYCLES_HOLD = 1
 
 
 class LifecycleFault(Exception):
@@ -72,6 +78,7 @@ class CanRobot:
         self.kd_scale = 1.0
         self.last_q_cmd: np.ndarray | None = None
         self._q = robot.neutral_q()
+        self.quiet_cycles = 0  # consecutive cycles in which some bus answered nothing
 
     def read(self, t_s: float, period_s: float) -> Measurement:
         """The cycle's replies (until the reply deadline) as the robot's measurement."""
@@ -83,25 +90,32 @@ class CanRobot:
         if self.reply_deadline_s is not None:
             start_s = time.monotonic() if self.cycle_start_ns is None else self.cycle_start_ns() * 1e-9
             deadline = start_s + self.reply_deadline_s
-        self.driver.collect(deadline)
-        q_joints, dq, tau = self.driver.joint_state()
+        driver = self.driver
+        driver.collect(deadline)
+        self.quiet_cycles = 0 if driver.every_bus_heard() else self.quiet_cycles + 1
+        q_joints, dq, tau = driver.joint_state()
         self._q[7:] = q_joints
-        imu = self.driver.imu
+        imu = driver.imu
         # before the first IMU sample the IMU-silent fault is on its way; upright meanwhile
         orientation = imu.orientation_xyzw if imu is not None else IDENTITY_XYZW
-        return Measurement(self._q.copy(), dq, tau, orientation)
+        answered = self.quiet_cycles < QUIET_CYCLES_HOLD
+        return Measurement(self._q.copy(), dq, tau, orientation, answered)
 
     def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
         """The step's joint targets, with their rate over ``period_s`` as velocity target
-        (the base is the robot's own)."""
-        self._send(command.q_joints_rad, period_s)
+        (the base is the robot's own). While the robot is not answering (the measurement
+        said so, and the plan holds) the velocity targets stay those last sent: the servos,
+        hearing again, find the command they were holding, not a brake."""
+        self._send(command.q_joints_rad, period_s, keep_velocity=self.quiet_cycles >= QUIET_CYCLES_HOLD)
 
-    def _send(self, q_cmd_joints: np.ndarray, period_s: float) -> None:
+    def _send(self, q_cmd_joints: np.ndarray, period_s: float, keep_velocity: bool = False) -> None:
         driver = self.driver
         q, dq, kp, kd, tau_ff = driver.command_rows  # filled in place: nothing allocated
         np.copyto(q, q_cmd_joints)
         if self.last_q_cmd is None:
             dq.fill(0.0)
+        elif keep_velocity:
+            pass  # (the row is as it was sent last)
         else:
             np.subtract(q, self.last_q_cmd, out=dq)
             dq /= period_s

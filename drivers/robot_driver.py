@@ -92,6 +92,11 @@ class RobotDriver:
             self._bus_of_servo += [(bus, i) for i in range(len(on_bus[name]))]
             start += len(on_bus[name])
         self.servos.set_buses(self._rows)
+        # where each bus with servos starts in the block: one reduction says which answered
+        self._heard_starts = np.array([r.start for r in self._rows if r.stop > r.start], dtype=np.intp)
+        self._heard = np.zeros(len(self._heard_starts), dtype=bool)
+        self._sent = False  # a frame went out since the last collect (a reply is owed)
+        self._owed = False  # ... before the last collect: its replies were due in it
         # joint order <-> block order
         self._order = np.concatenate([table.joint_indices(name) for name in table.bus_names]).astype(np.intp)
         self._row_of_joint = np.argsort(self._order)
@@ -209,16 +214,19 @@ class RobotDriver:
             self.last_clamped = (self.table.actuators[first].joint, float(self.command_rows[0][first]))
         for bus, block in zip(self.buses, self._rows, strict=True):  # pragma: no mutate (strict)
             bus.send_frames(frames[block], int(np.count_nonzero(adjusted[block])) if n_adjusted else 0)
+        self._sent = True
 
     def send_special(self, frame: bytes) -> None:
         """A special frame (enable, disable, ...) to every servo on every bus."""
         for bus in self.buses:
             bus.send_special(frame)
+        self._sent = True
 
     def collect(self, deadline_s: float | None) -> None:
         """Replies of every bus until the monotonic deadline (``None``: what has arrived),
         then every servo decoded and checked at once."""
         self.servos.begin_replies()  # once for the block of every bus
+        self._owed, self._sent = self._sent, False
         for bus in self.buses:
             bus.take_replies(deadline_s)
         for row, reason in self.servos.decode_fresh():
@@ -248,6 +256,15 @@ class RobotDriver:
 
     def all_replied(self) -> bool:
         return bool(self.servos.ever_replied.all())
+
+    def every_bus_heard(self) -> bool:
+        """Whether a servo of every bus replied in the last collect (on time or late) to
+        what was sent before it: a bus none of whose servos did is quiet — one cycle of that
+        is a lost batch, a few are a stall. True when nothing was sent (nothing was owed)."""
+        if not self._owed or not len(self._heard_starts):
+            return True
+        np.logical_or.reduceat(self.servos.fresh, self._heard_starts, out=self._heard)
+        return bool(self._heard.all())
 
     def all_enabled(self) -> bool:
         return bool(np.all(self.servos.state == STATE_ENABLED))

@@ -10,9 +10,10 @@ import can
 import numpy as np
 import pytest
 
+from minihumanoid.controllers.controller import JointCommand
 from minihumanoid.drivers.actuators import ActuatorTableError, parse_actuator_table
 from minihumanoid.drivers.bus_load import BusBudgetError, bus_loads, check_bus_budget, classic_frame_bits
-from minihumanoid.drivers.can_robot import robot_actuator_table
+from minihumanoid.drivers.can_robot import CanRobot, robot_actuator_table
 from minihumanoid.drivers.mit_protocol import (
     ENABLE,
     RangeArrays,
@@ -583,3 +584,55 @@ def test_an_imu_quiet_with_its_whole_bus_is_the_bus_stall_and_alone_is_its_own_f
     assert [(f.code, str(f)) for f in driver.faults] == [
         (FaultCode.IMU_SILENT, f"IMU (bus {mount.bus}) silent for 10 cycles (120 ms)")
     ]
+
+
+def test_a_bus_that_answers_nothing_makes_the_measurement_say_so_and_holds_the_velocity_targets(table, robot):
+    """A cycle in which every servo of some bus stayed quiet (one bus of three, the others
+    answering) reads as the robot not answering (``Measurement.answered``: the plan then
+    holds); what is written meanwhile goes out with the velocity targets last sent, so the
+    servos, hearing again, find the command they were holding. An answer ends it, and a
+    read with nothing sent before it is no quiet bus."""
+    ends = {name: _pair(name) for name in table.bus_names}
+    clock = _Clock()
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()}, clock=clock)
+    servos = {name: _Servos(pair[1], table.on_bus(name)) for name, pair in ends.items()}
+    io = CanRobot(driver, robot, 0.004)
+    quiet_bus = table.bus_names[-1]
+    n, period_s = len(table.actuators), 0.004
+    lower = np.array([a.lower_rad for a in table.actuators])
+    upper = np.array([a.upper_rad for a in table.actuators])
+    middle, rate = 0.5 * (lower + upper), np.linspace(-0.5, 0.5, n)  # rad, rad/s
+
+    def cycle(k: int, quiet: tuple[str, ...] = (), held: bool = False) -> tuple[bool, dict[str, list]]:
+        """Write cycle k's targets (``held``: cycle k - 1's again, as a held step does), the
+        servos answer (but those of ``quiet``), then read."""
+        base = robot.neutral_q()
+        io.write(k * period_s, period_s, JointCommand(middle + rate * (k - held) * period_s, base[:7]))
+        sent = {}
+        for name, end in servos.items():
+            sent[name] = [decode_command(bytes(m.data), end.ranges[0]) for m in end.commands()]
+            if name not in quiet:
+                for i in range(len(end.actuators)):
+                    end.reply(i, p_rad=0.1)
+        clock.t_s += period_s
+        return io.read(k * period_s, period_s).answered, sent
+
+    assert cycle(0)[0] and cycle(1)[0]
+    answered, _ = cycle(2, quiet=(quiet_bus,))
+    assert not answered  # one bus quiet for a cycle: not answering
+    answered, sent = cycle(3, quiet=(quiet_bus,), held=True)
+    assert not answered
+    # the held targets go out with the velocity last sent, not 0 (a brake)
+    on_quiet = table.on_bus(quiet_bus)
+    for a, frame in zip(on_quiet, sent[quiet_bus], strict=True):
+        j = table.actuators.index(a)
+        assert frame.v_rad_s == pytest.approx(a.direction * rate[j], abs=2 * a.ranges.v_max_rad_s / 4095)
+        assert frame.p_rad == pytest.approx(
+            a.direction * (middle[j] + rate[j] * 2 * period_s) + a.offset_rad, abs=1e-3
+        )
+    assert cycle(4)[0]  # every bus answered again
+    assert not driver.faults  # a quiet bus is a stall (long: a fault), not a servo's silence
+    # a read with nothing sent since the last (the loop's first, after the lifecycle's
+    # last): no reply was owed, so none missing says nothing
+    clock.t_s += period_s
+    assert io.read(5 * period_s, period_s).answered
