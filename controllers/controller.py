@@ -37,7 +37,7 @@ from minihumanoid.controllers.gait import (
     initial_state,
     sole_load_weights,
 )
-from minihumanoid.controllers.ik.solver import IkResult
+from minihumanoid.controllers.ik.solver import IkResult, IkStatus
 from minihumanoid.controllers.params import AnkleDampingParams, ControllerConfig, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import SafetyResult, model_divergence
@@ -93,6 +93,7 @@ class Controller:
         self.com_params = com_zmp_params(config, robot.mass_kg)
         self.math = CycleMath(robot)  # the compiled estimate, model step, ankle damping, safety
         self.polygon_written: np.ndarray | None = None  # the support region in its input buffer
+        self.last_ik: IkResult | None = None  # the last solve's result (a held cycle's record says it)
         set_constant_inputs(self.math, self.com_params, config)
         self.ankle_indices = ankle_joint_indices(robot)
         ik_options = loop_ik_options(config.dt_s, config.joint_acceleration_limit_rad_s2)
@@ -282,23 +283,37 @@ def step(
     ctrl: Controller, measurement: Measurement, command: GaitCommand, t_s: float, dt_s: float
 ) -> tuple[JointCommand, CycleRecord]:
     """One control period, DESIGN §2 in order: the joint command for the robot and the
-    record of everything the cycle knew; advances ``ctrl.state``. ``dt_s``: the period
-    that really passed (after a skipped deadline the estimate's velocity, the gait and the
-    model advance by it); ``t_s`` labels the record. On a fault (a model that
-    diverged, a non-finite IK result) the last command holds and the record says why."""
+    record of everything the cycle knew; advances ``ctrl.state``. ``dt_s``: the period,
+    how far the plan (the gait, the model, the estimate's velocity) advances — one period
+    a cycle, also after the loop stalled: the servos held the last command meanwhile, so
+    the plan held too (docs/realtime.md, "Stalls"). A measurement that says the robot is
+    not answering (``answered`` False: a bus silent) holds the plan and the last command:
+    the servos are not following, and a plan that went on without them would be where the
+    robot is not when they answer again. ``t_s`` labels the record. On a fault (a model
+    that diverged, a non-finite IK result) the last command holds and the record says why."""
+    held = not measurement.answered
+    advance_s = 0.0 if held else dt_s
     gait = plan_gait(ctrl, command, dt_s)  # the pattern generator: soles, d p_G, the ZMP
     # compiled: the estimate, the model (7)-(9), (10)(11), (13)(14), the ankle damping
-    estimate, com, gap_m, new_offsets = estimate_and_model(ctrl, measurement, gait, dt_s)
+    estimate, com, gap_m, new_offsets = estimate_and_model(ctrl, measurement, gait, advance_s)
     diverged = model_divergence(com.state.position_m, gap_m)
     fault = None if diverged is None else Fault(FaultCode.MODEL_DIVERGED, diverged)
     # a runaway (or non-finite) model is not a target: the IK then holds the robot's COM
     com_target = com.state.position_m if fault is None else estimate.com.position_m
-    ik_result, q_ik = solve_ik(ctrl, gait, com_target)
+    if held and ctrl.last_ik is not None:  # the IK kept as it was: its solution, its last step
+        ik_result = replace(ctrl.last_ik, status=IkStatus.HELD, iterations=0, solve_us=0.0, relaxed=0)
+        q_ik = ctrl.ik.q
+    else:
+        ik_result, q_ik = solve_ik(ctrl, gait, com_target)
+        ctrl.last_ik = ik_result
     ankle_offsets = ctrl.state.ankle_offsets
     damping = ctrl.config.ankle_damping is not None and fault is None
     if damping:
         ankle_offsets = new_offsets
-    q_ref, safe = command_targets(ctrl, q_ik, ankle_offsets if damping else None, dt_s)  # compiled
+    # compiled; held: a window of zero width, the last command (which is not a clamp)
+    q_ref, safe = command_targets(ctrl, q_ik, ankle_offsets if damping else None, advance_s)
+    if held and not safe.rejected:
+        safe = SafetyResult(safe.q_cmd, clamped=False, rejected=False)
     if safe.rejected and fault is None:  # the filter held the last command; the walk ends here
         joints = [ctrl.robot.joint_names[i] for i in np.flatnonzero(~np.isfinite(q_ref[7:]))]
         shown = ", ".join(joints[:3]) + (f" and {len(joints) - 3} more" if len(joints) > 3 else "")
@@ -310,8 +325,9 @@ def step(
         if not safe.rejected:  # (a rejected reference: the filter already held it)
             safe = SafetyResult(ctrl.state.q_cmd.copy(), clamped=False, rejected=False)
         base = measurement.q[:7]
+    gait_state = ctrl.state.gait
     ctrl.state = ControllerState(
-        gait=gait_advance(ctrl.state.gait, gait, command, ctrl.config.gait, dt_s),
+        gait=gait_state if held else gait_advance(gait_state, gait, command, ctrl.config.gait, dt_s),
         model=com.state,
         estimate=estimate,
         q_cmd=safe.q_cmd,

@@ -85,7 +85,7 @@ def estimate_inputs(robot: RobotModel) -> Layout:
             ("has_prev", 1),
             ("filter", 1),  # low-pass the COM velocity
             ("alpha", 1),  # its smoothing factor this period
-            ("dt", 1),
+            ("dt", 1),  # how far the plan advances: the period, or 0 (it holds)
             ("model_p", 3),  # ref p_G, ref dp_G
             ("model_v", 3),
             ("desired_p", 3),  # d p_G, d dp_G, (d_x, d_y), zeta
@@ -287,7 +287,9 @@ def _estimate(kin: _BaseFrameKinematics, u: dict[str, ca.SX]) -> dict[str, ca.SX
     translation = ca.if_else(use_imu, t_soles, u["q"][:3])
     q_base = ca.if_else(use_imu, ca.vertcat(t_soles, rotation_to_quat_xyzw(r_soles)), u["q"][:7])
     com = translation + rotation @ com_b
-    raw = ca.if_else(u["has_prev"] > 0.5, (com - u["prev_com"]) / u["dt"], ca.SX.zeros(3))
+    # a held plan (dt 0) learns no new velocity: its time did not move
+    moved = ca.if_else(u["dt"] > 0.0, (com - u["prev_com"]) / ca.fmax(u["dt"], 1e-9), u["prev_com_velocity"])
+    raw = ca.if_else(u["has_prev"] > 0.5, moved, ca.SX.zeros(3))
     filtered = u["prev_com_velocity"] + u["alpha"] * (raw - u["prev_com_velocity"])
     velocity = ca.if_else(ca.logic_and(u["has_prev"] > 0.5, u["filter"] > 0.5), filtered, raw)
     poses = []

@@ -5,12 +5,14 @@ no robot, no clock, no I/O. The loop (``runtime/cycle.py``) reads, steps and wri
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from minihumanoid.controllers.controller import Controller, ControllerConfig, step, warm_up
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.ik.solver import IkStatus
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.runtime.cycle import PHASES, run_cycle
 from minihumanoid.sim.kinematic import KinematicRobot
@@ -102,3 +104,48 @@ def test_a_warm_up_before_the_loop_changes_nothing_the_loop_computes(
     assert gait._preview.cache_info().misses - misses < cold_misses
     for k, (a, b) in enumerate(zip(cold, warm, strict=True)):
         np.testing.assert_array_equal(a, b, err_msg=f"cycle {k}")
+
+
+def test_a_measurement_that_says_the_robot_is_not_answering_holds_the_plan(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    """Cycles whose measurement says the robot is not answering (a bus silent: a stall of
+    the bus or of the robot side) hold the plan: the last command goes out again, the
+    record says ``held``, and the walk then goes on as if those cycles had never run —
+    every later command the same, to the bit, as a walk without them. The servos did not
+    follow meanwhile, so a plan that moved on would be where the robot is not."""
+    config = ControllerConfig()
+    dt = config.dt_s
+    command = GaitCommand(vx_m_s=0.1)
+    plain, plain_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+    held, held_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+    holds = {40: 3, 61: 1, 62: 6, 100: 12}  # after these cycles, this many held ones
+    sent = []
+    for k in range(CYCLES):
+        measured = plain_io.read(k * dt, dt)
+        joint_command, record = step(plain, measured, command, k * dt, dt)
+        plain_io.write(k * dt, dt, joint_command)
+        measured = held_io.read(k * dt, dt)
+        held_command, held_record = step(held, measured, command, k * dt, dt)
+        held_io.write(k * dt, dt, held_command)
+        np.testing.assert_array_equal(
+            held_command.q_joints_rad, joint_command.q_joints_rad, err_msg=f"cycle {k}"
+        )
+        np.testing.assert_array_equal(held_record.com.state.position_m, record.com.state.position_m)
+        assert held_record.ik.status != IkStatus.HELD
+        sent.append(joint_command.q_joints_rad.copy())
+        last, state = held_command.q_joints_rad.copy(), held.state
+        for _ in range(holds.get(k, 0)):
+            stale = replace(measured, answered=False)  # no reply: the driver's values stay the last
+            hold_command, hold_record = step(held, stale, command, k * dt, dt)
+            held_io.write(k * dt, dt, hold_command)
+            np.testing.assert_array_equal(hold_command.q_joints_rad, last)
+            assert hold_record.ik.status == IkStatus.HELD and hold_record.ik.iterations == 0
+            assert not hold_record.safety.clamped and hold_record.fault is None
+            assert held.state.gait is state.gait  # the generator did not move: not a cycle on
+            np.testing.assert_array_equal(held.state.model.position_m, state.model.position_m)
+            np.testing.assert_array_equal(held.state.model.velocity_m_s, state.model.velocity_m_s)
+            np.testing.assert_array_equal(
+                held.state.estimate.com.velocity_m_s, state.estimate.com.velocity_m_s
+            )
+    assert np.abs(sent[-1] - sent[0]).max() > 0.05  # it walked: the commands are not a standstill

@@ -90,6 +90,7 @@ class IkStatus(StrEnum):
     CONVERGED = "converged"
     LIMITED = "limited"
     INFEASIBLE = "infeasible"
+    HELD = "held"  # not solved: the plan held (the robot not answering), the last solution kept
 
 
 @dataclass(frozen=True)
