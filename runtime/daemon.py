@@ -35,6 +35,7 @@ import zenoh
 from minihumanoid import __version__
 from minihumanoid.controllers.controller import Controller, warm_up
 from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.ik.solver import IkStatus
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
 from minihumanoid.controllers.safety import FallPolicy
 from minihumanoid.controllers.whole_body_ik import stance_configuration
@@ -131,6 +132,7 @@ class DaemonResult:
     # of them, drains the loop thread spent mostly off its CPU (preempted, blocked, its vCPU
     # taken by the host): the deadline was lost to the machine, not to the drain's work
     drain_overruns_off_cpu: int = 0
+    held_cycles: int = 0  # cycles the plan held, the robot not answering (some bus quiet)
 
 
 def _may_be_safer(sample: zenoh.Sample) -> bool:
@@ -176,6 +178,9 @@ class Daemon:
         self._slack_ns = 0  # the last cycle's work in its slack (the commands drained there)
         self.drain_overruns = 0
         self.drain_overruns_off_cpu = 0
+        self.held_cycles = 0  # cycles the plan held, the robot not answering (a bus quiet)
+        self._hold_run = 0  # the current hold's cycles so far
+        self._holds_unsaid, self._held_unsaid, self._hold_warned_s = 0, 0, -math.inf
         self._mode_taken: list[zenoh.Sample] = []  # received at a cycle's start, parsed in its slack
         self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
         self._buses: dict = {}
@@ -464,7 +469,6 @@ class Daemon:
         last_warning_s, warned_overruns = -math.inf, 0
         stop_at_s: float | None = None
         last_start_ns: int | None = None
-        last_wake_ns: int | None = None
         last_wake_perf_ns, last_cpu_ns = None, 0
         steal_at_start_ms = host_steal_ms()
         walk_t0 = self.t_s()
@@ -499,15 +503,10 @@ class Daemon:
                 self._notify.stopping(f"stopping ({self.stop_reason})")
             if stop_at_s is not None and t >= stop_at_s:
                 return
-            # after a skipped deadline the cycle advances by the time that passed (up to 3 periods)
-            now_ns = time.monotonic_ns()
-            elapsed_s = None
-            if last_wake_ns is not None and now_ns - last_wake_ns > 1.5 * self.clock.period_ns:
-                elapsed_s = min(now_ns - last_wake_ns, 3 * self.clock.period_ns) * 1e-9
-            last_wake_ns = now_ns
-            period_s = self.dt_s if elapsed_s is None else elapsed_s
+            # one period a cycle, after a stall too: the servos held the last command
+            # meanwhile, and the plan holds with them (controllers/controller.py step)
             try:
-                record = run_cycle(controller, self.io, self.command, t, period_s, marks)
+                record = run_cycle(controller, self.io, self.command, t, self.dt_s, marks)
             except ValueError as exc:  # a non-finite target: nothing was sent
                 raise DaemonFault(Fault(FaultCode.NON_FINITE_TARGET, str(exc))) from None
             publish_start = time.perf_counter_ns()
@@ -516,6 +515,8 @@ class Daemon:
             can_ns = self.driver.take_can_ns()  # inside python-can: read's and write's share
             if record.fault is not None:
                 raise DaemonFault(record.fault)
+            if record.ik.status is IkStatus.HELD or self._hold_run:
+                self._account_hold(record.ik.status is IkStatus.HELD, t, warn_interval_s)
             self._check_faults()
             if self.driver.clamped != self._clamps_reported and t - self._clamp_warned_s >= warn_interval_s:
                 self._report_clamps(t)
@@ -616,6 +617,34 @@ class Daemon:
         states = [STATE_NAMES.get(int(code), "unknown") for code in servos.state.tolist()]
         return Servos(t, self._servo_joints, states, servos.temperature_c.tolist())
 
+    def _account_hold(self, held: bool, t: float, warn_interval_s: float) -> None:
+        """Count the cycles the plan held (the robot not answering: some bus quiet, the
+        step's ``held``) and, as each hold ends, say it — at most once a warn interval,
+        with the holds not said since."""
+        if held:
+            self._hold_run += 1
+            self.held_cycles += 1
+            return
+        run, self._hold_run = self._hold_run, 0
+        self._holds_unsaid += 1
+        self._held_unsaid += run
+        if t - self._hold_warned_s < warn_interval_s:
+            return
+        also = self._holds_unsaid - 1
+        self.event(
+            "warning",
+            "stall",
+            f"the robot did not answer for {run} cycle(s) ({run * self.dt_s * 1e3:.0f} ms; some bus quiet): "
+            "the plan and the last command held"
+            + (
+                f" ({also} more hold(s), {self._held_unsaid - run} cycles, since the last warning)"
+                if also
+                else ""
+            ),
+        )
+        self._holds_unsaid = self._held_unsaid = 0
+        self._hold_warned_s = t
+
     def _report_clamps(self, t: float) -> None:
         """The q targets the driver's last gate clamped to a joint limit since the last report
         (rare: the safety filter keeps the walk within the limits), at most once a warn interval."""
@@ -696,6 +725,7 @@ class Daemon:
             fault,
             self.drain_overruns,
             self.drain_overruns_off_cpu,
+            self.held_cycles,
         )
 
     def close(self) -> None:

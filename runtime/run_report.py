@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from minihumanoid.controllers.ik.solver import IkStatus
 from minihumanoid.controllers.params import DEFAULTS
 from minihumanoid.controllers.robot_model import default_robot_model, sole_box_size
 from minihumanoid.controllers.safety import tilt_rad
@@ -268,7 +269,7 @@ def run_report(rec: Recording) -> dict:
         "displacement_m": [float(x) for x in actual[-1] - actual[0]],
         "heading_change_rad": float(heading[-1] - heading[0]),
         "gap_max_m": float(gap.max()),
-        "ik_status_cycles": {s: statuses.count(s) for s in ("converged", "limited", "infeasible")},
+        "ik_status_cycles": {str(s): statuses.count(s) for s in IkStatus},
         "sole_error_ik_max_m": max(
             max(m.errors["left_sole"], m.errors["right_sole"]) for m in rec.messages["ik"]
         ),

@@ -332,6 +332,13 @@ def test_sigterm_damps_then_disables_bad_commands_rejected_killed_recorder_salva
     )
     assert any(float(stop) >= 45 and float(rest) >= 35 for stop, rest in hil_stops), hil["stderr"][-3000:]
     print(f"the simulator stopped 65 ms: buses quiet {[int(m[2]) for m in bus_stalls if m]} ms")
+    # meanwhile the plan held (no servo of a bus answering: the servos were not following),
+    # the IK unsolved, and the hold was said
+    held = "".join("h" if s == "held" else "." for s in rec.strings("ik", "status"))
+    assert max(map(len, held.split("."))) >= 5, held.count("h")
+    assert any(m.startswith("the robot did not answer for ") for m in events(rec, "stall")), events(
+        rec, "stall"
+    )
     lifecycle = events(rec, "lifecycle")
     stop = [i for i, m in enumerate(lifecycle) if m.startswith("stopping (SIGTERM)")]
     disabled = [i for i, m in enumerate(lifecycle) if m.startswith("SIGTERM: gains ramped out to damping")]

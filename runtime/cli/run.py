@@ -108,6 +108,7 @@ def run_daemon(args: argparse.Namespace) -> int:
                     "fault_code": None if result.fault is None else str(result.fault.code),
                     "cycles": result.cycles,
                     "overruns": result.overruns,
+                    "held_cycles": result.held_cycles,
                     "timing": result.timing,
                 }
             )
@@ -115,7 +116,8 @@ def run_daemon(args: argparse.Namespace) -> int:
     else:
         t = result.timing
         print(
-            f"{result.reason}: {result.cycles} cycles, {result.overruns} overruns; lateness p99 "
-            f"{t['lateness_us']['p99']:.0f} us, compute p99 {t['total_us']['p99']:.0f} us"
+            f"{result.reason}: {result.cycles} cycles, {result.overruns} overruns, "
+            f"{result.held_cycles} held; lateness p99 {t['lateness_us']['p99']:.0f} us, "
+            f"compute p99 {t['total_us']['p99']:.0f} us"
         )
     return 0 if result.exit_code == 0 else EXIT_FAULT

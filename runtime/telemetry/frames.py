@@ -148,11 +148,12 @@ class EventDetector:
                 out.append(Event(t, "warning", "command", f"the walk is slower than commanded: {limited}"))
         status = str(record.ik.status)
         if status != self.last_ik_status:
-            level = "warning" if status == "infeasible" else "info"
+            level = "warning" if status in ("infeasible", "held") else "info"
             detail = {
                 "converged": "every IK task met",
                 "limited": "the COM target is out of reach: the COM gives way, the soles hold",
                 "infeasible": "the soles cannot be held (level 0 not met)",
+                "held": "the robot is not answering (a bus silent): the plan and the last command hold",
             }[status]
             out.append(Event(t, level, "ik_status", f"IK {status}: {detail}"))
             self.last_ik_status = status

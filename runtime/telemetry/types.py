@@ -68,7 +68,7 @@ class Feet(msgspec.Struct, frozen=True, omit_defaults=True):
 
 class Ik(msgspec.Struct, frozen=True):
     t: float
-    status: str  # converged | limited | infeasible
+    status: str  # converged | limited | infeasible | held (not solved: the robot not answering)
     iterations: int
     solve_us: float  # wall-clock time of the solve
     errors: dict[str, float]  # task name -> residual norm (m or rad)
