@@ -39,7 +39,7 @@ from minihumanoid.runtime.telemetry.types import (
 from minihumanoid.sim import SIM_EPOCH_NS
 from minihumanoid.sim.faults import InjectedFault
 from minihumanoid.sim.kinematic import KinematicRobot
-from minihumanoid.sim.scenarios import Scenario
+from minihumanoid.sim.scenarios import Scenario, Stall, StallSide
 
 if TYPE_CHECKING:  # PyBullet is imported only when a run asks for it
     from minihumanoid.sim.whole_body_plant import WholeBodyPlant
@@ -252,7 +252,11 @@ def run_scenario(
         if activated:
             recorder.write(Event(0.0, "info", "lifecycle", activated), SIM_EPOCH_NS)
         marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
-        for cycle in range(cycles):
+        stalls = stall_schedule(scenario.stalls, scenario.rate_hz)
+        frozen_until = -1  # a stall of the robot side: the robot does not advance until this cycle
+        cycle, skipped = -1, 0  # (cycles a stall of the loop left out)
+        while cycle + 1 < cycles:
+            cycle += 1
             if should_stop is not None and should_stop():  # at a cycle's edge: the file stays whole
                 cycle -= 1
                 break
@@ -269,7 +273,20 @@ def run_scenario(
                 # the ground truth of the moment the cycle measured, before the physics moves on
                 for message in plant_messages(plant, t):
                     recorder.write(message, t_ns)
-            sim.advance()
+            if cycle >= frozen_until:
+                sim.advance()
+            stall = stalls.get(cycle)
+            if stall is not None:
+                side, periods = stall
+                recorder.write(Event(t, "warning", "stall", stall_said(side, periods * dt)), t_ns)
+                if side is StallSide.LOOP:  # the next cycles do not run; the robot goes on
+                    missed = min(periods, cycles - 1 - cycle)
+                    for _ in range(missed):
+                        sim.advance()
+                    cycle += missed
+                    skipped += missed
+                else:
+                    frozen_until = cycle + 1 + periods
             fault = record.fault or sim.fault()
             if fault is not None:  # the safe state: stop here (whole body: damp, then disable)
                 lifecycle.to(LifecycleState.ERROR)
@@ -277,7 +294,7 @@ def run_scenario(
                 break
             if progress is not None and (cycle % 50 == 0 or cycle == cycles - 1):
                 progress(t, scenario.duration_s, time.monotonic() - started)
-        done = cycle + 1
+        done = cycle + 1 - skipped
         end_t = max(cycle, 0) * dt
         stopped = sim.deactivate()
         lifecycle.to(LifecycleState.INACTIVE)
@@ -291,6 +308,25 @@ def run_scenario(
         recorder.write(Event(end_t, "info", "end", f"{done} cycles"), sim_log_time_ns(end_t))
     wall = time.monotonic() - started  # the file finished too
     return RunSummary(scenario.name, str(out), done, end_t, wall, recorder.message_count, fault, setup_s)
+
+
+def stall_schedule(stalls: Sequence[Stall], rate_hz: float) -> dict[int, tuple[StallSide, int]]:
+    """The cycle after which each stall begins and how many periods it lasts (at least one)."""
+    out: dict[int, tuple[StallSide, int]] = {}
+    for stall in stalls:
+        periods = max(1, int(round(stall.length_s * rate_hz)))
+        for start_s in stall.starts_s():
+            out[int(round(start_s * rate_hz))] = (stall.side, periods)
+    return out
+
+
+def stall_said(side: StallSide, length_s: float) -> str:
+    if side is StallSide.LOOP:
+        return f"the loop stalls {length_s * 1e3:.0f} ms: no cycle runs, the servos hold the last command"
+    return (
+        f"the robot side stalls {length_s * 1e3:.0f} ms: the robot and its buses stop, the loop goes on "
+        "unanswered"
+    )
 
 
 def terminal_progress(name: str) -> ProgressFn | None:

@@ -26,6 +26,16 @@ the next (step changes, as in the paper's d_z schedule). A TOML scenario::
     t = 3.0
     d_z = 0.30                # fields not given carry over from the previous point
 
+    # [[pushes]]              # whole body: a push on the pelvis, t s into the walk
+    # t = 4.0
+    # impulse_ns = [0.0, 1.5]
+    # [[stalls]]              # whole body: stalls of the loop or of the robot side
+    # t = 5.0
+    # side = "robot"          # loop: no cycle runs, the robot holds the last command;
+    # length_ms = 40          # robot: the robot and its buses stop, the loop goes on
+    # count = 6               # repeated this often
+    # every_ms = 65
+
 ``mode`` (``walk`` or ``stand``), when a point does not give it, is ``walk`` if the point
 sets a non-zero velocity and otherwise carries over (``stand`` at the first point).
 
@@ -40,6 +50,7 @@ import bisect
 import functools
 import typing
 from dataclasses import asdict, dataclass, field, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -86,6 +97,27 @@ class Push:
     duration_s: float = 0.1
 
 
+class StallSide(StrEnum):
+    LOOP = "loop"  # no cycle runs: the robot goes on, its servos holding the last command
+    ROBOT = "robot"  # the robot, its buses and its simulation stop; the loop goes on, unanswered
+
+
+@dataclass(frozen=True)
+class Stall:
+    """``count`` stalls of ``length_s``, one every ``every_s`` from ``t`` seconds into the
+    walk, of the control loop or of the robot side (``StallSide``): what a host that takes
+    the CPU from one process or the other does to a walk (docs/realtime.md, "Stalls")."""
+
+    t: float
+    side: StallSide
+    length_s: float
+    count: int = 1
+    every_s: float = 0.0
+
+    def starts_s(self) -> tuple[float, ...]:
+        return tuple(self.t + k * self.every_s for k in range(self.count))
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -103,6 +135,7 @@ class Scenario:
     floor_slope_rad: float = 0.0  # the floor pitched about y, rising toward +x when > 0
     floor_step_m: float = 0.0  # a step up this high in the floor, 0.45 m ahead of the start
     pushes: tuple[Push, ...] = ()  # horizontal pushes on the pelvis during the walk
+    stalls: tuple[Stall, ...] = ()  # stalls of the loop or of the robot side during the walk
     # the controller's parameters beyond the preset of the dynamics (paper: kinematic,
     # whole_body: pybullet) and the scenario's own rate, coupling, K and C: plain data as in
     # the file's [controller] table (controllers/params.py)
@@ -123,6 +156,11 @@ class Scenario:
         data = asdict(self)
         data["timeline"] = [asdict(p) for p in self.timeline]
         data["pushes"] = [asdict(p) | {"impulse_ns": list(p.impulse_ns)} for p in self.pushes]
+        data["stalls"] = [
+            {"t": s.t, "side": str(s.side), "length_ms": s.length_s * 1e3, "count": s.count}
+            | ({"every_ms": s.every_s * 1e3} if s.count > 1 else {})
+            for s in self.stalls
+        ]
         return data
 
     def with_overrides(self, **overrides: object) -> Scenario:
@@ -139,8 +177,9 @@ class Scenario:
             data["timeline"] = [
                 p for i, p in enumerate(data["timeline"]) if not i or p["t"] <= data["duration_s"]
             ]
-            if "pushes" not in changes:  # those of the scenario that a shorter run reaches
-                data["pushes"] = [p for p in data["pushes"] if p["t"] <= data["duration_s"]]
+            for key in ("pushes", "stalls"):  # those of the scenario that a shorter run reaches
+                if key not in changes:
+                    data[key] = [p for p in data[key] if p["t"] <= data["duration_s"]]
         return parse_scenario(data, self.name, self.source)
 
 
@@ -320,6 +359,18 @@ class PushFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     duration_s: Annotated[float, Meta(ge=0.001, le=2.0, description="s")] = 0.1
 
 
+class StallFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """One ``[[stalls]]`` entry: stalls of the loop or of the robot side during the walk."""
+
+    t: Time
+    side: Literal["loop", "robot"]
+    length_ms: Annotated[float, Meta(ge=1.0, le=1000.0, description="ms, rounded to whole periods")]
+    count: Annotated[int, Meta(ge=1, le=1000, description="stalls")] = 1
+    every_ms: Annotated[
+        float, Meta(ge=1.0, le=60_000.0, description="ms from one stall's start to the next")
+    ] = 1000.0
+
+
 ScenarioController = msgspec.defstruct(
     "ScenarioController",
     [("preset", PresetName | None, None)],  # None: the dynamics' (paper: kinematic, whole_body: pybullet)
@@ -362,6 +413,7 @@ class ScenarioFile(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
         float, Meta(ge=0.0, le=0.05, description="whole body: a step up this high, 0.45 m ahead of the start")
     ] = 0.0
     pushes: Annotated[list[PushFile], Meta(max_length=100)] = msgspec.field(default_factory=list)
+    stalls: Annotated[list[StallFile], Meta(max_length=100)] = msgspec.field(default_factory=list)
     # [controller]: the controller's parameter tree (controllers/params.py) beyond the preset
     # of the dynamics; rate_hz, coupling, K and C are the scenario's own keys above
     controller: ScenarioController | UnsetType = UNSET
@@ -424,10 +476,22 @@ def parse_scenario(raw: object, name: str = "scenario", source: str = "") -> Sce
                 raise ScenarioError(f'{key}: only a whole-body scenario (dynamics = "pybullet") has a plant')
         if file.pushes:
             raise ScenarioError('pushes: only a whole-body scenario (dynamics = "pybullet") can be pushed')
+        if file.stalls:  # the kinematic robot follows every command at once: nothing to hold
+            raise ScenarioError('stalls: only a whole-body scenario (dynamics = "pybullet") can stall')
     for i, push in enumerate(file.pushes):
         if push.t > file.duration_s:
             raise ScenarioError(
                 f"pushes[{i}].t: {push.t} s is after the end (duration_s = {file.duration_s})"
+            )
+    for i, stall in enumerate(file.stalls):
+        if stall.t > file.duration_s:
+            raise ScenarioError(
+                f"stalls[{i}].t: {stall.t} s is after the end (duration_s = {file.duration_s})"
+            )
+        if stall.count > 1 and stall.every_ms <= stall.length_ms:
+            raise ScenarioError(
+                f"stalls[{i}].every_ms: {stall.every_ms:g} ms must exceed length_ms ({stall.length_ms:g}): "
+                "one stall ends before the next begins"
             )
     return Scenario(
         name=name if file.name is UNSET else file.name,
@@ -444,6 +508,12 @@ def parse_scenario(raw: object, name: str = "scenario", source: str = "") -> Sce
         floor_slope_rad=file.floor_slope_rad,
         floor_step_m=file.floor_step_m,
         pushes=tuple(Push(p.t, (p.impulse_ns[0], p.impulse_ns[1]), p.duration_s) for p in file.pushes),
+        stalls=tuple(
+            Stall(
+                s.t, StallSide(s.side), s.length_ms * 1e-3, s.count, s.every_ms * 1e-3 if s.count > 1 else 0.0
+            )
+            for s in file.stalls
+        ),
         controller={} if file.controller is UNSET else given_data(file.controller),
         source=source,
     )

@@ -387,3 +387,39 @@ def test_every_cli_that_reads_a_file_refuses_a_fifo_or_a_device_without_waiting(
             proc = run_main(*args)
             lines = proc.stderr.strip().splitlines()
             assert proc.returncode == 2 and len(lines) == 1 and kind in lines[0], (args, proc.stderr[-300:])
+
+
+def test_stalls_are_checked_naming_the_field_and_survive_a_round_trip() -> None:
+    """``[[stalls]]`` (the whole body's: the kinematic robot follows every command at once):
+    each bad entry refused with its field named; a good one kept through ``to_dict`` and
+    ``with_overrides`` (what ``sim --duration`` does) exactly."""
+    from minihumanoid.sim.scenarios import Stall, StallSide, parse_scenario
+
+    base = {
+        "duration_s": 2.0,
+        "dynamics": "pybullet",
+        "K": [300] * 3,
+        "C": [40] * 3,
+        "timeline": [{"t": 0.0}],
+    }
+    good = {"t": 1.0, "side": "robot", "length_ms": 40.0, "count": 3, "every_ms": 65.0}
+    scenario = parse_scenario(base | {"stalls": [good]})
+    assert scenario.stalls == (Stall(1.0, StallSide.ROBOT, 0.04, 3, 0.065),)
+    assert scenario.stalls[0].starts_s() == pytest.approx((1.0, 1.065, 1.13))
+    assert scenario.with_overrides(rate_hz=200.0).stalls == scenario.stalls
+    assert scenario.with_overrides(duration_s=0.5).stalls == ()  # a shorter run: none it reaches
+    cases = [
+        (
+            {"dynamics": "kinematic", "K": [300] * 3, "C": [50] * 3},
+            good,
+            r"stalls: only a whole-body scenario",
+        ),
+        ({}, good | {"side": "cpu"}, r"stalls\[0\]\.side"),
+        ({}, good | {"length_ms": 0.0}, r"stalls\[0\]\.length_ms"),
+        ({}, good | {"every_ms": 40.0}, r"stalls\[0\]\.every_ms: 40 ms must exceed length_ms"),
+        ({}, good | {"t": 2.5}, r"stalls\[0\]\.t: 2\.5 s is after the end"),
+        ({}, good | {"for": 1}, r"stalls\[0\]\.for"),
+    ]
+    for changes, stall, message in cases:
+        with pytest.raises(ScenarioError, match=message):
+            parse_scenario(base | changes | {"stalls": [stall]})

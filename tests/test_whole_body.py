@@ -375,3 +375,50 @@ def test_every_direction_walks_at_the_height_limit_with_knees_stretched(tmp_path
     phase = limit_phase(report)
     assert phase["d_z_m"] == 0.30 and phase["stance_knee_min_rad"][1] < 0.02
     assert least_fraction <= phase["true_speed_fraction"] < 1.15, phase
+
+
+@pytest.mark.parametrize(
+    ("side", "length_ms", "count", "every_ms"), [("robot", 40.0, 6, 65.0), ("loop", 24.0, 3, 250.0)]
+)
+def test_the_walk_at_the_height_limit_goes_on_through_stalls(tmp_path, side, length_ms, count, every_ms):
+    """Stalls a second into fig8's walk at the height limit (docs/realtime.md, "Stalls").
+    The robot side stalling six times 40 ms in 0.4 s (the simulation and its buses stop,
+    the loop goes on unanswered: what a host taking the simulator's CPU did to the demo):
+    the plan holds while no reply comes — 10 held cycles a stall, the IK not solved, the
+    last command again — and the walk goes on (without the hold it fell at each of four
+    phases tried; with it, 12 of 12 phases walked). The loop stalling three times 24 ms,
+    250 ms apart (the robot goes on, its servos holding the last command: the stalls of a
+    demo that fell on 2026-12-18): the cycles that did not run are missing from the
+    recording, and the next advances the plan one period, as after any cycle (12 of 12
+    phases walked; longer or closer stalls of the loop alone fall at some phases)."""
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    stalls = [{"t": 3.0, "side": side, "length_ms": length_ms, "count": count, "every_ms": every_ms}]
+    scenario = BUILTIN["fig8"].with_overrides(duration_s=5.0, stalls=stalls)
+    summary = run_scenario(scenario, tmp_path / "stalls.mcap", recording_process=False)
+    assert summary.fault is None, summary.fault
+    rec = read_recording(tmp_path / "stalls.mcap")
+    said = [e.message for e in rec.messages["events"] if e.kind == "stall"]
+    length = f"{length_ms:.0f} ms"
+    assert len(said) == count and all(m.startswith(f"the {side}") and length in m for m in said), said
+    statuses = rec.strings("ik", "status")
+    cycles = rec.column("timing", "cycle")
+    periods = round(length_ms / 4.0)  # fig8's 250 Hz
+    if side == "robot":
+        assert statuses.count("held") == count * periods
+        assert np.array_equal(cycles, np.arange(1251))
+        held = np.array([s == "held" for s in statuses])
+        q_ref = rec.column("joints", "q_ref")  # the IK kept as it was: the last command again
+        assert np.array_equal(q_ref[1:][held[1:]], q_ref[:-1][held[1:]])
+        # nor does the generator's plan (the first held cycle's: planned by the cycle before)
+        desired, still = rec.column("com", "desired"), held[1:] & held[:-1]
+        assert still.sum() == count * (periods - 1) and np.array_equal(
+            desired[1:][still], desired[:-1][still]
+        )
+    else:
+        assert "held" not in statuses
+        assert summary.cycles == len(cycles) == 1251 - count * periods
+        assert sorted(set(np.diff(cycles))) == [1, periods + 1]
+    com = rec.column("sim", "com")[: len(cycles)]
+    assert com[-1, 0] - com[0, 0] > 0.3  # it walked on, at the limit: risen and forward
+    assert com[-len(cycles) // 5 :, 2].mean() > 0.28
