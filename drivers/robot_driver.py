@@ -92,9 +92,7 @@ class RobotDriver:
             self._bus_of_servo += [(bus, i) for i in range(len(on_bus[name]))]
             start += len(on_bus[name])
         self.servos.set_buses(self._rows)
-        # where each bus with servos starts in the block: one reduction says which answered
-        self._heard_starts = np.array([r.start for r in self._rows if r.stop > r.start], dtype=np.intp)
-        self._heard = np.zeros(len(self._heard_starts), dtype=bool)
+        self._servo_buses = [k for k, rows in enumerate(self._rows) if rows.stop > rows.start]
         self._sent = False  # a frame went out since the last collect (a reply is owed)
         self._owed = False  # ... before the last collect: its replies were due in it
         # joint order <-> block order
@@ -261,10 +259,11 @@ class RobotDriver:
         """Whether a servo of every bus replied in the last collect (on time or late) to
         what was sent before it: a bus none of whose servos did is quiet — one cycle of that
         is a lost batch, a few are a stall. True when nothing was sent (nothing was owed)."""
-        if not self._owed or not len(self._heard_starts):
+        if not self._owed:
             return True
-        np.logical_or.reduceat(self.servos.fresh, self._heard_starts, out=self._heard)
-        return bool(self._heard.all())
+        # (the accounting of the collect marked each bus; ~0.3 µs for three, where a numpy
+        # reduction over the replies costs ~3)
+        return all(self.servos.bus_heard(k) for k in self._servo_buses)
 
     def all_enabled(self) -> bool:
         return bool(np.all(self.servos.state == STATE_ENABLED))

@@ -219,6 +219,11 @@ class ServoArrays:
             return bool(self.compiled.all_silent())
         return len(self.actuators) > 0 and bool(self.silent.all())
 
+    def bus_heard(self, bus: int) -> bool:
+        """Whether a servo of bus number ``bus`` (of ``set_buses``) answered, on time or
+        late, by the last accounting."""
+        return bool(self._heard[bus])
+
     def set_buses(self, buses: Sequence[slice]) -> None:
         """The rows of each bus in this block (the default: one bus), for the accounting."""
         for k, rows in enumerate(buses):
