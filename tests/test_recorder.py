@@ -13,6 +13,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from minihumanoid.runtime.recorder import Recorder, RecorderOptions
@@ -225,14 +226,18 @@ def test_malformed_or_hostile_telemetry_is_counted_and_skipped_and_the_file_stay
         assert time.monotonic() < deadline, "the recorder's subscription never reached the publisher"
         deadline = time.monotonic() + 30.0
         extra = msgspec.json.encode({"t": 0.5, "cycle": 0, "compute_us": 1.0, "smuggled": [1, 2, 3]})
+        # put's default congestion control is DROP: on a loaded machine a valid message behind
+        # the hostile megabyte could be dropped in Zenoh's own queue (it was: 27 of 28 beside a
+        # CPU-bound process), which says nothing of the recorder; BLOCK delivers every one
+        block = zenoh.CongestionControl.BLOCK
         sent = 0
         for _ in range(3):
             for topic, payload in HOSTILE:
-                publisher_session.put(key(topic), payload)
+                publisher_session.put(key(topic), payload, congestion_control=block)
                 valid_key, valid, attachment = timing(sent + 1)
-                publisher_session.put(valid_key, valid, attachment=attachment)
+                publisher_session.put(valid_key, valid, attachment=attachment, congestion_control=block)
                 sent += 1
-        publisher_session.put(key("timing"), extra)
+        publisher_session.put(key("timing"), extra, congestion_control=block)
         sent += 1
         while time.monotonic() < deadline:
             tally = recorder._tally.get("timing")
