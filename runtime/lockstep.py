@@ -321,6 +321,7 @@ def stall_schedule(stalls: Sequence[Stall], rate_hz: float) -> dict[int, tuple[S
 
 
 def stall_said(side: StallSide, length_s: float) -> str:
+    """The event that says a stall of the scenario began: which side, how long."""
     if side is StallSide.LOOP:
         return f"the loop stalls {length_s * 1e3:.0f} ms: no cycle runs, the servos hold the last command"
     return (
