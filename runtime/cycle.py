@@ -41,10 +41,10 @@ def run_cycle(
     period_s: float,
     marks: np.ndarray,
 ) -> CycleRecord:
-    """Read the robot, step the controller by ``period_s`` (the time that really passed
-    since the last cycle), write its command. ``marks`` (int64, len(PHASES) + 1) receives
-    ``perf_counter_ns`` at the start and after each phase: the cycle's compute time is
-    ``marks[-1] - marks[0]``."""
+    """Read the robot, step the controller by ``period_s`` (the period: the plan advances
+    one a cycle, after a stall too; docs/realtime.md "Stalls"), write its command.
+    ``marks`` (int64, len(PHASES) + 1) receives ``perf_counter_ns`` at the start and after
+    each phase: the cycle's compute time is ``marks[-1] - marks[0]``."""
     clock = time.perf_counter_ns
     marks[0] = clock()
     measurement = io.read(t_s, period_s)  # CAN rx (servo replies, IMU)
