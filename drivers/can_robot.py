@@ -98,15 +98,20 @@ class CanRobot:
         imu = driver.imu
         # before the first IMU sample the IMU-silent fault is on its way; upright meanwhile
         orientation = imu.orientation_xyzw if imu is not None else IDENTITY_XYZW
-        answered = self.quiet_cycles < QUIET_CYCLES_HOLD
-        return Measurement(self._q.copy(), dq, tau, orientation, answered)
+        return Measurement(self._q.copy(), dq, tau, orientation, not self.holding)
+
+    @property
+    def holding(self) -> bool:
+        """Whether some bus has been quiet ``QUIET_CYCLES_HOLD`` cycles running: the robot is
+        not answering, and the plan (and what is written) holds."""
+        return self.quiet_cycles >= QUIET_CYCLES_HOLD
 
     def write(self, t_s: float, period_s: float, command: JointCommand) -> None:
         """The step's joint targets, with their rate over ``period_s`` as velocity target
         (the base is the robot's own). While the robot is not answering (the measurement
         said so, and the plan holds) the velocity targets stay those last sent: the servos,
         hearing again, find the command they were holding, not a brake."""
-        self._send(command.q_joints_rad, period_s, keep_velocity=self.quiet_cycles >= QUIET_CYCLES_HOLD)
+        self._send(command.q_joints_rad, period_s, keep_velocity=self.holding)
 
     def _send(self, q_cmd_joints: np.ndarray, period_s: float, keep_velocity: bool = False) -> None:
         driver = self.driver
