@@ -625,11 +625,20 @@ class Daemon:
             self._hold_run += 1
             self.held_cycles += 1
             return
+        run = self._end_hold()
+        if t - self._hold_warned_s >= warn_interval_s:
+            self._say_holds(t, run)
+
+    def _end_hold(self) -> int:
+        """The current hold's cycles, now ended and counted among the holds not yet said."""
         run, self._hold_run = self._hold_run, 0
         self._holds_unsaid += 1
         self._held_unsaid += run
-        if t - self._hold_warned_s < warn_interval_s:
-            return
+        return run
+
+    def _say_holds(self, t: float, run: int) -> None:
+        """The ``stall`` warning of the hold that ended last (``run`` cycles) and of the
+        holds not said since the last warning."""
         also = self._holds_unsaid - 1
         self.event(
             "warning",
@@ -644,6 +653,24 @@ class Daemon:
         )
         self._holds_unsaid = self._held_unsaid = 0
         self._hold_warned_s = t
+
+    def _say_unsaid(self) -> None:
+        """At the end of operating: the holds and clamps the rate limit kept back (and a hold
+        still going on), said now rather than lost with the run."""
+        t = self.t_s()
+        if self._hold_run:
+            self._say_holds(t, self._end_hold())
+        elif self._holds_unsaid:
+            self.event(
+                "warning",
+                "stall",
+                f"{self._holds_unsaid} more hold(s) of the plan, {self._held_unsaid} cycles, since "
+                "the last warning (the robot not answering: some bus quiet)",
+            )
+            self._holds_unsaid = self._held_unsaid = 0
+        driver = getattr(self, "driver", None)  # (none before configure)
+        if driver is not None and driver.clamped != self._clamps_reported:
+            self._report_clamps(t)
 
     def _report_clamps(self, t: float) -> None:
         """The q targets the driver's last gate clamped to a joint limit since the last report
@@ -707,6 +734,7 @@ class Daemon:
             log.exception("unexpected error")
             self.event("error", "fault", reason, fault.code)
         finally:
+            self._say_unsaid()  # (before the safe stop: its events go out with the session open)
             self._notify.stopping(reason)  # (systemctl status shows why, a fault too)
             if self.lifecycle.enabled:
                 self.event("info", "lifecycle", self.safe_stop(reason))
