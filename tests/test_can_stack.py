@@ -636,3 +636,77 @@ def test_a_bus_that_answers_nothing_makes_the_measurement_say_so_and_holds_the_v
     # last): no reply was owed, so none missing says nothing
     clock.t_s += period_s
     assert io.read(5 * period_s, period_s).answered
+
+
+def test_what_the_robot_interface_writes_and_reads_is_each_joint_s_own(table, robot):
+    """``CanRobot`` (the loop's ``write`` and ``read``) over mounted servos (half reversed,
+    each with its own offset), decoded as each servo would: the step's joint target, its
+    rate over the period as the velocity target (none on the first command), the driver's
+    gains times the lifecycle's ramp scale, and no feed-forward torque; then each reply's
+    position, velocity and torque back in the joint's frame, and the IMU's attitude."""
+    from minihumanoid.drivers.imu_frame import QUATERNION_LSB, ImuSample, encode_imu
+
+    actuators = tuple(
+        replace(a, direction=-1 if i % 2 else 1, offset_rad=0.01 * (i + 1))
+        for i, a in enumerate(table.actuators)
+    )
+    mounted = replace(table, actuators=actuators)
+    ends = {name: _pair(name) for name in mounted.bus_names}
+    driver = RobotDriver(mounted, {name: pair[0] for name, pair in ends.items()})
+    io = CanRobot(driver, robot, 0.004)
+    joint = [robot.joint_index(a.joint) for a in actuators]  # actuator -> its joint's index
+    n, period_s = len(actuators), 0.004
+    lower, upper = robot.q_lower_rad, robot.q_upper_rad
+    q0 = lower + (upper - lower) * np.linspace(0.2, 0.8, n)
+    rate = np.linspace(-0.8, 0.6, n)  # rad/s
+    base = robot.neutral_q()[:7]
+
+    def sent() -> dict[str, object]:
+        out = {}
+        for name, (_, servo_end) in ends.items():
+            for frame in iter(lambda e=servo_end: e.recv(0.0), None):
+                (a,) = [a for a in actuators if a.servo_id == frame.arbitration_id and a.bus == name]
+                out[a.joint] = (a, decode_command(bytes(frame.data), a.ranges))
+        assert len(out) == n
+        return out
+
+    def check(got: dict[str, object], q: np.ndarray, dq: np.ndarray, scale_p: float, scale_d: float) -> None:
+        for a, command in got.values():
+            j, r = joint[actuators.index(a)], a.ranges
+            p_step, v_step = 2 * r.p_max_rad / 65535, 2 * r.v_max_rad_s / 4095
+            assert command.p_rad == pytest.approx(a.direction * q[j] + a.offset_rad, abs=p_step), a.joint
+            assert command.v_rad_s == pytest.approx(a.direction * dq[j], abs=v_step), a.joint
+            assert command.kp == pytest.approx(a.kp * scale_p, abs=r.kp_max / 4095), a.joint
+            assert command.kd == pytest.approx(a.kd * scale_d, abs=r.kd_max / 4095), a.joint
+            assert command.t_ff_nm == pytest.approx(0.0, abs=2 * r.t_max_nm / 4095), a.joint
+
+    io.kp_scale, io.kd_scale = 0.5, 0.25  # a lifecycle ramp under way
+    io.write(0.0, period_s, JointCommand(q0, base))
+    check(sent(), q0, np.zeros(n), 0.5, 0.25)
+    assert io.sent_kp_scale == 0.5
+    io.kp_scale = io.kd_scale = 1.0
+    q1 = q0 + rate * period_s
+    io.write(period_s, period_s, JointCommand(q1, base))
+    check(sent(), q1, rate, 1.0, 1.0)
+    assert io.sent_kp_scale == 1.0
+    # each servo answers with a state of its own (servo frame); the IMU with an attitude
+    p_servo = np.linspace(-0.3, 0.4, n)
+    v_servo, t_servo = np.linspace(1.5, -1.0, n), np.linspace(-2.0, 1.0, n)
+    for k, a in enumerate(actuators):
+        data = encode_reply(ServoReply(a.servo_id, 1, p_servo[k], v_servo[k], t_servo[k], 30, 31), a.ranges)
+        ends[a.bus][1].send(can.Message(arbitration_id=a.master_id, is_extended_id=False, data=data))
+    attitude = np.array([0.05, -0.1, 0.2, 1.0]) / np.linalg.norm([0.05, -0.1, 0.2, 1.0])
+    sample = ImuSample(attitude, np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.5, 9.8]), 7)
+    for can_id, data in encode_imu(sample, mounted.imu.base_id):
+        ends[mounted.imu.bus][1].send(can.Message(arbitration_id=can_id, is_extended_id=False, data=data))
+    measured = io.read(2 * period_s, period_s)
+    assert measured.answered
+    np.testing.assert_array_equal(measured.q[:7], robot.neutral_q()[:7])  # the base: not measured here
+    for k, a in enumerate(actuators):
+        j, r = joint[k], a.ranges
+        p_step, v_step, t_step = 2 * r.p_max_rad / 65535, 2 * r.v_max_rad_s / 4095, 2 * r.t_max_nm / 4095
+        assert measured.q[7 + j] == pytest.approx(a.direction * (p_servo[k] - a.offset_rad), abs=p_step)
+        assert measured.dq_joints_rad_s[j] == pytest.approx(a.direction * v_servo[k], abs=v_step)
+        assert measured.tau_joints_nm[j] == pytest.approx(a.direction * t_servo[k], abs=t_step)
+    np.testing.assert_allclose(measured.imu_orientation_xyzw, attitude, atol=4 * QUATERNION_LSB)
+    assert not driver.faults

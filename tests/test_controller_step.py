@@ -141,7 +141,9 @@ def test_a_measurement_that_says_the_robot_is_not_answering_holds_the_plan(
             held_io.write(k * dt, dt, hold_command)
             np.testing.assert_array_equal(hold_command.q_joints_rad, last)
             assert hold_record.ik.status == IkStatus.HELD and hold_record.ik.iterations == 0
-            assert not hold_record.safety.clamped and hold_record.fault is None
+            assert hold_record.ik.solve_us == 0.0 and hold_record.ik.relaxed == 0  # nothing solved
+            assert hold_record.safety.clamped is False and hold_record.safety.rejected is False
+            assert hold_record.fault is None
             assert held.state.gait is state.gait  # the generator did not move: not a cycle on
             np.testing.assert_array_equal(held.state.model.position_m, state.model.position_m)
             np.testing.assert_array_equal(held.state.model.velocity_m_s, state.model.velocity_m_s)
@@ -149,3 +151,80 @@ def test_a_measurement_that_says_the_robot_is_not_answering_holds_the_plan(
                 held.state.estimate.com.velocity_m_s, state.estimate.com.velocity_m_s
             )
     assert np.abs(sent[-1] - sent[0]).max() > 0.05  # it walked: the commands are not a standstill
+
+
+def test_the_ankle_damping_s_offsets_go_out_on_the_ik_s_ankles_and_hold_on_a_fault(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    """With the whole body's settings (ankle damping on): each cycle's reference is the IK's
+    joints with the damping's new offsets added on the ankles (and nowhere else), and they
+    are the offsets the state carries on. A cycle that faults (the model run away) keeps the
+    offsets as they were, sends the last command again and the measured base with it, and
+    its record says the filter neither clamped nor rejected anything."""
+    from minihumanoid.controllers.params import resolve
+    from minihumanoid.drivers.faults import FaultCode
+
+    config = resolve("whole_body")
+    assert config.ankle_damping is not None
+    ctrl, robot_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+    command, dt = GaitCommand(vx_m_s=0.1), config.dt_s
+    ankles = 7 + ctrl.ankle_indices
+    others = np.setdiff1d(np.arange(7, robot.nq), ankles)
+    largest = 0.0
+    for k in range(60):
+        measurement = robot_io.read(k * dt, dt)
+        joint_command, record = step(ctrl, measurement, command, k * dt, dt)
+        robot_io.write(k * dt, dt, joint_command)
+        q_ik, offsets = ctrl.ik.q.copy(), ctrl.state.ankle_offsets
+        np.testing.assert_allclose(record.q_ref[ankles], q_ik[ankles] + offsets, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(record.q_ref[others], q_ik[others])
+        largest = max(largest, float(np.abs(offsets).max()))
+    # the kinematic robot measures no torque: the law moves the offsets (the test is not vacuous)
+    assert largest > 1e-4, largest
+    # the model runs away: the cycle faults
+    state = ctrl.state
+    away = replace(state.model, position_m=state.model.position_m + [0.0, 0.0, 0.5])
+    ctrl.state = replace(state, model=away)
+    measurement = robot_io.read(60 * dt, dt)
+    joint_command, record = step(ctrl, measurement, command, 60 * dt, dt)
+    assert record.fault is not None and record.fault.code is FaultCode.MODEL_DIVERGED, repr(record.fault)
+    np.testing.assert_array_equal(ctrl.state.ankle_offsets, state.ankle_offsets)
+    np.testing.assert_array_equal(joint_command.q_joints_rad, state.q_cmd)
+    np.testing.assert_array_equal(joint_command.base_q, measurement.q[:7])
+    assert record.safety.clamped is False and record.safety.rejected is False
+
+
+def test_a_reference_the_safety_filter_clamps_is_sent_clamped_and_the_record_says_so(
+    robot: RobotModel, nominal_q: np.ndarray, monkeypatch
+) -> None:
+    """An IK reference that jumps (a knee 0.5 rad in one period) goes out at the filter's
+    rate, and the cycle's record says it was clamped; the cycles around it are not."""
+    from minihumanoid.controllers import controller
+
+    config = ControllerConfig()
+    ctrl, robot_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+    command, dt = GaitCommand(vx_m_s=0.1), config.dt_s
+    knee = 7 + robot.joint_index("left_knee")
+    real_solve = controller.solve_ik
+    jump_at = 30
+
+    def jumping(ctrl_: Controller, *args):  # noqa: ANN002, ANN202
+        result, q_ik = real_solve(ctrl_, *args)
+        if k == jump_at:
+            q_ik = q_ik.copy()
+            q_ik[knee] += 0.5
+        return result, q_ik
+
+    monkeypatch.setattr(controller, "solve_ik", jumping)
+    for k in range(jump_at + 3):
+        before = ctrl.state.q_cmd.copy()
+        measurement = robot_io.read(k * dt, dt)
+        joint_command, record = step(ctrl, measurement, command, k * dt, dt)
+        robot_io.write(k * dt, dt, joint_command)
+        assert record.fault is None and not record.safety.rejected
+        if k == jump_at:
+            assert record.safety.clamped is True
+            # on its way, held back to the filter's rate: far short of the jump
+            assert before[knee - 7] < joint_command.q_joints_rad[knee - 7] < record.q_ref[knee] - 0.4
+        elif k in (jump_at - 1, jump_at - 2):
+            assert record.safety.clamped is False
