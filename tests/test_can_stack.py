@@ -153,6 +153,30 @@ def test_exchange_counts_missing_late_duplicated_and_malformed_replies(table):
     assert host.malformed_reasons == {"dlc": 1, "range": 1, "unknown_id": 1}
     assert host.malformed.tolist() == [1, 1]
     assert not host.fresh.any() and host.faults == []  # counted, never raised
+    _cycle(host)
+    servos.commands()
+    for index in (0, 1, 1, 0, 1):  # each answers, then again (servo 1 twice more)
+        servos.reply(index)
+    host.collect(None)
+    assert host.duplicated.tolist() == [1, 3] and host.counters.duplicated == 4
+    # the bus's own totals: every frame received, each late and malformed one once
+    assert host.counters.received == 3 + 1 + 1 + 3 + 5
+    # (missing: servo 1 past the deadline, then servo 0 whose only frame had the wrong DLC)
+    assert host.counters.late == 1 and host.counters.malformed == 3 and host.counters.missing == 2
+    assert host.counters.sent == 2 * 4
+    # the first servo past the deadline, then its late reply: its newest state, taken with
+    # the next cycle's replies
+    _cycle(host)
+    servos.commands()
+    servos.reply(1)
+    host.collect(None)
+    servos.reply(0, p_rad=0.2)
+    _cycle(host)
+    servos.commands()
+    servos.reply(1, p_rad=-0.1)
+    host.collect(None)
+    assert host.late.tolist() == [1, 1] and host.counters.late == 2
+    assert host.position_rad == pytest.approx([0.2, -0.1], abs=4e-4)
 
 
 def test_silent_servo_and_error_code_are_latched_faults(table):
@@ -189,6 +213,14 @@ def test_silence_takes_commands_sent_and_time_and_a_late_reply_is_an_answer(tabl
         host.collect(None)
         servos.reply(1)  # late: drained (and counted late) before the next send
     assert host.faults == [] and host.late[1] == 11 and host.missing[1] == 12
+    assert host.counters.late == 11 and host.counters.missing == 12
+    # a late reply is an answer: since it, the servo owes only the command just sent
+    _cycle(host)  # (the drain before the send took servo 1's late reply)
+    assert host.unanswered.tolist() == [1, 1] and host.alone.tolist() == [0, 0]
+    servos.commands()
+    servos.reply(0)
+    host.collect(None)
+    servos.reply(1)
     # each late reply is the servo's newest state: taken as data by the next cycle
     _cycle(host)
     servos.commands()
@@ -237,6 +269,7 @@ def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(tabl
     host.collect(None)
     assert host.faults == [] and host.stall is None
     assert [round(s.length_s * 1e3) for s in host.stalls_over] == [52]
+    assert [s.bus for s in host.stalls_over] == ["left_leg"]
     assert host.counters.stalls == 1 and host.counters.longest_stall_ms == pytest.approx(52.0)
     for _ in range(26):  # 104 ms: beyond the servos' watchdog, a fault that says what it is
         _cycle(host)
@@ -245,6 +278,17 @@ def test_a_whole_bus_silent_at_once_is_a_stall_with_its_length_then_a_fault(tabl
     assert host.faults == [
         "bus left_leg stalled: no servo answered for 100 ms (26 commands; the bus or the robot side stopped)"
     ]
+    for _ in range(10):  # and it stays one fault, however long the stall goes on
+        _cycle(host)
+        servos.commands()
+        host.collect(None)
+    assert len(host.faults) == 1
+    _cycle(host)
+    servos.commands()
+    servos.reply(0)
+    servos.reply(1)
+    host.collect(None)
+    assert host.counters.stalls == 2 and host.counters.longest_stall_ms == pytest.approx(144.0)
 
 
 def _answering_cycle(table):  # noqa: ANN001, ANN202
@@ -312,16 +356,29 @@ def test_the_cycle_after_a_stall_in_which_one_servo_answers_late_is_no_fault(tab
 
 
 def test_a_malformed_flood_becomes_a_fault(table):
+    """More than ``flood_frames_per_cycle`` malformed frames a cycle, ``flood_fault_cycles``
+    cycles running: a fault, latched once. As many as the threshold is no flood, and a
+    cycle without one starts the count again."""
     host, servos = _servo_bus(table, BusPolicy(flood_frames_per_cycle=4, flood_fault_cycles=2))
-    for _ in range(2):
+
+    def cycle(malformed: int) -> None:
         _cycle(host)
         servos.commands()
         servos.reply(0)
         servos.reply(1)
-        for _ in range(5):
+        for _ in range(malformed):
             servos.bus.send(can.Message(arbitration_id=0x600, is_extended_id=False, data=b"\x00"))
         host.collect(None)
+
+    for malformed in (4, 4, 5, 0, 5, 4, 5):  # never two floods running
+        cycle(malformed)
+        assert host.faults == [], malformed
+    for _ in range(2):
+        cycle(5)
     assert host.faults == ["bus left_leg floods malformed frames (5 in the last cycle, 2 cycles running)"]
+    for _ in range(3):
+        cycle(6)
+    assert len(host.faults) == 1
 
 
 def test_nan_never_reaches_a_servo(table):
@@ -486,6 +543,13 @@ def test_a_target_beyond_a_joint_limit_never_goes_out(table):
     with pytest.raises(ValueError, match=r"q\[left_knee\] is not finite; nothing sent"):
         driver.send_targets(q, 0.0, driver.kp, driver.kd, 0.0)
     assert driver.clamped == 1 and n == len(driver.lower_rad)
+    q[j] = driver.upper_rad[j]  # at the limit: within it, not clamped
+    q[0] = driver.lower_rad[0]
+    driver.send_targets(q, 0.0, driver.kp, driver.kd, 0.0)
+    assert driver.clamped == 1
+    q[0], q[j] = driver.lower_rad[0] - 0.1, -5.0  # two at once: counted each, the first named
+    driver.send_targets(q, 0.0, driver.kp, driver.kd, 0.0)
+    assert driver.clamped == 3 and driver.last_clamped == (table.actuators[0].joint, float(q[0]))
 
 
 def test_a_backlog_of_stale_frames_costs_a_cycle_a_bounded_time(table):
@@ -584,6 +648,9 @@ def test_an_imu_quiet_with_its_whole_bus_is_the_bus_stall_and_alone_is_its_own_f
     assert [(f.code, str(f)) for f in driver.faults] == [
         (FaultCode.IMU_SILENT, f"IMU (bus {mount.bus}) silent for 10 cycles (120 ms)")
     ]
+    for _ in range(5):  # one fault, however long the silence goes on
+        cycle(imu_bus_answers=True, imu_reports=False)
+    assert len(driver.faults) == 1
 
 
 def test_a_bus_that_answers_nothing_makes_the_measurement_say_so_and_holds_the_velocity_targets(table, robot):
@@ -710,3 +777,145 @@ def test_what_the_robot_interface_writes_and_reads_is_each_joint_s_own(table, ro
         assert measured.tau_joints_nm[j] == pytest.approx(a.direction * t_servo[k], abs=t_step)
     np.testing.assert_allclose(measured.imu_orientation_xyzw, attitude, atol=4 * QUATERNION_LSB)
     assert not driver.faults
+
+
+def test_a_frame_with_a_servo_s_id_that_is_no_reply_is_malformed_and_not_taken(table):
+    """Remote, extended-id and error frames are no replies whatever their id; a frame
+    claiming 8 bytes but carrying fewer is a wrong DLC; an id just past the IMU's three is
+    an unknown id, not an IMU frame. Each is counted by its reason; none is taken as the
+    servo's answer, which is still awaited."""
+    host, servos = _servo_bus(table)
+    master = servos.actuators[0].master_id
+    _cycle(host)
+    servos.commands()
+    for frame in (
+        can.Message(arbitration_id=master, is_extended_id=False, is_remote_frame=True, dlc=8),
+        can.Message(arbitration_id=master, is_extended_id=True, data=bytes(8)),
+        can.Message(arbitration_id=master, is_extended_id=False, is_error_frame=True, data=bytes(8)),
+        can.Message(arbitration_id=master, is_extended_id=False, dlc=8, data=bytes(6), check=False),
+    ):
+        servos.bus.send(frame)
+    servos.reply(1)
+    host.collect(None)
+    assert host.malformed_reasons == {"frame_type": 3, "dlc": 1}
+    assert host.fresh.tolist() == [False, True] and host.missing.tolist() == [1, 0]
+
+
+def test_an_imu_s_faults_latch_once_and_its_samples_are_counted(table):
+    """An IMU that keeps flagging a sensor error is one fault, not one a sample; a bad frame
+    just past its three ids is an unknown id; every good sample is counted."""
+    from minihumanoid.drivers.faults import FaultCode
+    from minihumanoid.drivers.imu_frame import STATUS_SENSOR_ERROR, ImuSample, encode_imu
+
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    mount = table.imu
+    imu_end = ends[mount.bus][1]
+
+    def send(sequence: int, status: int = 0) -> None:
+        sample = ImuSample(
+            np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 9.81]), sequence, status
+        )
+        for arbitration_id, data in encode_imu(sample, mount.base_id):
+            imu_end.send(can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=data))
+
+    for sequence in range(1, 6):
+        send(sequence)
+        driver.collect(None)
+    imu_bus = {bus.name: bus for bus in driver.buses}[mount.bus]
+    assert imu_bus.counters.imu_samples == 5 and driver.imu.sequence == 5
+    imu_end.send(can.Message(arbitration_id=mount.base_id + 3, is_extended_id=False, data=bytes(8)))
+    for sequence in range(6, 10):
+        send(sequence, STATUS_SENSOR_ERROR)
+        driver.collect(None)
+    imu_end.send(can.Message(arbitration_id=mount.base_id + 1, is_extended_id=False, data=bytes(6)))
+    driver.collect(None)
+    assert imu_bus.malformed_reasons == {"unknown_id": 1, "imu_dlc": 1}
+    assert imu_bus.counters.imu_samples == 5  # a flagged sample is no attitude
+    assert [f.code for f in driver.faults] == [FaultCode.IMU_SENSOR_ERROR]
+
+
+def test_the_receive_waits_for_the_replies_until_the_deadline_and_no_longer(table):
+    """A reply that comes while the receive waits (here 50 ms after the send, the deadline
+    2 s away) is on time; the receive returns once every servo has answered, long before
+    the deadline. A servo that never answers keeps it waiting until the deadline, then is
+    missing. (The bounds are generous: what is checked is the waiting, not the speed.)"""
+    import threading
+    import time
+
+    host, servos = _servo_bus(table)
+
+    def answer_later(*indices: int) -> threading.Timer:
+        timer = threading.Timer(0.05, lambda: [servos.reply(i) for i in indices])
+        timer.start()
+        return timer
+
+    _cycle(host)
+    servos.commands()
+    timer = answer_later(0, 1)
+    started = time.monotonic()
+    host.collect(started + 2.0)
+    waited = time.monotonic() - started
+    timer.join()
+    assert host.fresh.tolist() == [True, True] and host.missing.tolist() == [0, 0]
+    assert 0.04 <= waited < 1.0, waited
+    _cycle(host)
+    servos.commands()
+    timer = answer_later(0)  # servo 1 never answers
+    started = time.monotonic()
+    host.collect(started + 0.2)
+    waited = time.monotonic() - started
+    timer.join()
+    assert host.fresh.tolist() == [True, False] and host.missing.tolist() == [0, 1]
+    assert 0.19 <= waited < 0.7, waited
+    # the robot's driver waits the same way for all its buses, to one deadline
+    ends = {name: _pair(name) for name in table.bus_names}
+    driver = RobotDriver(table, {name: pair[0] for name, pair in ends.items()})
+    far = {name: _Servos(pair[1], table.on_bus(name)) for name, pair in ends.items()}
+    n = len(table.actuators)
+    driver.send_targets(np.zeros(n), 0.0, driver.kp, driver.kd, 0.0)
+    for end in far.values():
+        end.commands()
+    timer = threading.Timer(0.05, lambda: [e.reply(i) for e in far.values() for i in range(len(e.actuators))])
+    timer.start()
+    started = time.monotonic()
+    driver.collect(started + 2.0)
+    waited = time.monotonic() - started
+    timer.join()
+    assert driver.servos.fresh.all() and 0.04 <= waited < 1.0, waited
+
+
+def test_a_broken_bus_is_counted_and_the_time_inside_python_can_is_summed(table):
+    """Each send and receive python-can refuses (a closed bus here) is counted as a
+    transmit error, and nothing raises into the loop; the time spent inside python-can's
+    calls is the sum over every call of the cycle (each here made to take 2 ms)."""
+    import time
+
+    host, servos = _servo_bus(table)
+    send, recv = host.bus.send, host.bus.recv
+
+    def slow_send(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        time.sleep(0.002)
+        return send(*args, **kwargs)
+
+    def slow_recv(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        time.sleep(0.002)
+        return recv(*args, **kwargs)
+
+    host.bus.send, host.bus.recv = slow_send, slow_recv
+    host.can_ns = 0
+    started = time.perf_counter_ns()
+    _cycle(host)  # the drain (one recv: nothing), two sends
+    servos.commands()
+    servos.reply(0)
+    servos.reply(1)
+    host.collect(None)  # two replies, then the receive that finds nothing more
+    wall_ns = time.perf_counter_ns() - started
+    assert 6 * 2_000_000 <= host.can_ns <= wall_ns, (host.can_ns, wall_ns)
+    host.bus.send, host.bus.recv = send, recv
+    host.bus.shutdown()
+    _cycle(host)
+    host.collect(None)
+    # the drain's receive, both sends and the collect's receive: refused, counted, survived
+    assert host.counters.tx_errors == 4 and host.counters.sent == 2
+    assert host.missing.tolist() == [1, 1]

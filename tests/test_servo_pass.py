@@ -163,10 +163,20 @@ STAND = replace(
 )
 
 
-@pytest.mark.parametrize("table", [TABLE, STAND], ids=["robot", "test-stand"])
+# servos mounted reversed (every other one) and off their zero: the frame change of both paths
+MOUNTED = replace(
+    TABLE,
+    actuators=tuple(
+        replace(a, direction=-1 if i % 2 else 1, offset_rad=0.01 * (i + 1))
+        for i, a in enumerate(TABLE.actuators)
+    ),
+)
+
+
+@pytest.mark.parametrize("table", [TABLE, STAND, MOUNTED], ids=["robot", "test-stand", "mounted"])
 def test_the_encoded_commands_are_numpy_s_byte_for_byte(table) -> None:  # noqa: ANN001
     rng = np.random.default_rng(7)
-    drivers, sent = _drivers(f"encode-{table is STAND}", table)
+    drivers, sent = _drivers(f"encode-{id(table)}", table)
     limits = np.array([ACTUATORS[TABLE.joint_indices(b)[0]].ranges.t_max_nm for b in TABLE.bus_names])
     adjusted = errors = 0
     try:
