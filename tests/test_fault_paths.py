@@ -227,11 +227,14 @@ def test_a_target_beyond_a_joint_limit_is_clamped_and_reported(tmp_path, caplog)
     ]
 
 
-def test_holds_and_clamps_the_rate_limit_kept_back_are_said_when_the_run_ends(tmp_path, caplog) -> None:
+@pytest.mark.parametrize("ongoing", [True, False], ids=["hold-at-the-end", "answering-at-the-end"])
+def test_holds_and_clamps_the_rate_limit_kept_back_are_said_when_the_run_ends(
+    tmp_path, caplog, ongoing: bool
+) -> None:
     """The warnings are rate-limited (one a ``warn_interval_s``), and what they held back is
     said when the run ends, not lost: two clamps and three holds of the plan close together
-    (the measurement saying the robot did not answer, as a quiet bus makes it), the last
-    hold still going on when the walk ends."""
+    (the measurement saying the robot did not answer, as a quiet bus makes it) — and a last
+    hold still going on when the walk ends, or none."""
     from dataclasses import replace
 
     clamp_at, hold_at = (FAULT_AT_CYCLE, FAULT_AT_CYCLE + 10), (FAULT_AT_CYCLE + 20, FAULT_AT_CYCLE + 40)
@@ -253,7 +256,8 @@ def test_holds_and_clamps_the_rate_limit_kept_back_are_said_when_the_run_ends(tm
 
         def quiet(t_s: float, period_s: float):
             measurement = read(t_s, period_s)
-            held = daemon.cycle in hold_at or daemon.cycle == FAULT_AT_CYCLE + 30 or daemon.stop_reason
+            held = daemon.cycle in hold_at or daemon.cycle == FAULT_AT_CYCLE + 30
+            held = held or (ongoing and bool(daemon.stop_reason))
             return replace(measurement, answered=False) if held else measurement
 
         daemon.io.write, daemon.io.read = beyond, quiet
@@ -269,15 +273,21 @@ def test_holds_and_clamps_the_rate_limit_kept_back_are_said_when_the_run_ends(tm
         "command_clamped: 1 joint target(s) beyond a URDF limit clamped to it before sending "
         "(2 in all; the last: left_knee 5.000 rad)",
     ], clamps
-    holds = [m for m in said if m.startswith("stall: the robot did not answer")]
+    holds = [m for m in said if m.startswith(("stall: the robot did not answer", "stall: 2 more hold(s)"))]
     assert len(holds) == 2, holds
     assert holds[0].startswith("stall: the robot did not answer for 1 cycle(s) (4 ms"), holds
-    # the last hold: the walk's standing end held from the stop on, said at the end with the
-    # two single-cycle holds the rate limit kept back
-    pattern = r"stall: the robot did not answer for (\d+) cycle\(s\).* \(2 more hold\(s\), 2 cycles"
-    last = re.match(pattern, holds[1])
-    assert last and int(last[1]) >= 10, holds
-    assert result.held_cycles == 3 + int(last[1]), (result.held_cycles, holds)
+    if ongoing:  # the walk's standing end held from the stop on, said at the end with the
+        # two single-cycle holds the rate limit kept back
+        pattern = r"stall: the robot did not answer for (\d+) cycle\(s\).* \(2 more hold\(s\), 2 cycles"
+        last = re.match(pattern, holds[1])
+        assert last and int(last[1]) >= 10, holds
+        assert result.held_cycles == 3 + int(last[1]), (result.held_cycles, holds)
+    else:  # the two the rate limit kept back, said when the walk ends
+        assert holds[1] == (
+            "stall: 2 more hold(s) of the plan, 2 cycles, since the last warning (the robot not "
+            "answering: some bus quiet)"
+        ), holds
+        assert result.held_cycles == 3
 
 
 def test_the_simulator_s_duty_budget_lets_bursts_through_and_holds_the_long_run_below_rt_throttling() -> None:
