@@ -458,17 +458,24 @@ def test_targets_of_the_wrong_shape_are_refused_before_anything_is_sent(table):
     assert len(received) == n
 
 
-def test_what_is_sent_is_each_joint_target_in_its_servos_frame(table):
-    """The frames on the wire, decoded as each servo would: servo angle = direction * joint
-    angle + offset, servo velocity and feed-forward torque = direction * the joint's; gains
-    as they are. Half the servos mounted reversed, every one with its own offset."""
+def _mounted(table):  # noqa: ANN001, ANN202
+    """The table with every other servo mounted reversed and each off its zero by its own
+    offset, its buses (host end, servo end) and the driver on them."""
     actuators = tuple(
         replace(a, direction=-1 if i % 2 else 1, offset_rad=0.01 * (i + 1))
         for i, a in enumerate(table.actuators)
     )
     mounted = replace(table, actuators=actuators)
     ends = {name: _pair(name) for name in mounted.bus_names}
-    driver = RobotDriver(mounted, {name: pair[0] for name, pair in ends.items()})
+    return mounted, ends, RobotDriver(mounted, {name: pair[0] for name, pair in ends.items()})
+
+
+def test_what_is_sent_is_each_joint_target_in_its_servos_frame(table):
+    """The frames on the wire, decoded as each servo would: servo angle = direction * joint
+    angle + offset, servo velocity and feed-forward torque = direction * the joint's; gains
+    as they are. Half the servos mounted reversed, every one with its own offset."""
+    mounted, ends, driver = _mounted(table)
+    actuators = mounted.actuators
     n = len(actuators)
     lower, upper = (np.array([getattr(a, k) for a in actuators]) for k in ("lower_rad", "upper_rad"))
     q = lower + (upper - lower) * np.linspace(0.1, 0.9, n)  # within every joint's limits
@@ -713,13 +720,8 @@ def test_what_the_robot_interface_writes_and_reads_is_each_joint_s_own(table, ro
     position, velocity and torque back in the joint's frame, and the IMU's attitude."""
     from minihumanoid.drivers.imu_frame import QUATERNION_LSB, ImuSample, encode_imu
 
-    actuators = tuple(
-        replace(a, direction=-1 if i % 2 else 1, offset_rad=0.01 * (i + 1))
-        for i, a in enumerate(table.actuators)
-    )
-    mounted = replace(table, actuators=actuators)
-    ends = {name: _pair(name) for name in mounted.bus_names}
-    driver = RobotDriver(mounted, {name: pair[0] for name, pair in ends.items()})
+    mounted, ends, driver = _mounted(table)
+    actuators = mounted.actuators
     io = CanRobot(driver, robot, 0.004)
     joint = [robot.joint_index(a.joint) for a in actuators]  # actuator -> its joint's index
     n, period_s = len(actuators), 0.004
@@ -845,27 +847,22 @@ def test_the_receive_waits_for_the_replies_until_the_deadline_and_no_longer(tabl
 
     host, servos = _servo_bus(table)
 
-    def answer_later(*indices: int) -> threading.Timer:
-        timer = threading.Timer(0.05, lambda: [servos.reply(i) for i in indices])
+    def cycle(deadline_in_s: float, *answering: int) -> float:
+        """A send, the servos given answering 50 ms later: how long the receive waited."""
+        _cycle(host)
+        servos.commands()
+        timer = threading.Timer(0.05, lambda: [servos.reply(i) for i in answering])
         timer.start()
-        return timer
+        started = time.monotonic()
+        host.collect(started + deadline_in_s)
+        waited = time.monotonic() - started
+        timer.join()
+        return waited
 
-    _cycle(host)
-    servos.commands()
-    timer = answer_later(0, 1)
-    started = time.monotonic()
-    host.collect(started + 2.0)
-    waited = time.monotonic() - started
-    timer.join()
+    waited = cycle(2.0, 0, 1)
     assert host.fresh.tolist() == [True, True] and host.missing.tolist() == [0, 0]
     assert 0.04 <= waited < 1.0, waited
-    _cycle(host)
-    servos.commands()
-    timer = answer_later(0)  # servo 1 never answers
-    started = time.monotonic()
-    host.collect(started + 0.2)
-    waited = time.monotonic() - started
-    timer.join()
+    waited = cycle(0.2, 0)  # servo 1 never answers
     assert host.fresh.tolist() == [True, False] and host.missing.tolist() == [0, 1]
     assert 0.19 <= waited < 0.7, waited
     # the robot's driver waits the same way for all its buses, to one deadline
