@@ -198,7 +198,7 @@ def test_a_reference_the_safety_filter_clamps_is_sent_clamped_and_the_record_say
     robot: RobotModel, nominal_q: np.ndarray, monkeypatch
 ) -> None:
     """An IK reference that jumps (a knee 0.5 rad in one period) goes out at the filter's
-    rate, and the cycle's record says it was clamped; the cycles around it are not."""
+    rate, and the cycle's record says it was clamped; the cycles before it were not."""
     from minihumanoid.controllers import controller
 
     config = ControllerConfig()
