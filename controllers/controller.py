@@ -37,7 +37,7 @@ from minihumanoid.controllers.gait import (
     initial_state,
     sole_load_weights,
 )
-from minihumanoid.controllers.ik.solver import IkResult, IkStatus
+from minihumanoid.controllers.ik.solver import IkResult, IkStatus, TaskResidual
 from minihumanoid.controllers.params import AnkleDampingParams, ControllerConfig, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.controllers.safety import SafetyResult, model_divergence
@@ -72,7 +72,7 @@ class CycleRecord:
     gait: GaitReference
     com: ComZmpStep
     ik: IkResult
-    ik_errors: dict[str, float]
+    ik_residual: TaskResidual  # the IK's residual at q_ref: its tasks' errors (``norms()``)
     q_ref: np.ndarray  # IK output (nq)
     safety: SafetyResult
     fault: Fault | None  # a fault ends the walk: the runtime goes to its safe state
@@ -340,7 +340,7 @@ def step(
         gait=gait,
         com=com,
         ik=ik_result,
-        ik_errors=ctrl.ik.data.task_errors(),
+        ik_residual=ctrl.ik.data.task_residual(),
         q_ref=q_ref,
         safety=safe,
         fault=fault,

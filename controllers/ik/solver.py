@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from minihumanoid import native
+from minihumanoid.controllers.frozen import quick_init
 from minihumanoid.controllers.ik import boxqp
 from minihumanoid.controllers.ik.codegen import function_factories, load_library
 from minihumanoid.controllers.ik.problem import SETTINGS, IkProblem
@@ -392,10 +393,31 @@ class IkData:
     # -- reporting ------------------------------------------------------------------
     def task_errors(self) -> dict[str, float]:
         """Residual norm of every task at the current configuration (targets of the last solve)."""
+        return self.task_residual().norms()
+
+    def task_residual(self) -> TaskResidual:
+        """The residual at the current configuration, kept (a copy) with what names its
+        tasks' rows: their norms are computed when asked (``TaskResidual.norms``)."""
+        return TaskResidual(self.residual_at_q.copy(), self._task_starts, self._task_names)
+
+
+@quick_init
+@dataclass(frozen=True)
+class TaskResidual:
+    """A solve's residual rows and the tasks they belong to. A cycle keeps this, not the
+    norms: the copy costs the loop ~0.5 us, the norms ~3 us, paid by whoever reads them
+    (the telemetry's thread, off the loop)."""
+
+    residual: np.ndarray
+    starts: np.ndarray  # each task's first row (its rows are consecutive, in slot order)
+    names: tuple[str, ...]
+
+    def norms(self) -> dict[str, float]:
+        """Each task's residual norm, by name."""
         # every task's sum of squares in one numpy call (a norm per task costs ~2 us each)
-        r = self.residual_at_q
-        squares = np.add.reduceat(r * r, self._task_starts)
-        return dict(zip(self._task_names, map(math.sqrt, squares.tolist()), strict=True))
+        r = self.residual
+        squares = np.add.reduceat(r * r, self.starts)
+        return dict(zip(self.names, map(math.sqrt, squares.tolist()), strict=True))
 
 
 class IkSolver:

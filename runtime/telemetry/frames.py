@@ -83,7 +83,7 @@ def cycle_messages(record: CycleRecord, joint_names: list[str], coupling: str, t
             status=str(record.ik.status),
             iterations=record.ik.iterations,
             solve_us=record.ik.solve_us,
-            errors=record.ik_errors,
+            errors=record.ik_residual.norms(),
         ),
         timing,
         Command(
