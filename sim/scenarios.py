@@ -84,7 +84,14 @@ class CommandPoint:
     mode: str = "walk"
 
     def command(self) -> GaitCommand:
-        return GaitCommand(self.vx, self.vy, self.yaw_rate, self.d_z, self.mode)
+        """The point's command: one object for as long as the point is in force, so a loop
+        playing it builds and validates none a cycle, and the generator's memo of its last
+        plan finds the same command (identity) rather than an equal one."""
+        command = self.__dict__.get("_command")
+        if command is None:
+            command = GaitCommand(self.vx, self.vy, self.yaw_rate, self.d_z, self.mode)
+            object.__setattr__(self, "_command", command)  # (a cache, not a field)
+        return command
 
 
 @dataclass(frozen=True)
