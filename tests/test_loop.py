@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from minihumanoid.drivers.actuators import load_actuator_table
+from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT
 from minihumanoid.runtime.cli import main
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
 
@@ -167,6 +170,16 @@ def test_bench_loop_runs_the_daemon_against_the_in_process_robot(capsys) -> None
     assert off["sched_fifo"] == {"requested": False, "applied": False} and on["sched_fifo"]["requested"]
     for machine in report["machine"]:  # the empty cycle on the same clock: the machine's floor
         assert machine["cycles"] == 250 and machine["lateness_us"]["p50"] > 0
+    table = load_actuator_table(None)
+    # the least Python cycle on the same buses, scheduled as each empty cycle: the compute floor
+    assert len(report["floor"]) == len(report["machine"]) == 2
+    for floor, machine in zip(report["floor"], report["machine"], strict=True):
+        assert floor["cycles"] == 250 and floor["sched_fifo"] == machine["sched_fifo"]
+        # every servo's reply and the IMU's three frames each cycle, a command to each servo
+        assert floor["received_per_cycle"] == len(table.actuators) + IMU_FRAME_COUNT
+        assert floor["sent_per_cycle"] == len(table.actuators)
+        assert 0 < floor["compute_us"]["p50"] <= floor["compute_us"]["p99"]
+        assert floor["python_can_us"]["p50"] > 0
     run = off
     assert run["rate_hz"] == 250.0 and run["robot"] == "servos"
     assert run["reason"] == "scenario finished"
@@ -242,6 +255,24 @@ def test_flood_pairs_are_summed_up_by_their_median_beside_the_quiet_runs_spread(
     # quiet against the quiet before it: 1200/1000 = 1.20, 900/1200 = 0.75
     assert "0.75x to 1.20x" in summary
     assert summary.endswith("from the slack's drain: 2 (the loop thread mostly off its CPU in 1)")
+
+
+def test_the_floor_s_line_sets_the_daemon_s_compute_against_its_own_scheduling() -> None:
+    from minihumanoid.runtime.bench.floor import FloorResult, format_floor
+
+    def floor(fifo: bool, p50: float, p99: float) -> FloorResult:
+        compute = {"p50": p50, "p99": p99, "max": p99}
+        return FloorResult(250.0, fifo, fifo, 2500, 21.0, 18, compute, {"p50": 100.0})
+
+    quiet_off = replace(_flood_run(False, 800.0), fifo_requested=False, fifo_applied=False)
+    runs = [quiet_off, _flood_run(True, 900.0), _flood_run(False, 600.0)]  # (the flood first)
+    lines = format_floor([floor(False, 40.0, 80.0), floor(True, 50.0, 100.0)], runs)
+    assert len(lines.splitlines()) == 3
+    off, on = lines.splitlines()[1:]
+    # the daemon's p50 400 against 40 and p99 800 against 80; FIFO on: the quiet run, not the flooded
+    assert " off " in off and off.endswith("p50 10.0x, p99 10.0x"), off
+    assert " on " in on and on.endswith("p50 6.0x, p99 6.0x"), on
+    assert "21 / 18" in off
 
 
 def test_pairs_without_a_flood_are_refused(capsys) -> None:

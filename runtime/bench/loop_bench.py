@@ -14,6 +14,7 @@ at 1 kHz: the layout check refuses it).
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import itertools
 import json
@@ -25,6 +26,7 @@ import sys
 import time
 import tomllib
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +34,12 @@ import numpy as np
 
 from minihumanoid.runtime.config import parse_config
 from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
-from minihumanoid.runtime.realtime import apply_realtime, scheduling_restored, tighten_timer_slack
+from minihumanoid.runtime.realtime import (
+    RealtimeStatus,
+    apply_realtime,
+    scheduling_restored,
+    tighten_timer_slack,
+)
 
 ROBOT_TOML = Path(__file__).resolve().parents[2] / "configs" / "robot.toml"
 SCENARIO = """
@@ -237,19 +244,17 @@ class BaselineResult:
         }
 
 
-def run_machine_baseline(
-    rate_hz: float, seconds: float, fifo: bool, spin_us: float = 0.0, cpu_latency_us: int | None = None
-) -> BaselineResult:
-    """What cyclictest measures: ``LoopClock`` at ``rate_hz`` for ``seconds`` doing nothing
-    (SCHED_FIFO at the shipped priority when asked; ``spin_us``: the last this long of each
-    period polled, pinned to one CPU; ``cpu_latency_us``: the CPUs' wake-up latency held,
-    None: the shipped configuration's). No cycle of the daemon can be more on time than this;
-    overruns here are the machine's (a virtual machine's vCPU descheduled)."""
+@contextlib.contextmanager
+def scheduled_as_the_loop(
+    rate_hz: float, fifo: bool, spin_us: float = 0.0, cpu_latency_us: int | None = None
+) -> Iterator[tuple[LoopClock, RealtimeStatus]]:
+    """This thread scheduled as the daemon's loop thread for a measurement, and its clock:
+    SCHED_FIFO at the shipped priority when asked, memory locked as the shipped config
+    asks (it stays locked), ``spin_us`` (pinned to one CPU), ``cpu_latency_us`` (None: the
+    shipped configuration's), the timer slack tightened, the garbage collector off. All
+    but the memory lock restored on leaving."""
     realtime = tomllib.loads(ROBOT_TOML.read_text())["realtime"]
-    n = max(1, int(round(seconds * rate_hz)))
-    lateness_us = np.empty(n)
     with scheduling_restored():
-        # as the daemon runs (memory locked, as the shipped config asks; it stays locked)
         cpus = (max(os.sched_getaffinity(0)),) if spin_us > 0 else ()
         latency = realtime.get("cpu_latency_us", 0) if cpu_latency_us is None else cpu_latency_us
         status = apply_realtime(fifo, realtime["priority"], realtime["lock_memory"], cpus, latency)
@@ -258,12 +263,26 @@ def run_machine_baseline(
             tighten_timer_slack()  # as the daemon's loop thread
             clock = LoopClock(rate_hz, spin_ns=int(spin_us * 1e3))
             gc.disable()
-            for k in range(n):
-                lateness_us[k] = clock.wait() * 1e-3
+            yield clock, status
         finally:
             status.release()
             if gc_was_enabled:
                 gc.enable()
+
+
+def run_machine_baseline(
+    rate_hz: float, seconds: float, fifo: bool, spin_us: float = 0.0, cpu_latency_us: int | None = None
+) -> BaselineResult:
+    """What cyclictest measures: ``LoopClock`` at ``rate_hz`` for ``seconds`` doing nothing
+    (SCHED_FIFO at the shipped priority when asked; ``spin_us``: the last this long of each
+    period polled, pinned to one CPU; ``cpu_latency_us``: the CPUs' wake-up latency held,
+    None: the shipped configuration's). No cycle of the daemon can be more on time than this;
+    overruns here are the machine's (a virtual machine's vCPU descheduled)."""
+    n = max(1, int(round(seconds * rate_hz)))
+    lateness_us = np.empty(n)
+    with scheduled_as_the_loop(rate_hz, fifo, spin_us, cpu_latency_us) as (clock, status):
+        for k in range(n):
+            lateness_us[k] = clock.wait() * 1e-3
     summary = TimingStats.percentiles(lateness_us).as_dict()
     stalls = int(np.count_nonzero(lateness_us >= 1000.0))
     return BaselineResult(

@@ -86,7 +86,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--baseline",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="also time an empty cycle on the same clock: the machine's floor (default on)",
+        help="also time an empty cycle on the same clock (the machine's lateness floor) and the least "
+        "cycle a Python loop can orchestrate on the same buses (its compute floor; default on)",
     )
     loop.add_argument("--json", action="store_true", help="print one JSON object")
     loop.set_defaults(handler=run_loop)
@@ -121,6 +122,7 @@ def run_loop(args: argparse.Namespace) -> int:
     import tempfile
     from pathlib import Path
 
+    from minihumanoid.runtime.bench.floor import format_floor, run_orchestration_floor
     from minihumanoid.runtime.bench.loop_bench import (
         format_baseline,
         format_flood,
@@ -147,7 +149,7 @@ def run_loop(args: argparse.Namespace) -> int:
     if args.pairs > 1 and not args.flood:
         sys.stderr.write("minihumanoid bench loop: error: --pairs needs --flood\n")
         return 2
-    results, baselines = [], []
+    results, baselines, floors = [], [], []
     with tempfile.TemporaryDirectory() as workdir:
         for rate in rates:
             for fifo in fifos:
@@ -160,6 +162,9 @@ def run_loop(args: argparse.Namespace) -> int:
                         if sys.stderr.isatty():
                             sys.stderr.write(f"bench loop: empty cycle, {what}\n")
                         baselines.append(run_machine_baseline(rate, args.seconds, fifo, spin, latency))
+                        if sys.stderr.isatty():
+                            sys.stderr.write(f"bench loop: the least Python cycle, {what}\n")
+                        floors.append(run_orchestration_floor(rate, args.seconds, fifo, spin, latency))
                     if sys.stderr.isatty():
                         sys.stderr.write(f"bench loop: {what}\n")
                     for flood in (False, True) * args.pairs if args.flood else (False,):
@@ -171,7 +176,11 @@ def run_loop(args: argparse.Namespace) -> int:
                             )
                         )
     if args.json:
-        report = {"runs": [r.as_dict() for r in results], "machine": [b.as_dict() for b in baselines]}
+        report = {
+            "runs": [r.as_dict() for r in results],
+            "machine": [b.as_dict() for b in baselines],
+            "floor": [f.as_dict() for f in floors],
+        }
         print(json.dumps(report, indent=2))
     else:
         print(format_table(results))
@@ -179,4 +188,5 @@ def run_loop(args: argparse.Namespace) -> int:
             print(format_flood(results))
         if baselines:
             print(format_baseline(baselines))
+            print(format_floor(floors, results))
     return 0
