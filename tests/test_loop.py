@@ -275,6 +275,21 @@ def test_the_floor_s_line_sets_the_daemon_s_compute_against_its_own_scheduling()
     assert "21 / 18" in off
 
 
+@pytest.mark.parametrize(
+    ("rate", "says"),
+    [
+        ("5000", "loop.rate_hz: 5000.0 is outside [1, 2000]"),
+        ("0.5", "loop.rate_hz: 0.5 is outside [1, 2000]"),
+        ("2000", "loop.rate_hz: bus left_leg: 6 servos"),  # classic CAN over its load budget
+    ],
+)
+def test_a_rate_the_daemon_would_refuse_is_refused_by_the_bench_before_it_runs(capsys, rate, says) -> None:
+    assert main(["bench", "loop", "--rate", "250", "--rate", rate, "--seconds", "1"]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.count("\n") == 1, err  # one line, nothing run (not the 250 Hz either)
+    assert err.startswith(f"minihumanoid bench loop: error: --rate {float(rate):g}: {says}"), err
+
+
 def test_pairs_without_a_flood_are_refused(capsys) -> None:
     assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--pairs", "3"]) == 2
     assert capsys.readouterr().err == "minihumanoid bench loop: error: --pairs needs --flood\n"

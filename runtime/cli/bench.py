@@ -124,12 +124,14 @@ def run_loop(args: argparse.Namespace) -> int:
 
     from minihumanoid.runtime.bench.floor import format_floor, run_orchestration_floor
     from minihumanoid.runtime.bench.loop_bench import (
+        bench_config,
         format_baseline,
         format_flood,
         format_table,
         run_loop_bench,
         run_machine_baseline,
     )
+    from minihumanoid.runtime.config import ConfigError
 
     logging.getLogger("minihumanoid").setLevel(logging.ERROR)  # the table says it all
     rates = args.rate or [250.0, 1000.0]
@@ -149,6 +151,12 @@ def run_loop(args: argparse.Namespace) -> int:
     if args.pairs > 1 and not args.flood:
         sys.stderr.write("minihumanoid bench loop: error: --pairs needs --flood\n")
         return 2
+    for rate in rates:  # the daemon's configuration at each rate, checked before anything runs
+        try:
+            bench_config(rate, False, Path("bench-walk.toml"))
+        except ConfigError as exc:  # (out of the loop's range, or a bus over its budget)
+            sys.stderr.write(f"minihumanoid bench loop: error: --rate {rate:g}: {exc}\n")
+            return 2
     results, baselines, floors = [], [], []
     with tempfile.TemporaryDirectory() as workdir:
         for rate in rates:
