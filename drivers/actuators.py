@@ -10,7 +10,6 @@ Errors name the key (``joints.left_knee.id: ...``).
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from importlib import resources
@@ -20,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from minihumanoid.drivers.servo_models import SERVO_MODELS, ServoRanges
+from minihumanoid.schema import DocumentError, parse_toml, read_document
 
 _DEFAULT_KEYS = {"model", "master_id_offset", "kp", "kd", "armature_kg_m2"}
 _JOINT_KEYS = {
@@ -131,12 +131,10 @@ def default_actuator_table_path() -> Path:
 def load_actuator_table(path: str | Path | None = None) -> ActuatorTable:
     """Parse and check an actuator table (default: the packaged one)."""
     path = Path(path) if path is not None else default_actuator_table_path()
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ActuatorTableError(f"{path}: {exc.strerror or exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ActuatorTableError(f"{path}: not valid TOML: {exc}") from None
+    try:  # a regular UTF-8 file, read without blocking (a FIFO or /dev/zero is refused)
+        data = parse_toml(read_document(path, "TOML actuator table"), str(path))
+    except DocumentError as exc:
+        raise ActuatorTableError(str(exc)) from None
     return parse_actuator_table(data, str(path))
 
 
