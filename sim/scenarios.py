@@ -531,8 +531,13 @@ def resolve_scenario(name_or_path: str) -> Scenario:
     if name_or_path in BUILTIN:
         return BUILTIN[name_or_path]
     path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
+    try:
+        exists = path.exists()
+    except OSError as exc:  # e.g. a name longer than a path may be (ENAMETOOLONG)
+        raise ScenarioError(f"{shown_path(name_or_path)}: {exc.strerror or exc}") from None
+    if path.suffix == ".toml" or exists:
         return load_scenario(path)
+    builtins = ", ".join(BUILTIN)
     raise ScenarioError(
-        f"unknown scenario {name_or_path!r}: not a built-in ({', '.join(BUILTIN)}) nor a .toml file"
+        f"unknown scenario {shown_path(name_or_path)!r}: not a built-in ({builtins}) nor a .toml file"
     )

@@ -11,7 +11,7 @@ from minihumanoid.controllers.params import COUPLING_MODES, PRESETS
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, DEFAULT_SCENE_RATE_HZ
-from minihumanoid.sim.faults import InjectedFault, parse_fault
+from minihumanoid.sim.faults import InjectedFault, parse_fault, target_problem
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
 EXIT_FAULT = 3  # the run stopped early on a fault (e.g. coupling none at the limit)
@@ -195,10 +195,23 @@ def run(args: argparse.Namespace) -> int:
     from minihumanoid.drivers.bus_load import BusBudgetError
     from minihumanoid.runtime.lockstep import check_scenario_buses, run_scenario, terminal_progress
 
+    robot = default_robot_model()
     try:  # before the output file is made
-        check_scenario_buses(scenario, default_robot_model())
+        check_scenario_buses(scenario, robot)
     except BusBudgetError as exc:
         sys.stderr.write(f"{prog}: error: --rate {scenario.rate_hz:g}: {exc}\n")
+        return 2
+    if args.inject:  # each fault's joint or bus is the robot's, before anything runs
+        from minihumanoid.drivers.actuators import load_actuator_table
+
+        buses = load_actuator_table(None).bus_names
+        for fault in args.inject:
+            problem = target_problem(fault, robot.joint_names, buses)
+            if problem:
+                sys.stderr.write(f"{prog}: error: --inject: {problem}\n")
+                return 2
+    if args.can_log is not None and (problem := writable_output(Path(args.can_log))):
+        sys.stderr.write(f"{prog}: error: --can-log {args.can_log}: {problem}\n")
         return 2
     out = Path(args.out)
     if scenario.source != "built-in" and out.resolve() == Path(scenario.source).resolve():
@@ -243,18 +256,20 @@ def run(args: argparse.Namespace) -> int:
 def writable_output(path: Path) -> str | None:
     """Why ``path`` cannot be written as a recording, or None. Checked by creating it (and
     its folders) before anything runs, so a bad path costs nothing."""
-    if path.is_dir():
-        return "is a directory"
-    existing = path.parent
-    while not existing.exists() and existing != existing.parent:
-        existing = existing.parent
-    if not existing.is_dir():
-        return f"{existing} is not a directory"
     try:
+        if path.is_dir():
+            return "is a directory"
+        if path.is_fifo():  # its open would wait for a reader (a device, e.g. /dev/null, is fine)
+            return "is a FIFO, not a file a recording can be written to"
+        existing = path.parent
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            return f"{existing} is not a directory"
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("ab"):
             pass
-    except OSError as exc:
+    except OSError as exc:  # (ENAMETOOLONG from the first look already)
         return exc.strerror or str(exc)
     return None
 
