@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 FAULT_KINDS = ("servo_silent", "servo_error", "bus_flood", "imu_silent")
@@ -36,3 +37,12 @@ def parse_fault(text: str) -> InjectedFault:
     if kind in ("servo_silent", "servo_error", "bus_flood") and not target:
         raise ValueError(f"{text!r}: {kind} needs a target ({'a joint' if kind != 'bus_flood' else 'a bus'})")
     return InjectedFault(kind, t_s, target)
+
+
+def target_problem(fault: InjectedFault, joint_names: Sequence[str], bus_names: Sequence[str]) -> str | None:
+    """Why ``fault``'s target is none of the robot's (its joints, its buses), or None."""
+    if fault.kind.startswith("servo") and fault.target not in joint_names:
+        return f"fault {fault.kind}: unknown joint {fault.target!r}"
+    if fault.kind == "bus_flood" and fault.target not in bus_names:
+        return f"fault bus_flood: unknown bus {fault.target!r}; buses: {', '.join(bus_names)}"
+    return None

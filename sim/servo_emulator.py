@@ -42,7 +42,7 @@ from minihumanoid.drivers.mit_protocol import (
     mit6_from_damiao,
 )
 from minihumanoid.drivers.servo_models import ReplyLayout
-from minihumanoid.sim.faults import FAULT_KINDS, InjectedFault
+from minihumanoid.sim.faults import FAULT_KINDS, InjectedFault, target_problem
 from minihumanoid.sim.pybullet_robot import PyBulletRobot
 
 STATE_DISABLED, STATE_ENABLED = 0, 1
@@ -165,10 +165,9 @@ class EmulatedRobot:
     def inject(self, fault: InjectedFault) -> None:
         if fault.kind not in FAULT_KINDS:
             raise ValueError(f"unknown fault kind {fault.kind!r}; known: {', '.join(FAULT_KINDS)}")
-        if fault.kind.startswith("servo") and fault.target not in self.joint_names:
-            raise ValueError(f"fault {fault.kind}: unknown joint {fault.target!r}")
-        if fault.kind == "bus_flood" and fault.target not in self.buses:
-            raise ValueError(f"fault bus_flood: unknown bus {fault.target!r}; buses: {', '.join(self.buses)}")
+        problem = target_problem(fault, self.joint_names, tuple(self.buses))
+        if problem:
+            raise ValueError(problem)
         self._faults.append(fault)
 
     def _activate_faults(self) -> None:

@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 
 from minihumanoid.runtime.cli import positive_float
 from minihumanoid.runtime.cli.run import load_or_exit
 from minihumanoid.runtime.cli.sim import add_inject_argument
+from minihumanoid.sim.faults import target_problem
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,6 +23,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_or_exit(args.config, "minihumanoid hil")
+    if args.inject:  # each fault's joint or bus is the configured robot's, before anything opens
+        from minihumanoid.controllers.robot_model import load_robot_model
+        from minihumanoid.drivers.actuators import load_actuator_table
+
+        joints = load_robot_model(config["robot"]["urdf"] or None).joint_names
+        buses = load_actuator_table(config["robot"]["actuators"] or None).bus_names
+        for fault in args.inject:
+            if problem := target_problem(fault, joints, buses):
+                sys.stderr.write(f"minihumanoid hil: error: --inject: {problem}\n")
+                return 2
     from minihumanoid.runtime.hil import run_hil
 
     stop = []
