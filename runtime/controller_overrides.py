@@ -16,6 +16,8 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+from minihumanoid.schema import shown_path
+
 if TYPE_CHECKING:  # the CLI parses --set before it imports the controller
     from minihumanoid.controllers.params import ControllerConfig
 
@@ -30,6 +32,10 @@ class OverrideError(ValueError):
 
 def parse_assignment(text: str) -> tuple[str, object]:
     """``KEY=VALUE`` -> (key, value), the value decoded as JSON when it is JSON."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:  # bytes no UTF-8 decoding made (a shell's $'\xff')
+        raise OverrideError(f"{shown_path(text)}: not UTF-8 text") from None
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise OverrideError(f"{text!r}: expected KEY=VALUE")
@@ -37,6 +43,8 @@ def parse_assignment(text: str) -> tuple[str, object]:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw
+    except RecursionError:  # (json recurses: thousands of nested brackets)
+        raise OverrideError(f"{shown_path(key)}: the value is nested too deep") from None
     return key.strip(), value
 
 
