@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 
@@ -17,6 +18,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="also a filmstrip of the robot at these times (s), drawn by PyBullet: snapshots.png",
     )
     p.set_defaults(handler=run)
+
+
+# what a recording whose content is not what the readers expect raises (a topic missing, a
+# field of another shape, metadata or an attachment that is not ours, values nested
+# thousands deep): said in one line naming the file, never a traceback
+CONTENT_ERRORS = (ValueError, KeyError, IndexError, TypeError, AttributeError, RecursionError, SyntaxError)
+
+
+def content_error(prog: str, path: Path, exc: BaseException) -> str:
+    """The one line that says ``path``'s content is not what a reader expected."""
+    detail = " ".join(str(exc).split())[:200]
+    return f"{prog}: error: {path}: not a recording it can read ({type(exc).__name__}: {detail})\n"
 
 
 def open_recording(prog: str, path: Path):  # noqa: ANN201 (a Recording, or None)
@@ -35,7 +48,16 @@ def open_recording(prog: str, path: Path):  # noqa: ANN201 (a Recording, or None
         return None
     try:
         recording = read_recording(path)
-    except (McapError, struct.error, EOFError, OSError, ValueError, KeyError, msgspec.DecodeError) as exc:
+    except (
+        McapError,
+        struct.error,
+        EOFError,
+        OSError,
+        ValueError,
+        KeyError,
+        RecursionError,
+        msgspec.DecodeError,
+    ) as exc:
         sys.stderr.write(f"{prog}: error: {path}: not a readable MCAP recording ({type(exc).__name__})\n")
         return None
     if "com" not in recording.messages or "joints" not in recording.messages:
@@ -70,11 +92,13 @@ def run(args: argparse.Namespace) -> int:
 
             for t in times:
                 pose_at(recording, t)
-        written = draw_figures(recording, out)
+        with warnings.catch_warnings():  # (extreme values: the error below says what failed)
+            warnings.simplefilter("ignore", RuntimeWarning)
+            written = draw_figures(recording, out)
         if times is not None:
             written.append(render(recording, times, out / "snapshots.png"))
-    except (ValueError, KeyError, IndexError) as exc:
-        sys.stderr.write(f"{prog}: error: {path}: {exc}\n")
+    except CONTENT_ERRORS as exc:
+        sys.stderr.write(content_error(prog, path, exc))
         return 2
     except OSError as exc:
         sys.stderr.write(f"{prog}: error: --out {out}: {exc.strerror or exc}\n")

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
-from minihumanoid.runtime.cli.plot import open_recording
+from minihumanoid.runtime.cli.plot import CONTENT_ERRORS, content_error, open_recording
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +24,11 @@ def run(args: argparse.Namespace) -> int:
     recording = open_recording("minihumanoid report", Path(args.recording))
     if recording is None:
         return 2
-    report = run_report(recording)
-    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    try:
+        report = run_report(recording)
+        text = json.dumps(report, indent=2) if args.json else format_report(report)
+    except CONTENT_ERRORS as exc:
+        sys.stderr.write(content_error("minihumanoid report", Path(args.recording), exc))
+        return 2
+    print(text)
     return 0
