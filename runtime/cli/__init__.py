@@ -45,6 +45,19 @@ def positive_float(text: str) -> float:
     return value
 
 
+def positive_float_up_to(limit: float) -> Callable[[str], float]:
+    """argparse type: a finite float in (0, limit] (a time a process waits: 1e308 s would
+    be forever, or overflow the wait)."""
+
+    def parse(text: str) -> float:
+        value = positive_float(text)
+        if value > limit:
+            raise argparse.ArgumentTypeError(f"must be at most {limit:g}, got {text!r}")
+        return value
+
+    return parse
+
+
 def bounded_float(limit: float) -> Callable[[str], float]:
     """argparse type: a finite float within +-limit."""
 

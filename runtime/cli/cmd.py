@@ -9,7 +9,7 @@ import json
 import sys
 import time
 
-from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
+from minihumanoid.runtime.cli import finite_float, positive_float_up_to, robot_name
 from minihumanoid.runtime.commands import DAEMON_MODES
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX
 
@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--prefix", type=robot_name, default=KEY_PREFIX, help="key prefix")
     p.add_argument(
         "--timeout",
-        type=positive_float,
+        type=positive_float_up_to(3600.0),
         default=5.0,
         metavar="S",
         help="wait this long for the daemon, then for its answer (default 5)",

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from minihumanoid.runtime.cli import positive_float
+from minihumanoid.runtime.cli import positive_float_up_to
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"  # the package's, beside runtime/
 # fig8's command timeline: (t, vx, d_z); the walk then stands 1.5 s before it ends
@@ -47,7 +47,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="out/demo", metavar="DIR", help="output directory (default out/demo)")
     p.add_argument(
-        "--duration", type=positive_float, default=16.0, metavar="S", help="walk length (default 16)"
+        "--duration",
+        type=positive_float_up_to(3600.0),
+        default=16.0,
+        metavar="S",
+        help="walk length (default 16, at most an hour)",
     )
     p.add_argument("--inside-namespace", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(handler=run)
