@@ -21,7 +21,9 @@ from minihumanoid.drivers.lifecycle_params import LifecycleParams
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX, RECORDER_SCENE_RATE_HZ
 from minihumanoid.schema import Integer, Number, Numbers
 
-_ENDPOINT = r"^(tcp|udp|tls|quic)/[^\s]+:\d{1,5}$"
+# a port is 0-65535 (0: any free one)
+_PORT = r"(6553[0-5]|655[0-2]\d|65[0-4]\d{2}|6[0-4]\d{3}|[1-5]\d{4}|\d{1,4})"
+_ENDPOINT = rf"^(tcp|udp|tls|quic)/[^\s]+:{_PORT}$"
 
 Name = Annotated[
     str,
