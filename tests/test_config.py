@@ -4,6 +4,7 @@ nothing sent on a bad file, commands rejected with their reason."""
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
 
@@ -174,6 +175,11 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
         r"telemetry.listen: udp/\[fe80::1\]:7447 accepts .*allow_insecure_network = true",
     ),
     ('source = "zenoh"', 'source = "scenario"', r"commands.scenario: missing"),
+    (
+        'listen = ["tcp/127.0.0.1:7447"]',
+        'listen = ["tcp/127.0.0.1:99999"]',  # no such port
+        r"telemetry.listen\[0\]: 'tcp/127.0.0.1:99999' is not a Zenoh endpoint",
+    ),
     ("[buses.arms]", "[buses.spare]", r"buses.arms: missing; joints left_shoulder_pitch"),
     ('channel = "can2"', 'channel = "can2"\nbitrat = 1', r"buses.arms.bitrat: not a setting of .*socketcan"),
     ('interface = "socketcan"', 'interface = "canbus9000"', r"buses.left_leg.interface: 'canbus9000' is not"),
@@ -308,6 +314,10 @@ def _preflight_cases(tmp_path: Path) -> list[tuple[str, str]]:
     broken_urdf.write_text("<robot name='x'><link name='a'>")
     scenario = tmp_path / "walk.toml"
     scenario.write_text("duration_s = 2.0\n[[timeline]]\nt = 0.0\nd_z = 0.9\n")
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    garbage = tmp_path / "garbage.toml"
+    garbage.write_bytes(bytes(range(256)) * 4)
     robot = 'urdf = ""'
     stiff = "K = [300.0, 300.0, 20000.0]"  # unstable at 250 Hz with the w_z it implies
     return [
@@ -321,6 +331,14 @@ def _preflight_cases(tmp_path: Path) -> list[tuple[str, str]]:
             _plays(tmp_path / "none.toml"),
             r"commands.scenario: .*none.toml: no such file",
         ),
+        (_plays("x" * 300), r"commands.scenario: x+\.\.\.x+ \(300 characters\): File name too long"),
+        # the actuator table read as the configuration is: a regular UTF-8 file, never waited on
+        (ROBOT_TOML.replace('actuators = ""', 'actuators = "/dev/zero"', 1),
+         r"robot.actuators: /dev/zero: is a character device, not a TOML actuator table"),
+        (ROBOT_TOML.replace('actuators = ""', f'actuators = "{fifo}"', 1),
+         r"robot.actuators: .*fifo.toml: is a FIFO, not a TOML actuator table"),
+        (ROBOT_TOML.replace('actuators = ""', f'actuators = "{garbage}"', 1),
+         r"robot.actuators: .*garbage.toml: not a text \(UTF-8\) file"),
         (
             _plays(scenario),
             r"commands.scenario: timeline\[0\].d_z: 0.9 is outside \[0.15, 0.4\] m",
@@ -361,7 +379,6 @@ def test_what_check_config_accepts_run_accepts_and_what_it_refuses_run_refuses(t
 def test_files_that_are_not_configurations_are_refused_without_blocking(tmp_path: Path, capsys) -> None:
     """A FIFO (no writer: opening it must not wait), /dev/zero (endless), a directory, a null
     byte or an overlong path, nesting thousands deep, a huge file: exit 2, one short line."""
-    import os
 
     fifo = tmp_path / "fifo.toml"
     os.mkfifo(fifo)

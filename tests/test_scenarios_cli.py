@@ -169,6 +169,114 @@ def test_paths_and_files_that_cannot_work_exit_2_with_one_line(tmp_path: Path) -
     assert {p.name for p in tmp_path.iterdir()} == {"good.toml", "binary.toml", "notes.mcap", "a_file"}
 
 
+def test_hostile_arguments_exit_2_with_one_line_before_anything_runs(tmp_path: Path) -> None:
+    """Names and paths longer than the system takes, a FIFO as the output, values nested
+    thousands deep or not UTF-8, faults aimed at no joint or bus of the robot: each refused
+    in one line, nothing recorded."""
+    import os
+
+    fifo = tmp_path / "fifo.mcap"
+    os.mkfifo(fifo)
+    out = str(tmp_path / "never.mcap")
+    deep = "[" * 30_000 + "]" * 30_000
+    cases = [
+        (["sim", "a" * 5000, "--out", out], "(5000 characters): File name too long"),
+        (["sim", "fig6", "--out", str(tmp_path / ("a" * 300 + ".mcap"))], "File name too long"),
+        (["sim", "fig6", "--out", str(fifo)], "is a FIFO, not a file"),  # (its open would block)
+        (
+            ["sim", "fig6", "--set", f"pole_factors={deep}", "--out", out],
+            "pole_factors: the value is nested too deep",
+        ),
+        (["sim", "fig6", "--set", "pole_factors=\udcff", "--out", out], "not UTF-8 text"),
+        (["sim", "fig8", "--inject", "servo_silent:nojoint@0.5", "--out", out], "unknown joint 'nojoint'"),
+        (
+            ["sim", "fig8", "--inject", "servo_error:left_knee@0.5@1", "--out", out],
+            "unknown joint 'left_knee@0.5'",
+        ),
+        (
+            ["sim", "fig8", "--inject", "bus_flood:nobus@0.5", "--out", out],
+            "unknown bus 'nobus'; buses: left_leg",
+        ),
+        (["demo", "--duration", "1e308"], "--duration: must be at most 3600"),
+        (["cmd", "--timeout", "1e308", "height", "0.26"], "--timeout: must be at most 3600"),
+    ]
+    if Path("/proc").is_dir():
+        cases.append((["sim", "fig8", "--can-log", "/proc/x.log", "--out", out], "--can-log /proc/x.log"))
+    for args, message in cases:
+        proc = run_main(*args)
+        assert proc.returncode == 2, (args[:3], proc.returncode, proc.stderr[-500:])
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], (args[:3], proc.stderr[-500:])
+    assert {p.name for p in tmp_path.iterdir()} == {"fifo.mcap"}  # nothing recorded
+
+
+def _rewritten(path: Path, out: Path, topic=None, change=None, metadata=None) -> Path:  # noqa: ANN001
+    """A copy of the recording ``path`` with each message of ``topic`` (its JSON) passed
+    through ``change`` (None: dropped), or its metadata item replaced (``metadata``: name,
+    fields): a readable MCAP file whose content is not what the readers expect."""
+    from mcap.writer import Writer
+
+    with path.open("rb") as stream:
+        reader = make_reader(stream)
+        items = [(schema, channel, message) for schema, channel, message in reader.iter_messages()]
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        attachments = [(a.name, a.media_type, bytes(a.data)) for a in reader.iter_attachments()]
+    if metadata is not None:
+        meta[metadata[0]] = metadata[1]
+    with out.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in items:
+            data = bytes(message.data)
+            if topic is not None and channel.topic.endswith("/" + topic):
+                if change is None:
+                    continue
+                data = change(json.loads(data)).encode()
+            if channel.id not in channels:
+                if schema is not None and schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                sid = schemas[schema.id] if schema is not None else 0
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+            writer.add_message(channels[channel.id], message.log_time, data, message.publish_time)
+        for name, fields in meta.items():
+            writer.add_metadata(name, fields)
+        for name, media_type, data in attachments:
+            writer.add_attachment(0, 0, name, media_type, data)
+        writer.finish()
+    return out
+
+
+def test_a_recording_whose_content_is_not_ours_is_refused_in_one_line(run_recorded, tmp_path: Path) -> None:
+    """report and plot on a readable MCAP file with a topic missing, a vector cut short, a
+    message nested thousands deep, or metadata of another shape: exit 2, one line naming
+    the file, no traceback."""
+    _, _, path = run_recorded("fig6")
+    scenario = {"json": "[]", "name": "x", "source": "x"}
+    variants = {
+        "no_ik": _rewritten(path, tmp_path / "no_ik.mcap", "ik"),
+        "short_com": _rewritten(
+            path, tmp_path / "short_com.mcap", "com", lambda d: json.dumps({**d, "actual": d["actual"][:1]})
+        ),
+        "deep": _rewritten(path, tmp_path / "deep.mcap", "com", lambda d: "[" * 100_000 + "]" * 100_000),
+        "scenario_list": _rewritten(path, tmp_path / "scenario_list.mcap", metadata=("scenario", scenario)),
+    }
+    for name, variant in variants.items():
+        for args in (["report", str(variant)], ["plot", str(variant), "--out", str(tmp_path / "figs")]):
+            if name == "no_ik" and args[0] == "plot":
+                continue  # (plot draws without the IK's topic)
+            proc = run_main(*args)
+            lines = proc.stderr.strip().splitlines()
+            assert proc.returncode == 2 and len(lines) == 1, (
+                name,
+                args[0],
+                proc.returncode,
+                proc.stderr[-800:],
+            )
+            assert str(variant) in lines[0] and "not a" in lines[0], (name, lines)
+
+
 def test_a_truncated_recording_is_refused(run_recorded, tmp_path: Path) -> None:
     _, _, path = run_recorded("fig6")
     cut = tmp_path / "cut.mcap"
