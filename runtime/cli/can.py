@@ -9,7 +9,9 @@ the runtime sends and reads.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import os
 import re
 import sys
 from collections.abc import Iterator, Sequence
@@ -546,10 +548,14 @@ def run_dbc(args: argparse.Namespace) -> int:
         sys.stdout.write(text)
         return 0
     try:
-        with open(args.out, "w") as f:  # noqa: PTH123 - a path as the user gave it
+        # opened without blocking: a FIFO no process reads fails (ENXIO) rather than waits
+        fd = os.open(args.out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NONBLOCK | os.O_CLOEXEC, 0o666)
+        os.set_blocking(fd, True)  # (then written as any file)
+        with os.fdopen(fd, "w") as f:
             f.write(text)
     except OSError as exc:
-        sys.stderr.write(f"{prog}: error: --out {args.out}: {exc.strerror or exc}\n")
+        reason = "a FIFO no process reads" if exc.errno == errno.ENXIO else exc.strerror or exc
+        sys.stderr.write(f"{prog}: error: --out {args.out}: {reason}\n")
         return 2
     sys.stderr.write(f"{prog}: {len(servos)} servos, {2 * len(servos)} messages: {args.out}\n")
     return 0
