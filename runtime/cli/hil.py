@@ -7,8 +7,9 @@ import argparse
 import signal
 import sys
 
+from minihumanoid.drivers.robot_driver import BusOpenError
 from minihumanoid.runtime.cli import positive_float
-from minihumanoid.runtime.cli.run import load_or_exit
+from minihumanoid.runtime.cli.run import prepare_or_exit
 from minihumanoid.runtime.cli.sim import add_inject_argument
 from minihumanoid.sim.faults import target_problem
 
@@ -22,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_or_exit(args.config, "minihumanoid hil")
+    config, _ = prepare_or_exit(args.config, "minihumanoid hil")  # what check-config and run refuse
     if args.inject:  # each fault's joint or bus is the configured robot's, before anything opens
         from minihumanoid.controllers.robot_model import load_robot_model
         from minihumanoid.drivers.actuators import load_actuator_table
@@ -38,6 +39,10 @@ def run(args: argparse.Namespace) -> int:
     stop = []
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda n, f: stop.append(n))
-    status = run_hil(config, args.duration, lambda: bool(stop), tuple(args.inject))
+    try:
+        status = run_hil(config, args.duration, lambda: bool(stop), tuple(args.inject))
+    except BusOpenError as exc:  # (as run says it: one line, exit 1)
+        sys.stderr.write(f"minihumanoid hil: error: {exc}\n")
+        return 1
     print(status.describe(), flush=True)
     return 0

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from minihumanoid.controllers.params import as_data
 from minihumanoid.runtime.cli import positive_float, robot_name
-from minihumanoid.runtime.cli.run import load_or_exit
+from minihumanoid.runtime.cli.run import prepare_or_exit
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.realtime import raise_priority
 
@@ -53,7 +53,9 @@ def client_options(options: object, args: argparse.Namespace, prog: str) -> Daem
 
     config = None
     if args.config:
-        config = load_or_exit(args.config, prog)
+        # resolved as check-config and run resolve it (the robot it describes too): what
+        # they refuse, the recorder and the bridge refuse with the same line
+        config, _ = prepare_or_exit(args.config, prog)
         telemetry = config["telemetry"]
         options.robot, options.key_prefix = config.robot_name, telemetry["key_prefix"]
         options.connect = tuple(telemetry["listen"])  # where the daemon listens

@@ -86,6 +86,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple[Actuator, ...]]:
     """(the bus's name, its python-can settings, the table's actuators on it)."""
+    from minihumanoid import native
     from minihumanoid.controllers.robot_model import load_robot_model
     from minihumanoid.drivers.actuators import ActuatorTableError
     from minihumanoid.drivers.can_robot import robot_actuator_table
@@ -110,7 +111,8 @@ def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple
     else:
         raise Refused("the bus: give --config FILE --bus NAME, or --interface and --channel")
     try:
-        robot = load_robot_model(urdf)
+        with native.silenced(2):  # urdfdom prints its parse errors itself, on fd 2
+            robot = load_robot_model(urdf)
     except Exception as exc:  # noqa: BLE001 - Pinocchio's parser raises its own kinds
         raise Refused(f"robot.urdf: {' '.join(str(exc).split())[:200]}") from None
     try:
