@@ -42,16 +42,51 @@ class ZenohConfigError(ValueError):
 
 def load_zenoh_config(path: str | Path) -> zenoh.Config:
     """A Zenoh configuration file (Zenoh's own JSON5 format), parsed by Zenoh."""
-    from minihumanoid.schema import not_a_regular_file
+    from minihumanoid.schema import DocumentError, not_a_regular_file, read_document
 
     problem = not_a_regular_file(path, "Zenoh configuration file")
     if problem:
         raise ZenohConfigError(problem)
     try:
+        text = read_document(path, "Zenoh configuration file")
+    except DocumentError as exc:
+        raise ZenohConfigError(str(exc)) from None
+    depth = _nesting_depth(text)
+    if depth > ZENOH_CONFIG_MAX_DEPTH:  # Zenoh's parser recurses: ~50,000 levels overflow its stack
+        raise ZenohConfigError(f"{path}: values nested {depth} deep (at most {ZENOH_CONFIG_MAX_DEPTH})")
+    try:
         return zenoh.Config.from_file(str(path))
     except Exception as exc:  # zenoh raises its own ZError with a multi-line message
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ZenohConfigError(f"{path}: Zenoh refuses it: {first}") from None
+
+
+ZENOH_CONFIG_MAX_DEPTH = 256  # nested objects and arrays; a real configuration has ~6
+
+
+def _nesting_depth(text: str) -> int:
+    """The deepest nesting of ``{`` and ``[`` in JSON5 ``text``, strings and comments aside."""
+    depth = deepest = 0
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if c in "\"'":  # a string: to its closing quote, escapes skipped
+            i += 1
+            while i < n and text[i] != c:
+                i += 2 if text[i] == "\\" else 1
+        elif text.startswith("//", i):
+            i = text.find("\n", i)
+            i = n if i < 0 else i
+        elif text.startswith("/*", i):
+            i = text.find("*/", i + 2)
+            i = n if i < 0 else i + 1
+        elif c in "{[":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif c in "}]":
+            depth -= 1
+        i += 1
+    return deepest
 
 
 def zenoh_config_problem(path: str | Path) -> str | None:
