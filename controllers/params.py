@@ -48,6 +48,9 @@ class Params(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=Tr
     """A node of the tree: immutable, every key known."""
 
 
+PLANNING_HEIGHTS_OF_THE_ROBOT = (0.0, math.inf)  # not given: the robot's reachable range
+
+
 class GaitParams(Params):
     """The pattern generator (``controllers/gait.py``)."""
 
@@ -73,7 +76,7 @@ class GaitParams(Params):
     # the pendulum is planned at d_z clamped into this range (the robot's reachable COM
     # heights): a height beyond reach would plan a pendulum the robot cannot be. The
     # default, (0, inf), is replaced by the robot's own range when the controller is built.
-    planning_height_m: tuple[float, float] = (0.0, math.inf)
+    planning_height_m: tuple[float, float] = PLANNING_HEIGHTS_OF_THE_ROBOT
     max_step_m: tuple[Number(0.0, 1.0), Number(0.0, 1.0)] = (0.08, 0.06)  # |dx|, |dy| per step
     max_step_yaw_rad: Number(0.0, math.pi) = 0.3
     # the desired COM height: at most ``height_ceiling_m`` (None: the command, even beyond
@@ -92,6 +95,11 @@ class GaitParams(Params):
                 raise ValueError(f"gait {name} must be > 0 (or None), got {value!r}")
         if self.preview_steps < 1:
             raise ValueError(f"gait preview_steps must be >= 1, got {self.preview_steps!r}")
+        low, high = self.planning_height_m
+        if (low, high) != PLANNING_HEIGHTS_OF_THE_ROBOT and not 0.0 < low <= high <= 2.0:  # (NaN fails)
+            raise ValueError(
+                f"gait planning_height_m must be 0 < low <= high <= 2 m, got [{low!r}, {high!r}]"
+            )
 
     @property
     def step_s(self) -> float:

@@ -160,6 +160,14 @@ def run(args: argparse.Namespace) -> int:
     except OverrideError as exc:
         sys.stderr.write(f"{prog}: error: --set {exc}\n")
         return 2
+    from minihumanoid.runtime.lockstep import controller_config
+    from minihumanoid.schema import SchemaError, shown_path
+
+    try:  # the scenario's [controller] table resolved as the run resolves it (its cross-checks)
+        apply_overrides(controller_config(scenario), args.set)
+    except (OverrideError, SchemaError) as exc:
+        sys.stderr.write(f"{prog}: error: {shown_path(scenario.source)}: controller: {exc}\n")
+        return 2
     if args.inject and scenario.dynamics != "pybullet":
         sys.stderr.write(f"{prog}: error: --inject needs --dynamics pybullet (faults live in CAN robot)\n")
         return 2
