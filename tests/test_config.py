@@ -184,6 +184,11 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ('channel = "can2"', 'channel = "can2"\nbitrat = 1', r"buses.arms.bitrat: not a setting of .*socketcan"),
     ('interface = "socketcan"', 'interface = "canbus9000"', r"buses.left_leg.interface: 'canbus9000' is not"),
     ("[robot]", "[robots]\n[robot]", r"robots: unknown section"),
+    (
+        "[controller.gait]",
+        "[controller.gait]\nplanning_height_m = [0.3, 0.2]",  # reversed (inf or NaN: divided by zero)
+        r"controller.gait: gait planning_height_m must be 0 < low <= high <= 2 m, got \[0.3, 0.2\]",
+    ),
 ]
 
 
@@ -318,6 +323,8 @@ def _preflight_cases(tmp_path: Path) -> list[tuple[str, str]]:
     os.mkfifo(fifo)
     garbage = tmp_path / "garbage.toml"
     garbage.write_bytes(bytes(range(256)) * 4)
+    deep_zenoh = tmp_path / "deep.json5"
+    deep_zenoh.write_text("{a: " * 50_000 + "[]" + "}" * 50_000)
     robot = 'urdf = ""'
     stiff = "K = [300.0, 300.0, 20000.0]"  # unstable at 250 Hz with the w_z it implies
     return [
@@ -332,6 +339,9 @@ def _preflight_cases(tmp_path: Path) -> list[tuple[str, str]]:
             r"commands.scenario: .*none.toml: no such file",
         ),
         (_plays("x" * 300), r"commands.scenario: x+\.\.\.x+ \(300 characters\): File name too long"),
+        # Zenoh's parser recurses: 50,000 levels crashed every command that read the file
+        (ROBOT_TOML.replace("[telemetry]", f'[telemetry]\nzenoh_config = "{deep_zenoh}"', 1),
+         r"telemetry.zenoh_config: .*deep.json5: values nested 50001 deep \(at most 256\)"),
         # the actuator table read as the configuration is: a regular UTF-8 file, never waited on
         (ROBOT_TOML.replace('actuators = ""', 'actuators = "/dev/zero"', 1),
          r"robot.actuators: /dev/zero: is a character device, not a TOML actuator table"),
@@ -374,6 +384,33 @@ def test_what_check_config_accepts_run_accepts_and_what_it_refuses_run_refuses(t
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert proc.returncode == 0 and "scenario fig6 (10 s)" in proc.stdout, proc.stderr
+
+
+def test_every_command_that_takes_the_daemon_s_configuration_refuses_what_check_config_refuses(
+    tmp_path: Path,
+) -> None:
+    """The recorder, the bridge, hil and the servo tool resolve the robot a configuration
+    describes as check-config does: a URDF it cannot build is one line from each (was a
+    traceback from bridge; accepted by record; three lines from servo, urdfdom's own)."""
+    from tests.helpers import run_cli, run_main
+
+    broken = tmp_path / "broken.urdf"
+    broken.write_text("<robot name='x'><link name='a'>")
+    path = tmp_path / "broken.toml"
+    path.write_text(ROBOT_TOML.replace('urdf = ""', f'urdf = "{broken}"', 1))
+    for args in (
+        ["check-config", str(path)],
+        ["record", "--config", str(path), "--out", str(tmp_path / "rec"), "--duration", "1"],
+        ["bridge", "--config", str(path), "--duration", "1"],
+        ["hil", "--config", str(path), "--duration", "1"],
+        ["servo", "--config", str(path), "--bus", "left_leg", "scan", "--ids", "1-3"],
+    ):
+        # (servo in its own process: urdfdom writes its parse errors on fd 2 itself)
+        proc = run_cli(*args) if args[0] == "servo" else run_main(*args)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, (args[0], proc.returncode, proc.stderr[-600:])
+        assert "robot.urdf" in lines[0], (args[0], lines)
+    assert not (tmp_path / "rec").exists()  # nothing recorded
 
 
 def test_files_that_are_not_configurations_are_refused_without_blocking(tmp_path: Path, capsys) -> None:

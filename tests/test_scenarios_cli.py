@@ -179,6 +179,8 @@ def test_hostile_arguments_exit_2_with_one_line_before_anything_runs(tmp_path: P
     os.mkfifo(fifo)
     out = str(tmp_path / "never.mcap")
     deep = "[" * 30_000 + "]" * 30_000
+    heights = tmp_path / "heights.toml"  # a pendulum planned at an infinite height: zeta 0
+    heights.write_text(GOOD + "\n[controller.gait]\nplanning_height_m = [inf, inf]\n")
     cases = [
         (["sim", "a" * 5000, "--out", out], "(5000 characters): File name too long"),
         (["sim", "fig6", "--out", str(tmp_path / ("a" * 300 + ".mcap"))], "File name too long"),
@@ -197,6 +199,10 @@ def test_hostile_arguments_exit_2_with_one_line_before_anything_runs(tmp_path: P
             ["sim", "fig8", "--inject", "bus_flood:nobus@0.5", "--out", out],
             "unknown bus 'nobus'; buses: left_leg",
         ),
+        (
+            ["sim", str(heights), "--out", out],
+            "heights.toml: controller: gait: gait planning_height_m must be",
+        ),
         (["demo", "--duration", "1e308"], "--duration: must be at most 3600"),
         (["cmd", "--timeout", "1e308", "height", "0.26"], "--timeout: must be at most 3600"),
         (["can", "dbc", "--out", str(fifo)], "--out " + str(fifo) + ": a FIFO no process reads"),
@@ -208,7 +214,7 @@ def test_hostile_arguments_exit_2_with_one_line_before_anything_runs(tmp_path: P
         assert proc.returncode == 2, (args[:3], proc.returncode, proc.stderr[-500:])
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], (args[:3], proc.stderr[-500:])
-    assert {p.name for p in tmp_path.iterdir()} == {"fifo.mcap"}  # nothing recorded
+    assert {p.name for p in tmp_path.iterdir()} == {"fifo.mcap", "heights.toml"}  # nothing recorded
 
 
 def _rewritten(path: Path, out: Path, topic=None, change=None, metadata=None) -> Path:  # noqa: ANN001
