@@ -7,7 +7,6 @@ import argparse
 import signal
 import sys
 
-from minihumanoid.drivers.robot_driver import BusOpenError
 from minihumanoid.runtime.cli import positive_float
 from minihumanoid.runtime.cli.run import prepare_or_exit
 from minihumanoid.runtime.cli.sim import add_inject_argument
@@ -34,6 +33,7 @@ def run(args: argparse.Namespace) -> int:
             if problem := target_problem(fault, joints, buses):
                 sys.stderr.write(f"minihumanoid hil: error: --inject: {problem}\n")
                 return 2
+    from minihumanoid.drivers.robot_driver import BusOpenError  # (the CLI's start imports no bus)
     from minihumanoid.runtime.hil import run_hil
 
     stop = []
