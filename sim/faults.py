@@ -46,3 +46,10 @@ def target_problem(fault: InjectedFault, joint_names: Sequence[str], bus_names: 
     if fault.kind == "bus_flood" and fault.target not in bus_names:
         return f"fault bus_flood: unknown bus {fault.target!r}; buses: {', '.join(bus_names)}"
     return None
+
+
+def targets_problem(
+    faults: Sequence[InjectedFault], joint_names: Sequence[str], bus_names: Sequence[str]
+) -> str | None:
+    """The first of ``faults`` whose target is none of the robot's, said (``target_problem``)."""
+    return next((p for f in faults if (p := target_problem(f, joint_names, bus_names))), None)

@@ -10,7 +10,7 @@ import sys
 from minihumanoid.runtime.cli import positive_float
 from minihumanoid.runtime.cli.run import prepare_or_exit
 from minihumanoid.runtime.cli.sim import add_inject_argument
-from minihumanoid.sim.faults import target_problem
+from minihumanoid.sim.faults import targets_problem
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,10 +29,9 @@ def run(args: argparse.Namespace) -> int:
 
         joints = load_robot_model(config["robot"]["urdf"] or None).joint_names
         buses = load_actuator_table(config["robot"]["actuators"] or None).bus_names
-        for fault in args.inject:
-            if problem := target_problem(fault, joints, buses):
-                sys.stderr.write(f"minihumanoid hil: error: --inject: {problem}\n")
-                return 2
+        if problem := targets_problem(args.inject, joints, buses):
+            sys.stderr.write(f"minihumanoid hil: error: --inject: {problem}\n")
+            return 2
     from minihumanoid.drivers.robot_driver import BusOpenError  # (the CLI's start imports no bus)
     from minihumanoid.runtime.hil import run_hil
 

@@ -11,7 +11,7 @@ from minihumanoid.controllers.params import COUPLING_MODES, PRESETS
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, DEFAULT_SCENE_RATE_HZ
-from minihumanoid.sim.faults import InjectedFault, parse_fault, target_problem
+from minihumanoid.sim.faults import InjectedFault, parse_fault, targets_problem
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
 EXIT_FAULT = 3  # the run stopped early on a fault (e.g. coupling none at the limit)
@@ -153,20 +153,20 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         sys.stderr.write(f"{prog}: error: {exc}\n")
         return 2
-    from minihumanoid.controllers.params import ControllerConfig
-
-    try:  # checked before anything runs: a bad option names itself
-        apply_overrides(ControllerConfig(), args.set)
-    except OverrideError as exc:
-        sys.stderr.write(f"{prog}: error: --set {exc}\n")
-        return 2
     from minihumanoid.runtime.lockstep import controller_config
     from minihumanoid.schema import SchemaError, shown_path
 
-    try:  # the scenario's [controller] table resolved as the run resolves it (its cross-checks)
-        apply_overrides(controller_config(scenario), args.set)
-    except (OverrideError, SchemaError) as exc:
+    # the controller resolved as the run resolves it, before anything runs: the scenario's
+    # [controller] table (with its cross-checks), then the --set options over it
+    try:
+        controller = controller_config(scenario)
+    except SchemaError as exc:
         sys.stderr.write(f"{prog}: error: {shown_path(scenario.source)}: controller: {exc}\n")
+        return 2
+    try:
+        apply_overrides(controller, args.set)
+    except OverrideError as exc:
+        sys.stderr.write(f"{prog}: error: --set {exc}\n")
         return 2
     if args.inject and scenario.dynamics != "pybullet":
         sys.stderr.write(f"{prog}: error: --inject needs --dynamics pybullet (faults live in CAN robot)\n")
@@ -212,12 +212,9 @@ def run(args: argparse.Namespace) -> int:
     if args.inject:  # each fault's joint or bus is the robot's, before anything runs
         from minihumanoid.drivers.actuators import load_actuator_table
 
-        buses = load_actuator_table(None).bus_names
-        for fault in args.inject:
-            problem = target_problem(fault, robot.joint_names, buses)
-            if problem:
-                sys.stderr.write(f"{prog}: error: --inject: {problem}\n")
-                return 2
+        if problem := targets_problem(args.inject, robot.joint_names, load_actuator_table(None).bus_names):
+            sys.stderr.write(f"{prog}: error: --inject: {problem}\n")
+            return 2
     if args.can_log is not None and (problem := writable_output(Path(args.can_log))):
         sys.stderr.write(f"{prog}: error: --can-log {args.can_log}: {problem}\n")
         return 2
