@@ -1,7 +1,8 @@
 """Build C sources into a shared library once per machine, cache it, load it (ctypes).
 
 Used by the IK and the cycle math (CasADi-generated C plus ``solve.c``) and by the CAN
-drivers' per-cycle pass (``drivers/servo_pass.c``); it knows nothing of either. A library
+drivers' per-cycle pass (``drivers/servo_pass.c``) and receive (``drivers/can_receive.c``,
+an extension module: ``build_module``); it knows nothing of either. A library
 is cached under a hash of its sources, the compiler (path, version, machine) and the
 flags, so it is built once and a changed source is rebuilt. Without a working compiler
 (``$CC``, else ``cc``/``gcc`` on PATH) ``build`` raises ``NoCompiler`` and the caller
@@ -14,6 +15,8 @@ import contextlib
 import ctypes
 import functools
 import hashlib
+import importlib.machinery
+import importlib.util
 import logging
 import os
 import platform
@@ -21,16 +24,20 @@ import shlex
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from types import ModuleType
+from typing import TypeVar
 
 log = logging.getLogger("minihumanoid.native")
 # -ffp-contract=off: no fused multiply-add, so the float32 maths the CAN codec shares with
 # the servos' firmware (and every double expression) rounds the same on x86 and ARM
 CFLAGS = ("-O3", "-fPIC", "-shared", "-std=c99", "-ffp-contract=off")
-_LOADED: dict[Path, ctypes.CDLL] = {}
+_LOADED: dict[Path, object] = {}  # a library (or module) once loaded, by its file
+T = TypeVar("T")
 LAYOUT_HEADER = "mh_layout.h"  # beside this module
 
 
@@ -71,15 +78,23 @@ def _compiler_identity(compiler: tuple[str, ...]) -> str:
     )
 
 
-def _library_path(prefix: str, sources: Sequence[tuple[str, str]], compiler: list[str]) -> Path:
+def _library_path(
+    prefix: str, sources: Sequence[tuple[str, str]], compiler: list[str], flags: Sequence[str] = ()
+) -> Path:
     digest = hashlib.sha256()
-    for part in (_compiler_identity(tuple(compiler)), *CFLAGS, *(text for _, text in sources)):
+    for part in (_compiler_identity(tuple(compiler)), *CFLAGS, *flags, *(text for _, text in sources)):
         digest.update(part.encode())
         digest.update(b"\0")
     return cache_dir() / f"{prefix}_{digest.hexdigest()[:24]}.so"
 
 
-def _compile(sources: Sequence[tuple[str, str]], target: Path, compiler: list[str], label: str) -> None:
+def _compile(
+    sources: Sequence[tuple[str, str]],
+    target: Path,
+    compiler: list[str],
+    label: str,
+    flags: Sequence[str] = (),
+) -> None:
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent, prefix=".build-") as tmp:
         files = []
@@ -91,7 +106,7 @@ def _compile(sources: Sequence[tuple[str, str]], target: Path, compiler: list[st
         log.info("compiling the %s to C (once; cached at %s)...", label, target)
         units = [str(f) for f in files if f.suffix == ".c"]  # headers are included, not compiled
         proc = subprocess.run(
-            [*compiler, *CFLAGS, f"-I{tmp}", "-o", str(partial), *units, "-lm"],
+            [*compiler, *CFLAGS, *flags, f"-I{tmp}", "-o", str(partial), *units, "-lm"],
             capture_output=True,
             text=True,
             check=False,
@@ -108,31 +123,64 @@ def layout_header() -> tuple[str, str]:
     return LAYOUT_HEADER, (Path(__file__).with_name(LAYOUT_HEADER)).read_text()
 
 
+def _built(
+    sources: Sequence[tuple[str, str]],
+    prefix: str,
+    label: str,
+    load: Callable[[Path], T],
+    flags: Sequence[str] = (),
+) -> T:
+    """``load`` of the library of ``sources``, compiled on first use and cached (a cached
+    file that does not load is built again, once)."""
+    compiler = find_compiler()
+    if compiler is None:
+        raise NoCompiler(f"no C compiler found (CC={os.environ.get('CC', '')!r}; cc and gcc not on PATH)")
+    target = _library_path(prefix, sources, compiler, flags)
+    loaded = _LOADED.get(target)
+    if loaded is not None:
+        return loaded
+    try:
+        if not target.exists():
+            _compile(sources, target, compiler, label, flags)
+        try:
+            loaded = load(target)
+        except (OSError, ImportError) as exc:  # a damaged cache entry: build it again, once
+            log.warning("cached %s library %s does not load (%s); rebuilding it", label, target, exc)
+            _compile(sources, target, compiler, label, flags)
+            loaded = load(target)
+    except (OSError, ImportError, subprocess.SubprocessError) as exc:
+        raise NoCompiler(f"compiling the {label} failed: {exc}") from exc
+    _LOADED[target] = loaded
+    return loaded
+
+
 def build(sources: Sequence[tuple[str, str]], prefix: str, label: str) -> ctypes.CDLL:
     """The loaded library of ``sources`` ((file name, C text) pairs; ``.h`` ones are
     headers the others include), compiled on first use
     and cached as ``<cache_dir>/<prefix>_<hash>.so``. ``label`` names it in the log and the
     errors. Raises ``NoCompiler`` when there is no working compiler or the build fails."""
-    compiler = find_compiler()
-    if compiler is None:
-        raise NoCompiler(f"no C compiler found (CC={os.environ.get('CC', '')!r}; cc and gcc not on PATH)")
-    target = _library_path(prefix, sources, compiler)
-    lib = _LOADED.get(target)
-    if lib is not None:
-        return lib
-    try:
-        if not target.exists():
-            _compile(sources, target, compiler, label)
-        try:
-            lib = ctypes.CDLL(str(target))
-        except OSError as exc:  # a damaged cache entry: build it again, once
-            log.warning("cached %s library %s does not load (%s); rebuilding it", label, target, exc)
-            _compile(sources, target, compiler, label)
-            lib = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError) as exc:
-        raise NoCompiler(f"compiling the {label} failed: {exc}") from exc
-    _LOADED[target] = lib
-    return lib
+    return _built(sources, prefix, label, lambda path: ctypes.CDLL(str(path)))
+
+
+def build_module(sources: Sequence[tuple[str, str]], name: str, label: str) -> tuple[ModuleType, ctypes.CDLL]:
+    """A CPython extension module ``name`` (its C defines ``PyInit_<name>``) built from
+    ``sources`` as ``build`` builds a library, against this interpreter's headers (the
+    cache is per interpreter), and the same file through ctypes (its layouts for
+    ``check_layout``). For loops that call Python objects from C: the CAN receive.
+    Raises ``NoCompiler`` as ``build`` does (no compiler, no headers, a failed build)."""
+    include = sysconfig.get_paths()["include"]
+    flags = (f"-I{include}", f"-DMH_PYTHON={sys.hexversion}")
+
+    def load(path: Path) -> tuple[ModuleType, ctypes.CDLL]:
+        loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+        spec = importlib.util.spec_from_file_location(name, path, loader=loader)
+        if spec is None:
+            raise ImportError(f"no module spec for {path}")
+        module = importlib.util.module_from_spec(spec)
+        loader.exec_module(module)
+        return module, ctypes.CDLL(str(path))
+
+    return _built(sources, name, label, load, flags)
 
 
 class LayoutMismatch(RuntimeError):

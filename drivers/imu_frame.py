@@ -100,6 +100,19 @@ class ImuSample:
         the checks of ``__init__`` (13 us, once per cycle) skipped, the arrays made read-only."""
         for array in (orientation_xyzw, angular_rate_rad_s, acceleration_m_s2):
             array.setflags(write=False)
+        return cls._of_read_only(orientation_xyzw, angular_rate_rad_s, acceleration_m_s2, sequence, status)
+
+    @classmethod
+    def _of_read_only(
+        cls,
+        orientation_xyzw: np.ndarray,
+        angular_rate_rad_s: np.ndarray,
+        acceleration_m_s2: np.ndarray,
+        sequence: int,
+        status: int,
+    ) -> ImuSample:
+        """``decoded`` of arrays already read-only (views of a read-only array: this
+        module's decoder, once a cycle, where the three ``setflags`` were ~1 us)."""
         sample = object.__new__(cls)
         sample.__dict__.update(  # (frozen: its fields are set once, here, as __init__ would)
             orientation_xyzw=orientation_xyzw,
@@ -219,7 +232,7 @@ def _decode_checked(by_index: dict[int, bytes]) -> ImuSample:
     )  # fmt: skip
     values.setflags(write=False)  # (its views cannot be made writable)
     status = first[7] | second[7] | third[7]
-    return ImuSample.decoded(values[0:4], values[4:7], values[7:10], first[6], status)
+    return ImuSample._of_read_only(values[0:4], values[4:7], values[7:10], first[6], status)
 
 
 class ImuAssembler:
@@ -243,11 +256,10 @@ class ImuAssembler:
     def feed(self, arbitration_id: int, data: bytes) -> ImuSample | None:
         """Take one frame; the sample if it completed one, else None."""
         data = bytes(data)
-        try:
-            index = _check_frame(arbitration_id, data, self.base_id)
-        except FrameError:
+        index = arbitration_id - self.base_id
+        if not (0 <= index < IMU_FRAME_COUNT and len(data) == IMU_FRAME_BYTES):  # (inline: once a frame)
             self.malformed += 1
-            raise
+            _check_frame(arbitration_id, data, self.base_id)  # raises, with the reason
         sequence = data[6]
         if self._sequence is not None and sequence != self._sequence:
             self.incomplete += 1

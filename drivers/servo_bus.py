@@ -23,8 +23,9 @@ happened:
 * malformed frames above ``flood_frames_per_cycle`` for ``flood_fault_cycles`` cycles.
 
 Time comes from the clock the bus is given (the monotonic clock; a lockstep simulation
-passes its own). Frames are handled one by one in Python (``ServoBus.receive``);
-everything per servo — decoding, checking, counting — is numpy over a ``ServoArrays``
+passes its own). Frames are taken one by one (``ServoBus.receive``), the servo replies
+sorted in C as they come (``can_receive.c``; the rest, and everything without a compiler,
+in Python); everything per servo — decoding, checking, counting — is numpy over a ``ServoArrays``
 block. A bus alone checks its own block (``ServoBus.collect``); ``RobotDriver`` gives each
 bus a view of one robot-wide block and checks all servos of all buses in one pass (numpy's
 cost is per call, not per servo).
@@ -209,6 +210,9 @@ class ServoArrays:
     def begin_replies(self) -> None:
         """A cycle's receive begins: the late replies taken since the last one are its
         first data (decoded with its replies; not answers to its commands)."""
+        if self.compiled is not None:
+            self.compiled.begin()
+            return
         np.copyto(self.fresh, self.late_pending)
         np.copyto(self.late_taken, self.late_pending)
         self.late_pending[:] = False
@@ -351,12 +355,17 @@ class ServoBus:
             if field != "expect_enabled":  # a property of the bus (below)
                 setattr(self, field, getattr(self.servos, field))
         self.ranges = self.servos.ranges
-        self._raw_bytes = self.servos.raw_bytes
+        # each servo's reply bytes, a view a frame is stored into by one slice assignment
+        raw = self.servos.raw_bytes
+        self._raw_rows = [raw[FRAME_BYTES * k : FRAME_BYTES * (k + 1)] for k in range(len(self.actuators))]
         self._index_of_master = {a.master_id: i for i, a in enumerate(self.actuators)}
         self._command_ids = frozenset(a.servo_id for a in self.actuators)
         # our own commands echoed back (udp_multicast, used only inside a private
         # network namespace: DESIGN §12) dropped before python-can sees them
         self.echo_filtered = drop_own_frames(bus, self._command_ids)
+        module = servo_pass.receive_module() if self.servos.compiled is not None else None
+        # the compiled receive (None: in Python; it reads the attributes set below)
+        self._receive: servo_pass.ReceivePass | None = None
         self._messages = [
             can.Message(arbitration_id=a.servo_id, is_extended_id=False, data=bytearray(8), dlc=8)
             for a in self.actuators
@@ -381,6 +390,8 @@ class ServoBus:
         self._imu_error_faulted = False
         self._stall_faulted = False
         self._flood_faulted = False
+        if module is not None:
+            self._receive = servo_pass.ReceivePass(module, self)
 
     @property
     def expect_enabled(self) -> bool:
@@ -468,7 +479,25 @@ class ServoBus:
         """Frames off the bus, each sorted as it comes (at most FRAMES_PER_RECEIVE): until
         every awaited reply is in or the monotonic ``deadline_s`` passed (``None``: what has
         already arrived), then what is already queued. ``after_deadline``: the drain before
-        a send, whose replies are late."""
+        a send, whose replies are late. Compiled (``servo_pass.ReceivePass``): the servo
+        replies sorted in C, every other frame here, by ``_classify``."""
+        receive = self._receive
+        if receive is None:
+            self._take_each(deadline_s, after_deadline)
+            return
+        receive.state.frames_left = FRAMES_PER_RECEIVE
+        take, address, recv, classify = receive.take, receive.address, self.bus.recv, self._classify
+        while True:
+            message = take(address, self, recv, deadline_s, after_deadline)
+            if message is None:
+                return
+            if message is False:
+                self.counters.backlog_cut += 1
+                return
+            classify(message, after_deadline)
+
+    def _take_each(self, deadline_s: float | None, after_deadline: bool) -> None:
+        """``_take`` in Python (no compiler), frame by frame: the compiled one's reference."""
         recv, clock, classify = self.bus.recv, time.perf_counter_ns, self._classify
         can_ns = 0
         try:
@@ -577,26 +606,23 @@ class ServoBus:
             return
         index = self._index_of_master.get(can_id)
         if index is not None:
-            if message.dlc != FRAME_BYTES or len(message.data) != FRAME_BYTES:
+            data = message.data
+            if message.dlc != FRAME_BYTES or len(data) != FRAME_BYTES:
                 self._malformed("dlc", index)
-            elif (
-                after_deadline
-                and not self.awaiting[index]
-                and (not self.fresh[index] or self.late_taken[index])  # last cycle: no answer of its own
-            ):
-                self.late[index] += 1  # the answer to a command whose deadline had passed
-                self.counters.late += 1
-                self.unanswered[index] = 0  # late, but an answer: the servo is not silent
-                self.alone[index] = 0
-                # and the servo's newest state: decoded with the next cycle's replies
-                self._raw_bytes[FRAME_BYTES * index : FRAME_BYTES * (index + 1)] = message.data
-                self.late_pending[index] = True
-            elif self.awaiting[index]:
-                self._raw_bytes[FRAME_BYTES * index : FRAME_BYTES * (index + 1)] = message.data
+            elif self.awaiting[index]:  # the answer to this cycle's command (before or after its deadline)
+                self._raw_rows[index][:] = data
                 self.awaiting[index] = False
                 self.fresh[index] = True
                 self.late_taken[index] = False  # this cycle's answer replaces a late one
                 self._waiting_for -= 1
+            elif after_deadline and (not self.fresh[index] or self.late_taken[index]):
+                # the answer to a command whose deadline had passed (last cycle: no answer of its own)
+                self.late[index] += 1
+                self.counters.late += 1
+                self.unanswered[index] = 0  # late, but an answer: the servo is not silent
+                self.alone[index] = 0
+                self._raw_rows[index][:] = data  # its newest state: decoded with the next cycle's replies
+                self.late_pending[index] = True
             else:
                 self.duplicated[index] += 1
                 self.counters.duplicated += 1

@@ -5,6 +5,7 @@
  *
  *   mh_servo_decode   this cycle's replies decoded, checked and taken (decode_fresh)
  *   mh_servo_account  the end of a cycle: missing replies, silence, new faults (account)
+ *   mh_servo_begin    a cycle's receive begins (begin_replies)
  *   mh_servo_sent     a command went to every servo of a block (note_sent)
  *   mh_servo_all_silent  every servo of a block silent: a stall
  *   mh_encode         the robot's commands: joint limits, joint -> servo frame, finite check, MIT frames
@@ -37,6 +38,7 @@ typedef struct {
     int64_t *alone;     /* unanswered commands left in cycles in which the servo's bus answered */
     const int64_t *bus_of; /* the bus of each servo, 0 .. n - 1 */
     uint8_t *heard;     /* scratch, per bus: a servo of it answered this cycle */
+    uint8_t *late_pending; /* a late reply's bytes kept for the next cycle's decode */
 } mh_servo_block;
 
 static uint64_t word_of(const uint8_t *frame) {
@@ -128,6 +130,15 @@ int64_t mh_servo_all_silent(const mh_servo_block *b) {
     for (int64_t i = 0; i < b->n; ++i)
         if (!b->silent[i]) return 0;
     return b->n > 0;
+}
+
+/* A cycle's receive begins: the late replies taken since the last one are its first data
+ * (begin_replies). */
+void mh_servo_begin(const mh_servo_block *b) {
+    for (int64_t i = 0; i < b->n; ++i) {
+        b->fresh[i] = b->late_taken[i] = b->late_pending[i];
+        b->late_pending[i] = 0;
+    }
 }
 
 /* A command (or special frame) went to every servo of the block at now_s. */
@@ -293,7 +304,7 @@ void mh_decode_commands(const mh_command_fields *c) {
     X(mh_servo_block, temperature_c) X(mh_servo_block, state) X(mh_servo_block, unanswered) \
     X(mh_servo_block, missing) X(mh_servo_block, unanswered_since_s) X(mh_servo_block, rejected) \
     X(mh_servo_block, new_fault) X(mh_servo_block, alone) X(mh_servo_block, bus_of) \
-    X(mh_servo_block, heard)
+    X(mh_servo_block, heard) X(mh_servo_block, late_pending)
 MH_LAYOUT(mh_servo_block, MH_SERVO_BLOCK_FIELDS)
 
 #define MH_COMMANDS_FIELDS(X) \

@@ -1,4 +1,5 @@
-"""The compiled per-cycle pass of the CAN drivers (``servo_pass.c``), over numpy's buffers.
+"""The compiled per-cycle pass of the CAN drivers (``servo_pass.c``), over numpy's buffers,
+and their compiled receive loop (``can_receive.c``, ``ReceivePass``).
 
 Between python-can's receive and send, a cycle's work per servo — decoding and checking
 the replies, the accounting, the joint state, the encoding of the commands — was ~60 small
@@ -16,6 +17,7 @@ import functools
 import logging
 import warnings
 from importlib import resources
+from types import ModuleType
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,7 +26,7 @@ from minihumanoid import native
 
 if TYPE_CHECKING:
     from minihumanoid.drivers.mit_protocol import RangeArrays
-    from minihumanoid.drivers.servo_bus import BusPolicy, ServoArrays
+    from minihumanoid.drivers.servo_bus import BusPolicy, ServoArrays, ServoBus
 
 log = logging.getLogger("minihumanoid.can")
 REJECT_REASONS = ("id_mismatch", "state", "range")  # mh_servo_decode's codes 1, 2, 3
@@ -48,7 +50,7 @@ class _ServoBlock(ctypes.Structure):
         *((name, _P) for name in ("state", "unanswered", "missing", "unanswered_since_s")),
         ("rejected", _P),
         ("new_fault", _P),
-        *((name, _P) for name in ("alone", "bus_of", "heard")),
+        *((name, _P) for name in ("alone", "bus_of", "heard", "late_pending")),
     ]
 
 
@@ -88,6 +90,18 @@ class _CommandFields(ctypes.Structure):
     ]
 
 
+class _Receive(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012
+        ("n", ctypes.c_int64),
+        ("index_of_id", _P),
+        *((name, _P) for name in ("awaiting", "fresh", "late_taken", "late_pending")),
+        *((name, _P) for name in ("late", "duplicated", "unanswered", "alone", "raw")),
+        ("frames_left", ctypes.c_int64),
+    ]
+
+
+STANDARD_IDS = 2048  # 11-bit identifiers: can_receive.c's table of reply ids
+
 _STRUCTS = (
     ("mh_servo_block", _ServoBlock),
     ("mh_commands", _Commands),
@@ -117,6 +131,8 @@ def library() -> ctypes.CDLL | None:
     lib.mh_servo_decode.restype = ctypes.c_int64
     lib.mh_servo_account.argtypes = [_P, ctypes.c_double, ctypes.c_int64, ctypes.c_double]
     lib.mh_servo_account.restype = ctypes.c_int64
+    lib.mh_servo_begin.argtypes = [_P]
+    lib.mh_servo_begin.restype = None
     lib.mh_servo_sent.argtypes = [_P, ctypes.c_double]
     lib.mh_servo_sent.restype = None
     lib.mh_servo_all_silent.argtypes = [_P]
@@ -132,6 +148,26 @@ def library() -> ctypes.CDLL | None:
     return lib
 
 
+def c_receive_source() -> str:
+    return (resources.files("minihumanoid.drivers") / "can_receive.c").read_text()
+
+
+@functools.cache
+def receive_module() -> ModuleType | None:
+    """The compiled receive loop (an extension module: it calls python-can's ``recv``), or
+    None without a compiler or the Python headers (a ``CanPassFallbackWarning`` says so
+    once; ``ServoBus`` then receives in Python, the same rules)."""
+    try:
+        module, lib = native.build_module(
+            [("can_receive.c", c_receive_source()), native.layout_header()], "mh_can_receive", "CAN receive"
+        )
+    except native.NoCompiler as exc:
+        warnings.warn(f"{exc}; the CAN receive runs in Python (slower)", CanPassFallbackWarning, stacklevel=2)
+        return None
+    native.check_layout(lib, "mh_receive", _Receive)
+    return module
+
+
 def _pointer(array: np.ndarray, dtype: type, shape: tuple[int, ...]) -> int:
     """The address of ``array``, checked to be what the C side reads: contiguous, its
     dtype, its shape (a mismatch is a programming error, caught when the pass is built)."""
@@ -142,7 +178,8 @@ def _pointer(array: np.ndarray, dtype: type, shape: tuple[int, ...]) -> int:
 
 
 class ServoPass:
-    """The compiled decode, accounting and ``note_sent`` of one ``ServoArrays`` block."""
+    """The compiled decode, accounting, ``begin_replies`` and ``note_sent`` of one
+    ``ServoArrays`` block."""
 
     def __init__(
         self, lib: ctypes.CDLL, servos: ServoArrays, known_state: np.ndarray, error_state: np.ndarray
@@ -168,7 +205,8 @@ class ServoPass:
         s.reply_lo, s.reply_span = _pointer(lo, np.float32, (3, n)), _pointer(span, np.float32, (3, n))
         s.reply_steps = _pointer(steps, np.float32, (3,))
         s.raw = _pointer(servos.raw, np.uint8, (n, 8))
-        flags = ("awaiting", "fresh", "late_taken", "expect_enabled", "faulted", "silent", "ever_replied")
+        flags = ("awaiting", "fresh", "late_taken", "late_pending", "expect_enabled", "faulted", "silent")
+        flags += ("ever_replied",)
         for name in flags:
             setattr(s, name, _pointer(getattr(servos, name), np.bool_, (n,)))
         for name in ("position_rad", "velocity_rad_s", "torque_nm", "temperature_c", "unanswered_since_s"):
@@ -181,6 +219,7 @@ class ServoPass:
         address = ctypes.addressof(s)
         self.decode = functools.partial(lib.mh_servo_decode, address)
         self._account = functools.partial(lib.mh_servo_account, address)
+        self.begin = functools.partial(lib.mh_servo_begin, address)
         self.sent = functools.partial(lib.mh_servo_sent, address)
         self.all_silent = functools.partial(lib.mh_servo_all_silent, address)
 
@@ -195,6 +234,28 @@ class ServoPass:
             for code, reason in enumerate(REJECT_REASONS, start=1)
             for i in np.flatnonzero(self.rejected == code)
         ]
+
+
+class ReceivePass:
+    """The compiled receive of one ``ServoBus``: its frames taken off python-can and each
+    servo reply sorted in C; every other frame comes back for ``ServoBus._classify``."""
+
+    def __init__(self, module: ModuleType, bus: ServoBus) -> None:
+        n = len(bus.actuators)
+        self.index_of_id = np.full(STANDARD_IDS, -1, dtype=np.int64)
+        for master_id, index in bus._index_of_master.items():
+            if 0 <= master_id < STANDARD_IDS:  # (an id past 11 bits: never a standard frame's)
+                self.index_of_id[master_id] = index
+        self._raw = np.frombuffer(bus.servos.raw_bytes, dtype=np.uint8).reshape(n, 8)
+        s = self.state = _Receive(n=n)
+        s.index_of_id = _pointer(self.index_of_id, np.int64, (STANDARD_IDS,))
+        for name in ("awaiting", "fresh", "late_taken", "late_pending"):
+            setattr(s, name, _pointer(getattr(bus, name), np.bool_, (n,)))
+        for name in ("late", "duplicated", "unanswered", "alone"):
+            setattr(s, name, _pointer(getattr(bus, name), np.int64, (n,)))
+        s.raw = _pointer(self._raw, np.uint8, (n, 8))
+        self.address = ctypes.addressof(s)
+        self.take = module.take
 
 
 class CommandPass:

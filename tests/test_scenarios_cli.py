@@ -205,6 +205,8 @@ def test_hostile_arguments_exit_2_with_one_line_before_anything_runs(tmp_path: P
         ),
         (["demo", "--duration", "1e308"], "--duration: must be at most 3600"),
         (["cmd", "--timeout", "1e308", "height", "0.26"], "--timeout: must be at most 3600"),
+        # (judged before any daemon is looked for: no height is below the ground)
+        (["cmd", "height", "--", "-1"], "d_z: must be > 0"),
         (["can", "dbc", "--out", str(fifo)], "--out " + str(fifo) + ": a FIFO no process reads"),
     ]
     if Path("/proc").is_dir():

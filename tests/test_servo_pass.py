@@ -11,6 +11,9 @@ record the same thing either way, bit for bit.
 
 from __future__ import annotations
 
+import collections
+import dataclasses
+import time
 from dataclasses import replace
 
 import can
@@ -21,9 +24,17 @@ from minihumanoid.controllers.robot_model import default_robot_model
 from minihumanoid.drivers import servo_pass
 from minihumanoid.drivers.can_robot import robot_actuator_table
 from minihumanoid.drivers.faults import FaultCode
-from minihumanoid.drivers.mit_protocol import STATE_NAMES, decode_command_fields, encode_replies
+from minihumanoid.drivers.imu_frame import ImuSample, encode_imu
+from minihumanoid.drivers.mit_protocol import (
+    ENABLE,
+    STATE_NAMES,
+    ServoReply,
+    decode_command_fields,
+    encode_replies,
+    encode_reply,
+)
 from minihumanoid.drivers.robot_driver import RobotDriver
-from minihumanoid.drivers.servo_bus import _SHARED, BusPolicy, ServoArrays
+from minihumanoid.drivers.servo_bus import _SHARED, FRAMES_PER_RECEIVE, BusPolicy, ServoArrays, ServoBus
 from minihumanoid.runtime.lockstep import run_scenario
 from minihumanoid.runtime.telemetry.recording import read_recording
 from minihumanoid.sim.scenarios import BUILTIN
@@ -83,7 +94,7 @@ def _random_state(rng: np.random.Generator, arrays: ServoArrays) -> dict[str, np
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
+def test_begin_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
     rng = np.random.default_rng(seed)
     compiled, reference = ServoArrays(ACTUATORS), ServoArrays(ACTUATORS, compiled=False)
     buses = [slice(0, 4), slice(4, 11), slice(11, N)]
@@ -99,6 +110,11 @@ def test_decode_and_account_are_numpy_s_on_random_replies(seed: int) -> None:
         for arrays in (compiled, reference):
             for name, value in state.items():
                 np.copyto(getattr(arrays, name), value)
+        if trial % 3 == 0:  # a cycle's receive begins: the late replies kept are its first data
+            for arrays in (compiled, reference):
+                arrays.begin_replies()
+            for name in _SHARED:
+                np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name), err_msg=name)
         rejected = [arrays.decode_fresh() for arrays in (compiled, reference)]
         assert rejected[0] == rejected[1]
         seen_rejections |= {reason for _, reason in rejected[0]}
@@ -314,3 +330,151 @@ def test_a_c_struct_and_its_ctypes_mirror_are_compared_at_load_field_by_field():
         ):
             native.check_layout(lib, "mh_joints", mirror(changed))
     assert len(_CSolver._fields_) > 30  # (the IK's mirror is checked in IkSolver, on every build)
+
+
+def _frames_of_a_cycle(rng: np.random.Generator, actuators: list, imu_base: int, sequence: int) -> list:
+    """What a bus might carry between two of the host's steps: replies (some twice, some
+    missing), the IMU's frames (some corrupt), and every kind of frame the host must count
+    and not believe — each a (id, data, extended, remote, error[, dlc]) tuple."""
+    frames = []
+    for a in actuators:
+        for _ in range(int(rng.choice([0, 1, 1, 1, 2]))):  # missing, answered, a duplicate
+            reply = ServoReply(a.servo_id, 1, float(rng.uniform(-0.5, 0.5)), 0.0, 0.0, 30, 30)
+            frames.append((a.master_id, encode_reply(reply, a.ranges), False, False, False))
+    sample = ImuSample(np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 9.81]), sequence)
+    imu = [(i, bytearray(d), False, False, False) for i, d in encode_imu(sample, imu_base)]
+    if rng.random() < 0.2:
+        imu[0][1][0:4] = b"\x7f\xff\x7f\xff"  # a quaternion past unit length
+    frames += imu[: int(rng.choice([1, 3, 3]))]  # sometimes a sample cut short
+    a = actuators[int(rng.integers(len(actuators)))]
+    odd = [
+        (a.master_id, bytes(7), False, False, False),  # a reply of 7 bytes
+        (a.master_id, bytes(8), False, False, False, 7),  # 8 bytes that say 7
+        (a.master_id, bytes(7), False, False, False, 8),  # 7 that say 8
+        (a.master_id, bytes(8), True, False, False),  # its id as an extended one
+        (a.master_id, bytes(8), False, True, False),  # a remote frame
+        (0, bytes(8), False, False, True),  # an error frame
+        (0x7AB, bytes(8), False, False, False),  # an id no one has
+        (a.servo_id, bytes(8), False, False, False),  # a command (another master's, echoed)
+    ]
+    frames += [odd[k] for k in rng.choice(len(odd), int(rng.integers(0, 4)))]
+    order = rng.permutation(len(frames))
+    return [frames[k] for k in order]
+
+
+def _send(far: can.BusABC, frames: list) -> None:
+    for can_id, data, extended, remote, error, *dlc in frames:
+        far.send(
+            can.Message(
+                arbitration_id=can_id,
+                data=data,
+                is_extended_id=extended,
+                is_remote_frame=remote,
+                is_error_frame=error,
+                dlc=dlc[0] if dlc else len(data),
+            )
+        )
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_compiled_receive_sorts_every_frame_as_python_does(seed: int) -> None:
+    """``can_receive.c`` (the servo replies sorted in C, the rest handed back) against the
+    Python loop it replaced: on random traffic — replies on time, late (after the deadline,
+    before the next send), duplicated, missing; malformed frames of every kind; IMU samples
+    whole, cut short and corrupt; a backlog past FRAMES_PER_RECEIVE — both buses must hold
+    the same arrays, counters, reasons, faults and IMU sample after every step."""
+    assert servo_pass.receive_module() is not None  # (CI has a compiler and the headers)
+    rng = np.random.default_rng(seed)
+    name = TABLE.imu.bus
+    actuators = list(TABLE.on_bus(name))
+    hosts, fars = [], []
+    now_s = [0.0]  # one clock for both (silence and stalls are judged by it)
+    for compiled in (True, False):
+        channel = f"receive-{seed}-{compiled}"
+        servos = ServoArrays(actuators, compiled=compiled)
+        bus = can.Bus(interface="virtual", channel=channel)
+        hosts.append(ServoBus(name, bus, actuators, TABLE.imu, servos=servos, clock=lambda: now_s[0]))
+        fars.append(can.Bus(interface="virtual", channel=channel))
+    assert hosts[0]._receive is not None and hosts[1]._receive is None
+    hosts[0].expect_enabled = hosts[1].expect_enabled = True
+    seen = collections.Counter()
+
+    def same(step: str) -> None:
+        compiled, reference = hosts
+        for field in _SHARED:
+            np.testing.assert_array_equal(
+                getattr(compiled, field), getattr(reference, field), err_msg=step + field
+            )
+        assert dataclasses.asdict(compiled.counters) == dataclasses.asdict(reference.counters), step
+        assert compiled.malformed_reasons == reference.malformed_reasons, step
+        assert compiled.faults == reference.faults, step
+        assert compiled._waiting_for == reference._waiting_for, step
+        samples = [h.imu_sample for h in hosts]
+        assert (samples[0] is None) == (samples[1] is None), step
+        if samples[0] is not None:
+            np.testing.assert_array_equal(samples[0].orientation_xyzw, samples[1].orientation_xyzw)
+            assert samples[0].sequence == samples[1].sequence
+        assert all(h.can_ns >= 0 for h in hosts)
+
+    try:
+        for step in range(120):
+            now_s[0] += 0.004
+            action = rng.choice(["send", "collect", "frames", "frames"]) if step != 60 else "backlog"
+            seen[action] += 1
+            if action == "send":  # the drain before it sorts what came after the deadline
+                for host in hosts:
+                    host.send_special(ENABLE)
+                for far in fars:
+                    while far.recv(0.0) is not None:
+                        pass
+            elif action == "collect":
+                deadline = None if rng.random() < 0.7 else time.monotonic() + 0.0005
+                for host in hosts:
+                    host.collect(deadline)
+            else:
+                frames = (
+                    [(0x7AB, bytes(8), False, False, False)] * (FRAMES_PER_RECEIVE + 5)
+                    if action == "backlog"
+                    else _frames_of_a_cycle(rng, actuators, TABLE.imu.base_id, step & 0xFF)
+                )
+                for far in fars:
+                    _send(far, frames)
+            same(f"step {step} ({action}): ")
+        for host in hosts:  # what is still queued, taken
+            host.collect(None)
+            host.collect(None)
+        same("the end: ")
+        for error, raised in ((can.CanOperationError("gone"), None), (ValueError("a bug"), ValueError)):
+            frames = _frames_of_a_cycle(rng, actuators, TABLE.imu.base_id, 1)
+            for host, far in zip(hosts, fars, strict=True):
+                _send(far, frames)
+                recv = host.bus.recv
+                taken = [0]
+
+                def failing(timeout: float, _recv=recv, _taken=taken, _error=error) -> can.Message | None:
+                    _taken[0] += 1  # the bus fails after a few frames
+                    if _taken[0] > 3:
+                        raise _error
+                    return _recv(timeout)
+
+                host.bus.recv = failing
+                if raised is None:  # the bus's own error: counted, and the receive ends
+                    host.collect(None)
+                else:  # anything else is a bug: raised on, what was taken before counted
+                    with pytest.raises(raised):
+                        host.collect(None)
+                host.bus.recv = recv
+                while far.recv(0.0) is not None:
+                    pass
+                while recv(0.0) is not None:
+                    pass
+            same(f"recv raising {error!r}: ")
+        assert hosts[0].counters.tx_errors == 1
+    finally:
+        for bus in (*[h.bus for h in hosts], *fars):
+            bus.shutdown()
+    counters = hosts[0].counters
+    # every branch was taken
+    assert counters.late and counters.duplicated and counters.missing and counters.backlog_cut
+    assert counters.imu_samples and hosts[0]._imu.incomplete
+    assert set(hosts[0].malformed_reasons) >= {"dlc", "frame_type", "unknown_id", "imu_quaternion"}

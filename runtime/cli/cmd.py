@@ -9,7 +9,7 @@ import json
 import sys
 import time
 
-from minihumanoid.runtime.cli import finite_float, positive_float_up_to, robot_name
+from minihumanoid.runtime.cli import finite_float, positive_float, positive_float_up_to, robot_name
 from minihumanoid.runtime.commands import DAEMON_MODES
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX
 
@@ -37,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     velocity.add_argument("--vy", type=finite_float, default=0.0, help="m/s")
     velocity.add_argument("--yaw-rate", type=finite_float, default=0.0, help="rad/s")
     height = which.add_parser("height", help="COM height d_z")
-    height.add_argument("d_z", type=finite_float, help="m")
+    height.add_argument("d_z", type=positive_float, help="m (> 0; the daemon holds it to its limits)")
     mode = which.add_parser("mode", help="walk, stand or stop")
     mode.add_argument("mode", choices=DAEMON_MODES)
     p.set_defaults(handler=run)

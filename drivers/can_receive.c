@@ -1,0 +1,269 @@
+/* The receive loop of one CAN bus (ServoBus._take), compiled: python-can's recv called
+ * frame by frame through the CPython API, each servo reply sorted as it comes.
+ *
+ * A cycle takes ~21 frames on each side of the deadline; in Python, the loop around recv
+ * and the sorting of one reply cost ~1 us a frame, more than the arithmetic of the whole
+ * cycle. Here only what is common is handled — a standard data frame of 8 bytes from one of
+ * the bus's servos: the answer to this cycle's command, a late answer, or a duplicate —
+ * exactly as ServoBus._classify does. Every other frame (the IMU's, a malformed one, an
+ * unknown id, an error frame) is handed back to Python, which sorts it as before: the
+ * rules for those live in one place. The Python loop is the fallback without a compiler
+ * and the reference the tests hold this against, frame by frame.
+ *
+ * take(state_address, bus, recv, deadline_s, after_deadline) -> None | message | False
+ *   None     recv returned nothing (or raised can.CanError: counted in tx_errors)
+ *   message  a frame for Python to sort (it counts it received)
+ *   False    the state's frames_left ran out (the backlog is cut: the rest stays queued)
+ * recv is called with a timeout of 0, or, while deadline_s is not None and a reply is
+ * awaited (bus._waiting_for), of the time left until deadline_s (CLOCK_MONOTONIC: Python's
+ * time.monotonic). On the way out the bus's _waiting_for, can_ns (the time inside recv) and
+ * counters (received, late, duplicated, tx_errors) are brought up to date.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+#include <string.h>
+#include <time.h>
+#include "mh_layout.h"
+
+#define MH_IDS 2048 /* standard (11-bit) identifiers */
+
+typedef struct {
+    int64_t n;                        /* the bus's servos */
+    const int64_t *index_of_id;       /* [MH_IDS] a reply id's servo, or -1 */
+    uint8_t *awaiting, *fresh, *late_taken, *late_pending; /* per servo, as ServoArrays */
+    int64_t *late, *duplicated, *unanswered, *alone;       /* per servo */
+    uint8_t *raw;                     /* (n, 8) the replies' bytes */
+    int64_t frames_left;              /* frames this receive may still take (in, out) */
+} mh_receive;
+
+#define MH_RECEIVE_FIELDS(X) \
+    X(mh_receive, n) X(mh_receive, index_of_id) X(mh_receive, awaiting) X(mh_receive, fresh) \
+    X(mh_receive, late_taken) X(mh_receive, late_pending) X(mh_receive, late) \
+    X(mh_receive, duplicated) X(mh_receive, unanswered) X(mh_receive, alone) X(mh_receive, raw) \
+    X(mh_receive, frames_left)
+MH_LAYOUT(mh_receive, MH_RECEIVE_FIELDS)
+
+/* what one take counted, folded into the bus's Python attributes on the way out */
+typedef struct {
+    int64_t waiting_for, received, late, duplicated, tx_errors, can_ns;
+} tally;
+
+static PyObject *can_error; /* can.CanError */
+static PyObject *s_is_error_frame, *s_is_remote_frame, *s_is_extended_id, *s_arbitration_id;
+static PyObject *s_dlc, *s_data, *s_waiting_for, *s_can_ns, *s_counters, *s_received, *s_late;
+static PyObject *s_duplicated, *s_tx_errors;
+
+static int64_t now_ns(void) {
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (int64_t)t.tv_sec * 1000000000 + t.tv_nsec;
+}
+
+/* 1: a true attribute, 0: false, -1: not readable (the frame is Python's to sort) */
+static int flag(PyObject *message, PyObject *name) {
+    PyObject *value = PyObject_GetAttr(message, name);
+    if (value == NULL) {
+        PyErr_Clear();
+        return -1;
+    }
+    int truth = PyObject_IsTrue(value);
+    Py_DECREF(value);
+    if (truth < 0) PyErr_Clear();
+    return truth;
+}
+
+/* An integer attribute in [0, limit), or -1 (absent, not an int, out of range) */
+static long small_int(PyObject *message, PyObject *name, long limit) {
+    PyObject *value = PyObject_GetAttr(message, name);
+    if (value == NULL) {
+        PyErr_Clear();
+        return -1;
+    }
+    long v = PyLong_Check(value) ? PyLong_AsLong(value) : -1;
+    Py_DECREF(value);
+    if (v == -1 && PyErr_Occurred()) PyErr_Clear();
+    return (v >= 0 && v < limit) ? v : -1;
+}
+
+/* Sort a servo reply as ServoBus._classify does. 1: sorted; 0: not a servo reply of 8 data
+ * bytes in a standard data frame (Python sorts it). */
+static int sort_reply(const mh_receive *s, tally *t, PyObject *message, int after_deadline) {
+    if (flag(message, s_is_error_frame) != 0 || flag(message, s_is_remote_frame) != 0 ||
+        flag(message, s_is_extended_id) != 0)
+        return 0;
+    long id = small_int(message, s_arbitration_id, MH_IDS);
+    if (id < 0 || s->index_of_id[id] < 0) return 0;
+    if (small_int(message, s_dlc, 9) != 8) return 0;
+    PyObject *data = PyObject_GetAttr(message, s_data);
+    if (data == NULL) {
+        PyErr_Clear();
+        return 0;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(data, &view, PyBUF_SIMPLE) != 0) {
+        PyErr_Clear();
+        Py_DECREF(data);
+        return 0;
+    }
+    int sorted = view.len == 8;
+    if (sorted) {
+        int64_t i = s->index_of_id[id];
+        uint8_t *row = s->raw + 8 * i;
+        if (s->awaiting[i]) { /* the answer to this cycle's command, before or after its deadline */
+            memcpy(row, view.buf, 8);
+            s->awaiting[i] = 0;
+            s->fresh[i] = 1;
+            s->late_taken[i] = 0; /* this cycle's answer replaces a late one */
+            t->waiting_for -= 1;
+        } else if (after_deadline && (!s->fresh[i] || s->late_taken[i])) {
+            s->late[i] += 1; /* the answer to a command whose deadline had passed */
+            t->late += 1;
+            s->unanswered[i] = 0; /* late, but an answer: the servo is not silent */
+            s->alone[i] = 0;
+            memcpy(row, view.buf, 8); /* its newest state: decoded with the next cycle's */
+            s->late_pending[i] = 1;
+        } else {
+            s->duplicated[i] += 1;
+            t->duplicated += 1;
+        }
+        t->received += 1;
+    }
+    PyBuffer_Release(&view);
+    Py_DECREF(data);
+    return sorted;
+}
+
+/* obj.name += delta (nothing when delta is 0); -1 with the error set on failure */
+static int add_to(PyObject *obj, PyObject *name, int64_t delta) {
+    if (delta == 0) return 0;
+    PyObject *value = PyObject_GetAttr(obj, name);
+    if (value == NULL) return -1;
+    PyObject *step = PyLong_FromLongLong(delta);
+    PyObject *sum = step == NULL ? NULL : PyNumber_Add(value, step);
+    Py_DECREF(value);
+    Py_XDECREF(step);
+    if (sum == NULL) return -1;
+    int status = PyObject_SetAttr(obj, name, sum);
+    Py_DECREF(sum);
+    return status;
+}
+
+/* the tally into the bus: _waiting_for set, can_ns and counters added to */
+static int fold(PyObject *bus, const tally *t, int64_t waiting_before) {
+    if (t->waiting_for != waiting_before) {
+        PyObject *waiting = PyLong_FromLongLong(t->waiting_for);
+        if (waiting == NULL) return -1;
+        int status = PyObject_SetAttr(bus, s_waiting_for, waiting);
+        Py_DECREF(waiting);
+        if (status < 0) return -1;
+    }
+    if (add_to(bus, s_can_ns, t->can_ns) < 0) return -1;
+    if (!(t->received || t->late || t->duplicated || t->tx_errors)) return 0;
+    PyObject *counters = PyObject_GetAttr(bus, s_counters);
+    if (counters == NULL) return -1;
+    int status = add_to(counters, s_received, t->received);
+    if (status == 0) status = add_to(counters, s_late, t->late);
+    if (status == 0) status = add_to(counters, s_duplicated, t->duplicated);
+    if (status == 0) status = add_to(counters, s_tx_errors, t->tx_errors);
+    Py_DECREF(counters);
+    return status;
+}
+
+static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError, "take(state_address, bus, recv, deadline_s, after_deadline)");
+        return NULL;
+    }
+    mh_receive *s = (mh_receive *)PyLong_AsVoidPtr(args[0]);
+    if (s == NULL) {
+        if (!PyErr_Occurred()) PyErr_SetString(PyExc_ValueError, "take: a null state");
+        return NULL;
+    }
+    PyObject *bus = args[1], *recv = args[2];
+    int has_deadline = args[3] != Py_None;
+    double deadline_s = has_deadline ? PyFloat_AsDouble(args[3]) : 0.0;
+    if (has_deadline && deadline_s == -1.0 && PyErr_Occurred()) return NULL;
+    int after_deadline = PyObject_IsTrue(args[4]);
+    if (after_deadline < 0) return NULL;
+    PyObject *waiting = PyObject_GetAttr(bus, s_waiting_for);
+    if (waiting == NULL) return NULL;
+    tally t = {PyLong_AsLongLong(waiting), 0, 0, 0, 0, 0};
+    Py_DECREF(waiting);
+    if (t.waiting_for == -1 && PyErr_Occurred()) return NULL;
+    const int64_t waiting_before = t.waiting_for;
+    PyObject *result = NULL;
+    while (s->frames_left > 0) {
+        double timeout_s = 0.0;
+        /* the IMU streams at its own phase: its latest sample is taken, never waited for */
+        if (has_deadline && t.waiting_for) {
+            timeout_s = deadline_s - (double)now_ns() * 1e-9;
+            if (!(timeout_s > 0.0)) timeout_s = 0.0;
+        }
+        PyObject *timeout = PyFloat_FromDouble(timeout_s);
+        if (timeout == NULL) break;
+        int64_t started = now_ns(); /* waiting for a reply counts too: it is time inside python-can */
+        PyObject *message = PyObject_CallOneArg(recv, timeout);
+        t.can_ns += now_ns() - started;
+        Py_DECREF(timeout);
+        if (message == NULL) {
+            if (!PyErr_ExceptionMatches(can_error)) break; /* not the bus's: raised on */
+            PyErr_Clear();
+            t.tx_errors += 1;
+            result = Py_NewRef(Py_None);
+            break;
+        }
+        if (message == Py_None) {
+            result = message;
+            break;
+        }
+        s->frames_left -= 1;
+        if (!sort_reply(s, &t, message, after_deadline)) {
+            result = message; /* Python's to sort */
+            break;
+        }
+        Py_DECREF(message);
+    }
+    if (result == NULL && !PyErr_Occurred()) result = Py_NewRef(Py_False); /* the budget ran out */
+    if (result == NULL) { /* recv raised: what was taken before still counts, then it raises on */
+        PyObject *type, *value, *traceback;
+        PyErr_Fetch(&type, &value, &traceback);
+        if (fold(bus, &t, waiting_before) < 0) PyErr_Clear();
+        PyErr_Restore(type, value, traceback);
+        return NULL;
+    }
+    if (fold(bus, &t, waiting_before) < 0) {
+        Py_DECREF(result);
+        return NULL;
+    }
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"take", (PyCFunction)(void (*)(void))take, METH_FASTCALL, "One bus's receive (see the source)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "mh_can_receive", NULL, -1, methods, NULL, NULL, NULL, NULL,
+};
+
+static PyObject *interned(const char *name) { return PyUnicode_InternFromString(name); }
+
+PyMODINIT_FUNC PyInit_mh_can_receive(void) {
+    PyObject *can = PyImport_ImportModule("can");
+    if (can == NULL) return NULL;
+    can_error = PyObject_GetAttrString(can, "CanError");
+    Py_DECREF(can);
+    if (can_error == NULL) return NULL;
+    PyObject **names[] = {&s_is_error_frame, &s_is_remote_frame, &s_is_extended_id, &s_arbitration_id,
+                          &s_dlc, &s_data, &s_waiting_for, &s_can_ns, &s_counters, &s_received,
+                          &s_late, &s_duplicated, &s_tx_errors};
+    const char *texts[] = {"is_error_frame", "is_remote_frame", "is_extended_id", "arbitration_id",
+                           "dlc", "data", "_waiting_for", "can_ns", "counters", "received",
+                           "late", "duplicated", "tx_errors"};
+    for (size_t k = 0; k < sizeof names / sizeof names[0]; ++k)
+        if ((*names[k] = interned(texts[k])) == NULL) return NULL;
+    return PyModule_Create(&module);
+}
