@@ -1,7 +1,7 @@
 """Build C sources into a shared library once per machine, cache it, load it (ctypes).
 
 Used by the IK and the cycle math (CasADi-generated C plus ``solve.c``) and by the CAN
-drivers' per-cycle pass (``drivers/servo_pass.c``) and receive (``drivers/can_receive.c``,
+drivers' per-cycle pass (``drivers/servo_pass.c``) and frame loops (``drivers/can_io.c``,
 an extension module: ``build_module``); it knows nothing of either. A library
 is cached under a hash of its sources, the compiler (path, version, machine) and the
 flags, so it is built once and a changed source is rebuilt. Without a working compiler

@@ -24,7 +24,7 @@ happened:
 
 Time comes from the clock the bus is given (the monotonic clock; a lockstep simulation
 passes its own). Frames are taken one by one (``ServoBus.receive``), the servo replies
-sorted in C as they come (``can_receive.c``; the rest, and everything without a compiler,
+sorted in C as they come (``can_io.c``; the rest, and everything without a compiler,
 in Python); everything per servo — decoding, checking, counting — is numpy over a ``ServoArrays``
 block. A bus alone checks its own block (``ServoBus.collect``); ``RobotDriver`` gives each
 bus a view of one robot-wide block and checks all servos of all buses in one pass (numpy's
@@ -363,9 +363,9 @@ class ServoBus:
         # our own commands echoed back (udp_multicast, used only inside a private
         # network namespace: DESIGN §12) dropped before python-can sees them
         self.echo_filtered = drop_own_frames(bus, self._command_ids)
-        module = servo_pass.receive_module() if self.servos.compiled is not None else None
-        # the compiled receive (None: in Python; it reads the attributes set below)
-        self._receive: servo_pass.ReceivePass | None = None
+        module = servo_pass.io_module() if self.servos.compiled is not None else None
+        # the compiled frame loops (None: in Python; they read the attributes set below)
+        self._loops: servo_pass.BusLoops | None = None
         self._messages = [
             can.Message(arbitration_id=a.servo_id, is_extended_id=False, data=bytearray(8), dlc=8)
             for a in self.actuators
@@ -391,7 +391,7 @@ class ServoBus:
         self._stall_faulted = False
         self._flood_faulted = False
         if module is not None:
-            self._receive = servo_pass.ReceivePass(module, self)
+            self._loops = servo_pass.BusLoops(module, self)
 
     @property
     def expect_enabled(self) -> bool:
@@ -424,10 +424,7 @@ class ServoBus:
         data = frames.tobytes()
         if len(data) != FRAME_BYTES * len(self._messages):
             raise ValueError(f"bus {self.name}: {frames.shape} frames for {len(self._messages)} servos")
-        # immutable bytes: python-can's virtual bus deep-copies a bytearray at ~4 us a frame
-        for k, message in enumerate(self._messages):
-            message.data = data[FRAME_BYTES * k : FRAME_BYTES * (k + 1)]
-        self._send_all()
+        self._send_all(data)
 
     def send_special(self, frame: bytes) -> None:
         """Send a special frame (enable, disable, set zero, clear error) to every servo; each
@@ -438,8 +435,21 @@ class ServoBus:
             message.data = frame
         self._send_all()
 
-    def _send_all(self) -> None:
-        """Every servo's message as it stands, then each awaits its reply."""
+    def _send_all(self, data: bytes | None = None) -> None:
+        """Every servo's message, given its ``FRAME_BYTES`` of ``data`` (None: as it stands),
+        sent; then each awaits its reply. Compiled: ``servo_pass.BusLoops.send_all``."""
+        if self._loops is not None:
+            self._loops.send_all(self, self.bus.send, self._messages, data)
+        else:
+            self._send_each(data)
+        self.servos.note_sent(self.clock())
+        self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
+
+    def _send_each(self, data: bytes | None) -> None:
+        """``_send_all``'s sending in Python (no compiler): the compiled one's reference."""
+        if data is not None:  # immutable bytes: python-can's virtual bus deep-copies a bytearray at ~4 us
+            for k, message in enumerate(self._messages):
+                message.data = data[FRAME_BYTES * k : FRAME_BYTES * (k + 1)]
         send, clock = self.bus.send, time.perf_counter_ns
         counters, can_ns = self.counters, 0
         for message in self._messages:
@@ -451,8 +461,6 @@ class ServoBus:
                 counters.tx_errors += 1
             can_ns += clock() - started
         self.can_ns += can_ns
-        self.servos.note_sent(self.clock())
-        self._waiting_for = len(self._messages)  # a count: numpy's any() costs ~1.5 us a frame
 
     # ---- receive --------------------------------------------------------------------
     def collect(self, deadline_s: float | None) -> None:
@@ -479,14 +487,14 @@ class ServoBus:
         """Frames off the bus, each sorted as it comes (at most FRAMES_PER_RECEIVE): until
         every awaited reply is in or the monotonic ``deadline_s`` passed (``None``: what has
         already arrived), then what is already queued. ``after_deadline``: the drain before
-        a send, whose replies are late. Compiled (``servo_pass.ReceivePass``): the servo
+        a send, whose replies are late. Compiled (``servo_pass.BusLoops``): the servo
         replies sorted in C, every other frame here, by ``_classify``."""
-        receive = self._receive
-        if receive is None:
+        loops = self._loops
+        if loops is None:
             self._take_each(deadline_s, after_deadline)
             return
-        receive.state.frames_left = FRAMES_PER_RECEIVE
-        take, address, recv, classify = receive.take, receive.address, self.bus.recv, self._classify
+        loops.state.frames_left = FRAMES_PER_RECEIVE
+        take, address, recv, classify = loops.take, loops.address, self.bus.recv, self._classify
         while True:
             message = take(address, self, recv, deadline_s, after_deadline)
             if message is None:

@@ -1,5 +1,5 @@
 """The compiled per-cycle pass of the CAN drivers (``servo_pass.c``), over numpy's buffers,
-and their compiled receive loop (``can_receive.c``, ``ReceivePass``).
+and their compiled frame loops (``can_io.c``, ``BusLoops``).
 
 Between python-can's receive and send, a cycle's work per servo — decoding and checking
 the replies, the accounting, the joint state, the encoding of the commands — was ~60 small
@@ -100,7 +100,7 @@ class _Receive(ctypes.Structure):
     ]
 
 
-STANDARD_IDS = 2048  # 11-bit identifiers: can_receive.c's table of reply ids
+STANDARD_IDS = 2048  # 11-bit identifiers: can_io.c's table of reply ids
 
 _STRUCTS = (
     ("mh_servo_block", _ServoBlock),
@@ -148,21 +148,23 @@ def library() -> ctypes.CDLL | None:
     return lib
 
 
-def c_receive_source() -> str:
-    return (resources.files("minihumanoid.drivers") / "can_receive.c").read_text()
+def c_io_source() -> str:
+    return (resources.files("minihumanoid.drivers") / "can_io.c").read_text()
 
 
 @functools.cache
-def receive_module() -> ModuleType | None:
-    """The compiled receive loop (an extension module: it calls python-can's ``recv``), or
-    None without a compiler or the Python headers (a ``CanPassFallbackWarning`` says so
-    once; ``ServoBus`` then receives in Python, the same rules)."""
+def io_module() -> ModuleType | None:
+    """The compiled frame loops (an extension module: they call python-can's ``recv`` and
+    ``send``), or None without a compiler or the Python headers (a ``CanPassFallbackWarning``
+    says so once; ``ServoBus`` then loops in Python, the same rules)."""
     try:
         module, lib = native.build_module(
-            [("can_receive.c", c_receive_source()), native.layout_header()], "mh_can_receive", "CAN receive"
+            [("can_io.c", c_io_source()), native.layout_header()], "mh_can_io", "CAN frame loops"
         )
     except native.NoCompiler as exc:
-        warnings.warn(f"{exc}; the CAN receive runs in Python (slower)", CanPassFallbackWarning, stacklevel=2)
+        warnings.warn(
+            f"{exc}; the CAN frame loops run in Python (slower)", CanPassFallbackWarning, stacklevel=2
+        )
         return None
     native.check_layout(lib, "mh_receive", _Receive)
     return module
@@ -236,9 +238,10 @@ class ServoPass:
         ]
 
 
-class ReceivePass:
-    """The compiled receive of one ``ServoBus``: its frames taken off python-can and each
-    servo reply sorted in C; every other frame comes back for ``ServoBus._classify``."""
+class BusLoops:
+    """The compiled frame loops of one ``ServoBus``: ``take`` (its frames off python-can,
+    each servo reply sorted in C, every other frame back for ``ServoBus._classify``) and
+    ``send_all`` (its messages given their bytes and sent)."""
 
     def __init__(self, module: ModuleType, bus: ServoBus) -> None:
         n = len(bus.actuators)
@@ -256,6 +259,7 @@ class ReceivePass:
         s.raw = _pointer(self._raw, np.uint8, (n, 8))
         self.address = ctypes.addressof(s)
         self.take = module.take
+        self.send_all = module.send_all
 
 
 class CommandPass:

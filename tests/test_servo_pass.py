@@ -377,13 +377,15 @@ def _send(far: can.BusABC, frames: list) -> None:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_the_compiled_receive_sorts_every_frame_as_python_does(seed: int) -> None:
-    """``can_receive.c`` (the servo replies sorted in C, the rest handed back) against the
-    Python loop it replaced: on random traffic — replies on time, late (after the deadline,
-    before the next send), duplicated, missing; malformed frames of every kind; IMU samples
-    whole, cut short and corrupt; a backlog past FRAMES_PER_RECEIVE — both buses must hold
-    the same arrays, counters, reasons, faults and IMU sample after every step."""
-    assert servo_pass.receive_module() is not None  # (CI has a compiler and the headers)
+def test_the_compiled_frame_loops_sort_and_send_every_frame_as_python_does(seed: int) -> None:
+    """``can_io.c`` (the servo replies sorted in C, the rest handed back; the commands
+    sent) against the Python loops it replaced: on random traffic — replies on time, late
+    (after the deadline, before the next send), duplicated, missing; malformed frames of
+    every kind; IMU samples whole, cut short and corrupt; a backlog past
+    FRAMES_PER_RECEIVE; a bus that refuses frames or a recv/send with a bug — both buses
+    must send the same bytes and hold the same arrays, counters, reasons, faults and IMU
+    sample after every step."""
+    assert servo_pass.io_module() is not None  # (CI has a compiler and the headers)
     rng = np.random.default_rng(seed)
     name = TABLE.imu.bus
     actuators = list(TABLE.on_bus(name))
@@ -395,7 +397,7 @@ def test_the_compiled_receive_sorts_every_frame_as_python_does(seed: int) -> Non
         bus = can.Bus(interface="virtual", channel=channel)
         hosts.append(ServoBus(name, bus, actuators, TABLE.imu, servos=servos, clock=lambda: now_s[0]))
         fars.append(can.Bus(interface="virtual", channel=channel))
-    assert hosts[0]._receive is not None and hosts[1]._receive is None
+    assert hosts[0]._loops is not None and hosts[1]._loops is None
     hosts[0].expect_enabled = hosts[1].expect_enabled = True
     seen = collections.Counter()
 
@@ -419,14 +421,22 @@ def test_the_compiled_receive_sorts_every_frame_as_python_does(seed: int) -> Non
     try:
         for step in range(120):
             now_s[0] += 0.004
-            action = rng.choice(["send", "collect", "frames", "frames"]) if step != 60 else "backlog"
+            action = str(rng.choice(["send", "collect", "frames", "frames"])) if step != 60 else "backlog"
             seen[action] += 1
             if action == "send":  # the drain before it sorts what came after the deadline
-                for host in hosts:
-                    host.send_special(ENABLE)
-                for far in fars:
-                    while far.recv(0.0) is not None:
-                        pass
+                commands = rng.integers(0, 256, (len(actuators), 8), dtype=np.uint8)
+                heard = []
+                for host, far in zip(hosts, fars, strict=True):
+                    if rng.random() < 0.2:
+                        host.send_special(ENABLE)
+                        expected = [ENABLE] * len(actuators)
+                    else:
+                        host.send_frames(commands)
+                        expected = [bytes(row) for row in commands]
+                    heard.append([])
+                    while (message := far.recv(0.0)) is not None:
+                        heard[-1].append((message.arbitration_id, bytes(message.data)))
+                    assert heard[-1] == [(a.servo_id, e) for a, e in zip(actuators, expected, strict=True)]
             elif action == "collect":
                 deadline = None if rng.random() < 0.7 else time.monotonic() + 0.0005
                 for host in hosts:
@@ -470,6 +480,29 @@ def test_the_compiled_receive_sorts_every_frame_as_python_does(seed: int) -> Non
                     pass
             same(f"recv raising {error!r}: ")
         assert hosts[0].counters.tx_errors == 1
+        for error, raised in ((can.CanOperationError("full"), None), (ValueError("a bug"), ValueError)):
+            for host, far in zip(hosts, fars, strict=True):
+                send, calls = host.bus.send, [0]
+
+                def failing_send(
+                    message: can.Message, timeout: float, _send=send, _calls=calls, _e=error
+                ) -> None:
+                    _calls[0] += 1  # every third refused
+                    if _calls[0] % 3 == 0:
+                        raise _e
+                    _send(message, timeout)
+
+                host.bus.send = failing_send
+                if raised is None:  # the bus's own error: counted, the others sent
+                    host.send_frames(np.zeros((len(actuators), 8), dtype=np.uint8))
+                else:  # anything else is a bug: raised on
+                    with pytest.raises(raised):
+                        host.send_frames(np.zeros((len(actuators), 8), dtype=np.uint8))
+                host.bus.send = send
+                while far.recv(0.0) is not None:
+                    pass
+            same(f"send raising {error!r}: ")
+        assert hosts[0].counters.tx_errors == 1 + len(actuators) // 3
     finally:
         for bus in (*[h.bus for h in hosts], *fars):
             bus.shutdown()

@@ -1,14 +1,14 @@
-/* The receive loop of one CAN bus (ServoBus._take), compiled: python-can's recv called
- * frame by frame through the CPython API, each servo reply sorted as it comes.
+/* The frame loops of one CAN bus (ServoBus), compiled: python-can's recv and send called
+ * frame by frame through the CPython API.
  *
- * A cycle takes ~21 frames on each side of the deadline; in Python, the loop around recv
- * and the sorting of one reply cost ~1 us a frame, more than the arithmetic of the whole
- * cycle. Here only what is common is handled — a standard data frame of 8 bytes from one of
- * the bus's servos: the answer to this cycle's command, a late answer, or a duplicate —
- * exactly as ServoBus._classify does. Every other frame (the IMU's, a malformed one, an
- * unknown id, an error frame) is handed back to Python, which sorts it as before: the
- * rules for those live in one place. The Python loop is the fallback without a compiler
- * and the reference the tests hold this against, frame by frame.
+ * A cycle takes ~21 frames on each side of the deadline and sends 18; in Python, the loop
+ * around recv and the sorting of one reply cost ~1 us a frame, more than the arithmetic of
+ * the whole cycle. On receive only what is common is handled here — a standard data frame
+ * of 8 bytes from one of the bus's servos: the answer to this cycle's command, a late
+ * answer, or a duplicate — exactly as ServoBus._classify does. Every other frame (the
+ * IMU's, a malformed one, an unknown id, an error frame) is handed back to Python, which
+ * sorts it as before: the rules for those live in one place. The Python loops are the
+ * fallback without a compiler and the reference the tests hold these against.
  *
  * take(state_address, bus, recv, deadline_s, after_deadline) -> None | message | False
  *   None     recv returned nothing (or raised can.CanError: counted in tx_errors)
@@ -18,6 +18,12 @@
  * awaited (bus._waiting_for), of the time left until deadline_s (CLOCK_MONOTONIC: Python's
  * time.monotonic). On the way out the bus's _waiting_for, can_ns (the time inside recv) and
  * counters (received, late, duplicated, tx_errors) are brought up to date.
+ *
+ * send_all(bus, send, messages, frames) -> None   (ServoBus._send_all)
+ *   each message given its 8 bytes of frames (bytes, 8 a message; None: as they are), then
+ *   send(message, timeout=0.0); a can.CanError counted in tx_errors (the reply will be
+ *   missing), anything else raised on. The bus's can_ns and counters.sent, tx_errors are
+ *   brought up to date, also when it raises.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -52,7 +58,7 @@ typedef struct {
 static PyObject *can_error; /* can.CanError */
 static PyObject *s_is_error_frame, *s_is_remote_frame, *s_is_extended_id, *s_arbitration_id;
 static PyObject *s_dlc, *s_data, *s_waiting_for, *s_can_ns, *s_counters, *s_received, *s_late;
-static PyObject *s_duplicated, *s_tx_errors;
+static PyObject *s_duplicated, *s_tx_errors, *s_sent, *s_timeout_kw, *zero_s;
 
 static int64_t now_ns(void) {
     struct timespec t;
@@ -240,18 +246,78 @@ static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     return result;
 }
 
+static PyObject *send_all(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 4 || !PyList_Check(args[2]) || (args[3] != Py_None && !PyBytes_Check(args[3]))) {
+        PyErr_SetString(PyExc_TypeError, "send_all(bus, send, messages: list, frames: bytes | None)");
+        return NULL;
+    }
+    PyObject *bus = args[0], *send = args[1], *messages = args[2], *frames = args[3];
+    const Py_ssize_t n = PyList_GET_SIZE(messages);
+    if (frames != Py_None && PyBytes_GET_SIZE(frames) != 8 * n) {
+        PyErr_Format(PyExc_ValueError, "send_all: %zd bytes for %zd messages", PyBytes_GET_SIZE(frames), n);
+        return NULL;
+    }
+    int64_t sent = 0, tx_errors = 0, can_ns = 0;
+    int failed = 0;
+    for (Py_ssize_t k = 0; k < n && !failed; ++k) {
+        PyObject *message = PyList_GET_ITEM(messages, k); /* (borrowed: the list holds it) */
+        if (frames != Py_None) { /* immutable bytes: python-can's virtual bus deep-copies a bytearray */
+            PyObject *data = PyBytes_FromStringAndSize(PyBytes_AS_STRING(frames) + 8 * k, 8);
+            if (data == NULL || PyObject_SetAttr(message, s_data, data) < 0) {
+                Py_XDECREF(data);
+                failed = 1;
+                break;
+            }
+            Py_DECREF(data);
+        }
+        PyObject *call[2] = {message, zero_s};
+        int64_t started = now_ns(); /* (the loop's share of python-can: its send call, timed alone) */
+        PyObject *result = PyObject_Vectorcall(send, call, 1, s_timeout_kw);
+        can_ns += now_ns() - started;
+        if (result != NULL) {
+            Py_DECREF(result);
+            sent += 1;
+        } else if (PyErr_ExceptionMatches(can_error)) { /* a full or broken bus: the reply will be missing */
+            PyErr_Clear();
+            tx_errors += 1;
+        } else {
+            failed = 1;
+        }
+    }
+    PyObject *type = NULL, *value = NULL, *traceback = NULL;
+    if (failed) PyErr_Fetch(&type, &value, &traceback);
+    int status = add_to(bus, s_can_ns, can_ns);
+    PyObject *counters = status == 0 ? PyObject_GetAttr(bus, s_counters) : NULL;
+    if (counters != NULL) {
+        status = add_to(counters, s_sent, sent);
+        if (status == 0) status = add_to(counters, s_tx_errors, tx_errors);
+        Py_DECREF(counters);
+    } else {
+        status = -1;
+    }
+    if (failed) {
+        if (status < 0) PyErr_Clear();
+        PyErr_Restore(type, value, traceback);
+        return NULL;
+    }
+    if (status < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"take", (PyCFunction)(void (*)(void))take, METH_FASTCALL, "One bus's receive (see the source)."},
+    {"send_all", (PyCFunction)(void (*)(void))send_all, METH_FASTCALL, "One bus's send (see the source)."},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "mh_can_receive", NULL, -1, methods, NULL, NULL, NULL, NULL,
+    PyModuleDef_HEAD_INIT, "mh_can_io", NULL, -1, methods, NULL, NULL, NULL, NULL,
 };
 
 static PyObject *interned(const char *name) { return PyUnicode_InternFromString(name); }
 
-PyMODINIT_FUNC PyInit_mh_can_receive(void) {
+PyMODINIT_FUNC PyInit_mh_can_io(void) {
     PyObject *can = PyImport_ImportModule("can");
     if (can == NULL) return NULL;
     can_error = PyObject_GetAttrString(can, "CanError");
@@ -265,5 +331,7 @@ PyMODINIT_FUNC PyInit_mh_can_receive(void) {
                            "late", "duplicated", "tx_errors"};
     for (size_t k = 0; k < sizeof names / sizeof names[0]; ++k)
         if ((*names[k] = interned(texts[k])) == NULL) return NULL;
+    if ((s_sent = interned("sent")) == NULL || (zero_s = PyFloat_FromDouble(0.0)) == NULL) return NULL;
+    if ((s_timeout_kw = Py_BuildValue("(s)", "timeout")) == NULL) return NULL;
     return PyModule_Create(&module);
 }
