@@ -85,6 +85,9 @@ def load_robot_model(urdf_path: str | Path | None = None) -> RobotModel:
     if not path.is_file():
         raise FileNotFoundError(f"URDF not found: {path}")
     text = path.read_text()
+    numbers_problem = urdf_numbers_problem(text)  # urdfdom drops (or keeps) these silently
+    if numbers_problem is not None:
+        raise ValueError(f"{path}: {numbers_problem}")
     model = pin.buildModelFromXML(text, pin.JointModelFreeFlyer())
     if model.joints[1].shortname() != "JointModelFreeFlyer":
         raise ValueError(f"{path}: the root joint must be a free flyer")
@@ -98,6 +101,17 @@ def load_robot_model(urdf_path: str | Path | None = None) -> RobotModel:
             raise ValueError(f"{path}: frame {name!r} is missing")
         frame_ids[name] = model.getFrameId(name)
 
+    lower, upper = model.lowerPositionLimit[7:], model.upperPositionLimit[7:]
+    for k, name in enumerate(names):  # a joint the controller can neither clamp nor command
+        if not (np.isfinite(lower[k]) and np.isfinite(upper[k]) and lower[k] < upper[k]):
+            limits = f"{lower[k]}, {upper[k]}"
+            raise ValueError(f"{path}: joint {name!r} needs finite limits, lower < upper, got {limits}")
+    total_kg = float(pin.computeTotalMass(model))
+    if not 0.0 < total_kg <= MAX_MASS_KG:
+        bound = f"(0, {MAX_MASS_KG:g}]"
+        raise ValueError(
+            f"{path}: the robot's mass is {total_kg:g} kg; a robot this runtime walks weighs {bound}"
+        )
     data = model.createData()
     q0 = pin.neutral(model)
     pin.framesForwardKinematics(model, data, q0)
@@ -113,12 +127,64 @@ def load_robot_model(urdf_path: str | Path | None = None) -> RobotModel:
         q_upper_rad=np.array(model.upperPositionLimit[7:]),
         velocity_limit_rad_s=np.array(model.velocityLimit[6:]),
         effort_limit_nm=np.array(model.effortLimit[6:]),
-        mass_kg=float(pin.computeTotalMass(model)),
+        mass_kg=total_kg,
         standing_pelvis_height_m=float(-left[2]),
         nominal_stance_width_m=float(left[1] - right[1]),
         sole_size_m=sole_size,
         frame_ids=frame_ids,
     )
+
+
+# a generous bound on what this runtime walks (the robot of DESIGN §1 weighs ~4 kg): past it a
+# URDF's mass is a typo or a unit error (grams), not a robot
+MAX_MASS_KG = 1000.0
+_INERTIA_ATTRIBUTES = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+_LIMIT_ATTRIBUTES = ("lower", "upper", "effort", "velocity")
+
+
+def urdf_numbers_problem(urdf_text: str) -> str | None:
+    """What is wrong with the URDF's masses, inertias and joint limits as numbers, or None:
+    each must be a finite number, a mass, the inertia's diagonal, an effort and a velocity
+    not negative. urdfdom itself skips an inertial it cannot parse (the link then weighs
+    nothing) and takes a negative mass: a robot the controller would walk with the wrong
+    weight. (XML that does not parse is left to urdfdom's own error.)"""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.fromstring(urdf_text)
+    except ET.ParseError:
+        return None
+
+    def number(owner: str, attribute: str, text: str | None, not_negative: bool) -> str | None:
+        try:
+            value = float(text or "")
+        except ValueError:
+            return f"{owner} {attribute} {text!r} is not a number"
+        if not np.isfinite(value) or (not_negative and value < 0.0):
+            need = "a finite number, not negative" if not_negative else "a finite number"
+            return f"{owner} {attribute} {text!r} must be {need}"
+        return None
+
+    for link in root.iter("link"):
+        owner = f"link {link.get('name')!r}"
+        for mass in link.iterfind("inertial/mass"):
+            if problem := number(owner, "mass", mass.get("value"), True):
+                return problem
+        for inertia in link.iterfind("inertial/inertia"):
+            for attribute in _INERTIA_ATTRIBUTES:
+                if attribute in inertia.attrib:
+                    diagonal = attribute in ("ixx", "iyy", "izz")
+                    if problem := number(owner, f"inertia {attribute}", inertia.get(attribute), diagonal):
+                        return problem
+    for joint in root.iter("joint"):
+        owner = f"joint {joint.get('name')!r}"
+        for limit in joint.iterfind("limit"):
+            for attribute in _LIMIT_ATTRIBUTES:
+                if attribute in limit.attrib:
+                    speed = attribute in ("effort", "velocity")
+                    if problem := number(owner, f"limit {attribute}", limit.get(attribute), speed):
+                        return problem
+    return None
 
 
 @cache

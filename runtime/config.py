@@ -337,7 +337,9 @@ def check_robot(config: DaemonConfig) -> None:
         with native.silenced(2):  # urdfdom prints its parse errors itself, on fd 2
             robot = load_robot_model(urdf or None)
     except Exception as exc:  # noqa: BLE001 - Pinocchio's parser raises its own kinds
-        raise ConfigError(f"robot.urdf: {shown_path(urdf)}: {' '.join(str(exc).split())[:200]}") from None
+        said = " ".join(str(exc).split())
+        said = said.removeprefix(f"{Path(urdf).resolve()}: ") if urdf else said  # (named once)
+        raise ConfigError(f"robot.urdf: {shown_path(urdf)}: {said[:200]}") from None
     try:
         table = robot_actuator_table(robot, config["robot"]["actuators"] or None)
     except ActuatorTableError as exc:

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import re
 import runpy
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+import pytest
 
 from minihumanoid.controllers.robot_model import (
     ARM_JOINTS,
@@ -127,3 +129,39 @@ def test_cli_model_summary(robot: RobotModel, com_range: tuple[float, float]) ->
     assert text.returncode == 0
     for word in ("mass", "DOF", "COM height range", "left_knee"):
         assert word in text.stdout
+
+
+def test_a_urdf_whose_numbers_are_not_a_robot_is_refused_naming_what(tmp_path: Path) -> None:
+    """urdfdom skips an inertial it cannot parse (the link then weighs nothing) and takes a
+    negative mass or an absurd one: each would walk with the wrong weight. Refused, named."""
+    text = default_urdf_path().read_text()
+    pelvis_mass, knee = '<mass value="0.35"/>', 'name="left_knee"'
+    assert text.count(pelvis_mass) >= 1 and knee in text
+    knee_limit = text[text.index("<limit", text.index(knee)) :].split("/>", 1)[0]
+    lower = knee_limit.split('lower="', 1)[1].split('"', 1)[0]
+    cases = [
+        (text.replace(pelvis_mass, '<mass value="heavy"/>', 1), "link 'pelvis' mass 'heavy' is not a number"),
+        (
+            text.replace(pelvis_mass, '<mass value="-1"/>', 1),
+            "link 'pelvis' mass '-1' must be a finite number",
+        ),
+        (text.replace(pelvis_mass, '<mass value="nan"/>', 1), "mass 'nan' must be a finite number"),
+        (text.replace(pelvis_mass, '<mass value="1e300"/>', 1), "the robot's mass is 1e+300 kg"),
+        (text.replace('ixx="4.929167e-04"', 'ixx="-1"', 1), "link 'pelvis' inertia ixx '-1' must be"),
+        (
+            text.replace(knee_limit, knee_limit.replace('effort="', 'effort="x', 1), 1),
+            "joint 'left_knee' limit effort",
+        ),
+        (
+            text.replace(knee_limit, knee_limit.replace(f'lower="{lower}"', 'lower="3"', 1), 1),
+            "joint 'left_knee' needs",
+        ),
+    ]
+    for k, (urdf, message) in enumerate(cases):
+        path = tmp_path / f"bad{k}.urdf"
+        path.write_text(urdf)
+        with pytest.raises(ValueError, match=re.escape(message)):
+            load_robot_model(path)
+    path = tmp_path / "massless.urdf"  # a massless link is a URDF's own (a frame): accepted
+    path.write_text(text.replace(pelvis_mass, '<mass value="0"/>', 1))
+    assert abs(load_robot_model(path).mass_kg - (load_robot_model().mass_kg - 0.35)) < 1e-9
