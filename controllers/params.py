@@ -86,7 +86,15 @@ class GaitParams(Params):
     height_rate_m_s: Number(1e-4, 10.0) | None = None
 
     def __post_init__(self) -> None:
-        for name in ("single_support_s", "double_support_s", "shift_s", "close_s", "stance_width_m"):
+        # (swing_release: the fade's length, divided by: 0 was a ZeroDivisionError mid-swing)
+        for name in (
+            "single_support_s",
+            "double_support_s",
+            "shift_s",
+            "close_s",
+            "stance_width_m",
+            "swing_release",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"gait {name} must be > 0, got {getattr(self, name)!r}")
         for name in ("height_ceiling_m", "height_rate_m_s"):

@@ -190,6 +190,8 @@ def test_hostile_arguments_exit_2_with_one_line_before_anything_runs(tmp_path: P
             "pole_factors: the value is nested too deep",
         ),
         (["sim", "fig6", "--set", "pole_factors=\udcff", "--out", out], "not UTF-8 text"),
+        # (the knee's fade divides by it: 0 was a ZeroDivisionError at the first swing)
+        (["sim", "fig6", "--set", "gait.swing_release=0", "--out", out], "gait swing_release must be > 0"),
         (["sim", "fig8", "--inject", "servo_silent:nojoint@0.5", "--out", out], "unknown joint 'nojoint'"),
         (
             ["sim", "fig8", "--inject", "servo_error:left_knee@0.5@1", "--out", out],
