@@ -37,6 +37,7 @@ from minihumanoid.controllers.gait import (
     initial_state,
     sole_load_weights,
 )
+from minihumanoid.controllers.gait_compiled import gait_evaluator
 from minihumanoid.controllers.ik.solver import IkResult, IkStatus, TaskResidual
 from minihumanoid.controllers.params import AnkleDampingParams, ControllerConfig, GaitParams
 from minihumanoid.controllers.robot_model import RobotModel
@@ -92,6 +93,8 @@ class Controller:
         self.config = config  # resolved
         self.com_params = com_zmp_params(config, robot.mass_kg)
         self.math = CycleMath(robot)  # the compiled estimate, model step, ankle damping, safety
+        # the generator's per-cycle evaluation compiled (None: gait.py's, without a compiler)
+        self.gait_evaluator = gait_evaluator(config.gait)
         self.polygon_written: np.ndarray | None = None  # the support region in its input buffer
         self.last_ik: IkResult | None = None  # the last solve's result (a held cycle's record says it)
         set_constant_inputs(self.math, self.com_params, config)
@@ -144,6 +147,10 @@ def first_estimate(math_: CycleMath, q: np.ndarray) -> np.ndarray:
 
 
 def plan_gait(ctrl: Controller, command: GaitCommand, dt_s: float) -> GaitReference:
+    """The pattern generator's references this cycle: compiled (``gait_compiled.py``) or,
+    without a compiler, ``gait.gait_reference`` — the same numbers."""
+    if ctrl.gait_evaluator is not None:
+        return ctrl.gait_evaluator.reference(ctrl.state.gait, command, dt_s)
     return gait_reference(ctrl.state.gait, command, ctrl.config.gait, dt_s)
 
 

@@ -285,14 +285,18 @@ def _zmp_plan(
         )
         end = _xy(sole)
     now = (start[0] + (end[0] - start[0]) * progress, start[1] + (end[1] - start[1]) * progress)
-    first = _Segment(remaining_s, now, end)
-    if state.phase == GaitPhase.CLOSE:
-        return now, first, ()
-    preview = _preview(
+    return now, _Segment(remaining_s, now, end), phase_preview(state, cmd, params)
+
+
+def phase_preview(state: GaitState, cmd: GaitCommand, params: GaitParams) -> tuple[_Segment, ...]:
+    """The ZMP segments planned after the current phase's (none standing or closing): the
+    same objects all through a phase (memoised), shared with the compiled evaluation."""
+    if state.phase in (GaitPhase.STAND, GaitPhase.CLOSE):
+        return ()
+    return _preview(
         state.phase == GaitPhase.SINGLE, state.support, state.left, state.right, state.frame, state.closing,
         state.swing_target, cmd, params,
     )  # fmt: skip
-    return now, first, preview
 
 
 def _remember_last(cached: Callable) -> Callable:

@@ -220,3 +220,99 @@ def test_the_per_phase_memos_give_what_planning_afresh_gives() -> None:
                 gait_reference(state, faster, params, DT), _plan_afresh(state, faster, params), "cmd"
             )
     assert len(phases) == 5 and len(zetas) > 10 and probed > 50  # every phase, the pendulum moving
+
+
+def _assert_identical(ref, compiled, what: str) -> None:  # noqa: ANN001
+    """Every field of two references the same, to the bit (arrays by their bytes)."""
+    for name in ("left_sole_m", "right_sole_m"):
+        assert getattr(ref, name).tobytes() == getattr(compiled, name).tobytes(), f"{what} {name}"
+    for name in ("position_m", "velocity_m_s", "zmp_m"):
+        assert getattr(ref.desired, name).tobytes() == getattr(compiled.desired, name).tobytes(), (
+            f"{what} {name}"
+        )
+    for name in (
+        "left_yaw_rad",
+        "right_yaw_rad",
+        "support",
+        "torso_yaw_rad",
+        "walking",
+        "knee_bend",
+        "footstep",
+    ):
+        got, want = getattr(compiled, name), getattr(ref, name)
+        assert type(got) is type(want) and got == want, f"{what} {name}: {got!r} against {want!r}"
+    assert compiled.desired.zeta_rad_s == ref.desired.zeta_rad_s, what
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        GaitParams(),
+        GaitParams(height_rate_m_s=0.05, height_ceiling_m=0.27, preview_steps=1),
+        GaitParams(swing_release=0.1, dcm_gain=0.0, preview_steps=7, planning_height_m=(0.22, 0.28)),
+    ],
+    ids=["default", "rate-ceiling-short-preview", "release-no-dcm-gain-long-preview"],
+)
+def test_the_compiled_evaluation_is_gait_reference_to_the_bit(params: GaitParams) -> None:
+    """``gait_compiled`` (the per-cycle evaluation in C over a per-phase plan) against
+    ``gait_reference``: every reference of a walk through every phase — a start, turns,
+    sideways steps, height changes beyond reach, a stop that closes, a restart — the same
+    to the bit; and a state one plan argument apart from the last planned is evaluated for
+    itself (the compiled plan is rewritten, not reused)."""
+    from dataclasses import replace
+
+    from minihumanoid.controllers.gait_compiled import gait_evaluator
+
+    evaluator = gait_evaluator(params)
+    assert evaluator is not None  # (CI has a compiler)
+
+    def commands(t: float) -> GaitCommand:
+        if t < 1.5:
+            return GaitCommand(vx_m_s=0.1, height_m=0.3)
+        if t < 3.0:
+            return GaitCommand(vx_m_s=-0.05, vy_m_s=-0.02, yaw_rate_rad_s=-0.3, height_m=0.24)
+        if t < 4.5:
+            return GaitCommand(mode="stand", height_m=0.26)
+        return GaitCommand(vy_m_s=0.03, yaw_rate_rad_s=0.2, height_m=0.5)
+
+    state = initial_state(params, 0.26)
+    phases, probed = set(), 0
+    for k in range(round(6.5 / DT)):
+        cmd = commands(k * DT)
+        ref = gait_reference(state, cmd, params, DT)
+        _assert_identical(ref, evaluator.reference(state, cmd, DT), f"cycle {k} ({state.phase})")
+        phases.add(state.phase)
+        if k % 40 == 20:
+            moved = Pose2(state.left.x + 0.01, state.left.y - 0.002, state.left.yaw + 0.05)
+            variants = [
+                replace(state, left=moved),
+                replace(state, right=moved),
+                replace(state, swing_target=moved if state.swing_target is None else None),
+                replace(state, cycles_in_phase=state.cycles_in_phase + 3),
+                replace(state, closing=not state.closing),
+            ]
+            if state.support != Support.DOUBLE:
+                other = Support.LEFT if state.support == Support.RIGHT else Support.RIGHT
+                variants.append(replace(state, support=other))
+            for variant in variants:
+                evaluator.reference(state, cmd, DT)  # the plan of this state, written
+                want = gait_reference(variant, cmd, params, DT)
+                _assert_identical(want, evaluator.reference(variant, cmd, DT), f"variant at cycle {k}")
+                probed += 1
+        state = gait_advance(state, ref, cmd, params, DT)
+    assert phases == set(GaitPhase) and probed > 100
+
+
+def test_without_a_compiler_the_generator_evaluates_in_python(monkeypatch, tmp_path) -> None:  # noqa: ANN001
+    """No compiler: a warning says so once and the controller plans with ``gait_reference``."""
+    from minihumanoid.controllers import gait_compiled
+
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    gait_compiled.library.cache_clear()
+    try:
+        with pytest.warns(gait_compiled.GaitFallbackWarning, match="no C compiler"):
+            assert gait_compiled.gait_evaluator(PARAMS) is None
+    finally:
+        monkeypatch.undo()
+        gait_compiled.library.cache_clear()
+    assert gait_compiled.gait_evaluator(PARAMS) is not None

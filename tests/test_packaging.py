@@ -54,6 +54,15 @@ def test_wheel_contains_the_package_and_its_data(tmp_path: Path) -> None:
         "minihumanoid/sim/__init__.py",
     ):
         assert needed in names, needed
+    # every C source the package compiles at run time (read through importlib.resources)
+    sources = [
+        p.relative_to(ROOT).as_posix()
+        for p in ROOT.rglob("*.c")
+        if p.relative_to(ROOT).parts[0] not in {".venv", "build", "tests", "tools", "out"}
+    ]
+    assert "drivers/can_io.c" in sources and "controllers/gait_eval.c" in sources
+    for source in sources:
+        assert f"minihumanoid/{source}" in names, source
     assert not any(n.startswith(("minihumanoid/tests", "tests/", "minihumanoid/tools")) for n in names)
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     assert (

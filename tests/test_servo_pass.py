@@ -511,3 +511,33 @@ def test_the_compiled_frame_loops_sort_and_send_every_frame_as_python_does(seed:
     assert counters.late and counters.duplicated and counters.missing and counters.backlog_cut
     assert counters.imu_samples and hosts[0]._imu.incomplete
     assert set(hosts[0].malformed_reasons) >= {"dlc", "frame_type", "unknown_id", "imu_quaternion"}
+
+
+def test_without_a_compiler_or_headers_the_frame_loops_run_in_python(monkeypatch, tmp_path) -> None:  # noqa: ANN001
+    """The frame loops' module does not build (no compiler here): a warning says so and a
+    bus loops in Python — receiving and sending as before."""
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    servo_pass.io_module.cache_clear()
+    try:
+        with pytest.warns(servo_pass.CanPassFallbackWarning, match="frame loops run in Python"):
+            assert servo_pass.io_module() is None
+        name = TABLE.bus_names[0]
+        actuators = list(TABLE.on_bus(name))
+        host = ServoBus(name, can.Bus(interface="virtual", channel="no-cc"), actuators)
+        far = can.Bus(interface="virtual", channel="no-cc")
+        assert host._loops is None
+        host.send_special(ENABLE)
+        assert [m.arbitration_id for m in iter(lambda: far.recv(0.0), None)] == [
+            a.servo_id for a in actuators
+        ]
+        for a in actuators:
+            data = encode_reply(ServoReply(a.servo_id, 1, 0.0, 0.0, 0.0, 30, 30), a.ranges)
+            far.send(can.Message(arbitration_id=a.master_id, is_extended_id=False, data=data))
+        host.collect(None)
+        assert host.counters.received == len(actuators) and host.fresh.all() and not host.faults
+        host.bus.shutdown()
+        far.shutdown()
+    finally:
+        monkeypatch.undo()
+        servo_pass.io_module.cache_clear()
+    assert servo_pass.io_module() is not None
