@@ -177,30 +177,28 @@ def estimate_and_model(
     u = ctrl.math.estimate_in
     u["q"][:] = measurement.q
     with_imu = measurement.imu_orientation_xyzw is not None
-    u["use_imu"][0] = with_imu
-    weights = sole_load_weights(state.gait)
     if with_imu:
-        left, right = state.gait.left, state.gait.right
         u["imu_xyzw"][:] = measurement.imu_orientation_xyzw
-        u["anchor_left"][:] = (left.x, left.y, left.yaw)
-        u["anchor_right"][:] = (right.x, right.y, right.yaw)
-    u["weights"][:] = weights
     previous = state.estimate
-    u["has_prev"][0] = previous is not None
     if previous is not None:
         u["prev_com"][:] = previous.com.position_m
         u["prev_com_velocity"][:] = previous.com.velocity_m_s
     cutoff = ctrl.config.com_velocity_cutoff_hz
-    if cutoff is not None:
-        u["alpha"][0] = 1.0 - math.exp(-2.0 * math.pi * cutoff * dt_s)
-    u["dt"][0] = dt_s
+    # (without the filter, or the IMU, the function does not read alpha, or the anchors)
+    alpha = 0.0 if cutoff is None else 1.0 - math.exp(-2.0 * math.pi * cutoff * dt_s)
+    left, right = state.gait.left, state.gait.right
+    left_sole, right_sole = gait.left_sole_m.tolist(), gait.right_sole_m.tolist()
+    ctrl.math.cycle_scalars[:] = (  # cycle_math.CYCLE_SCALARS, in their order
+        with_imu, left.x, left.y, left.yaw, right.x, right.y, right.yaw, *sole_load_weights(state.gait),
+        previous is not None, alpha, dt_s, gait.desired.zeta_rad_s,
+        left_sole[0], left_sole[1], gait.left_yaw_rad, right_sole[0], right_sole[1], gait.right_yaw_rad,
+    )  # fmt: skip
     u["model_p"][:] = state.model.position_m
     u["model_v"][:] = state.model.velocity_m_s
     desired = gait.desired
     u["desired_p"][:] = desired.position_m
     u["desired_v"][:] = desired.velocity_m_s
     u["desired_zmp"][:] = desired.zmp_m
-    u["zeta"][0] = desired.zeta_rad_s
     vertices = support_region(ctrl, gait)
     if vertices is not ctrl.polygon_written:  # the same (memoised) S as last cycle: in place
         polygon, flat = u["polygon"], vertices.ravel()
@@ -208,11 +206,6 @@ def estimate_and_model(
         for k in range(flat.size, polygon.size, 2):  # padded with the first vertex
             polygon[k : k + 2] = flat[:2]
         ctrl.polygon_written = vertices
-    soles = u["ankle_soles"]
-    soles[0:2] = gait.left_sole_m[:2]
-    soles[2] = gait.left_yaw_rad
-    soles[3:5] = gait.right_sole_m[:2]
-    soles[5] = gait.right_yaw_rad
     u["ankle_offsets"][:] = state.ankle_offsets
     u["tau"][:] = measurement.tau_joints_nm
     ctrl.math.estimate_fn()

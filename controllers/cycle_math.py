@@ -76,22 +76,24 @@ def estimate_inputs(robot: RobotModel) -> Layout:
         [
             ("q", robot.nq),  # measured configuration (its base is used without an IMU)
             ("imu_xyzw", 4),
+            # the cycle's numbers from Python floats, side by side (CYCLE_SCALARS: one write)
             ("use_imu", 1),
             ("anchor_left", 3),  # (x, y, yaw) where the plan has the soles
             ("anchor_right", 3),
             ("weights", 2),  # the plan's load weights (left, right)
+            ("has_prev", 1),
+            ("alpha", 1),  # the COM velocity's smoothing factor this period
+            ("dt", 1),  # how far the plan advances: the period, or 0 (it holds)
+            ("zeta", 1),  # the plan's pendulum
+            ("ankle_soles", 6),  # the plan's soles this cycle: lx, ly, lyaw, rx, ry, ryaw
             ("prev_com", 3),
             ("prev_com_velocity", 3),
-            ("has_prev", 1),
             ("filter", 1),  # low-pass the COM velocity
-            ("alpha", 1),  # its smoothing factor this period
-            ("dt", 1),  # how far the plan advances: the period, or 0 (it holds)
             ("model_p", 3),  # ref p_G, ref dp_G
             ("model_v", 3),
-            ("desired_p", 3),  # d p_G, d dp_G, (d_x, d_y), zeta
+            ("desired_p", 3),  # d p_G, d dp_G, (d_x, d_y)
             ("desired_v", 3),
             ("desired_zmp", 2),
-            ("zeta", 1),
             ("polygon", 2 * POLYGON_VERTICES),  # S, counter-clockwise, x0 y0 x1 y1 ... padded
             ("poles", 2),
             ("w_z", 1),
@@ -101,13 +103,28 @@ def estimate_inputs(robot: RobotModel) -> Layout:
             ("latency", 1),  # tau of the latency compensation
             ("vlf", 1),  # coupling: vlf (1) or not
             ("reset", 1),  # coupling: reset (1) or not
-            ("ankle_soles", 6),  # the plan's soles this cycle: lx, ly, lyaw, rx, ry, ryaw
             ("zmp_from_plan", 1),  # ankle damping's ZMP: the plan's (1) or the model's (0)
             ("ankle_gains", 6),  # D, T_recover, limit, cop margin, pitch scale, roll scale
             ("ankle_offsets", 4),
             ("tau", n),  # measured joint torques
         ]
     )
+
+
+# the estimate's inputs a cycle writes from Python floats: side by side in the layout, so
+# that one assignment of a tuple writes them (a dozen small numpy writes cost ~3 us)
+CYCLE_SCALARS = (
+    "use_imu", "anchor_left", "anchor_right", "weights", "has_prev", "alpha", "dt", "zeta", "ankle_soles",
+)  # fmt: skip
+
+
+def contiguous(layout: Layout, names: tuple[str, ...]) -> slice:
+    """The one slice the fields ``names`` take, in that order, side by side."""
+    slices = [layout.slices[name] for name in names]
+    for before, after in zip(slices[:-1], slices[1:], strict=True):
+        if before.stop != after.start:
+            raise ValueError(f"layout: {names} are not side by side in that order")
+    return slice(slices[0].start, slices[-1].stop)
 
 
 def estimate_outputs(robot: RobotModel) -> Layout:
@@ -459,7 +476,9 @@ class CycleMath:
         estimate_factory, command_factory = _factories(robot)
         self.estimate_fn: FunctionBuffers = estimate_factory()
         self.command_fn: FunctionBuffers = command_factory()
-        self.estimate_in = _views(self.estimate_fn.inputs[0], estimate_inputs(robot))
+        inputs = estimate_inputs(robot)
+        self.estimate_in = _views(self.estimate_fn.inputs[0], inputs)
+        self.cycle_scalars = self.estimate_fn.inputs[0][contiguous(inputs, CYCLE_SCALARS)]
         self._estimate_layout = estimate_outputs(robot)
         self.estimate_out = _views(self.estimate_fn.outputs[0], self._estimate_layout)
         self.command_in = _views(self.command_fn.inputs[0], command_inputs(robot))
