@@ -10,10 +10,15 @@
  * sorts it as before: the rules for those live in one place. The Python loops are the
  * fallback without a compiler and the reference the tests hold these against.
  *
- * take(state_address, bus, recv, deadline_s, after_deadline) -> None | message | False
+ * take(state_address, bus, recv, deadline_s, after_deadline) -> None | message | False | 1 | 2
  *   None     recv returned nothing (or raised can.CanError: counted in tx_errors)
  *   message  a frame for Python to sort (it counts it received)
  *   False    the state's frames_left ran out (the backlog is cut: the rest stays queued)
+ *   1        the IMU's three frames of a sample are in, decoded into imu_values
+ *   2        they are in, their quaternion past unit length (the sample is dropped)
+ * The IMU's frames (standard, 8 bytes, its ids) are assembled here as ImuAssembler.feed
+ * assembles them (a frame of another counter abandons the pending sample: counted in the
+ * bus's _imu.incomplete) and decoded as imu_frame._decode_checked decodes them.
  * recv is called with a timeout of 0, or, while deadline_s is not None and a reply is
  * awaited (bus._waiting_for), of the time left until deadline_s (CLOCK_MONOTONIC: Python's
  * time.monotonic). On the way out the bus's _waiting_for, can_ns (the time inside recv) and
@@ -41,24 +46,42 @@ typedef struct {
     int64_t *late, *duplicated, *unanswered, *alone;       /* per servo */
     uint8_t *raw;                     /* (n, 8) the replies' bytes */
     int64_t frames_left;              /* frames this receive may still take (in, out) */
+    /* the IMU's three frames of a sample (imu_frame.ImuAssembler), assembled and decoded */
+    int64_t imu_base;                 /* its first id, or -1: no IMU on this bus */
+    int64_t imu_sequence;             /* the pending sample's counter, or -1 */
+    int64_t imu_pending;              /* which of its frames are in (bits 0, 1, 2) */
+    uint8_t imu_frames[24];
+    double *imu_values;               /* [10] out: x y z w, rate, acceleration (decode_imu) */
+    int64_t imu_out_sequence, imu_out_status; /* out: the decoded sample's */
 } mh_receive;
 
 #define MH_RECEIVE_FIELDS(X) \
     X(mh_receive, n) X(mh_receive, index_of_id) X(mh_receive, awaiting) X(mh_receive, fresh) \
     X(mh_receive, late_taken) X(mh_receive, late_pending) X(mh_receive, late) \
     X(mh_receive, duplicated) X(mh_receive, unanswered) X(mh_receive, alone) X(mh_receive, raw) \
-    X(mh_receive, frames_left)
+    X(mh_receive, frames_left) X(mh_receive, imu_base) X(mh_receive, imu_sequence) \
+    X(mh_receive, imu_pending) X(mh_receive, imu_frames) X(mh_receive, imu_values) \
+    X(mh_receive, imu_out_sequence) X(mh_receive, imu_out_status)
 MH_LAYOUT(mh_receive, MH_RECEIVE_FIELDS)
+
+/* imu_frame.py's scales and tolerance */
+#define QUATERNION_LSB (1.0 / 32767.0)
+#define ANGULAR_RATE_LSB_RAD_S 1e-3
+#define ACCELERATION_LSB_M_S2 5e-3
+#define QUATERNION_TOLERANCE 1e-4
+/* take's answers besides None, a message and False */
+#define IMU_SAMPLE 1     /* a sample decoded into imu_values */
+#define IMU_QUATERNION 2 /* a sample whose quaternion is past unit length: dropped */
 
 /* what one take counted, folded into the bus's Python attributes on the way out */
 typedef struct {
-    int64_t waiting_for, received, late, duplicated, tx_errors, can_ns;
+    int64_t waiting_for, received, late, duplicated, tx_errors, can_ns, imu_incomplete;
 } tally;
 
 static PyObject *can_error; /* can.CanError */
 static PyObject *s_is_error_frame, *s_is_remote_frame, *s_is_extended_id, *s_arbitration_id;
 static PyObject *s_dlc, *s_data, *s_waiting_for, *s_can_ns, *s_counters, *s_received, *s_late;
-static PyObject *s_duplicated, *s_tx_errors, *s_sent, *s_timeout_kw, *zero_s;
+static PyObject *s_duplicated, *s_tx_errors, *s_sent, *s_timeout_kw, *zero_s, *s_imu, *s_incomplete;
 
 static int64_t now_ns(void) {
     struct timespec t;
@@ -92,52 +115,90 @@ static long small_int(PyObject *message, PyObject *name, long limit) {
     return (v >= 0 && v < limit) ? v : -1;
 }
 
-/* Sort a servo reply as ServoBus._classify does. 1: sorted; 0: not a servo reply of 8 data
- * bytes in a standard data frame (Python sorts it). */
-static int sort_reply(const mh_receive *s, tally *t, PyObject *message, int after_deadline) {
+/* A standard data frame's id and bytes: 1, or 0 when it is anything else (another kind of
+ * frame, an attribute that does not read: Python sorts it) */
+static int read_frame(PyObject *message, long *id, long *dlc, uint8_t *data, Py_ssize_t *length) {
     if (flag(message, s_is_error_frame) != 0 || flag(message, s_is_remote_frame) != 0 ||
         flag(message, s_is_extended_id) != 0)
         return 0;
-    long id = small_int(message, s_arbitration_id, MH_IDS);
-    if (id < 0 || s->index_of_id[id] < 0) return 0;
-    if (small_int(message, s_dlc, 9) != 8) return 0;
-    PyObject *data = PyObject_GetAttr(message, s_data);
-    if (data == NULL) {
+    if ((*id = small_int(message, s_arbitration_id, MH_IDS)) < 0) return 0;
+    *dlc = small_int(message, s_dlc, 65);
+    PyObject *bytes = PyObject_GetAttr(message, s_data);
+    if (bytes == NULL) {
         PyErr_Clear();
         return 0;
     }
     Py_buffer view;
-    if (PyObject_GetBuffer(data, &view, PyBUF_SIMPLE) != 0) {
+    if (PyObject_GetBuffer(bytes, &view, PyBUF_SIMPLE) != 0) {
         PyErr_Clear();
-        Py_DECREF(data);
+        Py_DECREF(bytes);
         return 0;
     }
-    int sorted = view.len == 8;
-    if (sorted) {
-        int64_t i = s->index_of_id[id];
-        uint8_t *row = s->raw + 8 * i;
-        if (s->awaiting[i]) { /* the answer to this cycle's command, before or after its deadline */
-            memcpy(row, view.buf, 8);
-            s->awaiting[i] = 0;
-            s->fresh[i] = 1;
-            s->late_taken[i] = 0; /* this cycle's answer replaces a late one */
-            t->waiting_for -= 1;
-        } else if (after_deadline && (!s->fresh[i] || s->late_taken[i])) {
-            s->late[i] += 1; /* the answer to a command whose deadline had passed */
-            t->late += 1;
-            s->unanswered[i] = 0; /* late, but an answer: the servo is not silent */
-            s->alone[i] = 0;
-            memcpy(row, view.buf, 8); /* its newest state: decoded with the next cycle's */
-            s->late_pending[i] = 1;
-        } else {
-            s->duplicated[i] += 1;
-            t->duplicated += 1;
-        }
-        t->received += 1;
-    }
+    *length = view.len;
+    if (view.len == 8) memcpy(data, view.buf, 8);
     PyBuffer_Release(&view);
-    Py_DECREF(data);
-    return sorted;
+    Py_DECREF(bytes);
+    return 1;
+}
+
+/* A servo reply of 8 bytes, sorted as ServoBus._classify does */
+static void sort_reply(const mh_receive *s, tally *t, int64_t i, const uint8_t *data, int after_deadline) {
+    uint8_t *row = s->raw + 8 * i;
+    if (s->awaiting[i]) { /* the answer to this cycle's command, before or after its deadline */
+        memcpy(row, data, 8);
+        s->awaiting[i] = 0;
+        s->fresh[i] = 1;
+        s->late_taken[i] = 0; /* this cycle's answer replaces a late one */
+        t->waiting_for -= 1;
+    } else if (after_deadline && (!s->fresh[i] || s->late_taken[i])) {
+        s->late[i] += 1; /* the answer to a command whose deadline had passed */
+        t->late += 1;
+        s->unanswered[i] = 0; /* late, but an answer: the servo is not silent */
+        s->alone[i] = 0;
+        memcpy(row, data, 8); /* its newest state: decoded with the next cycle's */
+        s->late_pending[i] = 1;
+    } else {
+        s->duplicated[i] += 1;
+        t->duplicated += 1;
+    }
+}
+
+static int int16_at(const uint8_t *b) { return (int16_t)(uint16_t)((b[0] << 8) | b[1]); }
+
+/* imu_frame._decode_checked, operation by operation: IMU_SAMPLE, or IMU_QUATERNION */
+static int decode_imu(mh_receive *s) {
+    const uint8_t *f = s->imu_frames;
+    const double x = int16_at(f) * QUATERNION_LSB, y = int16_at(f + 2) * QUATERNION_LSB,
+                 z = int16_at(f + 4) * QUATERNION_LSB;
+    const double squared = x * x + y * y + z * z;
+    if (squared > 1.0 + QUATERNION_TOLERANCE) return IMU_QUATERNION;
+    const double rest = 1.0 - squared, w = sqrt(rest > 0.0 ? rest : 0.0);
+    const double norm = sqrt(squared + w * w);
+    double *v = s->imu_values;
+    v[0] = x / norm, v[1] = y / norm, v[2] = z / norm, v[3] = w / norm;
+    for (int k = 0; k < 3; ++k) {
+        v[4 + k] = int16_at(f + 8 + 2 * k) * ANGULAR_RATE_LSB_RAD_S;
+        v[7 + k] = int16_at(f + 16 + 2 * k) * ACCELERATION_LSB_M_S2;
+    }
+    s->imu_out_sequence = f[6];
+    s->imu_out_status = f[7] | f[15] | f[23];
+    return IMU_SAMPLE;
+}
+
+/* One of the IMU's frames, as ImuAssembler.feed takes it: 0 while its sample is not
+ * complete, else decode_imu's answer */
+static int take_imu_frame(mh_receive *s, tally *t, long index, const uint8_t *data) {
+    if (s->imu_sequence >= 0 && data[6] != s->imu_sequence) { /* a new counter: the last one abandoned */
+        t->imu_incomplete += 1;
+        s->imu_pending = 0;
+    }
+    s->imu_sequence = data[6];
+    memcpy(s->imu_frames + 8 * index, data, 8);
+    s->imu_pending |= (int64_t)1 << index;
+    if (s->imu_pending != 7) return 0;
+    s->imu_pending = 0;
+    s->imu_sequence = -1;
+    return decode_imu(s);
 }
 
 /* obj.name += delta (nothing when delta is 0); -1 with the error set on failure */
@@ -165,6 +226,13 @@ static int fold(PyObject *bus, const tally *t, int64_t waiting_before) {
         if (status < 0) return -1;
     }
     if (add_to(bus, s_can_ns, t->can_ns) < 0) return -1;
+    if (t->imu_incomplete) {
+        PyObject *imu = PyObject_GetAttr(bus, s_imu);
+        if (imu == NULL) return -1;
+        int status = add_to(imu, s_incomplete, t->imu_incomplete);
+        Py_DECREF(imu);
+        if (status < 0) return -1;
+    }
     if (!(t->received || t->late || t->duplicated || t->tx_errors)) return 0;
     PyObject *counters = PyObject_GetAttr(bus, s_counters);
     if (counters == NULL) return -1;
@@ -195,7 +263,7 @@ static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (after_deadline < 0) return NULL;
     PyObject *waiting = PyObject_GetAttr(bus, s_waiting_for);
     if (waiting == NULL) return NULL;
-    tally t = {PyLong_AsLongLong(waiting), 0, 0, 0, 0, 0};
+    tally t = {PyLong_AsLongLong(waiting), 0, 0, 0, 0, 0, 0};
     Py_DECREF(waiting);
     if (t.waiting_for == -1 && PyErr_Occurred()) return NULL;
     const int64_t waiting_before = t.waiting_for;
@@ -225,10 +293,30 @@ static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
             break;
         }
         s->frames_left -= 1;
-        if (!sort_reply(s, &t, message, after_deadline)) {
+        long id, dlc;
+        uint8_t data[8];
+        Py_ssize_t length;
+        if (!read_frame(message, &id, &dlc, data, &length)) {
             result = message; /* Python's to sort */
             break;
         }
+        const int64_t servo = s->index_of_id[id];
+        const long imu_index = id - s->imu_base;
+        if (servo >= 0 && dlc == 8 && length == 8) {
+            sort_reply(s, &t, servo, data, after_deadline);
+        } else if (servo < 0 && s->imu_base >= 0 && imu_index >= 0 && imu_index < 3 && length == 8) {
+            const int sample = take_imu_frame(s, &t, imu_index, data);
+            if (sample) { /* Python makes the sample (or counts the bad one) */
+                t.received += 1;
+                Py_DECREF(message);
+                result = PyLong_FromLong(sample);
+                break;
+            }
+        } else {
+            result = message; /* Python's to sort */
+            break;
+        }
+        t.received += 1;
         Py_DECREF(message);
     }
     if (result == NULL && !PyErr_Occurred()) result = Py_NewRef(Py_False); /* the budget ran out */
@@ -332,6 +420,7 @@ PyMODINIT_FUNC PyInit_mh_can_io(void) {
     for (size_t k = 0; k < sizeof names / sizeof names[0]; ++k)
         if ((*names[k] = interned(texts[k])) == NULL) return NULL;
     if ((s_sent = interned("sent")) == NULL || (zero_s = PyFloat_FromDouble(0.0)) == NULL) return NULL;
+    if ((s_imu = interned("_imu")) == NULL || (s_incomplete = interned("incomplete")) == NULL) return NULL;
     if ((s_timeout_kw = Py_BuildValue("(s)", "timeout")) == NULL) return NULL;
     return PyModule_Create(&module);
 }

@@ -502,6 +502,15 @@ class ServoBus:
             if message is False:
                 self.counters.backlog_cut += 1
                 return
+            if message.__class__ is int:  # the IMU's sample (1) or one not believed (2)
+                assert self._imu is not None  # (take assembles only with an IMU)
+                if message == servo_pass.IMU_SAMPLE:
+                    self._imu.samples += 1
+                    self._took_imu_sample(loops.imu_sample())
+                else:
+                    self._imu.malformed += 1
+                    self._malformed("imu_quaternion")
+                continue
             classify(message, after_deadline)
 
     def _take_each(self, deadline_s: float | None, after_deadline: bool) -> None:
@@ -641,19 +650,24 @@ class ServoBus:
             except FrameError as error:
                 self._malformed(f"imu_{error.reason}")
                 return
-            if sample is not None and sample.sensor_error:  # not an attitude to walk or judge a fall by
-                if not self._imu_error_faulted:
-                    self._imu_error_faulted = True
-                    message = f"IMU (bus {self.name}) reports a sensor error (status 0x{sample.status:02X})"
-                    self.faults.append(Fault(FaultCode.IMU_SENSOR_ERROR, message))
-            elif sample is not None:
-                self.imu_sample = sample
-                self.counters.imu_samples += 1
-                self._got_imu = True
+            if sample is not None:
+                self._took_imu_sample(sample)
             return
         if can_id in self._command_ids:
             return  # a command seen on a bus that echoes (another master): not ours to judge
         self._malformed("unknown_id")
+
+    def _took_imu_sample(self, sample: ImuSample) -> None:
+        """A complete IMU sample: the bus's latest, or its sensor's error latched."""
+        if sample.sensor_error:  # not an attitude to walk or judge a fall by
+            if not self._imu_error_faulted:
+                self._imu_error_faulted = True
+                message = f"IMU (bus {self.name}) reports a sensor error (status 0x{sample.status:02X})"
+                self.faults.append(Fault(FaultCode.IMU_SENSOR_ERROR, message))
+        else:
+            self.imu_sample = sample
+            self.counters.imu_samples += 1
+            self._got_imu = True
 
     def _malformed(self, reason: str, index: int | None = None) -> None:
         self.counters.malformed += 1

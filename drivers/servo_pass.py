@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from minihumanoid import native
+from minihumanoid.drivers.imu_frame import ImuSample
 
 if TYPE_CHECKING:
     from minihumanoid.drivers.mit_protocol import RangeArrays
@@ -97,6 +98,10 @@ class _Receive(ctypes.Structure):
         *((name, _P) for name in ("awaiting", "fresh", "late_taken", "late_pending")),
         *((name, _P) for name in ("late", "duplicated", "unanswered", "alone", "raw")),
         ("frames_left", ctypes.c_int64),
+        *((name, ctypes.c_int64) for name in ("imu_base", "imu_sequence", "imu_pending")),
+        ("imu_frames", ctypes.c_uint8 * 24),
+        ("imu_values", _P),
+        *((name, ctypes.c_int64) for name in ("imu_out_sequence", "imu_out_status")),
     ]
 
 
@@ -238,10 +243,14 @@ class ServoPass:
         ]
 
 
+IMU_SAMPLE, IMU_QUATERNION = 1, 2  # take's answers: a sample decoded, one not believed
+
+
 class BusLoops:
     """The compiled frame loops of one ``ServoBus``: ``take`` (its frames off python-can,
-    each servo reply sorted in C, every other frame back for ``ServoBus._classify``) and
-    ``send_all`` (its messages given their bytes and sent)."""
+    each servo reply sorted and the IMU's samples assembled and decoded in C, every other
+    frame back for ``ServoBus._classify``) and ``send_all`` (its messages given their bytes
+    and sent)."""
 
     def __init__(self, module: ModuleType, bus: ServoBus) -> None:
         n = len(bus.actuators)
@@ -257,9 +266,23 @@ class BusLoops:
         for name in ("late", "duplicated", "unanswered", "alone"):
             setattr(s, name, _pointer(getattr(bus, name), np.int64, (n,)))
         s.raw = _pointer(self._raw, np.uint8, (n, 8))
+        # the IMU's sample as can_io.c decodes it (x y z w, rate, acceleration)
+        self.imu_values = np.zeros(10)
+        s.imu_values = _pointer(self.imu_values, np.float64, (10,))
+        s.imu_base = -1 if bus._imu is None else bus._imu.base_id
+        s.imu_sequence = -1
         self.address = ctypes.addressof(s)
         self.take = module.take
         self.send_all = module.send_all
+
+    def imu_sample(self) -> ImuSample:
+        """The sample ``take`` just decoded (its arrays views of one read-only copy)."""
+        values = self.imu_values.copy()
+        values.setflags(write=False)
+        s = self.state
+        return ImuSample._of_read_only(
+            values[0:4], values[4:7], values[7:10], s.imu_out_sequence, s.imu_out_status
+        )
 
 
 class CommandPass:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 import time
 from dataclasses import replace
 
@@ -341,10 +342,19 @@ def _frames_of_a_cycle(rng: np.random.Generator, actuators: list, imu_base: int,
         for _ in range(int(rng.choice([0, 1, 1, 1, 2]))):  # missing, answered, a duplicate
             reply = ServoReply(a.servo_id, 1, float(rng.uniform(-0.5, 0.5)), 0.0, 0.0, 30, 30)
             frames.append((a.master_id, encode_reply(reply, a.ranges), False, False, False))
-    sample = ImuSample(np.array([0.0, 0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 9.81]), sequence)
+    quaternion = rng.normal(size=4)
+    status = int(rng.choice([0, 0, 0, 0, 0, 0, 1, 2]))  # saturated, sensor error now and then
+    rate, acceleration = rng.normal(scale=2.0, size=3), rng.normal(scale=5.0, size=3) + [0.0, 0.0, 9.81]
+    sample = ImuSample(quaternion / np.linalg.norm(quaternion), rate, acceleration, sequence, status)
     imu = [(i, bytearray(d), False, False, False) for i, d in encode_imu(sample, imu_base)]
-    if rng.random() < 0.2:
+    roll = rng.random()
+    if roll < 0.2:
         imu[0][1][0:4] = b"\x7f\xff\x7f\xff"  # a quaternion past unit length
+    elif roll < 0.3:  # just past it: x^2 + y^2 = 1.00015, beyond the tolerance of 1e-4
+        count = round(32767 * math.sqrt(1.00015 / 2)).to_bytes(2, "big")
+        imu[0][1][0:6] = count + count + b"\x00\x00"
+    elif roll < 0.4:
+        imu[2][1][7] |= 0x02  # the sensor's error in the last frame alone (the three are or-ed)
     frames += imu[: int(rng.choice([1, 3, 3]))]  # sometimes a sample cut short
     a = actuators[int(rng.integers(len(actuators)))]
     odd = [
@@ -411,11 +421,15 @@ def test_the_compiled_frame_loops_sort_and_send_every_frame_as_python_does(seed:
         assert compiled.malformed_reasons == reference.malformed_reasons, step
         assert compiled.faults == reference.faults, step
         assert compiled._waiting_for == reference._waiting_for, step
+        assembled = [(h._imu.samples, h._imu.malformed, h._imu.incomplete) for h in hosts]
+        assert assembled[0] == assembled[1], step
         samples = [h.imu_sample for h in hosts]
         assert (samples[0] is None) == (samples[1] is None), step
-        if samples[0] is not None:
-            np.testing.assert_array_equal(samples[0].orientation_xyzw, samples[1].orientation_xyzw)
-            assert samples[0].sequence == samples[1].sequence
+        if samples[0] is not None:  # (the same to the bit, and read-only)
+            for field in ("orientation_xyzw", "angular_rate_rad_s", "acceleration_m_s2"):
+                got, want = getattr(samples[0], field), getattr(samples[1], field)
+                assert got.tobytes() == want.tobytes() and not got.flags.writeable, step + field
+            assert (samples[0].sequence, samples[0].status) == (samples[1].sequence, samples[1].status)
         assert all(h.can_ns >= 0 for h in hosts)
 
     try:
@@ -510,6 +524,7 @@ def test_the_compiled_frame_loops_sort_and_send_every_frame_as_python_does(seed:
     # every branch was taken
     assert counters.late and counters.duplicated and counters.missing and counters.backlog_cut
     assert counters.imu_samples and hosts[0]._imu.incomplete
+    assert any(f.code == FaultCode.IMU_SENSOR_ERROR for f in hosts[0].faults)
     assert set(hosts[0].malformed_reasons) >= {"dlc", "frame_type", "unknown_id", "imu_quaternion"}
 
 
