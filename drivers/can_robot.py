@@ -115,24 +115,15 @@ class CanRobot:
 
     def _send(self, q_cmd_joints: np.ndarray, period_s: float, keep_velocity: bool = False) -> None:
         driver = self.driver
-        q, dq, kp, kd, tau_ff = driver.command_rows  # filled in place: nothing allocated
-        np.copyto(q, q_cmd_joints)
-        if self.last_q_cmd is None:
-            dq.fill(0.0)
-        elif keep_velocity:
-            pass  # (the row is as it was sent last)
-        else:
-            np.subtract(q, self.last_q_cmd, out=dq)
-            dq /= period_s
-        np.multiply(driver.kp, self.kp_scale, out=kp)
-        np.multiply(driver.kd, self.kd_scale, out=kd)
-        tau_ff.fill(0.0)
+        driver.fill_command_rows(
+            q_cmd_joints, self.last_q_cmd, period_s, self.kp_scale, self.kd_scale, keep_velocity
+        )
         driver.send_rows()
         self.sent_kp_scale = self.kp_scale
         if self.last_q_cmd is None:
-            self.last_q_cmd = q.copy()
+            self.last_q_cmd = driver.command_rows[0].copy()
         else:
-            np.copyto(self.last_q_cmd, q)
+            np.copyto(self.last_q_cmd, driver.command_rows[0])
 
     def hold(self, q_cmd_joints: np.ndarray) -> None:
         """Command a standing target with no velocity (lifecycle ramps)."""

@@ -126,6 +126,8 @@ class RobotDriver:
         ranges, s = self.servos.ranges._cmd, self.servos
         tables = {
             "joint_rows": self.command_rows,
+            "kp": self.kp,
+            "kd": self.kd,
             "lower_rad": self.lower_rad,
             "upper_rad": self.upper_rad,
             "order": self._order.astype(np.int64),
@@ -177,6 +179,34 @@ class RobotDriver:
                 shape = np.shape(values)
                 raise ValueError(f"{name} must have {n} values, got shape {shape}; nothing sent") from None
         self.send_rows()
+
+    def fill_command_rows(
+        self,
+        q_cmd: np.ndarray,
+        last_q: np.ndarray | None,
+        period_s: float,
+        kp_scale: float,
+        kd_scale: float,
+        keep_velocity: bool = False,
+    ) -> None:
+        """``command_rows`` for joint targets (joint frame and order): the velocity row the
+        targets' rate since ``last_q`` over ``period_s`` (None: zero; ``keep_velocity``: the
+        row as it was last sent), the table's gains scaled, no feed-forward torque. Compiled
+        (``servo_pass.CommandPass.fill_rows``), or numpy's, element for element the same."""
+        velocity = 0 if last_q is None else 1 if keep_velocity else 2
+        if self.compiled is not None:
+            self.compiled.fill_rows(q_cmd, last_q, period_s, kp_scale, kd_scale, velocity)
+            return
+        q, dq, kp, kd, tau_ff = self.command_rows  # filled in place: nothing allocated
+        np.copyto(q, q_cmd)
+        if velocity == 0:
+            dq.fill(0.0)
+        elif velocity == 2:
+            np.subtract(q, last_q, out=dq)
+            dq /= period_s
+        np.multiply(self.kp, kp_scale, out=kp)
+        np.multiply(self.kd, kd_scale, out=kd)
+        tau_ff.fill(0.0)
 
     def send_rows(self) -> None:
         """Send what ``command_rows`` holds (rows q, dq, kp, kd, tau_ff; joint frame and

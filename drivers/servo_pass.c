@@ -8,6 +8,7 @@
  *   mh_servo_begin    a cycle's receive begins (begin_replies)
  *   mh_servo_sent     a command went to every servo of a block (note_sent)
  *   mh_servo_all_silent  every servo of a block silent: a stall
+ *   mh_fill_command_rows  a cycle's command rows from its joint targets (CanRobot)
  *   mh_encode         the robot's commands: joint limits, joint -> servo frame, finite check, MIT frames
  *   mh_joint_state    the latest replies in joint terms
  *   mh_encode_replies, mh_decode_commands   the emulated servos' side of both
@@ -170,6 +171,33 @@ typedef struct {
 static const int SHIFTS[5] = {48, 36, 24, 12, 0};
 #define ALL_ONES_BUT_TORQUE ((UINT64_C(1) << 52) - 1)
 
+/* A cycle's command rows from its joint targets (CanRobot._send): q, the velocity (none,
+ * the row as it was sent, or the targets' rate since the last ones), the gains scaled,
+ * no feed-forward torque — numpy's operations, element by element. */
+typedef struct {
+    int64_t n;
+    const double *q_cmd;             /* (n) the targets, joint order */
+    const double *last_q;            /* (n) the targets last sent */
+    const double *kp_base, *kd_base; /* (n) the actuator table's gains */
+    double *rows;                    /* (5, n) out: q, dq, kp, kd, tau_ff (mh_commands' joint_rows) */
+    double period_s, kp_scale, kd_scale;
+    int64_t velocity;                /* 0 none, 1 kept as sent, 2 (q - last) / period */
+} mh_command_rows;
+
+void mh_fill_command_rows(const mh_command_rows *c) {
+    const int64_t n = c->n;
+    double *q = c->rows, *dq = c->rows + n, *kp = c->rows + 2 * n, *kd = c->rows + 3 * n;
+    double *tau = c->rows + 4 * n;
+    for (int64_t i = 0; i < n; ++i) {
+        q[i] = c->q_cmd[i];
+        if (c->velocity == 0) dq[i] = 0.0;
+        else if (c->velocity == 2) dq[i] = (q[i] - c->last_q[i]) / c->period_s;
+        kp[i] = c->kp_base[i] * c->kp_scale;
+        kd[i] = c->kd_base[i] * c->kd_scale;
+        tau[i] = 0.0;
+    }
+}
+
 /* Returns 0 and the frames, or -1 with nothing encoded when a value is not finite. */
 int64_t mh_encode(mh_commands *c) {
     const int64_t n = c->n;
@@ -322,6 +350,13 @@ MH_LAYOUT(mh_commands, MH_COMMANDS_FIELDS)
     X(mh_joints, position) X(mh_joints, velocity) X(mh_joints, torque) X(mh_joints, q) \
     X(mh_joints, dq) X(mh_joints, tau)
 MH_LAYOUT(mh_joints, MH_JOINTS_FIELDS)
+
+#define MH_COMMAND_ROWS_FIELDS(X) \
+    X(mh_command_rows, n) X(mh_command_rows, q_cmd) X(mh_command_rows, last_q) \
+    X(mh_command_rows, kp_base) X(mh_command_rows, kd_base) X(mh_command_rows, rows) \
+    X(mh_command_rows, period_s) X(mh_command_rows, kp_scale) X(mh_command_rows, kd_scale) \
+    X(mh_command_rows, velocity)
+MH_LAYOUT(mh_command_rows, MH_COMMAND_ROWS_FIELDS)
 
 #define MH_REPLIES_FIELDS(X) \
     X(mh_replies, n) X(mh_replies, nibble) X(mh_replies, state) X(mh_replies, values) \

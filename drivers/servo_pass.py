@@ -68,6 +68,15 @@ class _Commands(ctypes.Structure):
     ]
 
 
+class _CommandRows(ctypes.Structure):
+    _fields_ = [  # noqa: RUF012
+        ("n", ctypes.c_int64),
+        *((name, _P) for name in ("q_cmd", "last_q", "kp_base", "kd_base", "rows")),
+        *((name, ctypes.c_double) for name in ("period_s", "kp_scale", "kd_scale")),
+        ("velocity", ctypes.c_int64),
+    ]
+
+
 class _Joints(ctypes.Structure):
     _fields_ = [  # noqa: RUF012
         ("n", ctypes.c_int64),
@@ -111,6 +120,7 @@ _STRUCTS = (
     ("mh_servo_block", _ServoBlock),
     ("mh_commands", _Commands),
     ("mh_joints", _Joints),
+    ("mh_command_rows", _CommandRows),
     ("mh_replies", _Replies),
     ("mh_command_fields", _CommandFields),
 )
@@ -142,6 +152,8 @@ def library() -> ctypes.CDLL | None:
     lib.mh_servo_sent.restype = None
     lib.mh_servo_all_silent.argtypes = [_P]
     lib.mh_servo_all_silent.restype = ctypes.c_int64
+    lib.mh_fill_command_rows.argtypes = [_P]
+    lib.mh_fill_command_rows.restype = None
     lib.mh_encode.argtypes = [_P]
     lib.mh_encode.restype = ctypes.c_int64
     lib.mh_joint_state.argtypes = [_P]
@@ -322,6 +334,32 @@ class CommandPass:
             setattr(j, name, _pointer(tables[name], dtype, (n,)))
         self._encode = functools.partial(lib.mh_encode, ctypes.addressof(c))
         self.joint_state = functools.partial(lib.mh_joint_state, ctypes.addressof(j))
+        # a cycle's rows from its targets: the targets and the last ones copied in, then C
+        self._q_cmd, self._last_q = np.zeros(n), np.zeros(n)
+        r = self._rows = _CommandRows(n=n)
+        r.q_cmd, r.last_q = _pointer(self._q_cmd, np.float64, (n,)), _pointer(self._last_q, np.float64, (n,))
+        r.kp_base = _pointer(tables["kp"], np.float64, (n,))
+        r.kd_base = _pointer(tables["kd"], np.float64, (n,))
+        r.rows = _pointer(tables["joint_rows"], np.float64, (5, n))
+        self._fill = functools.partial(lib.mh_fill_command_rows, ctypes.addressof(r))
+
+    def fill_rows(
+        self,
+        q_cmd: np.ndarray,
+        last_q: np.ndarray,
+        period_s: float,
+        kp_scale: float,
+        kd_scale: float,
+        velocity: int,
+    ) -> None:
+        """The command rows from the targets (``RobotDriver.fill_command_rows``)."""
+        np.copyto(self._q_cmd, q_cmd)
+        r = self._rows
+        if velocity == 2:
+            np.copyto(self._last_q, last_q)
+            r.period_s = period_s
+        r.kp_scale, r.kd_scale, r.velocity = kp_scale, kd_scale, velocity
+        self._fill()
 
     def encode(self) -> tuple[int, int, int, int]:
         """(first non-finite index field * n + row, or -1; how many were adjusted; how many

@@ -556,3 +556,33 @@ def test_without_a_compiler_or_headers_the_frame_loops_run_in_python(monkeypatch
         monkeypatch.undo()
         servo_pass.io_module.cache_clear()
     assert servo_pass.io_module() is not None
+
+
+def test_the_command_rows_from_targets_are_numpy_s() -> None:
+    """``RobotDriver.fill_command_rows`` (CanRobot's rows each cycle) compiled and in numpy:
+    on random targets, last targets, periods and gain scales, each velocity rule (none, kept
+    as sent, the rate since the last), the same rows to the bit — NaN carried, not cleaned."""
+    drivers, _ = _drivers("rows")
+    rng = np.random.default_rng(7)
+    n = drivers[0].n_joints
+    try:
+        for trial in range(60):
+            q, last = rng.normal(size=n), rng.normal(size=n)
+            if trial % 10 == 9:
+                q[rng.integers(n)] = np.nan
+            period, kp_scale, kd_scale = rng.uniform(1e-4, 0.01), rng.uniform(0, 1.5), rng.uniform(0, 1.5)
+            keep = bool(trial % 3 == 1)
+            given = None if trial % 3 == 0 else last
+            for driver in drivers:
+                driver.command_rows[1] = trial  # what a kept velocity keeps
+                driver.command_rows[4] = -trial  # a torque row that must go back to 0
+                driver.fill_command_rows(q, given, period, kp_scale, kd_scale, keep)
+            compiled, reference = (d.command_rows for d in drivers)
+            assert compiled.tobytes() == reference.tobytes(), trial
+            if given is not None and not keep:
+                assert np.allclose(compiled[1], (q - last) / period, equal_nan=True)
+            assert (compiled[1] == trial).all() if keep else True
+    finally:
+        for driver in drivers:
+            for bus in driver.buses:
+                bus.bus.shutdown()
