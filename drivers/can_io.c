@@ -348,12 +348,14 @@ static PyObject *send_all(PyObject *self, PyObject *const *args, Py_ssize_t narg
     }
     int64_t sent = 0, tx_errors = 0, can_ns = 0;
     int failed = 0;
-    for (Py_ssize_t k = 0; k < n && !failed; ++k) {
-        PyObject *message = PyList_GET_ITEM(messages, k); /* (borrowed: the list holds it) */
+    for (Py_ssize_t k = 0; k < n && k < PyList_GET_SIZE(messages) && !failed; ++k) {
+        PyObject *message = PyList_GET_ITEM(messages, k);
+        Py_INCREF(message); /* (held while Python runs: send may do anything) */
         if (frames != Py_None) { /* immutable bytes: python-can's virtual bus deep-copies a bytearray */
             PyObject *data = PyBytes_FromStringAndSize(PyBytes_AS_STRING(frames) + 8 * k, 8);
             if (data == NULL || PyObject_SetAttr(message, s_data, data) < 0) {
                 Py_XDECREF(data);
+                Py_DECREF(message);
                 failed = 1;
                 break;
             }
@@ -363,6 +365,7 @@ static PyObject *send_all(PyObject *self, PyObject *const *args, Py_ssize_t narg
         int64_t started = now_ns(); /* (the loop's share of python-can: its send call, timed alone) */
         PyObject *result = PyObject_Vectorcall(send, call, 1, s_timeout_kw);
         can_ns += now_ns() - started;
+        Py_DECREF(message);
         if (result != NULL) {
             Py_DECREF(result);
             sent += 1;
