@@ -100,24 +100,27 @@ class ImuSample:
         the checks of ``__init__`` (13 us, once per cycle) skipped, the arrays made read-only."""
         for array in (orientation_xyzw, angular_rate_rad_s, acceleration_m_s2):
             array.setflags(write=False)
-        return cls._of_read_only(orientation_xyzw, angular_rate_rad_s, acceleration_m_s2, sequence, status)
-
-    @classmethod
-    def _of_read_only(
-        cls,
-        orientation_xyzw: np.ndarray,
-        angular_rate_rad_s: np.ndarray,
-        acceleration_m_s2: np.ndarray,
-        sequence: int,
-        status: int,
-    ) -> ImuSample:
-        """``decoded`` of arrays already read-only (views of a read-only array: this
-        module's decoder, once a cycle, where the three ``setflags`` were ~1 us)."""
         sample = object.__new__(cls)
         sample.__dict__.update(  # (frozen: its fields are set once, here, as __init__ would)
             orientation_xyzw=orientation_xyzw,
             angular_rate_rad_s=angular_rate_rad_s,
             acceleration_m_s2=acceleration_m_s2,
+            sequence=sequence,
+            status=status,
+        )
+        return sample
+
+    @classmethod
+    def of_values(cls, values: np.ndarray, sequence: int, status: int) -> ImuSample:
+        """``decoded`` of a decoder's ten values in one array (x y z w, the rate, the
+        acceleration; made read-only: the sample's arrays are views of it, so one
+        ``setflags`` a cycle, not three)."""
+        values.setflags(write=False)
+        sample = object.__new__(cls)
+        sample.__dict__.update(
+            orientation_xyzw=values[0:4],
+            angular_rate_rad_s=values[4:7],
+            acceleration_m_s2=values[7:10],
             sequence=sequence,
             status=status,
         )
@@ -230,9 +233,7 @@ def _decode_checked(by_index: dict[int, bytes]) -> ImuSample:
         (x / norm, y / norm, z / norm, w / norm,
          wx * rate, wy * rate, wz * rate, ax * acceleration, ay * acceleration, az * acceleration)
     )  # fmt: skip
-    values.setflags(write=False)  # (its views cannot be made writable)
-    status = first[7] | second[7] | third[7]
-    return ImuSample._of_read_only(values[0:4], values[4:7], values[7:10], first[6], status)
+    return ImuSample.of_values(values, first[6], first[7] | second[7] | third[7])
 
 
 class ImuAssembler:

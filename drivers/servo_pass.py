@@ -289,11 +289,8 @@ class BusLoops:
 
     def imu_sample(self) -> ImuSample:
         """The sample ``take`` just decoded (its arrays views of one read-only copy)."""
-        values = self.imu_values.copy()
-        values.setflags(write=False)
-        s = self.state
-        return ImuSample._of_read_only(
-            values[0:4], values[4:7], values[7:10], s.imu_out_sequence, s.imu_out_status
+        return ImuSample.of_values(
+            self.imu_values.copy(), self.state.imu_out_sequence, self.state.imu_out_status
         )
 
 
