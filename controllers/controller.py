@@ -154,6 +154,14 @@ def plan_gait(ctrl: Controller, command: GaitCommand, dt_s: float) -> GaitRefere
     return gait_reference(ctrl.state.gait, command, ctrl.config.gait, dt_s)
 
 
+def advance_gait(ctrl: Controller, gait: GaitReference, command: GaitCommand, dt_s: float) -> GaitState:
+    """The generator's next state from this cycle's reference (its pendulum already
+    integrated by the compiled evaluation when it made the reference)."""
+    state, evaluator = ctrl.state.gait, ctrl.gait_evaluator
+    pendulum = None if evaluator is None else evaluator.pendulum(state, gait, dt_s)
+    return gait_advance(state, gait, command, ctrl.config.gait, dt_s, pendulum)
+
+
 def support_region(ctrl: Controller, gait: GaitReference) -> np.ndarray:
     """S of (5): the support sole's rectangle or both soles' hull (counter-clockwise)."""
     return support_polygon(
@@ -327,7 +335,7 @@ def step(
         base = measurement.q[:7]
     gait_state = ctrl.state.gait
     ctrl.state = ControllerState(
-        gait=gait_state if held else gait_advance(gait_state, gait, command, ctrl.config.gait, dt_s),
+        gait=gait_state if held else advance_gait(ctrl, gait, command, dt_s),
         model=com.state,
         estimate=estimate,
         q_cmd=safe.q_cmd,

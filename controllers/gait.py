@@ -495,32 +495,19 @@ def _moved_on(state: GaitState, **changes: object) -> GaitState:
 
 
 def gait_advance(
-    state: GaitState, reference: GaitReference, cmd: GaitCommand, params: GaitParams, dt_s: float
+    state: GaitState,
+    reference: GaitReference,
+    cmd: GaitCommand,
+    params: GaitParams,
+    dt_s: float,
+    pendulum: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> GaitState:
-    """The state one cycle later: the desired COM integrated, phases switched on time."""
-    desired = reference.desired
-    zeta = desired.zeta_rad_s
-    zmp_x, zmp_y = desired.zmp_m.tolist()
-    x, y, height = desired.position_m.tolist()
-    vx, vy, _ = desired.velocity_m_s.tolist()
-    xi_x, xi_y = x + vx / zeta, y + vy / zeta  # this cycle's
-    com_x, com_y, _ = state.com_m.tolist()
-    # the pendulum over one cycle with the ZMP held: xi - p grows as e^{zeta t}, and
-    # x - p = (xi0 - p) sinh(zeta t) + (x0 - p) e^{-zeta t} (exact, not an Euler step)
-    grow, sinh, decay = math.exp(zeta * dt_s), math.sinh(zeta * dt_s), math.exp(-zeta * dt_s)
-    state = _moved_on(
-        state,
-        com_m=np.array(
-            [
-                zmp_x + (xi_x - zmp_x) * sinh + (com_x - zmp_x) * decay,
-                zmp_y + (xi_y - zmp_y) * sinh + (com_y - zmp_y) * decay,
-                height,
-            ]
-        ),
-        xi_m=np.array([zmp_x + (xi_x - zmp_x) * grow, zmp_y + (xi_y - zmp_y) * grow]),
-        zeta_rad_s=zeta,
-        cycle_in_phase=state.cycle_in_phase + 1,
-    )
+    """The state one cycle later: the desired COM integrated, phases switched on time.
+    ``pendulum``: the next COM and DCM already integrated from ``reference`` over ``dt_s``
+    (the compiled evaluation's, ``gait_compiled``: the same numbers), else here."""
+    zeta = reference.desired.zeta_rad_s
+    com_m, xi_m = _pendulum_moved(state, reference, dt_s) if pendulum is None else pendulum
+    state = _moved_on(state, com_m=com_m, xi_m=xi_m, zeta_rad_s=zeta, cycle_in_phase=state.cycle_in_phase + 1)
     if state.phase == GaitPhase.STAND:
         if _walking(cmd):
             return _enter(state, GaitPhase.SHIFT, params.shift_s, dt_s, support=_first_support(cmd))
@@ -541,6 +528,28 @@ def gait_advance(
         return _enter(state, GaitPhase.DOUBLE, params.double_support_s, dt_s, support=swing)
     # close done: standing
     return _enter(state, GaitPhase.STAND, dt_s, dt_s, support=Support.DOUBLE, closing=False)
+
+
+def _pendulum_moved(state: GaitState, reference: GaitReference, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The desired COM and DCM one cycle on, from this cycle's reference."""
+    desired = reference.desired
+    zeta = desired.zeta_rad_s
+    zmp_x, zmp_y = desired.zmp_m.tolist()
+    x, y, height = desired.position_m.tolist()
+    vx, vy, _ = desired.velocity_m_s.tolist()
+    xi_x, xi_y = x + vx / zeta, y + vy / zeta  # this cycle's
+    com_x, com_y, _ = state.com_m.tolist()
+    # the pendulum over one cycle with the ZMP held: xi - p grows as e^{zeta t}, and
+    # x - p = (xi0 - p) sinh(zeta t) + (x0 - p) e^{-zeta t} (exact, not an Euler step)
+    grow, sinh, decay = math.exp(zeta * dt_s), math.sinh(zeta * dt_s), math.exp(-zeta * dt_s)
+    com_m = np.array(
+        [
+            zmp_x + (xi_x - zmp_x) * sinh + (com_x - zmp_x) * decay,
+            zmp_y + (xi_y - zmp_y) * sinh + (com_y - zmp_y) * decay,
+            height,
+        ]
+    )
+    return com_m, np.array([zmp_x + (xi_x - zmp_x) * grow, zmp_y + (xi_y - zmp_y) * grow])
 
 
 def _start_step(state: GaitState, cmd: GaitCommand, params: GaitParams, dt_s: float) -> GaitState:

@@ -34,7 +34,7 @@ from minihumanoid.controllers.support import Support
 # gait_eval.c's layouts: its enums P_*, C_*, O_* (the index of each value in its buffer)
 PHASE_INPUTS = 26
 CYCLE_INPUTS = 7
-OUTPUTS = 21
+OUTPUTS = 26
 PREVIEW_FIELDS = 5  # a segment: duration, start x, y, end x, y
 PHASE_CODES = {
     GaitPhase.STAND: 0,
@@ -85,6 +85,8 @@ class GaitEvaluator:
         s.cycle, s.out = self.cycle.ctypes.data, self.out.ctypes.data
         self._call = functools.partial(lib.mh_gait_reference, ctypes.addressof(s))
         self._planned: tuple | None = None  # what the buffers' plan was written for
+        # the last reference made, for what it was made (its next COM and DCM: ``pendulum``)
+        self._last: tuple | None = None
 
     def _write_plan(self, state: GaitState, cmd: GaitCommand, dt_s: float) -> None:
         """The phase's part of the inputs (in gait_eval.c's P_* order) and its preview."""
@@ -121,7 +123,7 @@ class GaitEvaluator:
         y = self.out.copy()  # (the record keeps views of it)
         v = y.tolist()
         support = SUPPORTS[int(v[20])]
-        return GaitReference(
+        reference = GaitReference(
             left_sole_m=y[0:3],
             left_yaw_rad=v[3],
             right_sole_m=y[4:7],
@@ -133,6 +135,19 @@ class GaitEvaluator:
             knee_bend=(v[18], v[19]),
             footstep=state.swing_target if support != Support.DOUBLE else None,
         )
+        self._last = (state, reference, dt_s, y)
+        return reference
+
+    def pendulum(
+        self, state: GaitState, reference: GaitReference, dt_s: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The next COM and DCM ``gait_advance`` integrates, computed with ``reference`` if
+        it is the last this made for ``state`` and ``dt_s`` (else None: it integrates)."""
+        last = self._last
+        if last is None or last[0] is not state or last[1] is not reference or last[2] != dt_s:
+            return None
+        y = last[3]
+        return y[21:24], y[24:26]
 
 
 def gait_evaluator(params: GaitParams) -> GaitEvaluator | None:

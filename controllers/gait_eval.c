@@ -4,7 +4,8 @@
  * Python plans once per phase (and command): the phase, its soles, the swing's target, the
  * ZMP preview's segments (gait._preview). Each cycle then evaluates here the desired height
  * and its pendulum, the ZMP now, the plan's DCM by backward recursion over the preview, the
- * DCM tracking ZMP, the swing sole's pose and the knee-bend requests. Every expression is
+ * DCM tracking ZMP, the swing sole's pose and the knee-bend requests, and the pendulum's
+ * next COM and DCM for gait_advance. Every expression is
  * gait.py's, operation by operation and in its order (built with -ffp-contract=off, the
  * same libm): the Python is the fallback without a compiler and the reference the tests
  * hold this to, bit for bit, on whole walks.
@@ -35,6 +36,7 @@ enum {
     O_LEFT_X, O_LEFT_Y, O_LEFT_Z, O_LEFT_YAW, O_RIGHT_X, O_RIGHT_Y, O_RIGHT_Z, O_RIGHT_YAW,
     O_P_X, O_P_Y, O_P_Z, O_V_X, O_V_Y, O_V_Z, O_ZMP_X, O_ZMP_Y, O_ZETA,
     O_TORSO_YAW, O_KNEE_LEFT, O_KNEE_RIGHT, O_SUPPORT,
+    O_NEXT_COM_X, O_NEXT_COM_Y, O_NEXT_COM_Z, O_NEXT_XI_X, O_NEXT_XI_Y, /* gait_advance's pendulum */
     O_COUNT
 };
 
@@ -168,4 +170,13 @@ void mh_gait_reference(const mh_gait *g) {
         }
     }
     out[O_KNEE_LEFT] = bend[LEFT], out[O_KNEE_RIGHT] = bend[RIGHT];
+    /* gait_advance: the pendulum over one cycle with the ZMP held, from this reference */
+    const double zmp_x1 = out[O_ZMP_X], zmp_y1 = out[O_ZMP_Y];
+    const double xi_x1 = out[O_P_X] + out[O_V_X] / zeta, xi_y1 = out[O_P_Y] + out[O_V_Y] / zeta;
+    const double grow1 = exp(zeta * dt_s), sinh1 = sinh(zeta * dt_s), decay1 = exp(-zeta * dt_s);
+    out[O_NEXT_COM_X] = zmp_x1 + (xi_x1 - zmp_x1) * sinh1 + (com_x - zmp_x1) * decay1;
+    out[O_NEXT_COM_Y] = zmp_y1 + (xi_y1 - zmp_y1) * sinh1 + (com_y - zmp_y1) * decay1;
+    out[O_NEXT_COM_Z] = out[O_P_Z];
+    out[O_NEXT_XI_X] = zmp_x1 + (xi_x1 - zmp_x1) * grow1;
+    out[O_NEXT_XI_Y] = zmp_y1 + (xi_y1 - zmp_y1) * grow1;
 }

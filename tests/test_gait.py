@@ -258,7 +258,8 @@ def test_the_compiled_evaluation_is_gait_reference_to_the_bit(params: GaitParams
     ``gait_reference``: every reference of a walk through every phase — a start, turns,
     sideways steps, height changes beyond reach, a stop that closes, a restart — the same
     to the bit; and a state one plan argument apart from the last planned is evaluated for
-    itself (the compiled plan is rewritten, not reused)."""
+    itself (the compiled plan is rewritten, not reused); the next state's pendulum, as
+    ``gait_advance`` integrates it, also to the bit."""
     from dataclasses import replace
 
     from minihumanoid.controllers.gait_compiled import gait_evaluator
@@ -299,7 +300,19 @@ def test_the_compiled_evaluation_is_gait_reference_to_the_bit(params: GaitParams
                 want = gait_reference(variant, cmd, params, DT)
                 _assert_identical(want, evaluator.reference(variant, cmd, DT), f"variant at cycle {k}")
                 probed += 1
-        state = gait_advance(state, ref, cmd, params, DT)
+        compiled = evaluator.reference(state, cmd, DT)
+        pendulum = evaluator.pendulum(state, compiled, DT)
+        assert pendulum is not None and evaluator.pendulum(state, ref, DT) is None  # (not its own)
+        moved, moved_compiled = (
+            gait_advance(state, ref, cmd, params, DT),
+            gait_advance(state, compiled, cmd, params, DT, pendulum),
+        )
+        for name in ("com_m", "xi_m"):
+            assert getattr(moved, name).tobytes() == getattr(moved_compiled, name).tobytes(), (
+                f"cycle {k} {name}"
+            )
+        assert moved.__dict__.keys() == moved_compiled.__dict__.keys()
+        state = moved
     assert phases == set(GaitPhase) and probed > 100
 
 
@@ -316,3 +329,26 @@ def test_without_a_compiler_the_generator_evaluates_in_python(monkeypatch, tmp_p
         monkeypatch.undo()
         gait_compiled.library.cache_clear()
     assert gait_compiled.gait_evaluator(PARAMS) is not None
+
+
+def test_a_walk_records_the_same_with_the_compiled_generator_or_without(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    """fig6's walk at the limit and fig10's whole body, each run with the compiled
+    evaluation and with ``gait.py`` alone: every recorded message the same, bit for bit."""
+    from dataclasses import replace
+
+    from minihumanoid.controllers import controller
+    from minihumanoid.runtime.lockstep import run_scenario
+    from minihumanoid.runtime.telemetry.recording import read_recording
+    from minihumanoid.sim.scenarios import BUILTIN
+
+    for name, seconds in (("fig6", 4.0), ("fig10", 2.0)):
+        scenario = replace(BUILTIN[name], duration_s=seconds)
+        compiled = run_scenario(scenario, tmp_path / f"{name}-compiled.mcap")
+        with monkeypatch.context() as patch:
+            patch.setattr(controller, "gait_evaluator", lambda params: None)
+            python = run_scenario(scenario, tmp_path / f"{name}-python.mcap")
+        assert compiled.fault is None and python.fault is None
+        recordings = [read_recording(tmp_path / f"{name}-{kind}.mcap") for kind in ("compiled", "python")]
+        for topic in ("joints", "com", "feet", "command"):  # (not "ik": it says how long a solve took)
+            assert recordings[0].raw[topic] == recordings[1].raw[topic], (name, topic)
+        assert len(recordings[0].raw["joints"]) == compiled.cycles > 100
