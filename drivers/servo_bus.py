@@ -24,8 +24,8 @@ happened:
 
 Time comes from the clock the bus is given (the monotonic clock; a lockstep simulation
 passes its own). Frames are taken one by one (``ServoBus.receive``), the servo replies
-sorted in C as they come (``can_io.c``; the rest, and everything without a compiler,
-in Python); everything per servo — decoding, checking, counting — is numpy over a ``ServoArrays``
+sorted and the IMU's samples assembled in C as they come (``can_io.c``; the rest, and
+everything without a compiler, in Python); everything per servo — decoding, checking, counting — is numpy over a ``ServoArrays``
 block. A bus alone checks its own block (``ServoBus.collect``); ``RobotDriver`` gives each
 bus a view of one robot-wide block and checks all servos of all buses in one pass (numpy's
 cost is per call, not per servo).
@@ -488,7 +488,8 @@ class ServoBus:
         every awaited reply is in or the monotonic ``deadline_s`` passed (``None``: what has
         already arrived), then what is already queued. ``after_deadline``: the drain before
         a send, whose replies are late. Compiled (``servo_pass.BusLoops``): the servo
-        replies sorted in C, every other frame here, by ``_classify``."""
+        replies sorted and the IMU's samples assembled in C, every other frame here, by
+        ``_classify``."""
         loops = self._loops
         if loops is None:
             self._take_each(deadline_s, after_deadline)
