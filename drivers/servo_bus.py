@@ -26,9 +26,9 @@ Time comes from the clock the bus is given (the monotonic clock; a lockstep simu
 passes its own). Frames are taken one by one (``ServoBus.receive``), the servo replies
 sorted and the IMU's samples assembled in C as they come (``can_io.c``; the rest, and
 everything without a compiler, in Python); everything per servo — decoding, checking,
-counting — is numpy over a ``ServoArrays`` block. A bus alone checks its own block (``ServoBus.collect``); ``RobotDriver`` gives each
-bus a view of one robot-wide block and checks all servos of all buses in one pass (numpy's
-cost is per call, not per servo).
+counting — is numpy over a ``ServoArrays`` block. A bus alone checks its own block
+(``ServoBus.collect``); ``RobotDriver`` gives each bus a view of one robot-wide block and
+checks all servos of all buses in one pass (numpy's cost is per call, not per servo).
 """
 
 from __future__ import annotations
