@@ -31,7 +31,10 @@ class BusOpenError(RuntimeError):
 
 
 def _fix_for(settings: Mapping[str, Any], exc: BaseException) -> str:
-    """What to do about a bus that would not open, when the error says (SocketCAN's)."""
+    """What to do about a bus that would not open, when the error says (SocketCAN's; a
+    serial adapter's without pyserial)."""
+    if "serial module is not installed" in str(exc):  # python-can's slcan, serial, ...
+        return "; python-can's serial adapters need pyserial: `pip install pyserial`"
     if settings.get("interface") != "socketcan":
         return ""
     channel = settings.get("channel")

@@ -222,6 +222,19 @@ def test_a_bus_that_will_not_open_is_one_line_with_the_fix(tmp_path, monkeypatch
     assert any(fix in result.fault for fix in fixes), result.fault
 
 
+def test_a_serial_adapter_without_pyserial_is_one_line_with_the_fix() -> None:
+    """python-can's slcan needs pyserial (not a dependency: most robots use SocketCAN): one
+    line that says so and how to get it, not python-can's notice beside the error."""
+    import importlib.util
+
+    if importlib.util.find_spec("serial") is not None:
+        pytest.skip("pyserial is installed here: the adapter's own error would be another")
+    proc = run_main("servo", "--interface", "slcan", "--channel", "/dev/ttyNONE", "--bus", "left_leg", "scan")
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "The serial module is not installed" in lines[0] and "`pip install pyserial`" in lines[0]
+
+
 @pytest.mark.parametrize("robot", ["mini-cheetah"], indirect=True)
 def test_servos_of_the_six_byte_mit_layout_are_found_read_and_moved(robot) -> None:
     """The emulated servos answer in the mini-cheetah's 6 bytes (the full id, p, v, t): the

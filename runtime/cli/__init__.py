@@ -143,6 +143,15 @@ def setup_logging(verbose: bool = False) -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(formatter)
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, handlers=[handler])
+    # python-can says at import that slcan needs pyserial; the bus's error says so with the fix
+    logging.getLogger("can.interfaces.slcan").addFilter(_NoSerialNotice())
+
+
+class _NoSerialNotice(logging.Filter):
+    """Drops python-can's import-time notice that its slcan backend lacks pyserial."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "without the serial module installed" not in record.getMessage()
 
 
 def stderr_is_the_journal() -> bool:
