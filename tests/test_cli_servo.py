@@ -15,7 +15,7 @@ import pytest
 
 from minihumanoid.drivers.bus_lock import LOCK_DIR_ENV, BusLock
 from minihumanoid.runtime.config import load_config
-from tests.helpers import run_main
+from tests.helpers import run_cli, run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -229,7 +229,8 @@ def test_a_serial_adapter_without_pyserial_is_one_line_with_the_fix() -> None:
 
     if importlib.util.find_spec("serial") is not None:
         pytest.skip("pyserial is installed here: the adapter's own error would be another")
-    proc = run_main("servo", "--interface", "slcan", "--channel", "/dev/ttyNONE", "--bus", "left_leg", "scan")
+    # (its own process: python-can's notice comes when it first imports slcan)
+    proc = run_cli("servo", "--interface", "slcan", "--channel", "/dev/ttyNONE", "--bus", "left_leg", "scan")
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert "The serial module is not installed" in lines[0] and "`pip install pyserial`" in lines[0]
