@@ -270,14 +270,13 @@ class BusLoops:
         for master_id, index in bus._index_of_master.items():
             if 0 <= master_id < STANDARD_IDS:  # (an id past 11 bits: never a standard frame's)
                 self.index_of_id[master_id] = index
-        self._raw = np.frombuffer(bus.servos.raw_bytes, dtype=np.uint8).reshape(n, 8)
         s = self.state = _Receive(n=n)
         s.index_of_id = _pointer(self.index_of_id, np.int64, (STANDARD_IDS,))
         for name in ("awaiting", "fresh", "late_taken", "late_pending"):
             setattr(s, name, _pointer(getattr(bus, name), np.bool_, (n,)))
         for name in ("late", "duplicated", "unanswered", "alone"):
             setattr(s, name, _pointer(getattr(bus, name), np.int64, (n,)))
-        s.raw = _pointer(self._raw, np.uint8, (n, 8))
+        s.raw = _pointer(bus.raw, np.uint8, (n, 8))
         # the IMU's sample as can_io.c decodes it (x y z w, rate, acceleration)
         self.imu_values = np.zeros(10)
         s.imu_values = _pointer(self.imu_values, np.float64, (10,))
