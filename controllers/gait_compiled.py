@@ -65,6 +65,10 @@ def library() -> ctypes.CDLL | None:
         warnings.warn(f"{exc}; the generator runs in Python (slower)", GaitFallbackWarning, stacklevel=2)
         return None
     native.check_layout(lib, "mh_gait", _Gait)
+    sizes, ours = (ctypes.c_int64 * 3)(), (PHASE_INPUTS, CYCLE_INPUTS, OUTPUTS)
+    lib.mh_gait_sizes(sizes)
+    if tuple(sizes) != ours:  # an index added or moved on one side only
+        raise native.LayoutMismatch(f"gait_eval.c's buffers are {tuple(sizes)}, gait_compiled.py's {ours}")
     lib.mh_gait_reference.argtypes = [ctypes.c_void_p]
     lib.mh_gait_reference.restype = None
     return lib

@@ -50,6 +50,11 @@ typedef struct {
 #define MH_GAIT_FIELDS(X) X(mh_gait, phase) X(mh_gait, preview) X(mh_gait, cycle) X(mh_gait, out)
 MH_LAYOUT(mh_gait, MH_GAIT_FIELDS)
 
+/* the buffers' sizes, for gait_compiled.py to check its own against at load */
+void mh_gait_sizes(int64_t *out) {
+    out[0] = P_COUNT, out[1] = C_COUNT, out[2] = O_COUNT;
+}
+
 /* Python's max(a, b) and min(a, b): the first argument unless the second is beyond it */
 static double py_max(double a, double b) { return b > a ? b : a; }
 static double py_min(double a, double b) { return b < a ? b : a; }
