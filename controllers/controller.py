@@ -261,20 +261,18 @@ def command_targets(
     """The compiled call after the IK: the ankle offsets (None: none) added to the IK's
     joints, then the safety filter. Returns the reference (nq, the IK's base) and the
     filter's result."""
-    u = ctrl.math.command_in
-    u["q_ref"][:] = q_ik[7:]
+    math_ = ctrl.math
+    u = math_.command_in
+    math_.command_ik[:] = q_ik  # the base passes through: the reference is whole in one copy
     if ankle_offsets is None:
         u["ankle_offsets"][:] = 0.0
     else:
         u["ankle_offsets"][:] = ankle_offsets
     u["q_prev"][:] = ctrl.state.q_cmd
     u["dt"][0] = dt_s
-    ctrl.math.command_fn()
-    y = ctrl.math.command_out
-    q_ref = np.concatenate((q_ik[:7], y["q_ref"]))
-    return q_ref, SafetyResult(
-        y["q_cmd"].copy(), clamped=bool(y["clamped"][0]), rejected=bool(y["rejected"][0])
-    )
+    math_.command_fn()
+    q_ref, q_cmd, clamped, rejected = math_.command_result()
+    return q_ref, SafetyResult(q_cmd, clamped=clamped, rejected=rejected)
 
 
 @quick_init

@@ -150,13 +150,20 @@ def estimate_outputs(robot: RobotModel) -> Layout:
 
 
 def command_inputs(robot: RobotModel) -> Layout:
+    """The IK's configuration (its base, then its joints: one write of the whole), the
+    ankle offsets, the last command, the period."""
     n = robot.n_joints
-    return Layout([("q_ref", n), ("ankle_offsets", 4), ("q_prev", n), ("dt", 1)])
+    return Layout([("base", robot.nq - n), ("q_ref", n), ("ankle_offsets", 4), ("q_prev", n), ("dt", 1)])
 
 
 def command_outputs(robot: RobotModel) -> Layout:
+    """The reference (the IK's base, passed through, then the joints with the offsets: the
+    record's ``q_ref`` in one copy), the safety filter's command and its two flags."""
     n = robot.n_joints
-    return Layout([("q_ref", n), ("q_cmd", n), ("clamped", 1), ("rejected", 1)])
+    return Layout([("base", robot.nq - n), ("q_ref", n), ("q_cmd", n), ("clamped", 1), ("rejected", 1)])
+
+
+COMMAND_IK = ("base", "q_ref")  # side by side: the IK's whole configuration in, the reference out
 
 
 def ankle_gain_inputs(params: AnkleDampingParams) -> tuple[float, ...]:
@@ -436,6 +443,7 @@ def _command(robot: RobotModel, u: dict[str, ca.SX]) -> dict[str, ca.SX]:
     for i in range(robot.n_joints):
         clamped = ca.logic_or(clamped, q_cmd[i] != q_ref[i])
     return {
+        "base": u["base"],
         "q_ref": q_ref,
         "q_cmd": ca.if_else(finite, q_cmd, q_prev),
         "clamped": ca.if_else(finite, clamped, 0.0),
@@ -482,12 +490,24 @@ class CycleMath:
         self._estimate_layout = estimate_outputs(robot)
         self.estimate_out = _views(self.estimate_fn.outputs[0], self._estimate_layout)
         self.command_in = _views(self.command_fn.inputs[0], command_inputs(robot))
+        self.command_ik = self.command_fn.inputs[0][contiguous(command_inputs(robot), COMMAND_IK)]
         self.command_out = _views(self.command_fn.outputs[0], command_outputs(robot))
+        layout = command_outputs(robot)
+        flags = contiguous(layout, ("clamped", "rejected"))
+        self._command_slices = (contiguous(layout, COMMAND_IK), layout.slices["q_cmd"], flags)
 
     def estimate_result(self) -> dict[str, np.ndarray]:
         """The estimate call's outputs by name: views of one copy (records keep them)."""
         out = self.estimate_fn.outputs[0].copy()
         return {name: out[s] for name, s in self._estimate_layout.slices.items()}
+
+    def command_result(self) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+        """The command call's outputs: the reference (nq) and the command, views of one copy
+        (records keep them), and the flags clamped, rejected."""
+        out = self.command_fn.outputs[0].copy()
+        reference, command, flags = self._command_slices
+        clamped, rejected = out[flags].tolist()
+        return out[reference], out[command], clamped != 0.0, rejected != 0.0
 
     @property
     def compiled(self) -> bool:
