@@ -12,6 +12,14 @@ one run to the next (hash seed fixed, BLAS and OpenMP single-threaded). It is no
 cache miss costs more than an instruction, and the loop's cycle wakes to cold caches. It
 says what a change did to the work itself.
 
+``--footprint`` counts what the cold caches cost instead: before each cycle the run sweeps
+a buffer twice the simulated last-level cache (``LL_BYTES``), as the loop's sleep, the
+other processes and python-can's own calls do to it, and cachegrind's cache simulation
+counts the cache lines the cycle then has to fetch (last-level misses, code and data; the
+sweep's own lines, counted by the same run without the cycle, subtracted). After a sleep
+the loop's cycle costs about its misses times the latency of the memory it fetches from,
+so a change that touches less memory is faster in the loop even when it executes more.
+
 Workloads, each in a fresh interpreter with the tree's package first on ``sys.path``:
 
 * ``controller``: fig6's controller cycle on the kinematic robot (``run_cycle``; no CAN,
@@ -125,21 +133,45 @@ assert not driver.faults, driver.faults
 # can-floor: the can workload's python-can calls alone (every frame sent and received, no
 # driver): what the can workload's count minus it leaves is the driver's own
 WORKLOADS = {"controller": CONTROLLER, "can": CAN, "can-floor": CAN.replace("FLOOR = False", "FLOOR = True")}
+# --footprint: the simulated caches (an EPYC core's L1s; a small last level, so that a sweep
+# of twice its size is quick under valgrind) and the sweep before each cycle
+CACHES = ("--I1=32768,8,64", "--D1=32768,8,64", "--LL=1048576,16,64")
+LL_BYTES = 1 << 20
+SWEEP = f"""
+_sweep = __import__("numpy").zeros({2 * LL_BYTES // 8})
+def _cold():
+    _sweep.__iadd__(1.0)  # every line of twice the last level read and written: caches cold
+"""
+LOOP = 'for cycle in range(int(os.environ["CYCLES"])):\n'  # each workload's, once
+EMPTY = "import gc, os\ngc.disable()\n" + LOOP + "    pass\n"  # --footprint: the sweep's own
 DETERMINISTIC = {"PYTHONHASHSEED": "0", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 
 
-def instructions(package: Path, source: str, cycles: int) -> int:
-    """The instructions valgrind counted for a run of ``cycles`` cycles."""
+def cold(source: str) -> str:
+    """``source`` with the cache sweep before each of its cycles (``--footprint``)."""
+    head, tail = source.split(LOOP, 1)
+    return head + SWEEP + LOOP + "    _cold()\n" + tail
+
+
+def instructions(package: Path, source: str, cycles: int, footprint: bool = False) -> int:
+    """The instructions valgrind counted for a run of ``cycles`` cycles (``footprint``: the
+    last-level cache misses, code and data, with the caches swept before each cycle)."""
     env = {**os.environ, **DETERMINISTIC, "PYTHONPATH": str(package), "CYCLES": str(cycles)}
-    command = ["valgrind", "--tool=cachegrind", "--cache-sim=no", "--cachegrind-out-file=/dev/null"]
+    command = ["valgrind", "--tool=cachegrind", "--cachegrind-out-file=/dev/null"]
+    command += [*CACHES, "--cache-sim=yes"] if footprint else ["--cache-sim=no"]
+    if footprint:
+        source = cold(source)
     run = subprocess.run(
         [*command, sys.executable, "-c", source], env=env, capture_output=True, text=True, cwd=package.parent
     )
-    found = re.search(r"I\s+refs:\s+([\d,]+)", run.stderr)
-    if run.returncode != 0 or found is None:
+    if footprint:
+        found = [re.search(rf"{kind}\s+misses:\s+([\d,]+)", run.stderr) for kind in ("LLi", "LLd")]
+    else:
+        found = [re.search(r"I\s+refs:\s+([\d,]+)", run.stderr)]
+    if run.returncode != 0 or None in found:
         tail = run.stderr.strip().splitlines()[-1:] or ["no output"]
         raise SystemExit(f"cycle_instructions: the run failed (exit {run.returncode}): {tail[0]}")
-    return int(found.group(1).replace(",", ""))
+    return sum(int(f.group(1).replace(",", "")) for f in found)
 
 
 def main() -> int:
@@ -148,6 +180,9 @@ def main() -> int:
     parser.add_argument("--workload", action="append", choices=sorted(WORKLOADS), help="default: all three")
     parser.add_argument("--short", type=int, default=300, help="cycles of the first run (default 300)")
     parser.add_argument("--long", type=int, default=1300, help="cycles of the second (default 1300)")
+    parser.add_argument(
+        "--footprint", action="store_true", help="cache lines a cycle fetches after the caches were swept"
+    )
     args = parser.parse_args()
     if shutil.which("valgrind") is None:
         print("cycle_instructions: valgrind not found (apt install valgrind)", file=sys.stderr)
@@ -156,18 +191,26 @@ def main() -> int:
         print("cycle_instructions: --short must be positive and below --long", file=sys.stderr)
         return 2
     counts: dict[tuple[str, str], float] = {}
+    footprint = args.footprint
 
     def row(workload: str, name: str, per_cycle: float) -> None:
         this = counts.setdefault((workload, "this"), per_cycle)
         print(f"{workload:<13} {name:<12} {per_cycle:>18,.0f} {per_cycle / this:>7.3f}", flush=True)
 
+    def per_cycle(package: Path, source: str) -> float:
+        extra = instructions(package, source, args.long, footprint)
+        return (extra - instructions(package, source, args.short, footprint)) / (args.long - args.short)
+
     with trees_beside(args.revs) as (_, trees):
-        print(f"{'workload':<13} {'tree':<12} {'instructions/cycle':>18} {'x this':>7}", flush=True)
+        unit = "LL misses/cycle" if footprint else "instructions/cycle"
+        print(f"{'workload':<13} {'tree':<12} {unit:>18} {'x this':>7}", flush=True)
+        # the sweep's own lines, the same in every tree
+        sweep = per_cycle(trees["this"], EMPTY) if footprint else 0.0
+        if footprint:
+            print(f"(the sweep's own: {sweep:,.0f} a cycle, subtracted)", flush=True)
         for workload in args.workload or sorted(WORKLOADS, reverse=True):
             for name, package in trees.items():
-                source = WORKLOADS[workload]
-                extra = instructions(package, source, args.long) - instructions(package, source, args.short)
-                counts[workload, name] = extra / (args.long - args.short)
+                counts[workload, name] = per_cycle(package, WORKLOADS[workload]) - sweep
                 row(workload, name, counts[workload, name])
         if ("can", "this") in counts and ("can-floor", "this") in counts:  # the driver's own
             for name in trees:
