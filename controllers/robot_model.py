@@ -10,6 +10,7 @@ workspaces live elsewhere. Configuration vectors follow Pinocchio's free-flyer l
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
@@ -138,16 +139,23 @@ def load_robot_model(urdf_path: str | Path | None = None) -> RobotModel:
 # a generous bound on what this runtime walks (the robot of DESIGN §1 weighs ~4 kg): past it a
 # URDF's mass is a typo or a unit error (grams), not a robot
 MAX_MASS_KG = 1000.0
+# no link of a robot this runtime drives sits 10 m from its parent, and an origin's angle is a
+# turn or two: numbers beyond are a typo (1e300 m loaded as written, then the plan's heights)
+MAX_OFFSET_M = 10.0
+MAX_ANGLE_RAD = 100.0
 _INERTIA_ATTRIBUTES = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
 _LIMIT_ATTRIBUTES = ("lower", "upper", "effort", "velocity")
 
 
 def urdf_numbers_problem(urdf_text: str) -> str | None:
-    """What is wrong with the URDF's masses, inertias and joint limits as numbers, or None:
-    each must be a finite number, a mass, the inertia's diagonal, an effort and a velocity
-    not negative. urdfdom itself skips an inertial it cannot parse (the link then weighs
-    nothing) and takes a negative mass: a robot the controller would walk with the wrong
-    weight. (XML that does not parse is left to urdfdom's own error.)"""
+    """What is wrong with the URDF's masses, inertias, joint limits, origins and axes as
+    numbers, or None: each must be a finite number, a mass, the inertia's diagonal, an
+    effort and a velocity not negative (nor zero for a joint that moves), an origin's
+    offset within ``MAX_OFFSET_M``, a joint's axis not zero. urdfdom itself skips an
+    inertial it cannot parse (the link then weighs nothing) and takes a negative mass, a
+    NaN or a 1e300 m offset and a zero axis: a robot the controller would walk with the
+    wrong weight, or one whose kinematics are not numbers at all. (XML that does not parse
+    is left to urdfdom's own error.)"""
     import xml.etree.ElementTree as ET
 
     try:
@@ -176,14 +184,46 @@ def urdf_numbers_problem(urdf_text: str) -> str | None:
                     diagonal = attribute in ("ixx", "iyy", "izz")
                     if problem := number(owner, f"inertia {attribute}", inertia.get(attribute), diagonal):
                         return problem
+
+    def triple(owner: str, attribute: str, text: str | None, bound: float) -> str | None:
+        """Three finite numbers within ``bound`` (an origin's xyz or rpy, an axis)."""
+        parts = (text or "").split()
+        try:
+            values = [float(part) for part in parts]
+        except ValueError:
+            values = []
+        if len(values) != 3 or not all(np.isfinite(values)):
+            return f"{owner} {attribute} {text!r} must be three finite numbers"
+        if max(abs(v) for v in values) > bound:
+            return f"{owner} {attribute} {text!r} is beyond {bound:g}"
+        return None
+
+    for element in root.iter():
+        if element.tag not in ("link", "joint"):
+            continue
+        owner = f"{element.tag} {element.get('name')!r}"
+        for origin in element.iter("origin"):  # the joint's own, its link's inertial, visual, collision
+            for attribute, bound in (("xyz", MAX_OFFSET_M), ("rpy", MAX_ANGLE_RAD)):
+                text = origin.get(attribute)
+                if text is not None and (problem := triple(owner, f"origin {attribute}", text, bound)):
+                    return problem
     for joint in root.iter("joint"):
         owner = f"joint {joint.get('name')!r}"
+        for axis in joint.iterfind("axis"):
+            if problem := triple(owner, "axis", axis.get("xyz"), math.inf):
+                return problem
+            if not any(float(v) for v in axis.get("xyz", "").split()):
+                return f"{owner} axis {axis.get('xyz')!r} is zero: it turns about nothing"
+        moves = joint.get("type") in ("revolute", "prismatic", "continuous")
         for limit in joint.iterfind("limit"):
             for attribute in _LIMIT_ATTRIBUTES:
                 if attribute in limit.attrib:
                     speed = attribute in ("effort", "velocity")
                     if problem := number(owner, f"limit {attribute}", limit.get(attribute), speed):
                         return problem
+                    if speed and moves and float(limit.get(attribute)) == 0.0:
+                        # the safety filter's rate window or the servo's torque: a joint that never moves
+                        return f"{owner} limit {attribute} is 0: the joint could never move"
     return None
 
 

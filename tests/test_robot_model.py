@@ -139,6 +139,18 @@ def test_a_urdf_whose_numbers_are_not_a_robot_is_refused_naming_what(tmp_path: P
     assert text.count(pelvis_mass) >= 1 and knee in text
     knee_limit = text[text.index("<limit", text.index(knee)) :].split("/>", 1)[0]
     lower = knee_limit.split('lower="', 1)[1].split('"', 1)[0]
+    pelvis = text[text.index('<link name="pelvis"') :].split("</link>", 1)[0]
+    joint = text[text.index('<joint name="left_knee"') :].split("</joint>", 1)[0]
+    pelvis_origin = '<origin xyz="0 0 0" rpy="0 0 0"/>'  # its inertial's: the first in the link
+    knee_origin, knee_axis = '<origin xyz="0 0 -0.115" rpy="0 0 0"/>', '<axis xyz="0 1 0"/>'
+    assert pelvis_origin in pelvis and knee_origin in joint and knee_axis in joint
+
+    def in_pelvis(old: str, new: str) -> str:
+        return text.replace(pelvis, pelvis.replace(old, new, 1), 1)
+
+    def in_knee(old: str, new: str) -> str:
+        return text.replace(joint, joint.replace(old, new, 1), 1)
+
     cases = [
         (text.replace(pelvis_mass, '<mass value="heavy"/>', 1), "link 'pelvis' mass 'heavy' is not a number"),
         (
@@ -156,6 +168,16 @@ def test_a_urdf_whose_numbers_are_not_a_robot_is_refused_naming_what(tmp_path: P
             text.replace(knee_limit, knee_limit.replace(f'lower="{lower}"', 'lower="3"', 1), 1),
             "joint 'left_knee' needs",
         ),
+        # kinematics that are not numbers: urdfdom loads each, and the simulator or the
+        # planner met them later (a NaN quaternion in hil, 1e298 m planning heights)
+        (in_pelvis(pelvis_origin, '<origin xyz="nan 0 0" rpy="0 0 0"/>'), "link 'pelvis' origin xyz"),
+        (in_knee(knee_origin, '<origin xyz="1e300 0 -0.1" rpy="0 0 0"/>'), "is beyond 10"),
+        (in_knee(knee_origin, '<origin xyz="0 0 -0.115" rpy="0 inf 0"/>'), "origin rpy"),
+        (in_knee(knee_origin, '<origin xyz="0 0" rpy="0 0 0"/>'), "must be three finite numbers"),
+        (in_knee(knee_axis, '<axis xyz="0 0 0"/>'), "joint 'left_knee' axis '0 0 0' is zero"),
+        (in_knee(knee_axis, '<axis xyz="0 y 0"/>'), "joint 'left_knee' axis '0 y 0' must be"),
+        (in_knee('velocity="8"', 'velocity="0"'), "joint 'left_knee' limit velocity is 0: the joint could"),
+        (in_knee('effort="6"', 'effort="0"'), "joint 'left_knee' limit effort is 0"),
     ]
     for k, (urdf, message) in enumerate(cases):
         path = tmp_path / f"bad{k}.urdf"
