@@ -17,6 +17,7 @@ that read the robot, step and write (the daemon's, the lockstep's) are in ``runt
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field, replace
 
@@ -366,7 +367,8 @@ def warm_up(
     loop's controller: the interpreter's specialised bytecode, the compiled functions' code
     pages, the generator's memoised plans (pure functions: nothing the loop's controller
     computes changes). Measured in ``bench loop`` before it: the first two operating steps
-    424 and 349 µs against a p50 of 164. The throwaway costs ~110 ms to build."""
+    424 and 349 µs against a p50 of 164. The throwaway costs ~110 ms to build; it is
+    returned (``shadow_step``'s shadow)."""
     ctrl = Controller(robot, config, q0)
     measurement = Measurement(
         q=np.array(q0),
@@ -377,3 +379,21 @@ def warm_up(
     stand, walk = GaitCommand(height_m=height_m, mode="stand"), GaitCommand(height_m=height_m, vx_m_s=0.05)
     for k in range(cycles):
         step(ctrl, measurement, stand if k < cycles // 4 else walk, k * config.dt_s, config.dt_s)
+    return ctrl
+
+
+def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> None:
+    """A throwaway step of ``shadow`` (a controller of the same robot and configuration:
+    ``warm_up``'s) from ``ctrl``'s state, on the configuration ``ctrl`` last estimated, its
+    result discarded. Run shortly before a period's deadline (``realtime.prewarm_us``) it
+    brings the step's code and the data every step shares back into the caches, which the
+    work of other processes evicts within a period on a shared machine (docs/realtime.md,
+    "Prewarming the caches"). ``ctrl`` is only read: its state is immutable, and every
+    buffer a step writes is the shadow's own."""
+    estimate = ctrl.state.estimate
+    if estimate is None:  # (before the first step: nothing to step from)
+        return
+    shadow.state = ctrl.state
+    measurement = Measurement(estimate.q, estimate.dq_joints_rad_s, estimate.tau_joints_nm, estimate.q[3:7])
+    with contextlib.suppress(ValueError):  # a non-finite target: the real step meets it and says so
+        step(shadow, measurement, command, 0.0, ctrl.config.dt_s)

@@ -11,7 +11,7 @@ Sections (every key has a default except ``buses``; see ``configs/robot.toml``):
     [robot]      name, urdf, actuators          the description (default: packaged)
     [buses.X]    python-can settings of bus X   interface, channel, bitrate, fd, ...
     [loop]       rate_hz, reply_deadline_us, overrun_fault_cycles, warn_interval_s
-    [realtime]   sched_fifo, priority, lock_memory, cpu_affinity, spin_us
+    [realtime]   sched_fifo, priority, lock_memory, cpu_affinity, spin_us, prewarm_us
     [controller] preset, coupling, K, C, vlf_z_above_scale, pole_factors, vertical_bandwidth_rad_s,
                  joint_acceleration_limit_rad_s2, com_velocity_cutoff_hz, latency_compensation_s
                  — the controller's parameter tree (controllers/params.py), with its tables
@@ -260,12 +260,13 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
             "(anyone who reaches it can walk the robot); listen on tcp/127.0.0.1, use tls/ endpoints, "
             "or set telemetry.allow_insecure_network = true"
         )
-    period_us, spin_us = 1e6 / values["loop"]["rate_hz"], values["realtime"]["spin_us"]
-    if spin_us >= period_us:
-        raise ConfigError(
-            f"realtime.spin_us: {spin_us:g} us is not within the loop's period ({period_us:g} us at "
-            f"{values['loop']['rate_hz']:g} Hz)"
-        )
+    period_us = 1e6 / values["loop"]["rate_hz"]
+    for key in ("spin_us", "prewarm_us"):
+        if (lead_us := values["realtime"][key]) >= period_us:
+            raise ConfigError(
+                f"realtime.{key}: {lead_us:g} us is not within the loop's period ({period_us:g} us at "
+                f"{values['loop']['rate_hz']:g} Hz)"
+            )
     ports: dict[int, str] = {}
     for name, settings in buses.items():
         if settings["interface"] == "udp_multicast":

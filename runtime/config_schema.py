@@ -77,6 +77,12 @@ class Realtime(Section):
     spin_us: Number(
         0.0, 1e6, "the last this long of each period polled, not slept (the loop pinned to a CPU of its own)"
     ) = 0.0
+    prewarm_us: Number(
+        0.0,
+        1e6,
+        "this long before each deadline a throwaway step of the controller brings its code and data "
+        "back into the caches (~the step's CPU again, each period; 0: none)",
+    ) = 0.0
     cpu_latency_us: Integer(
         -1,
         1_000_000,

@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from minihumanoid import __version__
-from minihumanoid.controllers.controller import Controller, warm_up
+from minihumanoid.controllers.controller import Controller, shadow_step, warm_up
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.ik.solver import IkStatus
 from minihumanoid.controllers.robot_model import RobotModel, load_robot_model
@@ -172,6 +172,7 @@ class Daemon:
         self.t0_ns = time.monotonic_ns()
         self.command = GaitCommand(height_m=config.lifecycle.d_z_m, mode="stand")
         self.clock = LoopClock(config.rate_hz)
+        self._shadow: Controller | None = None  # realtime.prewarm_us's (built with the controller)
         # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
         self.stats = TimingStats(DAEMON_PHASES, capacity=int(min(config.rate_hz * 600, 150_000)))
         self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
@@ -460,7 +461,20 @@ class Daemon:
         self.event("info", "lifecycle", f"stood up: initial stance reached in {cycles * self.dt_s:.2f} s")
 
     def operate(self, controller: Controller, scenario=None) -> None:
-        """Walk <-> stand at the fixed rate until a stop (signal, command, scenario end)."""
+        """Walk <-> stand at the fixed rate until a stop (signal, command, scenario end);
+        with ``realtime.prewarm_us``, each period's wait runs a throwaway step of the
+        shadow controller that long before the deadline (``controller.shadow_step``)."""
+        prewarm_us = self.config["realtime"]["prewarm_us"]
+        if prewarm_us > 0 and self._shadow is not None:
+            shadow, clock = self._shadow, self.clock
+            clock.prewarm_ns = int(prewarm_us * 1e3)
+            clock.prewarm = lambda: shadow_step(shadow, controller, self.command)
+        try:
+            self._operate(controller, scenario)
+        finally:
+            self.clock.prewarm = None  # the lifecycle's waits after the walk run nothing
+
+    def _operate(self, controller: Controller, scenario=None) -> None:
         joint_names = list(self.robot.joint_names)
         coupling = controller.config.coupling
         detector = EventDetector(gait=controller.config.gait)
@@ -709,7 +723,11 @@ class Daemon:
             d_z = self.config.lifecycle.d_z_m
             q_stance = stance_configuration(self.robot, d_z)
             controller = Controller(self.robot, self.config.controller, q_stance)
-            warm_up(self.robot, self.config.controller, q_stance, d_z)  # the step's first-use costs
+            # the step's first-use costs paid; its throwaway controller kept as the shadow
+            # of realtime.prewarm_us
+            shadow = warm_up(self.robot, self.config.controller, q_stance, d_z)
+            self._shadow = shadow if self.config["realtime"]["prewarm_us"] > 0 else None
+            del shadow  # (unused: freed before the memory is frozen and locked)
             gc.collect()
             gc.freeze()  # everything built so far is never scanned again
             gc.disable()

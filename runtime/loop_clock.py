@@ -24,7 +24,10 @@ class LoopClock:
     clock and the sleep (CLOCK_MONOTONIC by default); a test passes its own to drive time.
     ``spin_ns``: the last this long before each deadline is spent polling the clock instead
     of asleep (for a loop with a CPU of its own: it wakes on time and with its caches warm,
-    rather than a scheduler's wake-up latency late); 0: sleep all the way."""
+    rather than a scheduler's wake-up latency late); 0: sleep all the way. ``prewarm_ns``:
+    ``prewarm`` (set by the loop) is called this long before each deadline, then the wait
+    goes on — a throwaway run of the cycle's work that brings its code and data back into
+    the caches (docs/realtime.md, "Prewarming the caches"); 0: never."""
 
     def __init__(
         self,
@@ -33,6 +36,7 @@ class LoopClock:
         now_ns: Callable[[], int] = time.monotonic_ns,
         sleep_s: Callable[[float], None] = time.sleep,
         spin_ns: int = 0,
+        prewarm_ns: int = 0,
     ) -> None:
         if not rate_hz > 0:
             raise ValueError(f"loop rate must be positive, got {rate_hz} Hz")
@@ -41,6 +45,14 @@ class LoopClock:
         if not 0 <= spin_ns < self.period_ns:
             raise ValueError(f"spin {spin_ns * 1e-3:g} us must be within [0, {self.period_ns * 1e-3:g}) us")
         self.spin_ns = spin_ns
+        if not 0 <= prewarm_ns < self.period_ns:
+            period_us = self.period_ns * 1e-3
+            raise ValueError(f"prewarm {prewarm_ns * 1e-3:g} us must be within [0, {period_us:g}) us")
+        self.prewarm_ns = prewarm_ns
+        self.prewarm: Callable[[], None] | None = None
+        self.prewarms = 0  # prewarm calls made
+        self.prewarms_skipped = 0  # wake-ups too late for one (less than half its lead left)
+        self.prewarm_spent_ns = 0  # their time, all together
         self._now_ns = now_ns
         self._sleep_s = sleep_s
         self.deadline_ns = now_ns()
@@ -61,6 +73,8 @@ class LoopClock:
         now = self._now_ns()
         if now < self.deadline_ns:
             if idle is None:
+                if self.prewarm is not None and self.prewarm_ns:
+                    now = self._prewarm(now)
                 if (asleep_ns := self.deadline_ns - now - self.spin_ns) > 0:
                     self._sleep_s(asleep_ns * 1e-9)
                 while self.spin_ns and self._now_ns() < self.deadline_ns:
@@ -77,6 +91,23 @@ class LoopClock:
                 self.skipped += missed
                 self.deadline_ns += missed * self.period_ns
         return self._now_ns() - self.deadline_ns
+
+    def _prewarm(self, now: int) -> int:
+        """Sleep until ``prewarm_ns`` before the deadline and call ``prewarm``; skipped when
+        less than half of that lead is left (it would delay the cycle it is for). Returns the
+        clock after it."""
+        lead_ns = self.deadline_ns - now
+        if lead_ns < self.prewarm_ns // 2:
+            self.prewarms_skipped += 1
+            return now
+        if lead_ns > self.prewarm_ns:
+            self._sleep_s((lead_ns - self.prewarm_ns) * 1e-9)
+        started = self._now_ns()
+        self.prewarm()
+        now = self._now_ns()
+        self.prewarms += 1
+        self.prewarm_spent_ns += now - started
+        return now
 
     def remaining_ns(self) -> int:
         """Time left until the next deadline."""

@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from minihumanoid.controllers.controller import Controller, ControllerConfig, step, warm_up
+from minihumanoid.controllers.controller import Controller, ControllerConfig, shadow_step, step, warm_up
 from minihumanoid.controllers.estimator import Measurement
 from minihumanoid.controllers.gait import GaitCommand
 from minihumanoid.controllers.ik.solver import IkStatus
@@ -228,3 +228,37 @@ def test_a_reference_the_safety_filter_clamps_is_sent_clamped_and_the_record_say
             assert before[knee - 7] < joint_command.q_joints_rad[knee - 7] < record.q_ref[knee] - 0.4
         elif k in (jump_at - 1, jump_at - 2):
             assert record.safety.clamped is False
+
+
+def test_a_shadow_step_before_each_cycle_leaves_the_walk_to_the_bit(
+    robot: RobotModel, nominal_q: np.ndarray
+) -> None:
+    """``realtime.prewarm_us``'s throwaway step (``shadow_step``, on ``warm_up``'s
+    controller) between the cycles of a walk: every command and record the same to the bit
+    as without it — the shadow reads the real controller and writes only its own — and the
+    shadow did step, from the real controller's state, in its phase."""
+    config = ControllerConfig()
+    dt = config.dt_s
+    command = GaitCommand(vx_m_s=0.1)
+    marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+
+    def walk(shadow: Controller | None) -> list[np.ndarray]:
+        ctrl, robot_io = Controller(robot, config, nominal_q), KinematicRobot(robot, nominal_q)
+        out, apart_rad = [], []
+        for k in range(2 * CYCLES):
+            if shadow is not None:
+                shadow_step(shadow, ctrl, command)
+            record = run_cycle(ctrl, robot_io, command, k * dt, dt, marks)
+            out.append(np.concatenate((record.safety.q_cmd, record.com.state.position_m, record.q_ref)))
+            if shadow is not None and k > 0:  # it stepped what the real step then did, nearly
+                assert shadow.state.gait.cycles_in_phase == ctrl.state.gait.cycles_in_phase
+                apart_rad.append(np.abs(shadow.state.q_cmd - record.safety.q_cmd).max())
+        assert ctrl.state.gait.phase.name != "STAND"  # (the walk got going)
+        if shadow is not None:
+            assert 0.0 < max(apart_rad) < 1e-3  # its own measurement, the estimated one
+        return out
+
+    plain = walk(None)
+    shadow = warm_up(robot, config, nominal_q, 0.26, cycles=2)
+    shadowed = walk(shadow)
+    assert all(np.array_equal(a, b) for a, b in zip(plain, shadowed, strict=True))

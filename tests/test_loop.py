@@ -128,6 +128,38 @@ def test_a_spin_of_a_whole_period_or_more_is_refused() -> None:
         LoopClock(1000.0, spin_ns=1_000_000)
 
 
+def test_the_prewarm_runs_its_lead_before_each_deadline_then_the_wait_goes_on() -> None:
+    t = FakeTime()
+    clock = LoopClock(1000.0, now_ns=t.now_ns, sleep_s=t.sleep_s, prewarm_ns=300_000)
+    called_at: list[int] = []
+
+    def prewarm() -> None:
+        called_at.append(t.t_ns)
+        t.work(120_000)  # the throwaway step: 0.12 ms
+
+    clock.prewarm = prewarm
+    start_ns = t.t_ns
+    for k in range(1, 4):
+        t.work(200_000)  # the cycle
+        assert clock.wait() == 0  # on time: the prewarm ends well before the deadline
+        assert called_at[-1] == start_ns + k * 1_000_000 - 300_000
+    assert t.sleeps_s == pytest.approx([0.0005, 0.00018] * 3, abs=1e-12)
+    assert clock.prewarms == 3 and clock.prewarm_spent_ns == 360_000 and clock.prewarms_skipped == 0
+    t.work(900_000)  # a long cycle: 0.1 ms left, less than half the lead: no prewarm
+    assert clock.wait() == 0 and clock.prewarms == 3 and clock.prewarms_skipped == 1
+    t.work(1_200_000)  # past the deadline: an overrun, no prewarm either
+    clock.wait()
+    assert clock.overruns == 1 and clock.prewarms == 3
+    clock.prewarm = None  # (the lifecycle's waits): nothing runs
+    clock.wait()
+    assert clock.prewarms == 3
+
+
+def test_a_prewarm_of_a_whole_period_or_more_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"prewarm 1000 us must be within \[0, 1000\) us"):
+        LoopClock(1000.0, prewarm_ns=1_000_000)
+
+
 def test_a_restart_takes_deadlines_from_now() -> None:
     clock, t = fake_clock(1000.0)
     t.work(7_000_000)  # set-up work that was not part of the loop
@@ -205,10 +237,35 @@ def test_bench_loop_pairs_runs_with_and_without_the_spin(capsys) -> None:
     assert all(run["reason"] == "scenario finished" for run in report["runs"])
 
 
+def test_bench_loop_pairs_runs_with_and_without_the_prewarm(capsys) -> None:
+    args = ["bench", "loop", "--rate", "250", "--seconds", "1", "--fifo", "off", "--no-baseline", "--json"]
+    assert main([*args, "--prewarm-us", "0", "--prewarm-us", "800"]) == 0
+    off, on = json.loads(capsys.readouterr().out)["runs"]
+    assert off["prewarm"] == {"us": 0.0, "cost_us": 0.0, "skipped": 0}
+    # the daemon took realtime.prewarm_us: a shadow step before each deadline, its time reported
+    assert on["prewarm"]["us"] == 800.0 and on["prewarm"]["cost_us"] > 0
+    assert on["prewarm"]["skipped"] < on["cycles"] // 10
+    assert off["reason"] == on["reason"] == "scenario finished"
+
+
 def test_a_spin_beyond_the_period_is_refused_by_the_bench(capsys) -> None:
     assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--spin-us", "5000"]) == 2
     err = capsys.readouterr().err
     assert err == "minihumanoid bench loop: error: --spin-us 5000: not within a period\n", err
+    assert main(["bench", "loop", "--rate", "250", "--seconds", "1", "--prewarm-us", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert err == "minihumanoid bench loop: error: --prewarm-us -1: not within a period\n", err
+
+
+@pytest.mark.parametrize(
+    ("seconds", "says"), [("0.005", "at least 0.1"), ("3601", "at most 3600"), ("1e9", "at most")]
+)
+def test_a_walk_a_scenario_would_refuse_is_refused_before_anything_runs(capsys, seconds, says) -> None:
+    # (the scenario refused it only once the daemon started: a traceback; 1e9 s sized rings of 1.8 TiB)
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", "loop", "--seconds", seconds])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and f"--seconds: must be {says}" in err, err
 
 
 def _flood_run(flooded: bool, p99_us: float, drain_overruns: int = 0):

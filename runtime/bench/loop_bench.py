@@ -78,15 +78,26 @@ def _free_port() -> int:
 
 
 def bench_config(
-    rate_hz: float, fifo: bool, scenario_path: Path, spin_us: float = 0.0, cpu_latency_us: int | None = None
+    rate_hz: float,
+    fifo: bool,
+    scenario_path: Path,
+    spin_us: float = 0.0,
+    cpu_latency_us: int | None = None,
+    prewarm_us: float | None = None,
 ):
     """configs/robot.toml on virtual buses (CAN FD above 250 Hz), the bench's walk;
     ``spin_us``: the loop polls the last this long of each period, pinned to this process's
     last allowed CPU (the bench's in-process robot runs in the loop's own thread);
-    ``cpu_latency_us``: realtime.cpu_latency_us (None: the shipped configuration's)."""
+    ``cpu_latency_us``, ``prewarm_us``: realtime's (None: the shipped configuration's)."""
     data = tomllib.loads(ROBOT_TOML.read_text())
     if cpu_latency_us is not None:
         data["realtime"]["cpu_latency_us"] = cpu_latency_us
+    if prewarm_us is not None:
+        data["realtime"]["prewarm_us"] = prewarm_us
+    elif data["realtime"].get("prewarm_us", 0.0) >= 0.5e6 / rate_hz:
+        # the shipped lead is 250 Hz's: a shorter period has no room for the cycle and a
+        # throwaway step, and the robot's configuration at that rate would set none
+        data["realtime"]["prewarm_us"] = 0.0
     if spin_us > 0:
         data["realtime"].update(spin_us=spin_us, cpu_affinity=[max(os.sched_getaffinity(0))])
     run = uuid.uuid4().hex[:8]
@@ -119,9 +130,17 @@ class LoopBenchResult:
     commands: dict | None = None  # rejected by reason, the drain's overruns; the flood's puts by key
     spin_us: float = 0.0  # the last this long of each period polled (realtime.spin_us)
     cpu_latency_us: int = -1  # the CPUs' wake-up latency held (realtime.cpu_latency_us; -1: none)
+    prewarm_us: float = 0.0  # a shadow step this long before each deadline (realtime.prewarm_us)
+    prewarm_cost_us: float = 0.0  # its time, the mean of a period's (CPU the loop spends on it)
+    prewarms_skipped: int = 0  # wake-ups too late for it
 
     def as_dict(self) -> dict:
         return {
+            "prewarm": {
+                "us": self.prewarm_us,
+                "cost_us": self.prewarm_cost_us,
+                "skipped": self.prewarms_skipped,
+            },
             "flooded": self.flooded,
             "commands": self.commands,
             "spin_us": self.spin_us,
@@ -146,18 +165,19 @@ def run_loop_bench(
     flood: bool = False,
     spin_us: float = 0.0,
     cpu_latency_us: int | None = None,
+    prewarm_us: float | None = None,
 ) -> LoopBenchResult:
     """One run: the daemon walking ``seconds`` at ``rate_hz`` against the in-process robot
     (``servos``: the emulated servos on a test stand; ``pybullet``: the whole body).
     ``flood``: meanwhile another process floods the command keys (``bench/flood.py``);
-    ``spin_us``, ``cpu_latency_us``: realtime's (``bench_config``)."""
+    ``spin_us``, ``cpu_latency_us``, ``prewarm_us``: realtime's (``bench_config``)."""
     from minihumanoid.runtime.daemon import Daemon
     from minihumanoid.runtime.hil import HardwareInTheLoop
     from minihumanoid.sim.scenarios import load_scenario
 
     scenario_path = workdir / f"bench-walk-{seconds:g}.toml"
     scenario_path.write_text(SCENARIO.format(duration=seconds))
-    config = bench_config(rate_hz, fifo, scenario_path, spin_us, cpu_latency_us)
+    config = bench_config(rate_hz, fifo, scenario_path, spin_us, cpu_latency_us, prewarm_us)
     hil = HardwareInTheLoop(config, servo_level=robot == "servos")
     flooder = None
     if flood:  # from before the daemon listens (it connects when it can) to after it stops
@@ -197,6 +217,9 @@ def run_loop_bench(
         commands,
         spin_us if daemon.clock.spin_ns else 0.0,
         -1 if daemon.realtime_status is None else daemon.realtime_status.cpu_latency_us,
+        config["realtime"]["prewarm_us"],
+        clock.prewarm_spent_ns * 1e-3 / max(clock.prewarms, 1),
+        clock.prewarms_skipped,
     )
 
 
@@ -312,14 +335,19 @@ def format_baseline(results: list[BaselineResult]) -> str:
     return "\n".join(lines)
 
 
+def _prewarm(r: LoopBenchResult) -> str:
+    """realtime.prewarm_us and what it cost a period ("off" for none)."""
+    return "off" if not r.prewarm_us else f"{r.prewarm_us:.0f} / {r.prewarm_cost_us:.0f}"
+
+
 def format_table(results: list[LoopBenchResult]) -> str:
     """One line per run: the whole cycle, the compute targets' measure (the cycle without
     the time inside python-can's send/recv), python-can's share, lateness, overruns, and
     every phase (they cover the whole cycle)."""
     lines = [
-        "rate  robot     SCHED_FIFO  spin (us)  wake (us)   cycles  overruns  cycle p50/p99/max (us)   "
-        "compute excl. python-can p50/p99 (us)  first cycle (us)  python-can p50 (us)  "
-        "lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
+        "rate  robot     SCHED_FIFO  spin (us)  wake (us)  prewarm/cost (us)   cycles  overruns  "
+        "cycle p50/p99/max (us)   compute excl. python-can p50/p99 (us)  first cycle (us)  "
+        "python-can p50 (us)  lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
     ]
     for r in results:
         if r.flooded and r.commands is not None:
@@ -338,7 +366,7 @@ def format_table(results: list[LoopBenchResult]) -> str:
         robot = f"{r.robot}+fl" if r.flooded else r.robot
         lines.append(
             f"{r.rate_hz:5.0f} {robot:<9} {fifo:<10} {r.spin_us:9.0f} {_wake(r.cpu_latency_us):>10} "
-            f"{r.cycles:8d}  {r.overruns:8d}  "
+            f"{_prewarm(r):>18} {r.cycles:8d}  {r.overruns:8d}  "
             f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}     "
             f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':7s}{r.timing['first_cycle_us']['compute']:10.0f}"
             f"{'':10s}{can['p50']:6.0f}{'':15s}"
