@@ -253,13 +253,15 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
         raise ConfigError("buses: missing (one [buses.NAME] table of python-can settings per bus)")
     buses = {name: _bus(shown_key(name), settings) for name, settings in raw_buses.items()}
     _check_zenoh_config(values["telemetry"])
-    insecure = _insecure_listeners(values["telemetry"]["listen"])
-    if insecure and not values["telemetry"]["allow_insecure_network"]:
-        raise ConfigError(
-            f"telemetry.listen: {', '.join(insecure)} accepts commands from the network without TLS "
-            "(anyone who reaches it can walk the robot); listen on tcp/127.0.0.1, use tls/ endpoints, "
-            "or set telemetry.allow_insecure_network = true"
-        )
+    for key, does in (("listen", "accepts"), ("connect", "takes")):
+        insecure = _insecure_listeners(values["telemetry"][key])
+        if insecure and not values["telemetry"]["allow_insecure_network"]:
+            # a router reached without TLS forwards whatever its network puts: commands too
+            raise ConfigError(
+                f"telemetry.{key}: {', '.join(insecure)} {does} commands from the network without TLS "
+                f"(anyone who reaches it can walk the robot); {key} on tcp/127.0.0.1, use tls/ endpoints, "
+                "or set telemetry.allow_insecure_network = true"
+            )
     period_us = 1e6 / values["loop"]["rate_hz"]
     for key in ("spin_us", "prewarm_us"):
         if (lead_us := values["realtime"][key]) >= period_us:

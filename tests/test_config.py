@@ -157,8 +157,16 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ("sched_fifo = true", "sched_fifo = 1", r"realtime.sched_fifo: expected true or false, got 1"),
     ("spin_us = 0.0", "spin_us = 4000.0", r"realtime.spin_us: 4000 us is not within the loop's period"),
     ("spin_us = 0.0", "spin_us = -1.0", r"realtime.spin_us: -1"),
+    ("prewarm_us = 800.0", "prewarm_us = 4000.0", r"realtime.prewarm_us: 4000 us is not within the loop's"),
+    ("prewarm_us = 800.0", "prewarm_us = -5.0", r"realtime.prewarm_us: -5"),
+    ("prewarm_us = 800.0", "prewarm_us = nan", r"realtime.prewarm_us: nan is outside"),
     ("cpu_latency_us = 0 ", "cpu_latency_us = -2 ", r"realtime.cpu_latency_us: -2 is outside \[-1, 1e\+06\]"),
     ("cpu_latency_us = 0 ", "cpu_latency_us = 0.5 ", r"realtime.cpu_latency_us: expected an integer"),
+    (
+        "connect = []",
+        'connect = ["tcp/10.0.0.1:7447"]',
+        r"telemetry.connect: tcp/10.0.0.1:7447 takes commands from the network without TLS",
+    ),
     (
         'listen = ["tcp/127.0.0.1:7447"]',
         'listen = ["localhost"]',
