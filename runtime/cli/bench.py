@@ -9,7 +9,18 @@ import json
 import sys
 from pathlib import Path
 
-from minihumanoid.runtime.cli import OneLineErrorParser, positive_float, positive_int
+from minihumanoid.runtime.cli import OneLineErrorParser, positive_float, positive_float_up_to, positive_int
+
+MAX_WALK_S = 3600.0  # a scenario's longest (sim/scenarios.py); the rings are sized by it
+
+
+def walk_seconds(text: str) -> float:
+    """argparse type: a run's walk, 0.1 s to an hour (judged before anything runs: a
+    scenario refuses a shorter or longer one only once the daemon starts)."""
+    value = positive_float_up_to(MAX_WALK_S)(text)
+    if value < 0.1:
+        raise argparse.ArgumentTypeError(f"must be at least 0.1, got {text!r}")
+    return value
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -41,7 +52,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--rate", type=positive_float, action="append", metavar="HZ", help="rate (default 250 and 1000)"
     )
     loop.add_argument(
-        "--seconds", type=positive_float, default=20.0, metavar="S", help="walk per run (default 20)"
+        "--seconds",
+        type=walk_seconds,
+        default=20.0,
+        metavar="S",
+        help="walk per run (default 20, at most 3600)",
     )
     loop.add_argument(
         "--fifo",
@@ -72,6 +87,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="US",
         help="each run (and empty cycle) once per value: the last US of each period polled, not slept, "
         "the loop pinned to one CPU (realtime.spin_us; default 0; e.g. --spin-us 0 --spin-us 300 pairs them)",
+    )
+    loop.add_argument(
+        "--prewarm-us",
+        type=float,
+        action="append",
+        metavar="US",
+        help="each run once per value: a throwaway step of the controller US before each deadline, "
+        "warming the caches (realtime.prewarm_us; default the shipped configuration's; 0: none; "
+        "e.g. --prewarm-us 0 --prewarm-us 800 pairs them)",
     )
     loop.add_argument(
         "--cpu-latency-us",
@@ -141,6 +165,13 @@ def run_loop(args: argparse.Namespace) -> int:
         if not 0.0 <= spin < min(1e6 / rate for rate in rates):
             sys.stderr.write(f"minihumanoid bench loop: error: --spin-us {spin:g}: not within a period\n")
             return 2
+    prewarms = args.prewarm_us or [None]
+    for prewarm in prewarms:
+        if prewarm is not None and not 0.0 <= prewarm < min(1e6 / rate for rate in rates):
+            sys.stderr.write(
+                f"minihumanoid bench loop: error: --prewarm-us {prewarm:g}: not within a period\n"
+            )
+            return 2
     latencies = args.cpu_latency_us or [None]
     for latency in latencies:
         if latency is not None and not -1 <= latency <= 1_000_000:
@@ -175,14 +206,15 @@ def run_loop(args: argparse.Namespace) -> int:
                         floors.append(run_orchestration_floor(rate, args.seconds, fifo, spin, latency))
                     if sys.stderr.isatty():
                         sys.stderr.write(f"bench loop: {what}\n")
-                    for flood in (False, True) * args.pairs if args.flood else (False,):
-                        if flood and sys.stderr.isatty():
-                            sys.stderr.write(f"bench loop: {what}, another process flooding the commands\n")
-                        results.append(
-                            run_loop_bench(
-                                rate, args.seconds, fifo, Path(workdir), args.robot, flood, spin, latency
-                            )
-                        )
+                    for prewarm, flood in itertools.product(
+                        prewarms, (False, True) * args.pairs if args.flood else (False,)
+                    ):
+                        if sys.stderr.isatty() and (flood or prewarm is not None):
+                            also = "" if prewarm is None else f", prewarm {prewarm:g} us"
+                            also += ", another process flooding the commands" if flood else ""
+                            sys.stderr.write(f"bench loop: {what}{also}\n")
+                        run = (rate, args.seconds, fifo, Path(workdir), args.robot, flood, spin, latency)
+                        results.append(run_loop_bench(*run, prewarm))
     if args.json:
         report = {
             "runs": [r.as_dict() for r in results],
