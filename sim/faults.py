@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 FAULT_KINDS = ("servo_silent", "servo_error", "bus_flood", "imu_silent")
+TARGETED_KINDS = ("servo_silent", "servo_error", "bus_flood")  # aimed at a joint or a bus (the IMU: none)
 OVER_CURRENT = 0xA  # the Damiao state code servo_error reports by default
 
 
@@ -34,8 +35,10 @@ def parse_fault(text: str) -> InjectedFault:
         raise ValueError(f"{text!r}: {t_text!r} is not a time in seconds") from None
     if not t_s >= 0.0 or t_s == float("inf"):
         raise ValueError(f"{text!r}: the time must be finite and >= 0")
-    if kind in ("servo_silent", "servo_error", "bus_flood") and not target:
+    if kind in TARGETED_KINDS and not target:
         raise ValueError(f"{text!r}: {kind} needs a target ({'a joint' if kind != 'bus_flood' else 'a bus'})")
+    if kind not in TARGETED_KINDS and (target or spec != kind):  # ('imu_silent:@1' too)
+        raise ValueError(f"{text!r}: {kind} takes no target (give {kind}@SECONDS)")
     return InjectedFault(kind, t_s, target)
 
 
@@ -53,3 +56,13 @@ def targets_problem(
 ) -> str | None:
     """The first of ``faults`` whose target is none of the robot's, said (``target_problem``)."""
     return next((p for f in faults if (p := target_problem(f, joint_names, bus_names))), None)
+
+
+def times_problem(faults: Sequence[InjectedFault], duration_s: float) -> str | None:
+    """The first of ``faults`` injected after a run of ``duration_s`` ends, said (it would
+    never fire), or None: as a scenario's pushes and stalls past its end are refused
+    (``sim/scenarios.py``)."""
+    for fault in faults:
+        if fault.t_s > duration_s:
+            return f"fault {fault.kind}: {fault.t_s:g} s is after the end (duration_s = {duration_s:g})"
+    return None

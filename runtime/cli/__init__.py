@@ -14,6 +14,7 @@ import re
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from minihumanoid import __version__
 
@@ -86,6 +87,50 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
     return value
+
+
+def zenoh_endpoint(text: str) -> str:
+    """argparse type: a Zenoh endpoint to connect to, as the configuration takes one
+    (``runtime/config_schema.py``'s ``Endpoint``: ``tcp/127.0.0.1:7447``, a port 0-65535),
+    and not port 0 (any free one: a port to listen on, not one to reach). Judged when the
+    arguments are read, before any session, server or file is opened: Zenoh's own refusal
+    of a malformed endpoint is a traceback."""
+    from minihumanoid.runtime.config_schema import Endpoint
+    from minihumanoid.schema import SchemaError, convert
+
+    try:
+        convert(text, Endpoint)
+    except SchemaError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if int(text.rsplit(":", 1)[1]) == 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: port 0 is not a port to connect to")
+    return text
+
+
+def output_directory_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be a directory to write into, or None. Checked by making it (and
+    its parents) before anything runs, so a bad ``--out`` costs nothing: an existing file,
+    a path under a file, one the system refuses (/proc, a read-only mount) are said here in
+    one line rather than as a traceback once the work has started."""
+    import os
+
+    try:
+        if path.exists() and not path.is_dir():
+            return "exists and is not a directory"
+        existing = path.parent
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            return f"{existing} is not a directory"
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            return f"cannot be made: {exc.strerror or exc}"
+        if not os.access(path, os.W_OK | os.X_OK):
+            return "Permission denied"
+    except OSError as exc:  # (ENAMETOOLONG, EACCES, ENOENT under /proc, EROFS)
+        return exc.strerror or str(exc)
+    return None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -6,7 +6,7 @@ import argparse
 import signal
 import sys
 
-from minihumanoid.runtime.cli import positive_float, robot_name
+from minihumanoid.runtime.cli import positive_float, robot_name, zenoh_endpoint
 from minihumanoid.runtime.cli.record import client_options
 
 PROG = "minihumanoid bridge"
@@ -29,7 +29,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--config", metavar="FILE", help="the daemon's configuration (endpoints, robot, limits)")
     p.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint (default tcp/127.0.0.1:7447)"
+        "--connect",
+        action="append",
+        type=zenoh_endpoint,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint (default tcp/127.0.0.1:7447)",
     )
     p.add_argument("--robot", type=robot_name, help="robot name (default: the config's, else minihumanoid)")
     p.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh configuration file under the session")

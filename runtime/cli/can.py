@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import errno
 import json
+import logging
 import os
 import re
 import sys
@@ -112,6 +113,25 @@ def _model(text: str) -> str:
     return text
 
 
+# --ranges: a servo's P_MAX, V_MAX, T_MAX, KP_MAX, KD_MAX. The codec takes any finite value
+# > 0 (drivers/servo_models.py, drivers/mit_protocol.py), but its maths are the firmware's
+# float32: beyond ~1e38 a bound is infinite there (the frame garbage, decoded values NaN),
+# below ~1e-38 it is denormal or zero. Within [1e-6, 1e6] a bound, its span and span x
+# 65535 (the 16-bit codes) are ordinary float32 values whose rounding (2^-24 relative) is
+# far below one code: the frames are what the firmware computes. The packaged models are
+# 5 to 500.
+RANGE_BOUNDS = (1e-6, 1e6)
+
+
+def _range_max(text: str) -> float:
+    """argparse type: one of --ranges' maxima, a finite float within RANGE_BOUNDS."""
+    value = positive_float(text)
+    low, high = RANGE_BOUNDS
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be within [{low:g}, {high:g}], got {text!r}")
+    return value
+
+
 class _RangesAction(argparse.Action):
     """--ranges P_MAX V_MAX T_MAX [KP_MAX KD_MAX]: three or five values > 0."""
 
@@ -139,7 +159,7 @@ def _add_ranges_options(p: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--ranges",
         nargs="+",
-        type=positive_float,
+        type=_range_max,
         action=_RangesAction,
         metavar="MAX",
         help="explicit ranges P_MAX V_MAX T_MAX [KP_MAX KD_MAX] (rad, rad/s, Nm; kp/kd default 500, 5)",
@@ -437,24 +457,53 @@ def run_decode(args: argparse.Namespace) -> int:
         return 0
     frames = _frames_of_stdin() if args.frame == "-" else _frames_of_log(args.log)
     count = bad = 0
+    skipped = _ReaderNotices()
     try:
-        for t, channel, frame in frames:
-            count += 1
-            where = {"t": t, "channel": channel}
-            if isinstance(frame, str):  # a line that is not a frame: counted, said, skipped
-                bad += 1
-                print(json.dumps(where | {"kind": "error", "error": frame}))
-                continue
-            try:
-                print(json.dumps(where | decode(channel, *frame)))
-            except FrameError as exc:
-                bad += 1
-                print(json.dumps(where | {"id_hex": f"0x{frame[0]:03X}", "data": frame[2].hex().upper(),
-                                          "kind": "error", "error": str(exc)}))  # fmt: skip
+        with skipped:
+            for t, channel, frame in frames:
+                count += 1
+                where = {"t": t, "channel": channel}
+                if isinstance(frame, str):  # a line that is not a frame: counted, said, skipped
+                    bad += 1
+                    print(json.dumps(where | {"kind": "error", "error": frame}))
+                    continue
+                try:
+                    print(json.dumps(where | decode(channel, *frame)))
+                except FrameError as exc:
+                    bad += 1
+                    print(json.dumps(where | {"id_hex": f"0x{frame[0]:03X}", "data": frame[2].hex().upper(),
+                                              "kind": "error", "error": str(exc)}))  # fmt: skip
     except ValueError as exc:
         return _error(str(exc))
-    sys.stderr.write(f"minihumanoid can decode: {count} frames, {bad} not decoded\n")
+    unread = f", python-can skipped {skipped.count} line(s) it could not parse" if skipped.count else ""
+    sys.stderr.write(f"minihumanoid can decode: {count} frames, {bad} not decoded{unread}\n")
     return 0
+
+
+class _ReaderNotices(logging.Handler):
+    """While entered, python-can's log readers' messages (``can.io.*``: an empty .trc says
+    it assumes version 1.0, then that it failed to parse ''; a line it cannot parse is a
+    warning) are kept off stderr, which stays one summary line; its warnings are counted
+    (lines the reader skipped) for that line."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.count = 0
+        self._logger = logging.getLogger("can.io")
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if record.levelno >= logging.WARNING:
+            self.count += 1
+
+    def __enter__(self) -> _ReaderNotices:
+        self._propagate = self._logger.propagate
+        self._logger.addHandler(self)
+        self._logger.propagate = False
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._logger.removeHandler(self)
+        self._logger.propagate = self._propagate
 
 
 def _table_or_exit(path: str, prog: str):  # noqa: ANN202 - (DaemonConfig, ActuatorTable)

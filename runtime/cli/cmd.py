@@ -9,7 +9,13 @@ import json
 import sys
 import time
 
-from minihumanoid.runtime.cli import finite_float, positive_float, positive_float_up_to, robot_name
+from minihumanoid.runtime.cli import (
+    finite_float,
+    positive_float,
+    positive_float_up_to,
+    robot_name,
+    zenoh_endpoint,
+)
 from minihumanoid.runtime.commands import DAEMON_MODES
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX
 
@@ -17,7 +23,11 @@ from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, KEY_PREFIX
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("cmd", help="send a command to the daemon (velocity, height, mode)")
     p.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint (default tcp/127.0.0.1:7447)"
+        "--connect",
+        action="append",
+        type=zenoh_endpoint,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint (default tcp/127.0.0.1:7447)",
     )
     p.add_argument(
         "--zenoh-config", metavar="FILE", help="a Zenoh configuration file under the session: TLS, mTLS"

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from minihumanoid.runtime.cli import positive_float_up_to
+from minihumanoid.runtime.cli import output_directory_problem, positive_float_up_to
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"  # the package's, beside runtime/
 # fig8's command timeline: (t, vx, d_z); the walk then stands 1.5 s before it ends
@@ -81,10 +81,9 @@ def run(args: argparse.Namespace) -> int:
     from minihumanoid.runtime.netns import in_loopback_namespace, namespace_available, vcan_available
 
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        sys.stderr.write(f"minihumanoid demo: error: --out {out}: exists and is not a directory\n")
+    if problem := output_directory_problem(out):  # (made here: a file, a path under one, /proc)
+        sys.stderr.write(f"minihumanoid demo: error: --out {out}: {problem}\n")
         return 2
-    out.mkdir(parents=True, exist_ok=True)
     if args.inside_namespace:
         print("CAN: python-can udp_multicast inside a private network namespace (loopback only)", flush=True)
         return run_processes(out, CONFIGS / "hil-udp.toml", args.duration)

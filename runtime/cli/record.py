@@ -10,12 +10,31 @@ import sys
 from pathlib import Path
 
 from minihumanoid.controllers.params import as_data
-from minihumanoid.runtime.cli import positive_float, robot_name
+from minihumanoid.runtime.cli import (
+    finite_float,
+    output_directory_problem,
+    positive_float,
+    robot_name,
+    zenoh_endpoint,
+)
 from minihumanoid.runtime.cli.run import prepare_or_exit
 from minihumanoid.runtime.config import DaemonConfig
 from minihumanoid.runtime.realtime import raise_priority
 
 RECORDER_NICE = -5
+# --split-size, MB: a new file already holds ~16 kB (the packaged URDF as an attachment,
+# the configuration as metadata), so a split below 0.02 MB would start a file at every
+# message; above 1e6 MB (a terabyte) it is no split at all (and 1e308 overflows the count)
+SPLIT_SIZE_MB = (0.02, 1e6)
+
+
+def split_size_mb(text: str) -> float:
+    """argparse type: --split-size within SPLIT_SIZE_MB."""
+    value = finite_float(text)
+    low, high = SPLIT_SIZE_MB
+    if not low <= value <= high:
+        raise argparse.ArgumentTypeError(f"must be within [{low:g}, {high:g}] MB, got {text!r}")
+    return value
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +44,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--config", metavar="FILE", help="the daemon's configuration (endpoints, robot name; stored)"
     )
     p.add_argument(
-        "--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint (default tcp/127.0.0.1:7447)"
+        "--connect",
+        action="append",
+        type=zenoh_endpoint,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint (default tcp/127.0.0.1:7447)",
     )
     p.add_argument("--robot", type=robot_name, help="robot name (default: the config's, else minihumanoid)")
     p.add_argument(
@@ -34,7 +57,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="a Zenoh configuration file under the session: TLS, mTLS (default: the config's)",
     )
     p.add_argument(
-        "--split-size", type=positive_float, metavar="MB", help="start a new file after MB megabytes"
+        "--split-size",
+        type=split_size_mb,
+        metavar="MB",
+        help=f"start a new file after MB megabytes ({SPLIT_SIZE_MB[0]:g} to {SPLIT_SIZE_MB[1]:g})",
     )
     p.add_argument(
         "--split-duration", type=positive_float, metavar="S", help="start a new file after S seconds"
@@ -101,6 +127,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     options = RecorderOptions(out_dir=Path(args.out))
     config = client_options(options, args, "minihumanoid record")
+    # the folder made once every other argument holds: a bad one creates nothing
+    if problem := output_directory_problem(options.out_dir):
+        sys.stderr.write(f"minihumanoid record: error: --out {args.out}: {problem}\n")
+        return 2
     if config is not None:
         options.config_text = config.text
         options.controller_json = json.dumps(as_data(config.controller))

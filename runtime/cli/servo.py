@@ -107,7 +107,7 @@ def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple
         settings = dict(config.buses[args.bus])
         urdf, actuators = config["robot"]["urdf"] or None, config["robot"]["actuators"] or None
     elif args.interface and args.channel:
-        settings = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate}
+        settings = _checked_bus(args)
     else:
         raise Refused("the bus: give --config FILE --bus NAME, or --interface and --channel")
     try:
@@ -125,6 +125,25 @@ def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple
             f"--bus {args.bus}: no joint of the actuator table is on it ({', '.join(table.bus_names)})"
         )
     return name, settings, table.on_bus(args.bus) if args.bus else ()
+
+
+def _checked_bus(args: argparse.Namespace) -> dict[str, Any]:
+    """--interface, --channel and --bitrate as python-can settings, judged as a
+    configuration's ``[buses.NAME]`` table is (``runtime/config.py``: the interface, the
+    bitrate's range, a udp_multicast channel a multicast group and refused outside a network
+    namespace that has only loopback), before the bus is locked or opened."""
+    from minihumanoid.runtime.config import ConfigError, _bus
+
+    name = args.bus or "NAME"
+    given = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate}
+    try:
+        return _bus(name, given)
+    except ConfigError as exc:
+        # "buses.NAME.bitrate: ..." -> "--bitrate: ...": the option the value came from
+        key, _, what = str(exc).partition(": ")
+        option = key.removeprefix(f"buses.{name}.")
+        shown = f"--{option}" if option in given else key
+        raise Refused(f"{shown}: {what}") from None
 
 
 def _actuator(on_bus: tuple[Actuator, ...], joint: str, bus: str) -> Actuator:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
+import stat
 import sys
 from pathlib import Path
 
@@ -11,7 +14,7 @@ from minihumanoid.controllers.params import COUPLING_MODES, PRESETS
 from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, DEFAULT_SCENE_RATE_HZ
-from minihumanoid.sim.faults import InjectedFault, parse_fault, targets_problem
+from minihumanoid.sim.faults import InjectedFault, parse_fault, targets_problem, times_problem
 from minihumanoid.sim.scenarios import BUILTIN, DYNAMICS, ScenarioError, resolve_scenario
 
 EXIT_FAULT = 3  # the run stopped early on a fault (e.g. coupling none at the limit)
@@ -215,15 +218,31 @@ def run(args: argparse.Namespace) -> int:
         if problem := targets_problem(args.inject, robot.joint_names, load_actuator_table(None).bus_names):
             sys.stderr.write(f"{prog}: error: --inject: {problem}\n")
             return 2
+    if problem := times_problem(args.inject, scenario.duration_s):
+        sys.stderr.write(f"{prog}: error: --inject: {problem}\n")
+        return 2
+    out = Path(args.out)
+    # an output that is an input, or both outputs one file: refused before either is opened
+    # (a symlink or a hard link is the same file: the scenario would be overwritten, the
+    # recording and the CAN log interleaved in one file)
+    outputs = [("--out", out)] + ([] if args.can_log is None else [("--can-log", Path(args.can_log))])
+    if scenario.source != "built-in":
+        for option, path in outputs:
+            if same_file(path, Path(scenario.source)):
+                sys.stderr.write(f"{prog}: error: {option} {path}: is the scenario file itself\n")
+                return 2
+    if args.can_log is not None and same_file(out, Path(args.can_log)):
+        sys.stderr.write(f"{prog}: error: --can-log {args.can_log}: is the --out file itself\n")
+        return 2
+    can_log_existed = args.can_log is not None and os.path.lexists(args.can_log)
     if args.can_log is not None and (problem := writable_output(Path(args.can_log))):
         sys.stderr.write(f"{prog}: error: --can-log {args.can_log}: {problem}\n")
         return 2
-    out = Path(args.out)
-    if scenario.source != "built-in" and out.resolve() == Path(scenario.source).resolve():
-        sys.stderr.write(f"{prog}: error: --out {args.out}: is the scenario file itself\n")
-        return 2
     problem = writable_output(out)
     if problem:
+        if args.can_log is not None and not can_log_existed:  # (made by its check above)
+            with contextlib.suppress(OSError):
+                os.unlink(args.can_log)
         sys.stderr.write(f"{prog}: error: --out {args.out}: {problem}\n")
         return 2
     # SIGTERM and Ctrl-C end the run at the next cycle's edge: raised inside a write, they
@@ -256,6 +275,18 @@ def run(args: argparse.Namespace) -> int:
         sys.stderr.write(f"{prog}: {word} at {summary.sim_s:.2f} s; the recording is finished\n")
         return code
     return EXIT_FAULT if summary.fault else 0
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether paths ``a`` and ``b`` are one file: ``os.path.samefile`` when both exist (a
+    symlink or a hard link to it too), else the same resolved path. A character device
+    (/dev/null) is never "the same file": writing it twice harms nothing."""
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b) and not stat.S_ISCHR(a.stat().st_mode)
+        return a.resolve() == b.resolve()
+    except (OSError, RuntimeError):  # (a name too long, a symlink loop: writable_output says so)
+        return False
 
 
 def writable_output(path: Path) -> str | None:
