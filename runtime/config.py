@@ -199,7 +199,11 @@ def interface_parameters(interface: str) -> set[str] | None:
     return names
 
 
-def _bus(name: str, data: Any) -> dict[str, Any]:
+def bus_settings(name: str, data: Any) -> dict[str, Any]:
+    """The python-can settings of ``[buses.NAME]`` judged (the interface, the bitrate's
+    range, a udp_multicast channel a multicast group and refused outside a loopback-only
+    network namespace): ConfigError naming the key. ``minihumanoid servo --interface``
+    judges its own settings by it too."""
     key = f"buses.{name}"
     if not isinstance(data, dict):
         raise ConfigError(f"{key}: expected a table of python-can settings, got {data!r}")
@@ -251,8 +255,11 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
     raw_buses = data.get("buses")
     if not isinstance(raw_buses, dict) or not raw_buses:
         raise ConfigError("buses: missing (one [buses.NAME] table of python-can settings per bus)")
-    buses = {name: _bus(shown_key(name), settings) for name, settings in raw_buses.items()}
+    buses = {name: bus_settings(shown_key(name), settings) for name, settings in raw_buses.items()}
     _check_zenoh_config(values["telemetry"])
+    for endpoint in values["telemetry"]["connect"]:
+        if endpoint.rsplit(":", 1)[-1] == "0":  # (listen's 0 is any free port; nothing answers on 0)
+            raise ConfigError(f"telemetry.connect: {endpoint}: port 0 is not a port to connect to")
     for key, does in (("listen", "accepts"), ("connect", "takes")):
         insecure = _insecure_listeners(values["telemetry"][key])
         if insecure and not values["telemetry"]["allow_insecure_network"]:

@@ -248,6 +248,11 @@ def test_sim_refuses_an_injection_that_would_never_be_what_it_says(
     assert snapshot(tmp_path) == {}
 
 
+def test_hil_refuses_an_injection_after_its_duration_before_opening_anything() -> None:
+    proc = run_main("hil", "--config", "configs/hil-vcan.toml", "--duration", "1", "--inject", "imu_silent@5")
+    refused(proc, "--inject", "5 s is after the end (duration_s = 1)")
+
+
 # -- 6. can decode --log: python-can's own log lines ----------------------------------------
 
 

@@ -10,7 +10,7 @@ import sys
 from minihumanoid.runtime.cli import positive_float
 from minihumanoid.runtime.cli.run import prepare_or_exit
 from minihumanoid.runtime.cli.sim import add_inject_argument
-from minihumanoid.sim.faults import targets_problem
+from minihumanoid.sim.faults import targets_problem, times_problem
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +29,10 @@ def run(args: argparse.Namespace) -> int:
 
         joints = load_robot_model(config["robot"]["urdf"] or None).joint_names
         buses = load_actuator_table(config["robot"]["actuators"] or None).bus_names
-        if problem := targets_problem(args.inject, joints, buses):
+        problem = targets_problem(args.inject, joints, buses)
+        if problem is None and args.duration is not None:  # (a fault after the run never fires)
+            problem = times_problem(args.inject, args.duration)
+        if problem is not None:
             sys.stderr.write(f"minihumanoid hil: error: --inject: {problem}\n")
             return 2
     from minihumanoid.drivers.robot_driver import BusOpenError  # (the CLI's start imports no bus)

@@ -132,12 +132,12 @@ def _checked_bus(args: argparse.Namespace) -> dict[str, Any]:
     configuration's ``[buses.NAME]`` table is (``runtime/config.py``: the interface, the
     bitrate's range, a udp_multicast channel a multicast group and refused outside a network
     namespace that has only loopback), before the bus is locked or opened."""
-    from minihumanoid.runtime.config import ConfigError, _bus
+    from minihumanoid.runtime.config import ConfigError, bus_settings
 
     name = args.bus or "NAME"
     given = {"interface": args.interface, "channel": args.channel, "bitrate": args.bitrate}
     try:
-        return _bus(name, given)
+        return bus_settings(name, given)
     except ConfigError as exc:
         # "buses.NAME.bitrate: ..." -> "--bitrate: ...": the option the value came from
         key, _, what = str(exc).partition(": ")
