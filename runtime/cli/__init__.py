@@ -59,6 +59,18 @@ def positive_float_up_to(limit: float) -> Callable[[str], float]:
     return parse
 
 
+def float_within(low: float, high: float, unit: str = "") -> Callable[[str], float]:
+    """argparse type: a finite float in [low, high] (``unit`` said after the range)."""
+
+    def parse(text: str) -> float:
+        value = finite_float(text)
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be within [{low:g}, {high:g}]{unit}, got {text!r}")
+        return value
+
+    return parse
+
+
 def bounded_float(limit: float) -> Callable[[str], float]:
     """argparse type: a finite float within +-limit."""
 
@@ -107,6 +119,15 @@ def zenoh_endpoint(text: str) -> str:
     return text
 
 
+def parent_problem(path: Path) -> str | None:
+    """Why ``path``'s folders cannot be made, or None: its nearest existing ancestor is not
+    a directory (a path under a file). (OSError from a look at the path is the caller's.)"""
+    existing = path.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    return None if existing.is_dir() else f"{existing} is not a directory"
+
+
 def output_directory_problem(path: Path) -> str | None:
     """Why ``path`` cannot be a directory to write into, or None. Checked by making it (and
     its parents) before anything runs, so a bad ``--out`` costs nothing: an existing file,
@@ -117,11 +138,8 @@ def output_directory_problem(path: Path) -> str | None:
     try:
         if path.exists() and not path.is_dir():
             return "exists and is not a directory"
-        existing = path.parent
-        while not existing.exists() and existing != existing.parent:
-            existing = existing.parent
-        if not existing.is_dir():
-            return f"{existing} is not a directory"
+        if problem := parent_problem(path):
+            return problem
         try:
             path.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -18,7 +18,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
-from minihumanoid.runtime.cli import finite_float, positive_float
+from minihumanoid.runtime.cli import finite_float, float_within, positive_float
 
 if TYPE_CHECKING:
     from minihumanoid.drivers.servo_models import ServoRanges
@@ -123,13 +123,13 @@ def _model(text: str) -> str:
 RANGE_BOUNDS = (1e-6, 1e6)
 
 
+_within_bounds = float_within(*RANGE_BOUNDS)
+
+
 def _range_max(text: str) -> float:
-    """argparse type: one of --ranges' maxima, a finite float within RANGE_BOUNDS."""
-    value = positive_float(text)
-    low, high = RANGE_BOUNDS
-    if not low <= value <= high:
-        raise argparse.ArgumentTypeError(f"must be within [{low:g}, {high:g}], got {text!r}")
-    return value
+    """argparse type: one of --ranges' maxima, > 0 and within RANGE_BOUNDS."""
+    positive_float(text)  # (a negative or zero one said as such)
+    return _within_bounds(text)
 
 
 class _RangesAction(argparse.Action):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from minihumanoid.controllers.params import as_data
 from minihumanoid.runtime.cli import (
-    finite_float,
+    float_within,
     output_directory_problem,
     positive_float,
     robot_name,
@@ -28,13 +28,7 @@ RECORDER_NICE = -5
 SPLIT_SIZE_MB = (0.02, 1e6)
 
 
-def split_size_mb(text: str) -> float:
-    """argparse type: --split-size within SPLIT_SIZE_MB."""
-    value = finite_float(text)
-    low, high = SPLIT_SIZE_MB
-    if not low <= value <= high:
-        raise argparse.ArgumentTypeError(f"must be within [{low:g}, {high:g}] MB, got {text!r}")
-    return value
+split_size_mb = float_within(*SPLIT_SIZE_MB, " MB")  # argparse type: --split-size
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

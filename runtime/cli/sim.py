@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from minihumanoid.controllers.params import COUPLING_MODES, PRESETS
-from minihumanoid.runtime.cli import finite_float, positive_float, robot_name
+from minihumanoid.runtime.cli import finite_float, parent_problem, positive_float, robot_name
 from minihumanoid.runtime.controller_overrides import OverrideError, apply_overrides, parse_assignment
 from minihumanoid.runtime.telemetry.types import DEFAULT_ROBOT_NAME, DEFAULT_SCENE_RATE_HZ
 from minihumanoid.sim.faults import InjectedFault, parse_fault, targets_problem, times_problem
@@ -297,11 +297,8 @@ def writable_output(path: Path) -> str | None:
             return "is a directory"
         if path.is_fifo():  # its open would wait for a reader (a device, e.g. /dev/null, is fine)
             return "is a FIFO, not a file a recording can be written to"
-        existing = path.parent
-        while not existing.exists() and existing != existing.parent:
-            existing = existing.parent
-        if not existing.is_dir():
-            return f"{existing} is not a directory"
+        if problem := parent_problem(path):
+            return problem
         path.parent.mkdir(parents=True, exist_ok=True)
         with path.open("ab"):
             pass
