@@ -360,7 +360,7 @@ WARM_UP_CYCLES = 40  # Python 3.11 specialises an instruction after it has run a
 
 def warm_up(
     robot: RobotModel, config: ControllerConfig, q0: np.ndarray, height_m: float, cycles: int = WARM_UP_CYCLES
-) -> None:
+) -> Controller:
     """Pay the step's first-use costs before a loop's first period (issue 12 item 3): a
     throwaway controller like the loop's, stepped ``cycles`` times on a robot held at ``q0``
     (its IMU level), standing then walking at ``height_m``. What it warms is shared with the
@@ -394,6 +394,9 @@ def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> N
     if estimate is None:  # (before the first step: nothing to step from)
         return
     shadow.state = ctrl.state
+    # (its IK goes on from its own last solution, which follows the real one's within
+    # ~1e-4 rad: seeding it with the real configuration alone, without the last step the
+    # acceleration limit reads, sent it 6e-3 rad off)
     measurement = Measurement(estimate.q, estimate.dq_joints_rad_s, estimate.tau_joints_nm, estimate.q[3:7])
     with contextlib.suppress(ValueError):  # a non-finite target: the real step meets it and says so
         step(shadow, measurement, command, 0.0, ctrl.config.dt_s)

@@ -139,8 +139,9 @@ def load_robot_model(urdf_path: str | Path | None = None) -> RobotModel:
 # a generous bound on what this runtime walks (the robot of DESIGN §1 weighs ~4 kg): past it a
 # URDF's mass is a typo or a unit error (grams), not a robot
 MAX_MASS_KG = 1000.0
-# no link of a robot this runtime drives sits 10 m from its parent, and an origin's angle is a
-# turn or two: numbers beyond are a typo (1e300 m loaded as written, then the plan's heights)
+# no link of a robot this runtime drives sits 10 m from its parent, and no origin's angle is
+# more than a few turns (100 rad: 16): numbers beyond are a typo (1e300 m loaded as written,
+# then the plan's heights)
 MAX_OFFSET_M = 10.0
 MAX_ANGLE_RAD = 100.0
 _INERTIA_ATTRIBUTES = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
@@ -209,12 +210,12 @@ def urdf_numbers_problem(urdf_text: str) -> str | None:
                     return problem
     for joint in root.iter("joint"):
         owner = f"joint {joint.get('name')!r}"
-        for axis in joint.iterfind("axis"):
+        moves = joint.get("type") in ("revolute", "prismatic", "continuous")
+        for axis in joint.iterfind("axis") if moves else ():  # (urdfdom ignores a fixed joint's)
             if problem := triple(owner, "axis", axis.get("xyz"), math.inf):
                 return problem
             if not any(float(v) for v in axis.get("xyz", "").split()):
                 return f"{owner} axis {axis.get('xyz')!r} is zero: it turns about nothing"
-        moves = joint.get("type") in ("revolute", "prismatic", "continuous")
         for limit in joint.iterfind("limit"):
             for attribute in _LIMIT_ATTRIBUTES:
                 if attribute in limit.attrib:

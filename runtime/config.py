@@ -44,7 +44,14 @@ from minihumanoid import native
 from minihumanoid.controllers.params import ControllerConfig, as_data, given_data, resolve
 from minihumanoid.drivers.bus_lock import UDP_MULTICAST_PORT
 from minihumanoid.drivers.lifecycle_params import LifecycleParams
-from minihumanoid.runtime.config_schema import BUS_KEYS, MOVED_KEYS, SECTION_NAMES, Bus, Sections
+from minihumanoid.runtime.config_schema import (
+    BUS_KEYS,
+    MOVED_KEYS,
+    SECTION_NAMES,
+    Bus,
+    Sections,
+    unreachable_port,
+)
 from minihumanoid.schema import DocumentError, SchemaError, convert, parse_toml, read_document, shown_path
 
 T = TypeVar("T")
@@ -258,7 +265,7 @@ def parse_config(data: dict[str, Any], path: str = "<config>", text: str = "") -
     buses = {name: bus_settings(shown_key(name), settings) for name, settings in raw_buses.items()}
     _check_zenoh_config(values["telemetry"])
     for endpoint in values["telemetry"]["connect"]:
-        if endpoint.rsplit(":", 1)[-1] == "0":  # (listen's 0 is any free port; nothing answers on 0)
+        if unreachable_port(endpoint):  # (listen's 0 is any free port; nothing answers on 0)
             raise ConfigError(f"telemetry.connect: {endpoint}: port 0 is not a port to connect to")
     for key, does in (("listen", "accepts"), ("connect", "takes")):
         insecure = _insecure_listeners(values["telemetry"][key])

@@ -38,6 +38,12 @@ Endpoint = Annotated[
 Path = Annotated[str, Meta(max_length=4096, description="a file path ('' for the default)")]
 
 
+def unreachable_port(endpoint: str) -> bool:
+    """Whether an ``Endpoint``'s port is 0 (``:0``, ``:00``, ...): any free one to listen on,
+    none to connect to."""
+    return int(endpoint.rsplit(":", 1)[-1]) == 0
+
+
 def listed(*values: object) -> object:
     """A list default (each Struct gets its own copy)."""
     return msgspec.field(default_factory=lambda: list(values))

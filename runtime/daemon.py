@@ -529,6 +529,9 @@ class Daemon:
             can_ns = self.driver.take_can_ns()  # inside python-can: read's and write's share
             if record.fault is not None:
                 raise DaemonFault(record.fault)
+            if self.clock.prewarm_error is not None:  # (the throwaway step failed: it stops, the walk not)
+                error, self.clock.prewarm_error = self.clock.prewarm_error, None
+                self.event("warning", "realtime", f"prewarm stopped: its throwaway step raised {error!r}")
             if record.ik.status is IkStatus.HELD or self._hold_run:
                 self._account_hold(record.ik.status is IkStatus.HELD, t, warn_interval_s)
             self._check_faults()
@@ -727,7 +730,7 @@ class Daemon:
             # of realtime.prewarm_us
             shadow = warm_up(self.robot, self.config.controller, q_stance, d_z)
             self._shadow = shadow if self.config["realtime"]["prewarm_us"] > 0 else None
-            del shadow  # (unused: freed before the memory is frozen and locked)
+            del shadow  # (kept as self._shadow only with the prewarm; else freed before the freeze)
             gc.collect()
             gc.freeze()  # everything built so far is never scanned again
             gc.disable()

@@ -52,6 +52,8 @@ class LoopClock:
         self.prewarm: Callable[[], None] | None = None
         self.prewarms = 0  # prewarm calls made
         self.prewarms_skipped = 0  # wake-ups too late for one (less than half its lead left)
+        self.prewarms_late = 0  # ones that ended past their deadline
+        self.prewarm_error: Exception | None = None  # what stopped the prewarm, once
         self.prewarm_spent_ns = 0  # their time, all together
         self._now_ns = now_ns
         self._sleep_s = sleep_s
@@ -94,19 +96,26 @@ class LoopClock:
 
     def _prewarm(self, now: int) -> int:
         """Sleep until ``prewarm_ns`` before the deadline and call ``prewarm``; skipped when
-        less than half of that lead is left (it would delay the cycle it is for). Returns the
-        clock after it."""
-        lead_ns = self.deadline_ns - now
-        if lead_ns < self.prewarm_ns // 2:
+        less than half of that lead is left, before the sleep or after it (a late wake-up:
+        it would delay the cycle it is for). One that ends past the deadline is counted
+        (``prewarms_late``; the cycle's lateness says by how much). One that raises is not
+        the loop's end: the prewarm stops, its error kept in ``prewarm_error`` for the loop
+        to report. Returns the clock after it."""
+        if (lead_ns := self.deadline_ns - now) > self.prewarm_ns:
+            self._sleep_s((lead_ns - self.prewarm_ns) * 1e-9)
+            now = self._now_ns()
+        if self.deadline_ns - now < self.prewarm_ns // 2:
             self.prewarms_skipped += 1
             return now
-        if lead_ns > self.prewarm_ns:
-            self._sleep_s((lead_ns - self.prewarm_ns) * 1e-9)
-        started = self._now_ns()
-        self.prewarm()
+        prewarm, started = self.prewarm, now
+        try:
+            prewarm()
+        except Exception as exc:  # noqa: BLE001 (a throwaway computation: never the walk's end)
+            self.prewarm, self.prewarm_error = None, exc
         now = self._now_ns()
         self.prewarms += 1
         self.prewarm_spent_ns += now - started
+        self.prewarms_late += now > self.deadline_ns
         return now
 
     def remaining_ns(self) -> int:

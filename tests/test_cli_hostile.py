@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from minihumanoid.drivers.bus_lock import LOCK_DIR_ENV
-from tests.helpers import run_cli, run_main
+from tests.helpers import ROOT, run_cli, run_main
 
 ZERO = ["--p", "0", "--v", "0", "--kp", "0", "--kd", "0", "--t", "0"]
 # a whole-body scenario that ends almost at once (only its argument checks matter here)
@@ -249,7 +249,8 @@ def test_sim_refuses_an_injection_that_would_never_be_what_it_says(
 
 
 def test_hil_refuses_an_injection_after_its_duration_before_opening_anything() -> None:
-    proc = run_main("hil", "--config", "configs/hil-vcan.toml", "--duration", "1", "--inject", "imu_silent@5")
+    config = str(ROOT / "configs" / "hil-vcan.toml")  # (refused before its vcan buses are looked for)
+    proc = run_main("hil", "--config", config, "--duration", "1", "--inject", "imu_silent@5")
     refused(proc, "--inject", "5 s is after the end (duration_s = 1)")
 
 
@@ -262,4 +263,4 @@ def test_can_decode_of_an_empty_trc_log_is_one_summary_line(tmp_path: Path) -> N
     proc = run_cli("can", "decode", "--log", str(log))  # (its own process: python-can logs to stderr)
     assert proc.returncode == 0 and proc.stdout == ""
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("minihumanoid can decode: 0 frames"), proc.stderr
+    assert lines == ["minihumanoid can decode: 0 frames, 0 not decoded"], proc.stderr  # (none "skipped")

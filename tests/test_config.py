@@ -163,6 +163,7 @@ BAD_CONFIGS = [  # (text in configs/robot.toml, replaced by, the error expected)
     ("cpu_latency_us = 0 ", "cpu_latency_us = -2 ", r"realtime.cpu_latency_us: -2 is outside \[-1, 1e\+06\]"),
     ("cpu_latency_us = 0 ", "cpu_latency_us = 0.5 ", r"realtime.cpu_latency_us: expected an integer"),
     ("connect = []", 'connect = ["tcp/127.0.0.1:0"]', r"telemetry.connect: tcp/127.0.0.1:0: port 0 is not"),
+    ("connect = []", 'connect = ["tcp/127.0.0.1:000"]', r"telemetry.connect: tcp/127.0.0.1:000: port 0 is"),
     (
         "connect = []",
         'connect = ["tcp/10.0.0.1:7447"]',

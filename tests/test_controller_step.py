@@ -11,7 +11,7 @@ import numpy as np
 
 from minihumanoid.controllers.controller import Controller, ControllerConfig, shadow_step, step, warm_up
 from minihumanoid.controllers.estimator import Measurement
-from minihumanoid.controllers.gait import GaitCommand
+from minihumanoid.controllers.gait import GaitCommand, GaitPhase
 from minihumanoid.controllers.ik.solver import IkStatus
 from minihumanoid.controllers.robot_model import RobotModel
 from minihumanoid.runtime.cycle import PHASES, run_cycle
@@ -253,7 +253,7 @@ def test_a_shadow_step_before_each_cycle_leaves_the_walk_to_the_bit(
             if shadow is not None and k > 0:  # it stepped what the real step then did, nearly
                 assert shadow.state.gait.cycles_in_phase == ctrl.state.gait.cycles_in_phase
                 apart_rad.append(np.abs(shadow.state.q_cmd - record.safety.q_cmd).max())
-        assert ctrl.state.gait.phase.name != "STAND"  # (the walk got going)
+        assert ctrl.state.gait.phase is not GaitPhase.STAND  # (the walk got going)
         if shadow is not None:
             assert 0.0 < max(apart_rad) < 1e-3  # its own measurement, the estimated one
         return out

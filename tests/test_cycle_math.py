@@ -255,10 +255,15 @@ def test_fig10_every_cycle_compiled_equals_numpy(tmp_path, monkeypatch) -> None:
 
 def test_the_daemon_every_cycle_compiled_equals_numpy(tmp_path, monkeypatch) -> None:
     with compared_every_cycle(monkeypatch) as seen:
-        result, _, _ = run_daemon(tmp_path, lambda *_: None)
+        result, daemon, _ = run_daemon(tmp_path, lambda *_: None)
     assert result.exit_code == 0, result.reason
     # every cycle of the 3 s walk (750 periods) compared; comparing doubles a cycle's compute,
     # and where that overruns (a slow machine ran 495; one 5x slower would run ~200) the loop
-    # skips deadlines, as it should; the steps of the warm-up before the loop are compared too
-    assert result.cycles >= 100 and seen.cycles == result.cycles + WARM_UP_CYCLES
+    # skips deadlines, as it should; the steps of the warm-up before the loop, and the
+    # throwaway steps of realtime.prewarm_us (robot.toml's) between its cycles, are compared too
+    prewarms = daemon.clock.prewarms
+    assert prewarms > result.cycles // 2  # (the prewarm ran)
+    # (the first wait's prewarm finds no estimate yet to step from: it steps nothing)
+    shadow_steps = seen.cycles - result.cycles - WARM_UP_CYCLES
+    assert result.cycles >= 100 and shadow_steps in (prewarms - 1, prewarms)
     assert seen.imu_cycles == seen.cycles

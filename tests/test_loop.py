@@ -155,6 +155,36 @@ def test_the_prewarm_runs_its_lead_before_each_deadline_then_the_wait_goes_on() 
     assert clock.prewarms == 3
 
 
+def test_a_prewarm_that_raises_stops_the_prewarm_not_the_loop() -> None:
+    t = FakeTime()
+    clock = LoopClock(1000.0, now_ns=t.now_ns, sleep_s=t.sleep_s, prewarm_ns=300_000)
+    calls = []
+
+    def prewarm() -> None:
+        calls.append(t.t_ns)
+        raise RuntimeError("a bug in the throwaway step")
+
+    clock.prewarm = prewarm
+    start_ns = t.t_ns
+    for k in range(1, 4):
+        assert clock.wait() == 0 and t.t_ns == start_ns + k * 1_000_000  # every deadline kept
+    assert len(calls) == 1 and clock.prewarm is None  # once: then no more
+    assert isinstance(clock.prewarm_error, RuntimeError) and clock.overruns == 0
+
+
+def test_a_prewarm_after_a_late_wake_up_is_skipped_and_one_past_the_deadline_counted() -> None:
+    t = FakeTime(oversleep_ns=200_000)  # every sleep wakes 0.2 ms late
+    clock = LoopClock(1000.0, now_ns=t.now_ns, sleep_s=t.sleep_s, prewarm_ns=300_000)
+    clock.prewarm = lambda: t.work(50_000)
+    clock.wait()  # woken 0.1 ms before the deadline, less than half the lead: skipped
+    assert clock.prewarms == 0 and clock.prewarms_skipped == 1
+    t.oversleep_ns = 0
+    clock.prewarm = lambda: t.work(400_000)  # a throwaway step longer than its lead
+    lateness_ns = clock.wait()
+    assert clock.prewarms == 1 and clock.prewarms_late == 1 and lateness_ns == 100_000
+    assert clock.overruns == 0  # (the cycle was on time; its wake-up is late, and says so)
+
+
 def test_a_prewarm_of_a_whole_period_or_more_is_refused() -> None:
     with pytest.raises(ValueError, match=r"prewarm 1000 us must be within \[0, 1000\) us"):
         LoopClock(1000.0, prewarm_ns=1_000_000)

@@ -184,6 +184,16 @@ def test_a_urdf_whose_numbers_are_not_a_robot_is_refused_naming_what(tmp_path: P
         path.write_text(urdf)
         with pytest.raises(ValueError, match=re.escape(message)):
             load_robot_model(path)
+    # a fixed joint's zero axis (exporters write one; urdfdom ignores it): accepted
+    torso = text[text.index('<joint name="torso_joint" type="fixed">') :].split("</joint>", 1)[0]
+    path = tmp_path / "fixed_axis.urdf"
+    path.write_text(
+        text.replace(
+            torso, torso.replace('<child link="torso"/>', '<child link="torso"/><axis xyz="0 0 0"/>', 1), 1
+        )
+    )
+    assert '<axis xyz="0 0 0"/>' in path.read_text()
+    assert load_robot_model(path).n_joints == load_robot_model().n_joints
     path = tmp_path / "massless.urdf"  # a massless link is a URDF's own (a frame): accepted
     path.write_text(text.replace(pelvis_mass, '<mass value="0"/>', 1))
     assert abs(load_robot_model(path).mass_kg - (load_robot_model().mass_kg - 0.35)) < 1e-9

@@ -5,9 +5,10 @@ The daemon runs as it does on the robot (lifecycle, estimate, COM-ZMP, IK, safet
 codec, telemetry encoded and handed to a real Zenoh publisher); the robot — the emulated
 servos of ``hil`` on a test stand (``--robot servos``, the default: the loop is what is
 measured), or the PyBullet whole body (``--robot pybullet``) — takes its 1 ms physics
-steps in the same thread just before each period's deadline (a second thread would only
-fight the loop for the GIL), so its time is not counted in the cycle's phases but does use
-the period. Figures: per-phase execution time, full-cycle compute, wake-up lateness p50 / p99 /
+steps in the same thread at the start of each period's wait, after the cycle (a second
+thread would only fight the loop for the GIL), so its time is not counted in the cycle's
+phases but does use the period (and the caches: ``realtime.prewarm_us``'s throwaway step
+comes after it). Figures: per-phase execution time, full-cycle compute, wake-up lateness p50 / p99 /
 max and overruns. 1 kHz runs on CAN FD, 8 Mbit/s data phase (classic CAN at 1 Mbit/s is over its load budget
 at 1 kHz: the layout check refuses it).
 """

@@ -107,14 +107,14 @@ def zenoh_endpoint(text: str) -> str:
     and not port 0 (any free one: a port to listen on, not one to reach). Judged when the
     arguments are read, before any session, server or file is opened: Zenoh's own refusal
     of a malformed endpoint is a traceback."""
-    from minihumanoid.runtime.config_schema import Endpoint
+    from minihumanoid.runtime.config_schema import Endpoint, unreachable_port
     from minihumanoid.schema import SchemaError, convert
 
     try:
         convert(text, Endpoint)
     except SchemaError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-    if int(text.rsplit(":", 1)[1]) == 0:
+    if unreachable_port(text):
         raise argparse.ArgumentTypeError(f"{text!r}: port 0 is not a port to connect to")
     return text
 

@@ -492,7 +492,8 @@ class _ReaderNotices(logging.Handler):
         self._logger = logging.getLogger("can.io")
 
     def emit(self, record: logging.LogRecord) -> None:
-        if record.levelno >= logging.WARNING:
+        # (the .trc reader's "failed to parse ''" of an empty file is no line it skipped)
+        if record.levelno >= logging.WARNING and not (record.args and str(record.args[-1]).strip() == ""):
             self.count += 1
 
     def __enter__(self) -> _ReaderNotices:
