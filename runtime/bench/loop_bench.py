@@ -134,6 +134,7 @@ class LoopBenchResult:
     prewarm_us: float = 0.0  # a shadow step this long before each deadline (realtime.prewarm_us)
     prewarm_cost_us: float = 0.0  # its time, the mean of a period's (CPU the loop spends on it)
     prewarms_skipped: int = 0  # wake-ups too late for it
+    prewarms_late: int = 0  # ones that ended past their deadline
 
     def as_dict(self) -> dict:
         return {
@@ -141,6 +142,7 @@ class LoopBenchResult:
                 "us": self.prewarm_us,
                 "cost_us": self.prewarm_cost_us,
                 "skipped": self.prewarms_skipped,
+                "late": self.prewarms_late,
             },
             "flooded": self.flooded,
             "commands": self.commands,
@@ -221,6 +223,7 @@ def run_loop_bench(
         config["realtime"]["prewarm_us"],
         clock.prewarm_spent_ns * 1e-3 / max(clock.prewarms, 1),
         clock.prewarms_skipped,
+        clock.prewarms_late,
     )
 
 
