@@ -220,7 +220,7 @@ def run_loop_bench(
         commands,
         spin_us if daemon.clock.spin_ns else 0.0,
         -1 if daemon.realtime_status is None else daemon.realtime_status.cpu_latency_us,
-        config["realtime"]["prewarm_us"],
+        clock.prewarm_ns * 1e-3,  # (what the daemon applied)
         clock.prewarm_spent_ns * 1e-3 / max(clock.prewarms, 1),
         clock.prewarms_skipped,
         clock.prewarms_late,
