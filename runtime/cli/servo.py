@@ -130,8 +130,9 @@ def _bus_and_table(args: argparse.Namespace) -> tuple[str, dict[str, Any], tuple
 def _checked_bus(args: argparse.Namespace) -> dict[str, Any]:
     """--interface, --channel and --bitrate as python-can settings, judged as a
     configuration's ``[buses.NAME]`` table is (``runtime/config.py``: the interface, the
-    bitrate's range, a udp_multicast channel a multicast group and refused outside a network
-    namespace that has only loopback), before the bus is locked or opened."""
+    bitrate's range; a udp_multicast channel a multicast group, refused outside a private
+    network namespace that has only loopback: ``runtime/netns.py``), before the bus is
+    locked or opened."""
     from minihumanoid.runtime.config import ConfigError, bus_settings
 
     name = args.bus or "NAME"
