@@ -491,7 +491,6 @@ class CycleMath:
         self.estimate_out = _views(self.estimate_fn.outputs[0], self._estimate_layout)
         self.command_in = _views(self.command_fn.inputs[0], command_inputs(robot))
         self.command_ik = self.command_fn.inputs[0][contiguous(command_inputs(robot), COMMAND_IK)]
-        self.command_out = _views(self.command_fn.outputs[0], command_outputs(robot))
         layout = command_outputs(robot)
         flags = contiguous(layout, ("clamped", "rejected"))
         self._command_slices = (contiguous(layout, COMMAND_IK), layout.slices["q_cmd"], flags)

@@ -226,13 +226,13 @@ def test_the_command_call_is_the_safety_filter(robot, math_, block: int) -> None
         u = math_.command_in
         u["q_ref"][:], u["ankle_offsets"][:], u["q_prev"][:], u["dt"][0] = q_ik[7:], offsets, q_prev, DT_S
         math_.command_fn()
-        y = math_.command_out
+        _, q_cmd, clamped, rejected = math_.command_result()  # (what command_targets reads)
         q_ref = q_ik[7:].copy()
         q_ref[indices] += offsets
         expected = safety_filter(robot, q_ref, q_prev, DT_S)
-        assert (bool(y["rejected"][0]), bool(y["clamped"][0])) == (expected.rejected, expected.clamped)
-        np.testing.assert_array_equal(y["q_cmd"], expected.q_cmd)  # min/max: exact
-        assert np.isfinite(y["q_cmd"]).all()
+        assert (rejected, clamped) == (expected.rejected, expected.clamped)
+        np.testing.assert_array_equal(q_cmd, expected.q_cmd)  # min/max: exact
+        assert np.isfinite(q_cmd).all()
         outcomes.add((expected.rejected, expected.clamped))
     assert outcomes == {(True, False), (False, True), (False, False)}
 

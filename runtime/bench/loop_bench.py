@@ -339,7 +339,7 @@ def format_baseline(results: list[BaselineResult]) -> str:
     return "\n".join(lines)
 
 
-def _prewarm(r: LoopBenchResult) -> str:
+def _prewarm_cell(r: LoopBenchResult) -> str:
     """realtime.prewarm_us and what it cost a period ("off" for none)."""
     return "off" if not r.prewarm_us else f"{r.prewarm_us:.0f} / {r.prewarm_cost_us:.0f}"
 
@@ -370,7 +370,7 @@ def format_table(results: list[LoopBenchResult]) -> str:
         robot = f"{r.robot}+fl" if r.flooded else r.robot
         lines.append(
             f"{r.rate_hz:5.0f} {robot:<9} {fifo:<10} {r.spin_us:9.0f} {_wake(r.cpu_latency_us):>10} "
-            f"{_prewarm(r):>18} {r.cycles:8d}  {r.overruns:8d}  "
+            f"{_prewarm_cell(r):>18} {r.cycles:8d}  {r.overruns:8d}  "
             f"{total['p50']:6.0f} {total['p99']:6.0f} {total['max']:7.0f}     "
             f"{compute['p50']:6.0f} {compute['p99']:6.0f}{'':7s}{r.timing['first_cycle_us']['compute']:10.0f}"
             f"{'':10s}{can['p50']:6.0f}{'':15s}"
