@@ -98,6 +98,7 @@ class RobotDriver:
         self._servo_buses = [k for k, rows in enumerate(self._rows) if rows.stop > rows.start]
         self._sent = False  # a frame went out since the last collect (a reply is owed)
         self._owed = False  # ... before the last collect: its replies were due in it
+        self._begun = False  # the next collect's receive already begun (take_early)
         # joint order <-> block order
         self._order = np.concatenate([table.joint_indices(name) for name in table.bus_names]).astype(np.intp)
         self._row_of_joint = np.argsort(self._order)
@@ -253,13 +254,32 @@ class RobotDriver:
             bus.send_special(frame)
         self._sent = True
 
-    def collect(self, deadline_s: float | None) -> None:
-        """Replies of every bus until the monotonic deadline (``None``: what has arrived),
-        then every servo decoded and checked at once."""
+    def take_early(self) -> None:
+        """Begin the next collect ahead of its deadline: the frames that have already
+        arrived taken off every bus (stored raw, on time: they came before the deadline), so
+        that ``collect`` at the deadline only waits for the rest, decodes and accounts. The
+        same frames, sorted by the same rules, as one ``collect`` would take; a second call
+        before the collect takes what arrived since (``realtime.prewarm_us``'s wake-up)."""
+        if not self._begun:
+            self._begin()
+        for bus in self.buses:
+            bus.take_more(None)
+
+    def _begin(self) -> None:
         self.servos.begin_replies()  # once for the block of every bus
         self._owed, self._sent = self._sent, False
+        self._begun = True
         for bus in self.buses:
-            bus.take_replies(deadline_s)
+            bus.begin_take()
+
+    def collect(self, deadline_s: float | None) -> None:
+        """Replies of every bus until the monotonic deadline (``None``: what has arrived;
+        after ``take_early``: the rest), then every servo decoded and checked at once."""
+        if not self._begun:
+            self._begin()
+        self._begun = False
+        for bus in self.buses:
+            bus.take_more(deadline_s)
         for row, reason in self.servos.decode_fresh():
             bus, index = self._bus_of_servo[row]
             bus.reject([(index, reason)])

@@ -475,12 +475,18 @@ class ServoBus:
     def receive(self, deadline_s: float | None) -> None:
         """The frame part of ``collect``: replies stored raw until the deadline."""
         self.servos.begin_replies()
-        self.take_replies(deadline_s)
+        self.begin_take()
+        self.take_more(deadline_s)
 
-    def take_replies(self, deadline_s: float | None) -> None:
-        """``receive`` after its block's ``ServoArrays.begin_replies`` (a robot-wide block
-        begins once for all its buses)."""
+    def begin_take(self) -> None:
+        """A cycle's receive begins, after its block's ``ServoArrays.begin_replies`` (a
+        robot-wide block begins once for all its buses)."""
         self._malformed_this_cycle = 0
+
+    def take_more(self, deadline_s: float | None) -> None:
+        """The cycle's replies, once its receive began: until every awaited one is in or
+        the deadline passed (``None``: what has arrived). Called more than once (the
+        driver's ``take_early``), the calls take what one call would."""
         self._take(deadline_s, after_deadline=False)
 
     def _take(self, deadline_s: float | None, after_deadline: bool) -> None:

@@ -173,6 +173,7 @@ class Daemon:
         self.command = GaitCommand(height_m=config.lifecycle.d_z_m, mode="stand")
         self.clock = LoopClock(config.rate_hz)
         self._shadow: Controller | None = None  # realtime.prewarm_us's (built with the controller)
+        self.prewarm_can_ns = 0  # the prewarm's time inside python-can (its early take), in all
         # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
         self.stats = TimingStats(DAEMON_PHASES, capacity=int(min(config.rate_hz * 600, 150_000)))
         self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
@@ -462,17 +463,28 @@ class Daemon:
 
     def operate(self, controller: Controller, scenario=None) -> None:
         """Walk <-> stand at the fixed rate until a stop (signal, command, scenario end);
-        with ``realtime.prewarm_us``, each period's wait runs a throwaway step of the
-        shadow controller that long before the deadline (``controller.shadow_step``)."""
+        with ``realtime.prewarm_us``, each period's wait wakes that long before the deadline
+        to take the replies already in and run a throwaway step (``_prewarm``)."""
         prewarm_us = self.config["realtime"]["prewarm_us"]
         if prewarm_us > 0 and self._shadow is not None:
             shadow, clock = self._shadow, self.clock
             clock.prewarm_ns = int(prewarm_us * 1e3)
-            clock.prewarm = lambda: shadow_step(shadow, controller, self.command)
+            clock.prewarm = lambda: self._prewarm(shadow, controller)
         try:
             self._operate(controller, scenario)
         finally:
             self.clock.prewarm = None  # the lifecycle's waits after the walk run nothing
+
+    def _prewarm(self, shadow: Controller, controller: Controller) -> None:
+        """``realtime.prewarm_us``'s wake-up: the servo replies and IMU frames that have
+        arrived taken off the buses (``RobotDriver.take_early``: the cycle's read at the
+        deadline then only waits for the rest, decodes and accounts; its python-can time is
+        the prewarm's, ``prewarm_can_ns``, not the cycle's), then a throwaway step of the
+        shadow controller (``controller.shadow_step``): both bring the cycle's code back
+        into the caches the machine's other work evicted since the last cycle."""
+        self.driver.take_early()
+        self.prewarm_can_ns += self.driver.take_can_ns()
+        shadow_step(shadow, controller, self.command)
 
     def _operate(self, controller: Controller, scenario=None) -> None:
         joint_names = list(self.robot.joint_names)
@@ -529,9 +541,9 @@ class Daemon:
             can_ns = self.driver.take_can_ns()  # inside python-can: read's and write's share
             if record.fault is not None:
                 raise DaemonFault(record.fault)
-            if self.clock.prewarm_error is not None:  # (the throwaway step failed: it stops, the walk not)
+            if self.clock.prewarm_error is not None:  # (the prewarm failed: it stops, the walk not)
                 error, self.clock.prewarm_error = self.clock.prewarm_error, None
-                self.event("warning", "realtime", f"prewarm stopped: its throwaway step raised {error!r}")
+                self.event("warning", "realtime", f"prewarm stopped: it raised {error!r}")
             if record.ik.status is IkStatus.HELD or self._hold_run:
                 self._account_hold(record.ik.status is IkStatus.HELD, t, warn_interval_s)
             self._check_faults()

@@ -271,10 +271,14 @@ def test_bench_loop_pairs_runs_with_and_without_the_prewarm(capsys) -> None:
     args = ["bench", "loop", "--rate", "250", "--seconds", "1", "--fifo", "off", "--no-baseline", "--json"]
     assert main([*args, "--prewarm-us", "0", "--prewarm-us", "800"]) == 0
     off, on = json.loads(capsys.readouterr().out)["runs"]
-    assert off["prewarm"] == {"us": 0.0, "cost_us": 0.0, "skipped": 0, "late": 0}
+    assert off["prewarm"] == {"us": 0.0, "cost_us": 0.0, "skipped": 0, "late": 0, "python_can_us": 0.0}
     # the daemon applied realtime.prewarm_us (its clock's lead); how many ran before their
     # deadline, and their cost, depend on the machine (an overrun's wait runs none)
-    assert on["prewarm"]["us"] == 800.0 and on["prewarm"]["cost_us"] >= 0
+    prewarm = on["prewarm"]
+    assert prewarm["us"] == 800.0 and prewarm["cost_us"] >= 0
+    # each one took the replies already in (python-can's recv called): within its cost
+    assert 0 <= prewarm["python_can_us"] <= prewarm["cost_us"]
+    assert prewarm["python_can_us"] > 0 or prewarm["cost_us"] == 0
     assert off["reason"] == on["reason"] == "scenario finished"
 
 

@@ -6,7 +6,8 @@ servo, with unknown states, out of range, random bytes) and random servo states,
 decode, the checks and the accounting must leave every array and return every rejection
 and fault exactly as numpy does; on random commands (beyond range, on the special frames,
 not finite) the frames sent must be the same bytes; and a whole-body walk over CAN must
-record the same thing either way, bit for bit.
+record the same thing either way, bit for bit. A collect begun early (``take_early``) takes
+what one collect takes.
 """
 
 from __future__ import annotations
@@ -586,3 +587,83 @@ def test_the_command_rows_from_targets_are_numpy_s() -> None:
         for driver in drivers:
             for bus in driver.buses:
                 bus.bus.shutdown()
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "python"])
+def test_a_collect_begun_early_takes_what_one_collect_takes(compiled: bool) -> None:
+    """``RobotDriver.take_early`` (the prewarm's, before the deadline) then ``collect``
+    against ``collect`` alone, on the same random traffic — frames arriving before the
+    early take, between two of them and after it; replies missing, late, duplicated,
+    malformed; IMU samples whole, cut short and corrupt; the cycle's deadline waited for or
+    not: every servo array, counter, reason, fault, IMU sample and joint state the same."""
+    rng = np.random.default_rng(11)
+    now_s = [0.0]
+    drivers, fars = [], []
+    for early in (False, True):
+        buses, far = {}, {}
+        for name in TABLE.bus_names:
+            channel = f"early-{compiled}-{early}-{name}"
+            buses[name] = can.Bus(interface="virtual", channel=channel)
+            far[name] = can.Bus(interface="virtual", channel=channel)
+        driver = RobotDriver(TABLE, buses, clock=lambda: now_s[0], compiled=compiled)
+        driver.expect_enabled(True)
+        drivers.append(driver)
+        fars.append(far)
+    reference, begun = drivers
+
+    def arrive() -> None:  # the same frames on both robots' buses
+        for name in TABLE.bus_names:
+            base = TABLE.imu.base_id if name == TABLE.imu.bus else 0x600
+            frames = _frames_of_a_cycle(rng, list(TABLE.on_bus(name)), base, int(rng.integers(256)))
+            for far in fars:
+                _send(far[name], frames)
+
+    taken_early = 0
+    try:
+        for cycle in range(80):
+            now_s[0] += 0.004
+            q = rng.uniform(TABLE.actuators[0].lower_rad, TABLE.actuators[0].upper_rad, N) * 0.1
+            for driver, far in zip(drivers, fars, strict=True):
+                driver.send_targets(q, 0.0, 5.0, 0.1, 0.0)
+                for bus in far.values():  # the servos take their commands
+                    while bus.recv(0.0) is not None:
+                        pass
+            arrive()
+            for _ in range(int(rng.choice([0, 1, 1, 2]))):  # a late wake-up runs none
+                before = sum(bus.counters.received for bus in begun.buses)
+                begun.take_early()
+                taken_early += sum(bus.counters.received for bus in begun.buses) > before
+                if rng.random() < 0.5:
+                    arrive()  # between the early take and the deadline
+            if rng.random() < 0.5:
+                arrive()
+            deadline = None if rng.random() < 0.7 else time.monotonic() + 0.0005
+            for driver in drivers:
+                driver.collect(deadline)
+            step = f"cycle {cycle}: "
+            for field in _SHARED:
+                np.testing.assert_array_equal(
+                    getattr(begun.servos, field), getattr(reference.servos, field), err_msg=step + field
+                )
+            for got, want in zip(begun.buses, reference.buses, strict=True):
+                assert dataclasses.asdict(got.counters) == dataclasses.asdict(want.counters), step
+                assert got.malformed_reasons == want.malformed_reasons, step
+                assert got.faults == want.faults, step
+            for got, want in zip(begun.joint_state(), reference.joint_state(), strict=True):
+                assert got.tobytes() == want.tobytes(), step
+            assert begun.every_bus_heard() == reference.every_bus_heard(), step
+            samples = (begun.imu, reference.imu)
+            assert (samples[0] is None) == (samples[1] is None), step
+            if samples[0] is not None:
+                assert samples[0].orientation_xyzw.tobytes() == samples[1].orientation_xyzw.tobytes(), step
+                assert samples[0].sequence == samples[1].sequence, step
+            if rng.random() < 0.3:
+                arrive()  # after the deadline: late, taken by the drain before the next send
+    finally:
+        for driver, far in zip(drivers, fars, strict=True):
+            for bus in (*[b.bus for b in driver.buses], *far.values()):
+                bus.shutdown()
+    assert taken_early > 40  # the early take did take the frames, most cycles
+    counters = [bus.counters for bus in reference.buses]
+    assert all(c.late and c.duplicated and c.missing and c.malformed for c in counters)
+    assert sum(c.imu_samples for c in counters) > 10

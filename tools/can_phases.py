@@ -6,8 +6,9 @@ Runs ``minihumanoid bench loop --rate 250 --fifo off --no-baseline`` in this pro
 the driver's functions wrapped in timers (each wrapper costs ~0.5 us a call, so the
 per-frame ones read a little high), then prints each one's time per cycle and calls per
 cycle. Nested functions are inside their callers' figures: ``CanRobot.read`` holds
-``RobotDriver.collect``, which holds ``ServoBus.take_replies``, which holds ``ServoBus._take``
-(python-can's ``recv`` and ``ServoBus._classify`` per frame; the drain before a send too).
+``RobotDriver.collect``, which holds ``ServoBus.take_more``, which holds ``ServoBus._take``
+(python-can's ``recv`` and ``ServoBus._classify`` per frame; the drain before a send too);
+``RobotDriver.take_early`` (the prewarm's, before the deadline) holds ``take_more`` too.
 python-can's own share is the bench's ``python-can`` column.
 """
 
@@ -23,11 +24,11 @@ from minihumanoid.runtime.cli import main as cli_main
 
 TIMED = (
     (can_robot.CanRobot, ("read", "write")),
-    (robot_driver.RobotDriver, ("collect", "send_targets", "joint_state")),
+    (robot_driver.RobotDriver, ("collect", "take_early", "send_targets", "joint_state")),
     (
         servo_bus.ServoBus,
         (
-            "take_replies",
+            "take_more",
             "account",
             "send_frames",
             "_take",

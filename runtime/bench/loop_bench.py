@@ -135,6 +135,7 @@ class LoopBenchResult:
     prewarm_cost_us: float = 0.0  # its time, the mean of a period's (CPU the loop spends on it)
     prewarms_skipped: int = 0  # wake-ups too late for it
     prewarms_late: int = 0  # ones that ended past their deadline
+    prewarm_can_us: float = 0.0  # of its cost, the mean time inside python-can (its early take)
 
     def as_dict(self) -> dict:
         return {
@@ -143,6 +144,7 @@ class LoopBenchResult:
                 "cost_us": self.prewarm_cost_us,
                 "skipped": self.prewarms_skipped,
                 "late": self.prewarms_late,
+                "python_can_us": self.prewarm_can_us,
             },
             "flooded": self.flooded,
             "commands": self.commands,
@@ -224,6 +226,7 @@ def run_loop_bench(
         clock.prewarm_spent_ns * 1e-3 / max(clock.prewarms, 1),
         clock.prewarms_skipped,
         clock.prewarms_late,
+        daemon.prewarm_can_ns * 1e-3 / max(clock.prewarms, 1),
     )
 
 
