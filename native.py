@@ -2,7 +2,8 @@
 
 Used by the IK and the cycle math (CasADi-generated C plus ``solve.c``) and by the CAN
 drivers' per-cycle pass (``drivers/servo_pass.c``) and frame loops (``drivers/can_io.c``,
-an extension module: ``build_module``); it knows nothing of either. A library
+an extension module: ``build_module``); it knows nothing of either. ``bind`` calls a
+compiled function without ctypes (``native_call.c``). A library
 is cached under a hash of its sources, the compiler (path, version, machine) and the
 flags, so it is built once and a changed source is rebuilt. Without a working compiler
 (``$CC``, else ``cc``/``gcc`` on PATH) ``build`` raises ``NoCompiler`` and the caller
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import enum
 import functools
 import hashlib
 import importlib.machinery
@@ -243,3 +245,49 @@ def silenced(fd: int) -> Iterator[None]:
             ctypes.CDLL(None).fflush(None)
         os.dup2(saved, fd)
         os.close(saved)
+
+
+class CallKind(enum.IntEnum):
+    """The signatures ``bind`` calls (``native_call.c``'s kinds): the bound pointers first,
+    then what each call passes."""
+
+    VOID_P = 0  # void f(void *a); () -> None
+    INT_P = 1  # int64_t f(void *a); () -> int
+    INT_PP = 2  # int f(void *a, void *b); () -> int
+    CASADI = 3  # int f(arg, res, iw, w, mem 0), CasADi's generated signature; () -> int
+    VOID_PD = 4  # void f(void *a, double x); (x) -> None
+    INT_PDLD = 5  # int64_t f(void *a, double x, int64_t n, double y); (x, n, y) -> int
+
+
+_POINTERS = {CallKind.INT_PP: 2, CallKind.CASADI: 4}  # the bound pointers of each kind (else 1)
+
+
+class CallFallbackWarning(UserWarning):
+    """The compiled calls go through ctypes (no Python headers to build ``mh_call``)."""
+
+
+@functools.cache
+def _call_module() -> ModuleType | None:
+    try:
+        source = ("native_call.c", Path(__file__).with_name("native_call.c").read_text())
+        return build_module([source], "mh_call", "compiled calls")[0]
+    except NoCompiler as exc:
+        import warnings
+
+        warnings.warn(f"{exc}; compiled functions are called through ctypes (slower)", CallFallbackWarning, 2)
+        return None
+
+
+def bind(function: ctypes._CFuncPtr, kind: CallKind, *pointers: int) -> Callable[..., int | None]:
+    """``function`` (of a loaded library, of ``kind``'s signature: its ctypes argtypes and
+    restype set for the fallback) bound to its first ``pointers`` (addresses the caller
+    keeps alive). The result is called with the rest of the arguments and returns what the
+    function does (None for void). It calls through ``mh_call`` (native_call.c), ~0.1 us
+    where ctypes costs ~1 (and ~8 us, not ~3, the first call after the caches went cold);
+    without the Python headers, through ctypes (a ``CallFallbackWarning`` says so once)."""
+    if len(pointers) != _POINTERS.get(kind, 1) or not all(pointers):
+        raise ValueError(f"{kind.name} binds {_POINTERS.get(kind, 1)} non-null pointers, got {pointers}")
+    module = _call_module()
+    if module is None:
+        return functools.partial(function, *pointers, *((0,) if kind is CallKind.CASADI else ()))
+    return module.Call(ctypes.cast(function, ctypes.c_void_p).value, int(kind), *pointers)

@@ -87,7 +87,7 @@ class GaitEvaluator:
         s = self._struct = _Gait()
         s.phase, s.preview = self.phase.ctypes.data, self.preview.ctypes.data
         s.cycle, s.out = self.cycle.ctypes.data, self.out.ctypes.data
-        self._call = functools.partial(lib.mh_gait_reference, ctypes.addressof(s))
+        self._call = native.bind(lib.mh_gait_reference, native.CallKind.VOID_P, ctypes.addressof(s))
         self._planned: tuple | None = None  # what the buffers' plan was written for
         # the last reference made, for what it was made (its next COM and DCM: ``pendulum``)
         self._last: tuple | None = None

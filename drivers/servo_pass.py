@@ -236,11 +236,11 @@ class ServoPass:
         s.rejected = _pointer(self.rejected, np.int8, (n,))
         s.new_fault = _pointer(self.new_fault, np.bool_, (n,))
         address = ctypes.addressof(s)
-        self.decode = functools.partial(lib.mh_servo_decode, address)
-        self._account = functools.partial(lib.mh_servo_account, address)
-        self.begin = functools.partial(lib.mh_servo_begin, address)
-        self.sent = functools.partial(lib.mh_servo_sent, address)
-        self.all_silent = functools.partial(lib.mh_servo_all_silent, address)
+        self.decode = native.bind(lib.mh_servo_decode, native.CallKind.INT_P, address)
+        self._account = native.bind(lib.mh_servo_account, native.CallKind.INT_PDLD, address)
+        self.begin = native.bind(lib.mh_servo_begin, native.CallKind.VOID_P, address)
+        self.sent = native.bind(lib.mh_servo_sent, native.CallKind.VOID_PD, address)
+        self.all_silent = native.bind(lib.mh_servo_all_silent, native.CallKind.INT_P, address)
 
     def account(self, now_s: float, policy: BusPolicy) -> int:
         """How many servos fault this cycle (their ``new_fault`` set)."""
@@ -328,8 +328,8 @@ class CommandPass:
             *((k, np.float64) for k in ("q", "dq", "tau")),
         ):
             setattr(j, name, _pointer(tables[name], dtype, (n,)))
-        self._encode = functools.partial(lib.mh_encode, ctypes.addressof(c))
-        self.joint_state = functools.partial(lib.mh_joint_state, ctypes.addressof(j))
+        self._encode = native.bind(lib.mh_encode, native.CallKind.INT_P, ctypes.addressof(c))
+        self.joint_state = native.bind(lib.mh_joint_state, native.CallKind.VOID_P, ctypes.addressof(j))
         # a cycle's rows from its targets: the targets and the last ones copied in, then C
         self._q_cmd, self._last_q = np.zeros(n), np.zeros(n)
         r = self._rows = _CommandRows(n=n)
@@ -337,7 +337,7 @@ class CommandPass:
         r.kp_base = _pointer(tables["kp"], np.float64, (n,))
         r.kd_base = _pointer(tables["kd"], np.float64, (n,))
         r.rows = _pointer(tables["joint_rows"], np.float64, (5, n))
-        self._fill = functools.partial(lib.mh_fill_command_rows, ctypes.addressof(r))
+        self._fill = native.bind(lib.mh_fill_command_rows, native.CallKind.VOID_P, ctypes.addressof(r))
 
     def fill_rows(
         self,
@@ -395,8 +395,9 @@ class EmulatorPass:
         c.lo32, c.span32 = _pointer(c_lo32, np.float32, (5, n)), _pointer(c_span32, np.float32, (5, n))
         c.steps32 = _pointer(c_steps32, np.float32, (5,))
         c.values = _pointer(self.command_values, np.float64, (5, n))
-        self._encode = functools.partial(lib.mh_encode_replies, ctypes.addressof(r))
-        self.decode_commands = functools.partial(lib.mh_decode_commands, ctypes.addressof(c))
+        self._encode = native.bind(lib.mh_encode_replies, native.CallKind.INT_P, ctypes.addressof(r))
+        decode = lib.mh_decode_commands
+        self.decode_commands = native.bind(decode, native.CallKind.VOID_P, ctypes.addressof(c))
 
     def encode_replies(self) -> bool:
         """``reply_frames`` from ``nibble``, ``state`` and ``reply_values``; False, with

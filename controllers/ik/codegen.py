@@ -91,6 +91,7 @@ class CompiledFunction(FunctionBuffers):
             self._w_buffer.ctypes.data,
             0,
         )
+        self.call = native.bind(fun, native.CallKind.CASADI, *self._args[:4])  # (no ctypes per call)
 
     def _rebind(self) -> None:
         for i, a in enumerate(self.inputs):
@@ -102,7 +103,7 @@ class CompiledFunction(FunctionBuffers):
         return (fn, *self._args[:4])
 
     def __call__(self) -> None:
-        self._fun(*self._args)
+        self.call()
 
     @property
     def compiled(self) -> bool:

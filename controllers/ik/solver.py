@@ -216,9 +216,13 @@ class IkData:
         self.last_status = IkStatus.CONVERGED
         self.use_compiled_loop = solver.lib is not None  # False: the Python twin (tests)
         self._c_solve = self._c_solver = None
-        if solver.lib is not None:
-            self._c_solver, self._c_solve = self._compiled_loop(solver)
         self._c_out = (ctypes.c_int * 4)()
+        if solver.lib is not None:
+            self._c_solver, fun = self._compiled_loop(solver)
+            # (bound to the solver and its out: no ctypes conversions per tick)
+            self._c_solve = native.bind(
+                fun, native.CallKind.INT_PP, ctypes.addressof(self._c_solver), ctypes.addressof(self._c_out)
+            )
 
     def _compiled_loop(self, solver: IkSolver) -> tuple[_CSolver, object]:
         opts, problem = solver.options, solver.problem
@@ -448,10 +452,10 @@ class IkSolver:
         if data.last_status is IkStatus.INFEASIBLE and np.abs(data.lam).max() >= opts.multiplier_max:
             data.reset_multipliers()  # wound up against an infeasible level 0: start afresh
         if data.use_compiled_loop:
-            out = data._c_out
-            data._c_solve(ctypes.addressof(data._c_solver), ctypes.addressof(out))
-            iterations, trouble, relaxed = out[0], bool(out[1]), out[3]
-            if out[2]:
+            data._c_solve()
+            iterations, trouble, errors_at_q, relaxed = data._c_out[:]
+            trouble = bool(trouble)
+            if errors_at_q:
                 data.residual_at_q, stats = data._errors.outputs[0], data.error_stats
             else:
                 data.residual_at_q, stats = data.residual, data.stats
