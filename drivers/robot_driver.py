@@ -339,9 +339,11 @@ class RobotDriver:
 
     def stalls_over(self) -> list:
         """The stalls (every servo of a bus silent at once) that ended since the last call."""
-        out = [stall for bus in self.buses for stall in bus.stalls_over]
+        out: list = []
         for bus in self.buses:
-            bus.stalls_over.clear()
+            if bus.stalls_over:  # (rare: the loop asks every cycle)
+                out += bus.stalls_over
+                bus.stalls_over.clear()
         return out
 
     @property

@@ -12,9 +12,8 @@ lockstep both call ``run_cycle``.
 from __future__ import annotations
 
 import time
+from collections.abc import MutableSequence, Sequence
 from typing import Protocol
-
-import numpy as np
 
 from minihumanoid.controllers.controller import Controller, CycleRecord, JointCommand, step
 from minihumanoid.controllers.estimator import Measurement
@@ -39,12 +38,12 @@ def run_cycle(
     command: GaitCommand,
     t_s: float,
     period_s: float,
-    marks: np.ndarray,
+    marks: MutableSequence[int],
 ) -> CycleRecord:
     """Read the robot, step the controller by ``period_s`` (the period: the plan advances
     one a cycle, after a stall too; docs/realtime.md "Stalls"), write its command.
-    ``marks`` (int64, len(PHASES) + 1) receives ``perf_counter_ns`` at the start and after
-    each phase: the cycle's compute time is ``marks[-1] - marks[0]``."""
+    ``marks`` (len(PHASES) + 1: a list, or an int64 array) receives ``perf_counter_ns`` at
+    the start and after each phase: the cycle's compute time is ``marks[-1] - marks[0]``."""
     clock = time.perf_counter_ns
     marks[0] = clock()
     measurement = io.read(t_s, period_s)  # CAN rx (servo replies, IMU)
@@ -56,6 +55,6 @@ def run_cycle(
     return record
 
 
-def compute_us(marks: np.ndarray) -> float:
+def compute_us(marks: Sequence[int]) -> float:
     """The cycle's compute time (read, step and write) from ``run_cycle``'s marks."""
     return float(marks[-1] - marks[0]) * 1e-3

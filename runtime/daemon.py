@@ -176,7 +176,7 @@ class Daemon:
         self.prewarm_can_ns = 0  # the prewarm's time inside python-can (its early take), in all
         # percentiles over the last 10 minutes at 250 Hz (2 at 1 kHz): ~7 MB, allocated once
         self.stats = TimingStats(DAEMON_PHASES, capacity=int(min(config.rate_hz * 600, 150_000)))
-        self._marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+        self._marks = [0] * (len(PHASES) + 1)  # run_cycle's (a list: Python ints, no numpy per mark)
         self._slack_ns = 0  # the last cycle's work in its slack (the commands drained there)
         self.drain_overruns = 0
         self.drain_overruns_off_cpu = 0
@@ -184,7 +184,7 @@ class Daemon:
         self._hold_run = 0  # the current hold's cycles so far
         self._holds_unsaid, self._held_unsaid, self._hold_warned_s = 0, 0, -math.inf
         self._mode_taken: list[zenoh.Sample] = []  # received at a cycle's start, parsed in its slack
-        self._phase_ns = np.zeros(len(DAEMON_PHASES), dtype=np.int64)
+        self._phase_ns = [0] * len(DAEMON_PHASES)
         self._buses: dict = {}
         self._bus_locks: list[BusLock] = []
         self._notify = Notifier.from_env()  # systemd's Type=notify (nothing outside systemd)
@@ -346,9 +346,9 @@ class Daemon:
         self._drain_commands()
 
     def _check_faults(self) -> None:
-        faults = self.driver.faults
-        if faults:
-            raise DaemonFault(faults[0])
+        for bus in self.driver.buses:  # (the driver's first fault, without listing them all)
+            if bus.faults:
+                raise DaemonFault(bus.faults[0])
         imu = self.driver.imu
         if imu is not None and (fallen := self.fall_policy.fallen(imu.orientation_xyzw)) is not None:
             raise DaemonFault(Fault(FaultCode.FALL, fallen))
@@ -476,15 +476,22 @@ class Daemon:
             self.clock.prewarm = None  # the lifecycle's waits after the walk run nothing
 
     def _prewarm(self, shadow: Controller, controller: Controller) -> None:
-        """``realtime.prewarm_us``'s wake-up: the servo replies and IMU frames that have
-        arrived taken off the buses (``RobotDriver.take_early``: the cycle's read at the
-        deadline then only waits for the rest, decodes and accounts; its python-can time is
-        the prewarm's, ``prewarm_can_ns``, not the cycle's), then a throwaway step of the
-        shadow controller (``controller.shadow_step``): both bring the cycle's code back
-        into the caches the machine's other work evicted since the last cycle."""
+        """``realtime.prewarm_us``'s wake-up: what has arrived taken (``_take_ahead``), then
+        a throwaway step of the shadow controller (``controller.shadow_step``) with the
+        command that leaves: both bring the cycle's code back into the caches the machine's
+        other work evicted since the last cycle."""
+        self._take_ahead()
+        shadow_step(shadow, controller, self.command)
+
+    def _take_ahead(self) -> None:
+        """The ``mode`` commands queued, taken as the cycle's start takes them (a stop is
+        honoured from here; the cycle's start then finds what came since), and the servo
+        replies and IMU frames that have arrived (``RobotDriver.take_early``: the read at
+        the deadline then only waits for the rest, decodes and accounts). Their time inside
+        python-can is the prewarm's (``prewarm_can_ns``), not the cycle's."""
+        self._drain_mode()
         self.driver.take_early()
         self.prewarm_can_ns += self.driver.take_can_ns()
-        shadow_step(shadow, controller, self.command)
 
     def _operate(self, controller: Controller, scenario=None) -> None:
         joint_names = list(self.robot.joint_names)
@@ -537,7 +544,8 @@ class Daemon:
                 raise DaemonFault(Fault(FaultCode.NON_FINITE_TARGET, str(exc))) from None
             publish_start = time.perf_counter_ns()
             phase[0] = marks[0] - wake_ns
-            np.subtract(marks[1:], marks[:-1], out=phase[1 : len(PHASES) + 1])
+            for k in range(1, len(marks)):  # (a numpy subtract over slices cost ~2x this, cold)
+                phase[k] = marks[k] - marks[k - 1]
             can_ns = self.driver.take_can_ns()  # inside python-can: read's and write's share
             if record.fault is not None:
                 raise DaemonFault(record.fault)
@@ -562,11 +570,11 @@ class Daemon:
                 t=t,
                 cycle=self.cycle,
                 compute_us=compute_us(marks),
-                period_us=None if last_start_ns is None else (int(marks[0]) - last_start_ns) * 1e-3,
+                period_us=None if last_start_ns is None else (marks[0] - last_start_ns) * 1e-3,
                 lateness_us=lateness_ns * 1e-3,
                 overruns=self.clock.overruns,
                 # publish: the previous cycle's (this one's is being measured)
-                phase_us={name: float(phase[k]) * 1e-3 for k, name in enumerate(DAEMON_PHASES)},
+                phase_us={name: ns * 1e-3 for name, ns in zip(DAEMON_PHASES, phase, strict=True)},
                 can_us=can_ns * 1e-3,
             )
             if self.publisher is not None:  # the record's structs built off the loop, with their encoding
@@ -581,8 +589,8 @@ class Daemon:
                 c = pub.counters
                 self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth, c.failed))
             phase[-1] = time.perf_counter_ns() - publish_start
-            self.stats.add(int(marks[0]), lateness_ns, phase, can_ns, self._slack_ns)
-            last_start_ns = int(marks[0])
+            self.stats.add(marks[0], lateness_ns, phase, can_ns, self._slack_ns)
+            last_start_ns = marks[0]
             self.cycle += 1
             if self.clock.overruns > warned_overruns and t - last_warning_s >= warn_interval_s:
                 self.event(
@@ -590,7 +598,7 @@ class Daemon:
                     "overrun",
                     f"{self.clock.overruns - warned_overruns} overrun(s) since the last warning "
                     f"({self.clock.overruns} in {self.cycle} cycles); the last cycle took "
-                    f"{phase.sum() * 1e-3:.0f} us of {self.dt_s * 1e6:.0f}",
+                    f"{sum(phase) * 1e-3:.0f} us of {self.dt_s * 1e6:.0f}",
                 )
                 last_warning_s, warned_overruns = t, self.clock.overruns
             if self.cycle % gc_every == 0 and self.clock.remaining_ns() > self.clock.period_ns // 2:

@@ -251,7 +251,7 @@ def run_scenario(
         )
         if activated:
             recorder.write(Event(0.0, "info", "lifecycle", activated), SIM_EPOCH_NS)
-        marks = np.zeros(len(PHASES) + 1, dtype=np.int64)
+        marks = [0] * (len(PHASES) + 1)
         stalls = stall_schedule(scenario.stalls, scenario.rate_hz)
         frozen_until = -1  # a stall of the robot side: the robot does not advance until this cycle
         cycle, skipped = -1, 0  # (cycles a stall of the loop left out)

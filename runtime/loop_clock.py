@@ -149,7 +149,7 @@ class TimingStats:
         self._last_start_ns: int | None = None
 
     def add(
-        self, start_ns: int, lateness_ns: int, phase_ns: np.ndarray, can_ns: int = 0, slack_ns: int = 0
+        self, start_ns: int, lateness_ns: int, phase_ns: Sequence[int], can_ns: int = 0, slack_ns: int = 0
     ) -> None:
         """One cycle: its start (monotonic ns), wake-up lateness, per-phase durations, the
         time of them spent inside python-can's send and recv, and the work done after the
@@ -157,8 +157,10 @@ class TimingStats:
         i = self.count % self.capacity
         self.lateness_us[i] = lateness_ns * 1e-3
         self.period_us[i] = 0.0 if self._last_start_ns is None else (start_ns - self._last_start_ns) * 1e-3
-        self.phase_us[i] = phase_ns * 1e-3
-        self.total_us[i] = self.phase_us[i].sum()
+        row = self.phase_us[i]
+        row[:] = phase_ns
+        row *= 1e-3
+        self.total_us[i] = row.sum()
         self.can_us[i] = can_ns * 1e-3
         self.slack_us[i] = slack_ns * 1e-3
         self._last_start_ns = start_ns

@@ -188,3 +188,15 @@ def test_a_cycle_without_slack_still_takes_one_command(daemon) -> None:
     assert d.command.height_m == pytest.approx(0.27) and d.rejections.total == 0
     d._drain_others(time.perf_counter_ns() - 10**9)  # without at_least: none
     assert d.command.height_m == pytest.approx(0.27)
+
+
+def test_a_stop_taken_ahead_of_the_deadline_is_honoured_and_the_cycle_start_keeps_it(daemon) -> None:
+    # realtime.prewarm_us's wake-up takes the mode commands queued, as the cycle's start
+    # does: the stop honoured from there, the cycle start then finding nothing new
+    d, sender = daemon
+    assert d.config["realtime"]["prewarm_us"] > 0  # (robot.toml's: the bench's configuration)
+    _put_until_queued(d, sender, [("mode", b'{"mode": "stop"}')])
+    d._take_ahead()
+    assert d.stop_reason == "stop command"
+    d._drain_mode()  # the cycle's start: nothing new, the stop stands
+    assert d.stop_reason == "stop command" and d.rejections.total == 0
