@@ -16,6 +16,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# the prewarm's lead beyond its cost's running 98th percentile: room for the wake-up's own
+# lateness (p99 ~60 us here without SCHED_FIFO) and the cost's scatter, so that it seldom
+# ends past the deadline; the running percentile's step: up 49 us a prewarm that cost more,
+# down 1 us one that cost less (a dearer prewarm is followed within a few periods, a
+# cheaper one by 250 us a second at 250 Hz; one slow prewarm moves it one step, not to it)
+PREWARM_MARGIN_NS = 150_000
+PREWARM_STEP_NS = 50_000
+
 
 class LoopClock:
     """Absolute deadlines at ``rate_hz``. ``catch_up``: run up to that many missed deadlines
@@ -25,9 +33,12 @@ class LoopClock:
     ``spin_ns``: the last this long before each deadline is spent polling the clock instead
     of asleep (for a loop with a CPU of its own: it wakes on time and with its caches warm,
     rather than a scheduler's wake-up latency late); 0: sleep all the way. ``prewarm_ns``:
-    ``prewarm`` (set by the loop) is called this long before each deadline, then the wait
-    goes on — a throwaway run of the cycle's work that brings its code and data back into
-    the caches (docs/realtime.md, "Prewarming the caches"); 0: never."""
+    ``prewarm`` (set by the loop) is called at most this long before each deadline, then
+    the wait goes on — a throwaway run of the cycle's work that brings its code and data
+    back into the caches (docs/realtime.md, "Prewarming the caches"); 0: never. Its lead
+    follows what it costs (``prewarm_lead_ns``: its recent 98th percentile and
+    PREWARM_MARGIN_NS), so that it ends shortly before the deadline: the other processes of
+    the machine evict the caches again in the time left between the two."""
 
     def __init__(
         self,
@@ -49,6 +60,9 @@ class LoopClock:
             period_us = self.period_ns * 1e-3
             raise ValueError(f"prewarm {prewarm_ns * 1e-3:g} us must be within [0, {period_us:g}) us")
         self.prewarm_ns = prewarm_ns
+        # the prewarm's cost, a running 98th percentile (from the most lead down: the first
+        # prewarms take all of it)
+        self._prewarm_cost_ns = max(prewarm_ns - PREWARM_MARGIN_NS, 0)
         self.prewarm: Callable[[], None] | None = None
         self.prewarms = 0  # prewarm calls made
         self.prewarms_skipped = 0  # wake-ups too late for one (less than half its lead left)
@@ -94,17 +108,24 @@ class LoopClock:
                 self.deadline_ns += missed * self.period_ns
         return self._now_ns() - self.deadline_ns
 
+    @property
+    def prewarm_lead_ns(self) -> int:
+        """How long before the deadline the prewarm is called: its cost's running 98th
+        percentile and PREWARM_MARGIN_NS, at most ``prewarm_ns``."""
+        return min(self.prewarm_ns, self._prewarm_cost_ns + PREWARM_MARGIN_NS)
+
     def _prewarm(self, now: int) -> int:
-        """Sleep until ``prewarm_ns`` before the deadline and call ``prewarm``; skipped when
-        less than half of that lead is left, before the sleep or after it (a late wake-up:
-        it would delay the cycle it is for). One that ends past the deadline is counted
-        (``prewarms_late``; the cycle's lateness says by how much). One that raises is not
-        the loop's end: the prewarm stops, its error kept in ``prewarm_error`` for the loop
-        to report. Returns the clock after it."""
-        if (lead_ns := self.deadline_ns - now) > self.prewarm_ns:
-            self._sleep_s((lead_ns - self.prewarm_ns) * 1e-9)
+        """Sleep until ``prewarm_lead_ns`` before the deadline and call ``prewarm``; skipped
+        when less than half of that lead is left, before the sleep or after it (a late
+        wake-up: it would delay the cycle it is for). One that ends past the deadline is
+        counted (``prewarms_late``; the cycle's lateness says by how much). One that raises
+        is not the loop's end: the prewarm stops, its error kept in ``prewarm_error`` for
+        the loop to report. Returns the clock after it."""
+        lead_ns = self.prewarm_lead_ns
+        if (left_ns := self.deadline_ns - now) > lead_ns:
+            self._sleep_s((left_ns - lead_ns) * 1e-9)
             now = self._now_ns()
-        if self.deadline_ns - now < self.prewarm_ns // 2:
+        if self.deadline_ns - now < lead_ns // 2:
             self.prewarms_skipped += 1
             return now
         prewarm, started = self.prewarm, now
@@ -116,6 +137,12 @@ class LoopClock:
         self.prewarms += 1
         self.prewarm_spent_ns += now - started
         self.prewarms_late += now > self.deadline_ns
+        # the running quantile (frugal streaming): up by most of a step when it cost more,
+        # down by the rest when less, so it settles where 2 % cost more
+        if now - started > self._prewarm_cost_ns:
+            self._prewarm_cost_ns += PREWARM_STEP_NS * 98 // 100
+        else:
+            self._prewarm_cost_ns = max(self._prewarm_cost_ns - PREWARM_STEP_NS * 2 // 100, 0)
         return now
 
     def remaining_ns(self) -> int:

@@ -13,7 +13,7 @@ import pytest
 from minihumanoid.drivers.actuators import load_actuator_table
 from minihumanoid.drivers.imu_frame import IMU_FRAME_COUNT
 from minihumanoid.runtime.cli import main
-from minihumanoid.runtime.loop_clock import LoopClock, TimingStats
+from minihumanoid.runtime.loop_clock import PREWARM_MARGIN_NS, LoopClock, TimingStats
 
 
 class FakeTime:
@@ -139,12 +139,17 @@ def test_the_prewarm_runs_its_lead_before_each_deadline_then_the_wait_goes_on() 
 
     clock.prewarm = prewarm
     start_ns = t.t_ns
+    assert clock.prewarm_lead_ns == 300_000  # at first all of it
+    sleeps_s = []
     for k in range(1, 4):
+        lead_ns = clock.prewarm_lead_ns
         t.work(200_000)  # the cycle
         assert clock.wait() == 0  # on time: the prewarm ends well before the deadline
-        assert called_at[-1] == start_ns + k * 1_000_000 - 300_000
-    assert t.sleeps_s == pytest.approx([0.0005, 0.00018] * 3, abs=1e-12)
+        assert called_at[-1] == start_ns + k * 1_000_000 - lead_ns
+        sleeps_s += [(800_000 - lead_ns) * 1e-9, (lead_ns - 120_000) * 1e-9]
+    assert t.sleeps_s == pytest.approx(sleeps_s, abs=1e-12)
     assert clock.prewarms == 3 and clock.prewarm_spent_ns == 360_000 and clock.prewarms_skipped == 0
+    assert clock.prewarm_lead_ns == 300_000 - 3 * 1_000  # cheaper than its lead: it shrinks, slowly
     t.work(900_000)  # a long cycle: 0.1 ms left, less than half the lead: no prewarm
     assert clock.wait() == 0 and clock.prewarms == 3 and clock.prewarms_skipped == 1
     t.work(1_200_000)  # past the deadline: an overrun, no prewarm either
@@ -153,6 +158,37 @@ def test_the_prewarm_runs_its_lead_before_each_deadline_then_the_wait_goes_on() 
     clock.prewarm = None  # (the lifecycle's waits): nothing runs
     clock.wait()
     assert clock.prewarms == 3
+
+
+def test_the_prewarm_s_lead_follows_its_cost_so_that_it_ends_shortly_before_the_deadline() -> None:
+    # (the machine's other work evicts the caches again in the time left after it: the
+    # lead is its cost's running 98th percentile and a margin, at most the configured one)
+    t = FakeTime()
+    clock = LoopClock(250.0, now_ns=t.now_ns, sleep_s=t.sleep_s, prewarm_ns=1_500_000)
+    rng = np.random.default_rng(3)
+    costs_ns = iter(rng.uniform(200_000, 300_000, 4000).astype(int))
+    clock.prewarm = lambda: t.work(int(next(costs_ns)))
+    leads = []
+    for _ in range(3000):
+        t.work(300_000)  # the cycle
+        assert clock.wait() >= 0
+        leads.append(clock.prewarm_lead_ns)
+    assert leads[0] > 1_400_000  # from all of it, down
+    # settled at the cost's 98th percentile (298,000 ns) and the margin, within about a step
+    settled = np.array(leads[-1000:]) - (298_000 + PREWARM_MARGIN_NS)
+    assert settled.min() > -30_000 and settled.max() < 55_000, (settled.min(), settled.max())
+    assert clock.prewarms_late == 0 and clock.prewarms_skipped == 0
+    costs_ns = iter([600_000] * 200)  # the cost doubles: the lead follows within a few periods
+    for _ in range(60):
+        t.work(300_000)
+        clock.wait()
+    assert clock.prewarm_lead_ns >= 600_000 + PREWARM_MARGIN_NS - 50_000
+    assert clock.prewarms_late <= 10
+    costs_ns = iter([5_000_000] * 200)  # costlier than a period: never more lead than configured
+    for _ in range(100):
+        t.work(100_000)
+        clock.wait()
+    assert clock.prewarm_lead_ns == 1_500_000
 
 
 def test_a_prewarm_that_raises_stops_the_prewarm_not_the_loop() -> None:
@@ -271,7 +307,14 @@ def test_bench_loop_pairs_runs_with_and_without_the_prewarm(capsys) -> None:
     args = ["bench", "loop", "--rate", "250", "--seconds", "1", "--fifo", "off", "--no-baseline", "--json"]
     assert main([*args, "--prewarm-us", "0", "--prewarm-us", "800"]) == 0
     off, on = json.loads(capsys.readouterr().out)["runs"]
-    assert off["prewarm"] == {"us": 0.0, "cost_us": 0.0, "skipped": 0, "late": 0, "python_can_us": 0.0}
+    assert off["prewarm"] == {
+        "us": 0.0,
+        "cost_us": 0.0,
+        "skipped": 0,
+        "late": 0,
+        "python_can_us": 0.0,
+        "lead_us": 0.0,
+    }
     # the daemon applied realtime.prewarm_us (its clock's lead); how many ran before their
     # deadline, and their cost, depend on the machine (an overrun's wait runs none)
     prewarm = on["prewarm"]
@@ -279,6 +322,7 @@ def test_bench_loop_pairs_runs_with_and_without_the_prewarm(capsys) -> None:
     # each one took the replies already in (python-can's recv called): within its cost
     assert 0 <= prewarm["python_can_us"] <= prewarm["cost_us"]
     assert prewarm["python_can_us"] > 0 or prewarm["cost_us"] == 0
+    assert 0 < prewarm["lead_us"] <= 800.0  # (it follows the cost: the machine's)
     assert off["reason"] == on["reason"] == "scenario finished"
 
 

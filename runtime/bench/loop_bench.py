@@ -136,6 +136,7 @@ class LoopBenchResult:
     prewarms_skipped: int = 0  # wake-ups too late for it
     prewarms_late: int = 0  # ones that ended past their deadline
     prewarm_can_us: float = 0.0  # of its cost, the mean time inside python-can (its early take)
+    prewarm_lead_us: float = 0.0  # its lead at the end (it follows its cost, at most prewarm_us)
 
     def as_dict(self) -> dict:
         return {
@@ -145,6 +146,7 @@ class LoopBenchResult:
                 "skipped": self.prewarms_skipped,
                 "late": self.prewarms_late,
                 "python_can_us": self.prewarm_can_us,
+                "lead_us": self.prewarm_lead_us,
             },
             "flooded": self.flooded,
             "commands": self.commands,
@@ -227,6 +229,7 @@ def run_loop_bench(
         clock.prewarms_skipped,
         clock.prewarms_late,
         daemon.prewarm_can_ns * 1e-3 / max(clock.prewarms, 1),
+        clock.prewarm_lead_ns * 1e-3 if clock.prewarm_ns else 0.0,
     )
 
 
