@@ -389,14 +389,22 @@ def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> N
     brings the step's code and the data every step shares back into the caches, which the
     work of other processes evicts within a period on a shared machine (docs/realtime.md,
     "Prewarming the caches"). ``ctrl`` is only read: its state is immutable, and every
-    buffer a step writes is the shadow's own."""
+    buffer a step writes is the shadow's own. Before ``ctrl``'s first step (no estimate
+    yet) the shadow steps from its initial state, at rest at the joints it starts from: the
+    first step's path, so that the first operating cycle is warm too."""
     estimate = ctrl.state.estimate
-    if estimate is None:  # (before the first step: nothing to step from)
-        return
     shadow.state = ctrl.state
     # (its IK goes on from its own last solution, which follows the real one's within
     # ~1e-4 rad: seeding it with the real configuration alone, without the last step the
     # acceleration limit reads, sent it 6e-3 rad off)
-    measurement = Measurement(estimate.q, estimate.dq_joints_rad_s, estimate.tau_joints_nm, estimate.q[3:7])
+    if estimate is None:
+        q = shadow.robot.neutral_q()
+        q[7:] = ctrl.state.q_cmd
+        n = shadow.robot.n_joints
+        measurement = Measurement(q, np.zeros(n), np.zeros(n), np.array([0.0, 0.0, 0.0, 1.0]))
+    else:
+        measurement = Measurement(
+            estimate.q, estimate.dq_joints_rad_s, estimate.tau_joints_nm, estimate.q[3:7]
+        )
     with contextlib.suppress(ValueError):  # a non-finite target: the real step meets it and says so
         step(shadow, measurement, command, 0.0, ctrl.config.dt_s)

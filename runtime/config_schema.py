@@ -86,9 +86,9 @@ class Realtime(Section):
     prewarm_us: Number(
         0.0,
         1e6,
-        "this long before each deadline the replies already in are taken and a throwaway step of the "
-        "controller brings its code and data back into the caches (~the step's CPU again, each period; "
-        "0: none)",
+        "at most this long before each deadline (the lead follows its cost) the replies already in are "
+        "taken and a throwaway step of the controller brings its code and data back into the caches "
+        "(~the step's CPU again, each period; 0: none)",
     ) = 0.0
     cpu_latency_us: Integer(
         -1,

@@ -250,7 +250,7 @@ def test_a_shadow_step_before_each_cycle_leaves_the_walk_to_the_bit(
                 shadow_step(shadow, ctrl, command)
             record = run_cycle(ctrl, robot_io, command, k * dt, dt, marks)
             out.append(np.concatenate((record.safety.q_cmd, record.com.state.position_m, record.q_ref)))
-            if shadow is not None and k > 0:  # it stepped what the real step then did, nearly
+            if shadow is not None:  # it stepped what the real step then did, nearly (the first too)
                 assert shadow.state.gait.cycles_in_phase == ctrl.state.gait.cycles_in_phase
                 apart_rad.append(np.abs(shadow.state.q_cmd - record.safety.q_cmd).max())
         assert ctrl.state.gait.phase is not GaitPhase.STAND  # (the walk got going)

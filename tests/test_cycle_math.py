@@ -262,9 +262,9 @@ def test_the_daemon_every_cycle_compiled_equals_numpy(tmp_path, monkeypatch) -> 
     # skips deadlines, as it should; the steps of the warm-up before the loop, and the
     # throwaway steps of realtime.prewarm_us (robot.toml's) between its cycles, are compared too
     # (how many ran depends on the machine: one after an overrun, or woken late, is skipped;
-    # the first wait's finds no estimate yet to step from, and steps nothing)
+    # each that ran stepped, the first wait's too: from the controller's initial state)
     prewarms = daemon.clock.prewarms
     shadow_steps = seen.cycles - result.cycles - WARM_UP_CYCLES
-    assert result.cycles >= 100 and max(prewarms - 1, 0) <= shadow_steps <= prewarms
+    assert result.cycles >= 100 and shadow_steps == prewarms
     assert prewarms + daemon.clock.prewarms_skipped >= 1  # (armed: of ~1000 waits, one had its lead)
     assert seen.imu_cycles == seen.cycles
