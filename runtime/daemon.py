@@ -463,8 +463,9 @@ class Daemon:
 
     def operate(self, controller: Controller, scenario=None) -> None:
         """Walk <-> stand at the fixed rate until a stop (signal, command, scenario end);
-        with ``realtime.prewarm_us``, each period's wait wakes that long before the deadline
-        to take the replies already in and run a throwaway step (``_prewarm``)."""
+        with ``realtime.prewarm_us``, each period's wait wakes at most that long before the
+        deadline (the clock's lead follows the prewarm's cost) to take what has arrived and
+        run a throwaway step (``_prewarm``)."""
         prewarm_us = self.config["realtime"]["prewarm_us"]
         if prewarm_us > 0 and self._shadow is not None:
             shadow, clock = self._shadow, self.clock

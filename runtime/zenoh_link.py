@@ -198,6 +198,7 @@ class TelemetryPublisher:
             for topic in topics
         ]
         self._index = {topic: i for i, topic in enumerate(topics)}
+        self._indices: dict[tuple[str, ...], tuple[int, ...]] = {}  # offer_built's, per set of topics
         self._sequence = [0] * len(topics)
         self.counters = PublisherCounters()
         # per failure (what failed, the exception's type): when it was last said, how many
@@ -220,7 +221,7 @@ class TelemetryPublisher:
 
     def offer_built(
         self,
-        topics: Sequence[str],
+        topics: tuple[str, ...],
         build: Callable[..., Sequence[msgspec.Struct]],
         args: tuple,
         log_time_ns: int,
@@ -234,7 +235,10 @@ class TelemetryPublisher:
         if self.depth + count > self._size:
             self.counters.dropped += count
             return False
-        self._pending.append((tuple(self._index[topic] for topic in topics), (build, args), log_time_ns))
+        indices = self._indices.get(topics)
+        if indices is None:  # (once per set of topics: the loop offers the same tuple every cycle)
+            indices = self._indices[topics] = tuple(self._index[topic] for topic in topics)
+        self._pending.append((indices, (build, args), log_time_ns))
         self._pending_messages += count
         return True
 

@@ -132,7 +132,7 @@ class EventDetector:
         t = record.t_s
         out = []
         cmd = record.command
-        if cmd != self.last_command:
+        if cmd is not self.last_command and cmd != self.last_command:  # (most cycles: the same one)
             out.append(
                 Event(
                     t,
@@ -146,7 +146,7 @@ class EventDetector:
             limited = step_limited(cmd, self.gait) if self.gait is not None else None
             if limited is not None:
                 out.append(Event(t, "warning", "command", f"the walk is slower than commanded: {limited}"))
-        status = str(record.ik.status)
+        status = record.ik.status  # (a StrEnum: compared and formatted as its text)
         if status != self.last_ik_status:
             level = "warning" if status in ("infeasible", "held") else "info"
             detail = {
