@@ -29,6 +29,7 @@ import sys
 import sysconfig
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import ModuleType
@@ -268,12 +269,12 @@ class CallFallbackWarning(UserWarning):
 
 @functools.cache
 def _call_module() -> ModuleType | None:
+    """``mh_call`` built and loaded once, or None without the headers (``bind`` then
+    returns ctypes' own calls)."""
     try:
         source = ("native_call.c", Path(__file__).with_name("native_call.c").read_text())
         return build_module([source], "mh_call", "compiled calls")[0]
     except NoCompiler as exc:
-        import warnings
-
         warnings.warn(f"{exc}; compiled functions are called through ctypes (slower)", CallFallbackWarning, 2)
         return None
 

@@ -96,3 +96,18 @@ def test_a_wrong_binding_or_call_is_refused(lib: ctypes.CDLL) -> None:
     with pytest.raises(TypeError):
         call(1.0, 1.5, 2.0)  # a count must be an integer
     assert a.tolist() == [0.0] * 4  # nothing was called
+
+
+def test_without_the_python_headers_the_calls_go_through_ctypes_and_say_so(monkeypatch) -> None:
+    def no_headers(*_args: object) -> None:
+        raise native.NoCompiler("no Python.h")
+
+    monkeypatch.setattr(native, "build_module", no_headers)
+    native._call_module.cache_clear()
+    try:
+        with pytest.warns(native.CallFallbackWarning, match="no Python.h; compiled functions are called"):
+            assert native._call_module() is None
+    finally:
+        monkeypatch.undo()
+        native._call_module.cache_clear()  # (built again, from the cache, for what follows)
+    assert native._call_module() is not None

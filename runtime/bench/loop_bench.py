@@ -346,8 +346,9 @@ def format_baseline(results: list[BaselineResult]) -> str:
 
 
 def _prewarm_cell(r: LoopBenchResult) -> str:
-    """realtime.prewarm_us and what it cost a period ("off" for none)."""
-    return "off" if not r.prewarm_us else f"{r.prewarm_us:.0f} / {r.prewarm_cost_us:.0f}"
+    """The prewarm's lead at the end (at most realtime.prewarm_us) and what it cost a
+    period ("off" for none)."""
+    return "off" if not r.prewarm_us else f"{r.prewarm_lead_us:.0f} / {r.prewarm_cost_us:.0f}"
 
 
 def format_table(results: list[LoopBenchResult]) -> str:
@@ -355,7 +356,7 @@ def format_table(results: list[LoopBenchResult]) -> str:
     the time inside python-can's send/recv), python-can's share, lateness, overruns, and
     every phase (they cover the whole cycle)."""
     lines = [
-        "rate  robot     SCHED_FIFO  spin (us)  wake (us)  prewarm/cost (us)   cycles  overruns  "
+        "rate  robot     SCHED_FIFO  spin (us)  wake (us)  prewarm lead/cost   cycles  overruns  "
         "cycle p50/p99/max (us)   compute excl. python-can p50/p99 (us)  first cycle (us)  "
         "python-can p50 (us)  lateness p50/p99/max (us)  sim/cycle (us)  phases p50 (us)"
     ]
