@@ -17,7 +17,6 @@ that read the robot, step and write (the daemon's, the lockstep's) are in ``runt
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass, field, replace
 
@@ -382,16 +381,17 @@ def warm_up(
     return ctrl
 
 
-def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> None:
+def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> CycleRecord | None:
     """A throwaway step of ``shadow`` (a controller of the same robot and configuration:
-    ``warm_up``'s) from ``ctrl``'s state, on the configuration ``ctrl`` last estimated, its
-    result discarded. Run shortly before a period's deadline (``realtime.prewarm_us``) it
-    brings the step's code and the data every step shares back into the caches, which the
-    work of other processes evicts within a period on a shared machine (docs/realtime.md,
-    "Prewarming the caches"). ``ctrl`` is only read: its state is immutable, and every
-    buffer a step writes is the shadow's own. Before ``ctrl``'s first step (no estimate
-    yet) the shadow steps from its initial state, at rest at the joints it starts from: the
-    first step's path, so that the first operating cycle is warm too."""
+    ``warm_up``'s) from ``ctrl``'s state, on the configuration ``ctrl`` last estimated: its
+    record (None where the step raised), for nothing but warming what reads one. Run
+    shortly before a period's deadline (``realtime.prewarm_us``) it brings the step's code
+    and the data every step shares back into the caches, which the work of other processes
+    evicts within a period on a shared machine (docs/realtime.md, "Prewarming the caches").
+    ``ctrl`` is only read: its state is immutable, and every buffer a step writes is the
+    shadow's own. Before ``ctrl``'s first step (no estimate yet) the shadow steps from its
+    initial state, at rest at the joints it starts from: the first step's path, so that the
+    first operating cycle is warm too."""
     estimate = ctrl.state.estimate
     shadow.state = ctrl.state
     # (its IK goes on from its own last solution, which follows the real one's within
@@ -406,5 +406,7 @@ def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> N
         measurement = Measurement(
             estimate.q, estimate.dq_joints_rad_s, estimate.tau_joints_nm, estimate.q[3:7]
         )
-    with contextlib.suppress(ValueError):  # a non-finite target: the real step meets it and says so
-        step(shadow, measurement, command, 0.0, ctrl.config.dt_s)
+    try:
+        return step(shadow, measurement, command, 0.0, ctrl.config.dt_s)[1]
+    except ValueError:  # a non-finite target: the real step meets it and says so
+        return None

@@ -471,10 +471,31 @@ class Daemon:
             shadow, clock = self._shadow, self.clock
             clock.prewarm_ns = int(prewarm_us * 1e3)
             clock.prewarm = lambda: self._prewarm(shadow, controller)
+        self._warm_publish(controller, scenario)
         try:
             self._operate(controller, scenario)
         finally:
             self.clock.prewarm = None  # the lifecycle's waits after the walk run nothing
+
+    def _warm_publish(self, controller: Controller, scenario=None) -> None:
+        """The first operating cycle pays no first-use cost of the work around its step
+        (issue 12 item 3; the lifecycle's cycles run none of it): the messages the publish
+        phase builds each cycle built once and dropped — the events from a throwaway step's
+        record, with the prewarm's shadow —, and the scenario's first command looked up.
+        Measured before it: the first cycle's publish phase 106–173 µs against ~40."""
+        t = self.t_s()
+        if scenario is not None:
+            scenario.command_at(0.0).command()
+        can_bus_messages(self.driver.buses, self.loads, t)
+        self._servos_message(t)
+        phase_us = dict.fromkeys(DAEMON_PHASES, 0.0)
+        timing = Timing(t, 0, 0.0, 0.0, 0.0, 0, phase_us, 0.0)
+        if self.publisher is not None:
+            c = self.publisher.counters
+            Publisher(t, c.offered, c.published, c.dropped, self.publisher.depth, c.failed)
+        if self._shadow is not None and (record := shadow_step(self._shadow, controller, self.command)):
+            EventDetector(gait=controller.config.gait).events(record)
+            cycle_messages(record, list(self.robot.joint_names), controller.config.coupling, timing)
 
     def _prewarm(self, shadow: Controller, controller: Controller) -> None:
         """``realtime.prewarm_us``'s wake-up: what has arrived taken (``_take_ahead``), then

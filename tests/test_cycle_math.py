@@ -262,9 +262,10 @@ def test_the_daemon_every_cycle_compiled_equals_numpy(tmp_path, monkeypatch) -> 
     # skips deadlines, as it should; the steps of the warm-up before the loop, and the
     # throwaway steps of realtime.prewarm_us (robot.toml's) between its cycles, are compared too
     # (how many ran depends on the machine: one after an overrun, or woken late, is skipped;
-    # each that ran stepped, the first wait's too: from the controller's initial state)
+    # each that ran stepped, the first wait's too: from the controller's initial state; and
+    # one more before the loop, whose record warms the publish phase's code)
     prewarms = daemon.clock.prewarms
     shadow_steps = seen.cycles - result.cycles - WARM_UP_CYCLES
-    assert result.cycles >= 100 and shadow_steps == prewarms
+    assert result.cycles >= 100 and shadow_steps == prewarms + 1
     assert prewarms + daemon.clock.prewarms_skipped >= 1  # (armed: of ~1000 waits, one had its lead)
     assert seen.imu_cycles == seen.cycles
