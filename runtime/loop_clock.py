@@ -139,8 +139,10 @@ class LoopClock:
         self.prewarms_late += now > self.deadline_ns
         # the running quantile (frugal streaming): up by most of a step when it cost more,
         # down by the rest when less, so it settles where 2 % cost more
-        if now - started > self._prewarm_cost_ns:
-            self._prewarm_cost_ns += PREWARM_STEP_NS * 98 // 100
+        if now - started > self._prewarm_cost_ns:  # (never past the most lead: a run of
+            # prewarms dearer than it would take as long to come back down)
+            ceiling_ns = max(self.prewarm_ns - PREWARM_MARGIN_NS, 0)
+            self._prewarm_cost_ns = min(self._prewarm_cost_ns + PREWARM_STEP_NS * 98 // 100, ceiling_ns)
         else:
             self._prewarm_cost_ns = max(self._prewarm_cost_ns - PREWARM_STEP_NS * 2 // 100, 0)
         return now

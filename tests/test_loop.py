@@ -189,6 +189,11 @@ def test_the_prewarm_s_lead_follows_its_cost_so_that_it_ends_shortly_before_the_
         t.work(100_000)
         clock.wait()
     assert clock.prewarm_lead_ns == 1_500_000
+    costs_ns = iter([200_000] * 400)  # cheap again: the lead comes down from there, not from beyond
+    for _ in range(300):
+        t.work(300_000)
+        clock.wait()
+    assert clock.prewarm_lead_ns == 1_500_000 - 300 * 1_000
 
 
 def test_a_prewarm_that_raises_stops_the_prewarm_not_the_loop() -> None:
