@@ -357,6 +357,12 @@ def step(
 WARM_UP_CYCLES = 40  # Python 3.11 specialises an instruction after it has run a few times
 
 
+def at_rest(robot: RobotModel, q: np.ndarray) -> Measurement:
+    """A measurement of the robot still at configuration ``q`` (nq), its IMU level."""
+    zeros = np.zeros(robot.n_joints)
+    return Measurement(np.array(q), zeros, zeros.copy(), np.array([0.0, 0.0, 0.0, 1.0]))
+
+
 def warm_up(
     robot: RobotModel, config: ControllerConfig, q0: np.ndarray, height_m: float, cycles: int = WARM_UP_CYCLES
 ) -> Controller:
@@ -369,12 +375,7 @@ def warm_up(
     424 and 349 µs against a p50 of 164. The throwaway costs ~110 ms to build; it is
     returned (``shadow_step``'s shadow)."""
     ctrl = Controller(robot, config, q0)
-    measurement = Measurement(
-        q=np.array(q0),
-        dq_joints_rad_s=np.zeros(robot.n_joints),
-        tau_joints_nm=np.zeros(robot.n_joints),
-        imu_orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
-    )
+    measurement = at_rest(robot, q0)
     stand, walk = GaitCommand(height_m=height_m, mode="stand"), GaitCommand(height_m=height_m, vx_m_s=0.05)
     for k in range(cycles):
         step(ctrl, measurement, stand if k < cycles // 4 else walk, k * config.dt_s, config.dt_s)
@@ -400,8 +401,7 @@ def shadow_step(shadow: Controller, ctrl: Controller, command: GaitCommand) -> C
     if estimate is None:
         q = shadow.robot.neutral_q()
         q[7:] = ctrl.state.q_cmd
-        n = shadow.robot.n_joints
-        measurement = Measurement(q, np.zeros(n), np.zeros(n), np.array([0.0, 0.0, 0.0, 1.0]))
+        measurement = at_rest(shadow.robot, q)
     else:
         measurement = Measurement(
             estimate.q, estimate.dq_joints_rad_s, estimate.tau_joints_nm, estimate.q[3:7]

@@ -491,8 +491,7 @@ class Daemon:
         phase_us = dict.fromkeys(DAEMON_PHASES, 0.0)
         timing = Timing(t, 0, 0.0, 0.0, 0.0, 0, phase_us, 0.0)
         if self.publisher is not None:
-            c = self.publisher.counters
-            Publisher(t, c.offered, c.published, c.dropped, self.publisher.depth, c.failed)
+            self._publisher_message(t)
         if self._shadow is not None and (record := shadow_step(self._shadow, controller, self.command)):
             EventDetector(gait=controller.config.gait).events(record)
             cycle_messages(record, list(self.robot.joint_names), controller.config.coupling, timing)
@@ -608,8 +607,7 @@ class Daemon:
                 self.publish(self._servos_message(t))
             pub = self.publisher
             if pub is not None:
-                c = pub.counters
-                self.publish(Publisher(t, c.offered, c.published, c.dropped, pub.depth, c.failed))
+                self.publish(self._publisher_message(t))
             phase[-1] = time.perf_counter_ns() - publish_start
             self.stats.add(marks[0], lateness_ns, phase, can_ns, self._slack_ns)
             last_start_ns = marks[0]
@@ -669,6 +667,13 @@ class Daemon:
             f"the loop: {period_ms:.0f} ms between two cycles (woke {late_ms:.0f} ms late); its thread "
             f"ran {ran_ms:.1f} ms of it: {what}{steal}",
         )
+
+    def _publisher_message(self, t: float) -> Publisher:
+        """The telemetry publisher's own counters (``publisher`` topic); with a publisher."""
+        pub = self.publisher
+        assert pub is not None
+        c = pub.counters
+        return Publisher(t, c.offered, c.published, c.dropped, pub.depth, c.failed)
 
     def _servos_message(self, t: float) -> Servos:
         """The servos' states and temperatures (``servos`` topic), as their replies said."""
